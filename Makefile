@@ -1,0 +1,22 @@
+# The two entry points of README.md. Both set up a fresh machine on first use.
+VENV ?= .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+
+.PHONY: run test lint bench setup
+setup: $(STAMP)
+
+$(STAMP): pyproject.toml tools/setup.sh
+	VENV=$(VENV) tools/setup.sh
+
+run: $(STAMP)
+	$(VENV)/bin/fjr run scenarios/paper.toml --out runs/paper
+
+test: $(STAMP)
+	$(PY) -m pytest
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check .
+
+bench: $(STAMP)
+	for b in bench/bench_*.py; do $(PY) $$b || exit 1; done
