@@ -1,0 +1,171 @@
+"""The transport interface shared by every backend.
+
+The drive emulator and the controller host only ever see :class:`Transport`:
+``send(frame)``, ``recv(timeout)``, ``close()``, ``counters``, and the optional
+liveliness queries. Backends implement the three private hooks ``_send``,
+``_recv`` and ``_close`` (the template-method split python-can's ``BusABC`` uses),
+so counting and recording happen in exactly one place.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from abc import ABC, abstractmethod
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from types import TracebackType
+from typing import Self
+
+from bridge.transport.errors import TransportError
+from bridge.transport.frame import Frame
+
+#: Called with (frame, is_rx) for every frame sent (is_rx=False) or received (is_rx=True).
+FrameObserver = Callable[[Frame, bool], None]
+
+
+@dataclass(frozen=True, slots=True)
+class TransportCounters:
+    """Snapshot of a transport's frame counters.
+
+    :param sent: frames handed to the backend successfully.
+    :param received: frames returned by :meth:`Transport.recv`.
+    :param dropped: frames the transport itself discarded (receive-queue overflow);
+        losses on the wire or in a kernel/UDP buffer are invisible here and need a
+        sequence counter in the protocol.
+    """
+
+    sent: int = 0
+    received: int = 0
+    dropped: int = 0
+
+
+class Transport(ABC):
+    """A frame transport: python-can bus or Zenoh session behind one interface.
+
+    Use as a context manager or call :meth:`close` (idempotent). ``send`` and ``recv``
+    may be called from different threads; each of them from one thread at a time.
+    """
+
+    #: Backend name as given to :func:`~bridge.transport.open_transport`.
+    kind: str
+
+    def __init__(self, kind: str, description: str) -> None:
+        self.kind = kind
+        self.description = description
+        self._sent = 0
+        self._received = 0
+        self._dropped = 0
+        self._closed = False
+        self._close_lock = threading.Lock()
+        self._observers: tuple[FrameObserver, ...] = ()
+
+    # ---- public API -------------------------------------------------------------------
+    def send(self, frame: Frame) -> None:
+        """Send one frame.
+
+        :raises TransportError: when the transport is closed or the backend fails.
+        """
+        if not isinstance(frame, Frame):
+            raise TransportError(
+                f"{self.kind} send expects a bridge.transport.Frame, got {type(frame).__name__}"
+            )
+        if self._closed:
+            raise TransportError(f"{self.kind} transport {self.description} is closed")
+        self._send(frame)
+        self._sent += 1
+        if self._observers:
+            stamped = replace(frame, timestamp=time.monotonic())
+            for observer in self._observers:
+                observer(stamped, False)
+
+    def recv(self, timeout: float | None = None) -> Frame | None:
+        """Return the next received frame, or None when ``timeout`` seconds pass without one.
+
+        ``timeout=None`` blocks until a frame arrives, ``0`` polls. The frame's
+        ``timestamp`` is :func:`time.monotonic` at arrival in this process.
+
+        :raises TransportError: when the transport is closed or the backend fails.
+        """
+        if timeout is not None and timeout < 0:
+            raise TransportError(f"{self.kind} recv timeout must be >= 0 or None, got {timeout}")
+        if self._closed:
+            raise TransportError(f"{self.kind} transport {self.description} is closed")
+        frame = self._recv(timeout)
+        if frame is None:
+            return None
+        self._received += 1
+        for observer in self._observers:
+            observer(frame, True)
+        return frame
+
+    def close(self) -> None:
+        """Release the backend; safe to call more than once."""
+        with self._close_lock:
+            if self._closed:
+                return
+            self._closed = True
+        self._close()
+
+    @property
+    def closed(self) -> bool:
+        """True after :meth:`close`."""
+        return self._closed
+
+    @property
+    def counters(self) -> TransportCounters:
+        """Current frame counters (a snapshot)."""
+        return TransportCounters(sent=self._sent, received=self._received, dropped=self._dropped)
+
+    def add_observer(self, observer: FrameObserver) -> None:
+        """Call ``observer(frame, is_rx)`` for every frame sent and received from now on.
+
+        Observers run in the thread that calls ``send``/``recv``; keep them short.
+        """
+        self._observers = (*self._observers, observer)
+
+    def remove_observer(self, observer: FrameObserver) -> None:
+        """Stop calling ``observer``; unknown observers are ignored."""
+        self._observers = tuple(o for o in self._observers if o is not observer)
+
+    def peer_alive(self, role: str) -> bool | None:
+        """Whether a peer announcing ``role`` is currently present.
+
+        None means this transport cannot tell (plain CAN has no liveliness; use the
+        protocol's feedback timeout instead).
+        """
+        del role
+        return None
+
+    def wait_for_peer(self, role: str, timeout: float) -> bool | None:
+        """Block up to ``timeout`` s until :meth:`peer_alive` is True; None if unsupported."""
+        del role, timeout
+        return None
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        state = "closed" if self._closed else "open"
+        return f"<{type(self).__name__} {self.kind} {self.description} {state}>"
+
+    # ---- backend hooks ----------------------------------------------------------------
+    @abstractmethod
+    def _send(self, frame: Frame) -> None:
+        """Hand one frame to the backend; raise TransportError on failure."""
+
+    @abstractmethod
+    def _recv(self, timeout: float | None) -> Frame | None:
+        """Return the next frame (timestamp stamped) or None after ``timeout``."""
+
+    @abstractmethod
+    def _close(self) -> None:
+        """Release backend resources; called once."""

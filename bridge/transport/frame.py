@@ -1,0 +1,66 @@
+"""The one frame type that crosses every transport.
+
+A project-owned frozen dataclass instead of :class:`can.Message`, because
+
+* the Zenoh backend must not depend on python-can (a Zenoh-only controller host
+  needs no CAN stack),
+* it is immutable and hashable, and compares by content (``timestamp`` is left out
+  of ``==``), so tests can compare sent and received frames directly,
+* it validates once at construction (id range, data length) instead of at every
+  backend.
+
+Conversion to and from :class:`can.Message` lives in the python-can backend and the
+recorder only.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from bridge.transport.errors import FrameError
+
+STANDARD_ID_MAX = 0x7FF
+EXTENDED_ID_MAX = 0x1FFF_FFFF
+CLASSIC_MAX_DATA = 8
+#: Valid CAN FD payload lengths (DLC 0..15 mapped to bytes).
+FD_DATA_LENGTHS = frozenset((0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64))
+
+
+@dataclass(frozen=True, slots=True)
+class Frame:
+    """One CAN (FD) data frame.
+
+    :param arbitration_id: 11-bit id (0..0x7FF), or 29-bit (0..0x1FFFFFFF) when ``is_extended_id``.
+    :param data: payload; 0..8 bytes for classic CAN, one of the CAN FD lengths when ``is_fd``.
+    :param is_fd: CAN FD frame.
+    :param is_extended_id: 29-bit identifier.
+    :param timestamp: receive time in seconds on :func:`time.monotonic` (the clock of this
+        process), stamped by the transport when the frame arrived; 0.0 on frames built for
+        sending. Not part of equality.
+    :raises FrameError: on an id out of range or a bad payload length/type.
+    """
+
+    arbitration_id: int
+    data: bytes = b""
+    is_fd: bool = False
+    is_extended_id: bool = False
+    timestamp: float = field(default=0.0, compare=False)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.data, bytes):
+            if isinstance(self.data, bytearray | memoryview):
+                object.__setattr__(self, "data", bytes(self.data))
+            else:
+                raise FrameError(f"frame data must be bytes, got {type(self.data).__name__}")
+        if not isinstance(self.arbitration_id, int) or isinstance(self.arbitration_id, bool):
+            raise FrameError(f"arbitration_id must be int, got {type(self.arbitration_id).__name__}")
+        id_max = EXTENDED_ID_MAX if self.is_extended_id else STANDARD_ID_MAX
+        if not 0 <= self.arbitration_id <= id_max:
+            kind = "29-bit" if self.is_extended_id else "11-bit"
+            raise FrameError(f"arbitration_id 0x{self.arbitration_id:X} out of {kind} range 0..0x{id_max:X}")
+        length = len(self.data)
+        if self.is_fd:
+            if length not in FD_DATA_LENGTHS:
+                raise FrameError(f"CAN FD data length {length} is not one of {sorted(FD_DATA_LENGTHS)}")
+        elif length > CLASSIC_MAX_DATA:
+            raise FrameError(f"classic CAN data length {length} > 8 (set is_fd=True for CAN FD)")

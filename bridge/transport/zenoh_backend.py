@@ -1,0 +1,300 @@
+"""Zenoh backend: frames as Zenoh samples, one key per arbitration id.
+
+* Key layout ``fjr/<robot>/<node_or_joint>/<message>`` from a :class:`~bridge.transport.KeyMap`
+  (default :class:`~bridge.transport.HexKeyMap`: ``fjr/<robot>/id/<hex id>``).
+* Payload = the frame's data bytes unchanged, so a Zenoh↔CAN gateway forwards 1:1.
+  Flags travel in a one-byte attachment, present only when non-zero
+  (bit 0 = CAN FD, bit 1 = 29-bit id).
+* QoS: ``CongestionControl.BLOCK`` (a full queue makes ``send`` wait instead of silently
+  losing a lockstep command), ``express=True`` (no batching delay), priority
+  ``REAL_TIME``, reliable. Publications go to remote sessions only and subscriptions take
+  remote samples only, so, as on CAN, a transport never receives what it sent.
+* Receive: a Python callback pushes into a bounded queue drained by ``recv(timeout)``;
+  on overflow the oldest frame is discarded and counted in ``counters.dropped``
+  (zenoh's own FifoChannel would block the network thread instead, RingChannel would
+  drop without telling).
+* Liveliness: each transport declares ``fjr/<robot>/alive/<role>`` and watches
+  ``fjr/<robot>/alive/*``; :meth:`ZenohTransport.peer_alive` and
+  :meth:`ZenohTransport.wait_for_peer` answer from that.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import queue
+import threading
+import time
+from collections.abc import Callable, Iterable, Sequence
+from typing import Any
+
+import zenoh
+
+from bridge.transport.base import Transport
+from bridge.transport.errors import TransportError
+from bridge.transport.frame import Frame
+from bridge.transport.keymap import HexKeyMap, KeyMap, alive_key, check_segment, frames_key_expr
+from bridge.transport.zenoh_config import zenoh_config_inserts
+
+FLAG_FD = 0x01
+FLAG_EXTENDED = 0x02
+_ATTACHMENTS = {flags: bytes([flags]) for flags in range(4)}
+
+CONGESTION_CONTROLS = {"block": zenoh.CongestionControl.BLOCK, "drop": zenoh.CongestionControl.DROP}
+PRIORITIES = {
+    "real_time": zenoh.Priority.REAL_TIME,
+    "interactive_high": zenoh.Priority.INTERACTIVE_HIGH,
+    "interactive_low": zenoh.Priority.INTERACTIVE_LOW,
+    "data_high": zenoh.Priority.DATA_HIGH,
+    "data": zenoh.Priority.DATA,
+    "data_low": zenoh.Priority.DATA_LOW,
+    "background": zenoh.Priority.BACKGROUND,
+}
+
+#: Called with (role, alive) whenever a liveliness token appears or disappears.
+PeerCallback = Callable[[str, bool], None]
+
+log = logging.getLogger(__name__)
+
+_CLOSED = object()  # sentinel that wakes a blocked recv() on close
+
+
+class ZenohTransport(Transport):
+    """A Zenoh session as a :class:`Transport`.
+
+    :param robot: robot name (key segment); may be omitted when ``key_map`` is given.
+    :param role: this side's role (``"drive"``, ``"controller"`` ...), announced as a liveliness token.
+    :param key_map: id ↔ key mapping; default ``HexKeyMap(robot)``.
+    :param mode: ``"peer"`` (default) or ``"client"`` (via a zenohd router).
+    :param listen: endpoints to listen on (default ``tcp/127.0.0.1:0`` when nothing to connect to).
+    :param connect: endpoints to connect to; a peer keeps retrying in the background
+        (50 ms doubling to 500 ms), so it may start before its listener.
+    :param receive_ids: subscribe only to these ids' keys (default: all of ``fjr/<robot>/**``).
+    :param queue_capacity: receive queue bound; overflow drops the oldest frame.
+    :param congestion_control: ``"block"`` (default) or ``"drop"``.
+    :param express: send without batching (default True).
+    :param priority: zenoh priority name (default ``"real_time"``).
+    :param lease_ms: a silent (frozen, unplugged) peer is declared gone after this; default zenoh's 10 s.
+        A peer whose process dies closes its TCP link and is noticed at once.
+    :param connect_timeout: seconds ``zenoh.open`` waits for ``connect`` endpoints (client mode
+        fails after it).
+    :param config_file: a zenoh json5 config file loaded first; our keys are applied on top.
+    :param zenoh_options: extra raw ``{json5 path: value}`` inserts.
+    :raises TransportError: bad options or the session cannot be opened.
+    """
+
+    def __init__(
+        self,
+        robot: str | None = None,
+        *,
+        role: str | None = None,
+        key_map: KeyMap | None = None,
+        mode: str = "peer",
+        listen: Sequence[str] | str | None = None,
+        connect: Sequence[str] | str | None = None,
+        receive_ids: Iterable[int] | None = None,
+        queue_capacity: int = 4096,
+        congestion_control: str = "block",
+        express: bool = True,
+        priority: str = "real_time",
+        lease_ms: int | None = None,
+        connect_timeout: float | None = None,
+        connect_retry: dict[str, Any] | None = None,
+        config_file: str | None = None,
+        zenoh_options: dict[str, Any] | None = None,
+    ) -> None:
+        if role is None:
+            raise TransportError("zenoh transport needs role='drive'|'controller'|... (used for liveliness)")
+        self.role = check_segment(role, "role")
+        if key_map is None:
+            if robot is None:
+                raise TransportError("zenoh transport needs a robot name (channel) or a key_map")
+            key_map = HexKeyMap(robot)
+        elif not isinstance(key_map, KeyMap):
+            raise TransportError(f"key_map must provide robot, key_for, arbitration_id_for; got {key_map!r}")
+        elif robot is not None and robot != key_map.robot:
+            raise TransportError(f"robot {robot!r} differs from key_map.robot {key_map.robot!r}")
+        self.key_map = key_map
+        self.robot = check_segment(key_map.robot, "robot name")
+        if congestion_control not in CONGESTION_CONTROLS:
+            raise TransportError(
+                f"congestion_control must be one of {sorted(CONGESTION_CONTROLS)}, got {congestion_control!r}"
+            )
+        if priority not in PRIORITIES:
+            raise TransportError(f"priority must be one of {sorted(PRIORITIES)}, got {priority!r}")
+        if not isinstance(queue_capacity, int) or queue_capacity < 1:
+            raise TransportError(f"queue_capacity must be an int >= 1, got {queue_capacity!r}")
+        inserts = zenoh_config_inserts(
+            mode=mode,
+            listen=listen,
+            connect=connect,
+            lease_ms=lease_ms,
+            connect_timeout_ms=None if connect_timeout is None else round(connect_timeout * 1000),
+            connect_retry=connect_retry,
+            extra=zenoh_options,
+        )
+        super().__init__("zenoh", f"{mode} {self.robot}/{self.role}")
+        self.mode = mode
+        self.config_inserts = inserts
+        self._congestion_control = CONGESTION_CONTROLS[congestion_control]
+        self._priority = PRIORITIES[priority]
+        self._express = express
+        self._capacity = queue_capacity
+        self._queue: queue.SimpleQueue[Any] = queue.SimpleQueue()
+        self._publishers: dict[int, zenoh.Publisher] = {}
+        self._peers: dict[str, int] = {}
+        self._peers_changed = threading.Condition()
+        self._peer_callbacks: tuple[PeerCallback, ...] = ()
+        self.unmapped = 0  # samples on our key space the key map did not know (ignored)
+
+        try:
+            config = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
+            for path, value in inserts.items():
+                config.insert_json5(path, json.dumps(value))
+        except Exception as error:
+            raise TransportError(f"zenoh config rejected: {error}") from error
+        try:
+            self.session = zenoh.open(config)
+        except Exception as error:
+            raise TransportError(
+                f"zenoh {mode} session (listen={inserts['listen/endpoints']},"
+                f" connect={inserts['connect/endpoints']}) could not open: {error}"
+            ) from error
+        try:
+            keys = (
+                [frames_key_expr(self.robot)]
+                if receive_ids is None
+                else sorted({self.key_map.key_for(arbitration_id) for arbitration_id in receive_ids})
+            )
+            self._subscribers = [
+                self.session.declare_subscriber(key, self._on_sample, allowed_origin=zenoh.Locality.REMOTE)
+                for key in keys
+            ]
+            liveliness = self.session.liveliness()
+            self._liveliness_subscriber = liveliness.declare_subscriber(
+                alive_key(self.robot, "*"), self._on_liveliness, history=True
+            )
+            self._token = liveliness.declare_token(alive_key(self.robot, self.role))
+        except Exception as error:
+            self.session.close()
+            raise TransportError(
+                f"zenoh declarations for {self.robot}/{self.role} failed: {error}"
+            ) from error
+
+    # ---- frames ------------------------------------------------------------------------
+    def _publisher(self, arbitration_id: int) -> zenoh.Publisher:
+        publisher = self._publishers.get(arbitration_id)
+        if publisher is None:
+            publisher = self.session.declare_publisher(
+                self.key_map.key_for(arbitration_id),
+                congestion_control=self._congestion_control,
+                priority=self._priority,
+                express=self._express,
+                allowed_destination=zenoh.Locality.REMOTE,
+            )
+            self._publishers[arbitration_id] = publisher
+        return publisher
+
+    def _send(self, frame: Frame) -> None:
+        flags = (FLAG_FD if frame.is_fd else 0) | (FLAG_EXTENDED if frame.is_extended_id else 0)
+        try:
+            publisher = self._publisher(frame.arbitration_id)
+            if flags:
+                publisher.put(frame.data, attachment=_ATTACHMENTS[flags])
+            else:
+                publisher.put(frame.data)
+        except TransportError:
+            raise
+        except Exception as error:
+            raise TransportError(f"zenoh put for id 0x{frame.arbitration_id:X} failed: {error}") from error
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        # Runs on a zenoh callback thread: no exceptions may escape.
+        arrival = time.monotonic()
+        if sample.kind != zenoh.SampleKind.PUT:
+            return
+        try:
+            arbitration_id = self.key_map.arbitration_id_for(str(sample.key_expr))
+            attachment = sample.attachment
+            flags = attachment.to_bytes()[0] if attachment is not None else 0
+            frame = Frame(
+                arbitration_id=arbitration_id,
+                data=sample.payload.to_bytes(),
+                is_fd=bool(flags & FLAG_FD),
+                is_extended_id=bool(flags & FLAG_EXTENDED),
+                timestamp=arrival,
+            )
+        except (KeyError, ValueError, IndexError):
+            self.unmapped += 1
+            return
+        if self._queue.qsize() >= self._capacity:
+            try:
+                self._queue.get_nowait()
+                self._dropped += 1
+            except queue.Empty:
+                pass
+        self._queue.put(frame)
+
+    def _recv(self, timeout: float | None) -> Frame | None:
+        try:
+            item = self._queue.get(timeout=timeout) if timeout != 0 else self._queue.get_nowait()
+        except queue.Empty:
+            return None
+        if item is _CLOSED:
+            self._queue.put(_CLOSED)
+            return None
+        return item
+
+    # ---- liveliness --------------------------------------------------------------------
+    def _on_liveliness(self, sample: zenoh.Sample) -> None:
+        role = str(sample.key_expr).rsplit("/", 1)[-1]
+        alive = sample.kind == zenoh.SampleKind.PUT
+        with self._peers_changed:
+            count = self._peers.get(role, 0) + (1 if alive else -1)
+            if count > 0:
+                self._peers[role] = count
+            else:
+                self._peers.pop(role, None)
+            self._peers_changed.notify_all()
+        for callback in self._peer_callbacks:
+            try:
+                callback(role, alive)
+            except Exception:  # a user callback must not kill zenoh's thread
+                log.exception("peer-change callback %r failed", callback)
+
+    def on_peer_change(self, callback: PeerCallback) -> None:
+        """Call ``callback(role, alive)`` on every liveliness change (runs on a zenoh thread)."""
+        self._peer_callbacks = (*self._peer_callbacks, callback)
+
+    def peer_alive(self, role: str) -> bool:
+        """True while a session on this robot holds the liveliness token of ``role``."""
+        with self._peers_changed:
+            return role in self._peers
+
+    def alive_roles(self) -> frozenset[str]:
+        """Roles currently alive on this robot (this side's own role included)."""
+        with self._peers_changed:
+            return frozenset(self._peers)
+
+    def wait_for_peer(self, role: str, timeout: float) -> bool:
+        """Wait up to ``timeout`` s for ``role`` to be alive; also covers connection set-up."""
+        with self._peers_changed:
+            return self._peers_changed.wait_for(lambda: role in self._peers, timeout)
+
+    def wait_for_peer_gone(self, role: str, timeout: float) -> bool:
+        """Wait up to ``timeout`` s until ``role`` is no longer alive."""
+        with self._peers_changed:
+            return self._peers_changed.wait_for(lambda: role not in self._peers, timeout)
+
+    # ---- teardown ----------------------------------------------------------------------
+    def _close(self) -> None:
+        try:
+            self._token.undeclare()
+            for publisher in self._publishers.values():
+                publisher.undeclare()
+            for subscriber in self._subscribers:
+                subscriber.undeclare()
+            self._liveliness_subscriber.undeclare()
+        finally:
+            self.session.close()
+            self._queue.put(_CLOSED)
