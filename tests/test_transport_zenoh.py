@@ -1,0 +1,332 @@
+"""Zenoh backend: real sessions on 127.0.0.1 (multicast scouting off), in-process and across processes."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from test_transport_peer import ECHO_ID_XOR, frame_sequence, read_line
+
+from bridge.transport import Frame, HexKeyMap, Transport, TransportError, free_tcp_port, open_transport
+from bridge.transport.zenoh_config import zenoh_config_inserts
+
+PEER = str(Path(__file__).with_name("test_transport_peer.py"))
+ROBOT = "arm"
+
+
+def _endpoint(port: int) -> str:
+    return f"tcp/127.0.0.1:{port}"
+
+
+@pytest.fixture
+def pair() -> Iterator[tuple[Transport, Transport]]:
+    """Two sessions in this process: 'drive' listens, 'controller' connects."""
+    port = free_tcp_port()
+    with (
+        open_transport("zenoh", ROBOT, role="drive", listen=[_endpoint(port)]) as drive,
+        open_transport("zenoh", ROBOT, role="controller", connect=[_endpoint(port)]) as controller,
+    ):
+        assert controller.wait_for_peer("drive", 10.0)
+        assert drive.wait_for_peer("controller", 10.0)
+        yield drive, controller
+
+
+def _start_peer(mode: str, config: dict) -> subprocess.Popen[str]:
+    process = subprocess.Popen(
+        [sys.executable, PEER, mode, json.dumps(config)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    ready = read_line(process, timeout=15.0)
+    if ready != "READY":
+        process.kill()
+        _, stderr = process.communicate(timeout=5)
+        pytest.fail(f"{mode} peer did not start (got {ready!r}): {stderr[-2000:]}")
+    return process
+
+
+def _finish(process: subprocess.Popen[str], timeout: float = 20.0) -> dict:
+    stdout, stderr = process.communicate(timeout=timeout)
+    assert process.returncode == 0, f"peer failed ({process.returncode}): {stderr[-2000:]}"
+    return json.loads(stdout.strip().splitlines()[-1])
+
+
+def _expected_echo(frames: list[Frame]) -> list[Frame]:
+    return [
+        Frame(f.arbitration_id ^ ECHO_ID_XOR, f.data[::-1], is_fd=f.is_fd, is_extended_id=f.is_extended_id)
+        for f in frames
+    ]
+
+
+# ---- configuration -----------------------------------------------------------------------
+def test_config_always_disables_multicast_scouting_and_listens_on_loopback() -> None:
+    inserts = zenoh_config_inserts()
+    assert inserts["scouting/multicast/enabled"] is False
+    assert inserts["listen/endpoints"] == ["tcp/127.0.0.1:0"]
+    assert inserts["mode"] == "peer"
+    connecting = zenoh_config_inserts(connect=["tcp/127.0.0.1:7447"])
+    assert connecting["listen/endpoints"] == []  # not zenoh's default tcp/[::]:0
+    with pytest.raises(TransportError, match="multicast scouting stays disabled"):
+        zenoh_config_inserts(extra={"scouting/multicast/enabled": True})
+    with pytest.raises(TransportError, match="client mode needs connect"):
+        zenoh_config_inserts(mode="client")
+    with pytest.raises(TransportError, match="mode must be one of"):
+        zenoh_config_inserts(mode="router")
+
+
+def test_hex_key_map_round_trip_and_layout() -> None:
+    key_map = HexKeyMap("arm")
+    assert key_map.key_for(0x2C) == "fjr/arm/id/02c"
+    assert key_map.key_for(0x18FF0001) == "fjr/arm/id/18ff0001"
+    for arbitration_id in (0, 0x2C, 0x7FF, 0x800, 0x1FFFFFFF):
+        assert key_map.arbitration_id_for(key_map.key_for(arbitration_id)) == arbitration_id
+    for foreign in ("fjr/arm/alive/drive", "fjr/other/id/02c", "fjr/arm/id/zz1", "fjr/arm/id/2c"):
+        with pytest.raises(KeyError):
+            key_map.arbitration_id_for(foreign)
+    with pytest.raises(TransportError, match="robot name"):
+        HexKeyMap("arm/*")
+
+
+def test_free_tcp_port_is_bindable_on_loopback() -> None:
+    import socket
+
+    port = free_tcp_port()
+    assert 1024 <= port <= 65535
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", port))
+
+
+@pytest.mark.parametrize(
+    ("options", "match"),
+    [
+        ({"listen": ["tcp/127.0.0.1:0"]}, "needs role"),
+        ({"role": "a", "bogus": 1}, "unexpected keyword argument 'bogus'"),
+        ({"role": "a", "congestion_control": "maybe"}, "congestion_control must be one of"),
+        ({"role": "a", "priority": "urgent"}, "priority must be one of"),
+        ({"role": "a/b"}, "role must be"),
+        ({"role": "a", "listen": ["127.0.0.1:7447"]}, "endpoint must look like"),
+    ],
+)
+def test_bad_options_raise_transport_error(options: dict, match: str) -> None:
+    with pytest.raises(TransportError, match=match):
+        open_transport("zenoh", ROBOT, **options)
+
+
+def test_client_mode_without_router_fails_with_transport_error() -> None:
+    port = free_tcp_port()  # nothing listens there
+    started = time.monotonic()
+    with pytest.raises(TransportError, match=r"zenoh client session .* could not open"):
+        open_transport(
+            "zenoh", ROBOT, role="controller", mode="client", connect=[_endpoint(port)], connect_timeout=0.5
+        )
+    assert time.monotonic() - started < 10.0
+
+
+def test_listen_port_in_use_fails_with_transport_error() -> None:
+    port = free_tcp_port()
+    with (
+        open_transport("zenoh", ROBOT, role="drive", listen=[_endpoint(port)]),
+        pytest.raises(TransportError, match="could not open"),
+    ):
+        open_transport("zenoh", ROBOT, role="drive2", listen=[_endpoint(port)])
+
+
+# ---- in-process behaviour ----------------------------------------------------------------
+def test_both_directions_exact_bytes_and_no_own_frames(pair: tuple[Transport, Transport]) -> None:
+    drive, controller = pair
+    frames = frame_sequence(40, fd=True)
+    for frame in frames:
+        controller.send(frame)
+    received = [drive.recv(timeout=2.0) for _ in frames]
+    assert received == frames
+    assert all(f is not None and f.timestamp > 0 for f in received)
+    reply = Frame(0x123, b"\x00\xff\x10")
+    drive.send(reply)
+    assert controller.recv(timeout=2.0) == reply
+    assert controller.recv(timeout=0.1) is None  # own 40 frames did not come back
+    assert drive.recv(timeout=0) is None
+    assert controller.counters.sent == 40 and controller.counters.received == 1
+    assert drive.counters.sent == 1 and drive.counters.received == 40
+
+
+def test_receive_ids_subscribe_only_to_those_keys() -> None:
+    port = free_tcp_port()
+    with (
+        open_transport(
+            "zenoh", ROBOT, role="drive", listen=[_endpoint(port)], receive_ids=[0x2C, 0x18FF0001]
+        ) as rx,
+        open_transport("zenoh", ROBOT, role="controller", connect=[_endpoint(port)]) as tx,
+    ):
+        assert tx.wait_for_peer("drive", 10.0)
+        wanted = [Frame(0x2C, b"\x01"), Frame(0x18FF0001, b"\x02", is_extended_id=True), Frame(0x2C, b"\x03")]
+        for frame in [Frame(0x2D, b"\x09"), wanted[0], Frame(0x100, b""), wanted[1], wanted[2]]:
+            tx.send(frame)
+        assert [rx.recv(timeout=2.0) for _ in wanted] == wanted
+        assert rx.recv(timeout=0.2) is None
+
+
+def test_queue_overflow_drops_oldest_and_counts() -> None:
+    port = free_tcp_port()
+    with (
+        open_transport("zenoh", ROBOT, role="drive", listen=[_endpoint(port)], queue_capacity=8) as rx,
+        open_transport("zenoh", ROBOT, role="controller", connect=[_endpoint(port)]) as tx,
+    ):
+        assert tx.wait_for_peer("drive", 10.0)
+        frames = [Frame(0x10, index.to_bytes(2, "little")) for index in range(50)]
+        for frame in frames:
+            tx.send(frame)
+        deadline = time.monotonic() + 5.0
+        while rx.counters.dropped < 42 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert rx.counters.dropped == 42
+        assert [rx.recv(timeout=1.0) for _ in range(8)] == frames[42:]
+        assert rx.recv(timeout=0.1) is None
+
+
+def test_recv_timeout_returns_none_within_bounds(pair: tuple[Transport, Transport]) -> None:
+    drive, _ = pair
+    started = time.monotonic()
+    assert drive.recv(timeout=0.2) is None
+    elapsed = time.monotonic() - started
+    assert 0.19 <= elapsed < 1.0
+
+
+def test_close_wakes_blocked_recv_and_is_idempotent() -> None:
+    transport = open_transport("zenoh", ROBOT, role="solo")
+    results: list[object] = []
+    waiter = threading.Thread(target=lambda: results.append(transport.recv(None)))
+    waiter.start()
+    time.sleep(0.1)
+    transport.close()
+    waiter.join(timeout=2.0)
+    assert not waiter.is_alive() and results == [None]
+    transport.close()
+    with pytest.raises(TransportError, match="closed"):
+        transport.send(Frame(1, b""))
+
+
+def test_liveliness_in_process_close_is_seen(pair: tuple[Transport, Transport]) -> None:
+    drive, controller = pair
+    assert drive.peer_alive("controller") and controller.peer_alive("drive")
+    assert not controller.peer_alive("nobody")
+    changes: list[tuple[str, bool]] = []
+    controller.on_peer_change(lambda role, alive: changes.append((role, alive)))
+    drive.close()
+    assert controller.wait_for_peer_gone("drive", 3.0)
+    assert ("drive", False) in changes
+
+
+# ---- across processes --------------------------------------------------------------------
+@pytest.mark.parametrize("window", [1, 32], ids=["pingpong", "window32"])
+def test_two_processes_connecting_side_starts_first(window: int) -> None:
+    port = free_tcp_port()
+    count = 150
+    echo = _start_peer(
+        "echo",
+        {
+            "kind": "zenoh",
+            "channel": ROBOT,
+            "options": {"role": "echo", "connect": [_endpoint(port)]},
+            "count": count,
+        },
+    )
+    try:
+        time.sleep(0.3)  # the connecting peer is up and retrying before anyone listens
+        with open_transport("zenoh", ROBOT, role="drive", listen=[_endpoint(port)]) as drive:
+            assert drive.wait_for_peer("echo", 10.0), "echo peer never became alive"
+            frames = frame_sequence(count, fd=True)
+            replies = []
+            for start in range(0, count, window):
+                chunk = frames[start : start + window]
+                for frame in chunk:
+                    drive.send(frame)
+                replies.extend(drive.recv(timeout=3.0) for _ in chunk)
+            assert replies == _expected_echo(frames)
+            assert drive.counters.sent == count and drive.counters.received == count
+            result = _finish(echo)
+    finally:
+        if echo.poll() is None:
+            echo.kill()
+            echo.communicate(timeout=5)
+    assert result == {"echoed": count, "sent": count, "received": count}
+
+
+def test_two_processes_child_listens_parent_connects() -> None:
+    port = free_tcp_port()
+    count = 60
+    echo = _start_peer(
+        "echo",
+        {
+            "kind": "zenoh",
+            "channel": ROBOT,
+            "options": {"role": "echo", "listen": [_endpoint(port)]},
+            "count": count,
+        },
+    )
+    try:
+        with open_transport("zenoh", ROBOT, role="drive", connect=[_endpoint(port)]) as drive:
+            assert drive.wait_for_peer("echo", 10.0)
+            frames = frame_sequence(count)
+            for frame in frames:
+                drive.send(frame)
+            replies = [drive.recv(timeout=3.0) for _ in frames]
+            assert replies == _expected_echo(frames)
+            result = _finish(echo)
+    finally:
+        if echo.poll() is None:
+            echo.kill()
+            echo.communicate(timeout=5)
+    assert result["echoed"] == count
+
+
+def _hold_peer(port: int, **options: object) -> subprocess.Popen[str]:
+    config = {
+        "kind": "zenoh",
+        "channel": ROBOT,
+        "options": {"role": "drive", "connect": [_endpoint(port)], **options},
+        "deadline_s": 30.0,
+    }
+    return _start_peer("hold", config)
+
+
+def test_killed_peer_is_noticed_quickly() -> None:
+    port = free_tcp_port()
+    with open_transport("zenoh", ROBOT, role="controller", listen=[_endpoint(port)]) as controller:
+        peer = _hold_peer(port)
+        try:
+            assert controller.wait_for_peer("drive", 10.0)
+            peer.send_signal(signal.SIGKILL)
+            killed_at = time.monotonic()
+            assert controller.wait_for_peer_gone("drive", 5.0)
+            noticed_after = time.monotonic() - killed_at
+        finally:
+            peer.kill()
+            peer.communicate(timeout=5)
+        assert noticed_after < 2.0, f"killed peer noticed only after {noticed_after:.2f} s"
+        assert controller.peer_alive("drive") is False
+
+
+def test_frozen_peer_is_noticed_after_its_lease() -> None:
+    port = free_tcp_port()
+    with open_transport("zenoh", ROBOT, role="controller", listen=[_endpoint(port)]) as controller:
+        peer = _hold_peer(port, lease_ms=1000)
+        try:
+            assert controller.wait_for_peer("drive", 10.0)
+            os.kill(peer.pid, signal.SIGSTOP)  # TCP stays open, keep-alives stop
+            frozen_at = time.monotonic()
+            assert controller.wait_for_peer_gone("drive", 6.0)
+            noticed_after = time.monotonic() - frozen_at
+        finally:
+            os.kill(peer.pid, signal.SIGCONT)
+            peer.kill()
+            peer.communicate(timeout=5)
+        assert 0.5 < noticed_after < 4.0, f"frozen peer noticed after {noticed_after:.2f} s (lease 1 s)"
