@@ -1,0 +1,72 @@
+"""The fjr-hil servo-drive CAN protocol: DBC, typed messages, E2E-protected codec, counter checking.
+
+``bridge/fjr_drive.dbc`` is the single source of truth for the wire format; see docs/protocol.md.
+
+>>> codec = DriveCodec()
+>>> arbitration_id, data = codec.encode_torque_command(TorqueCommand(1, torque_nm=-1.0, enable=True, counter=3))
+>>> hex(arbitration_id), len(data)
+('0x101', 4)
+>>> codec.decode(arbitration_id, data)
+TorqueCommand(node_id=1, torque_nm=-1.0, enable=True, counter=3)
+"""
+
+from __future__ import annotations
+
+from importlib import resources
+from pathlib import Path
+
+import cantools
+
+from .codec import BACKENDS, DriveCodec, Frame, join_feedback
+from .e2e import E2ECheck, E2EReceiver, E2EStatus, counter_for_cycle, next_counter
+from .errors import (
+    CounterError,
+    CrcMismatchError,
+    FrameError,
+    NonFiniteError,
+    OutOfRangeError,
+    ProtocolDefinitionError,
+    UnknownFrameError,
+    WrongDlcError,
+)
+from .layout import COUNTER_MODULUS, MESSAGE_SPECS, NODE_IDS, verify_layout
+from .messages import (
+    DriveCounters,
+    DriveState,
+    DriveStatus,
+    FaultCode,
+    Feedback,
+    FeedbackLink,
+    FeedbackMotor,
+    LimitResult,
+    Message,
+    Sync,
+    TorqueCommand,
+    TorqueLimitAck,
+    TorqueLimitConfig,
+)
+from .quantize import quantize_feedback, quantize_torque, quantize_torque_limit
+
+DBC_NAME = "fjr_drive.dbc"
+
+
+def dbc_path() -> Path:
+    """Filesystem path of the packaged bridge/fjr_drive.dbc."""
+    return Path(str(resources.files("bridge").joinpath(DBC_NAME)))
+
+
+def load_database(path: str | Path | None = None) -> cantools.database.can.Database:
+    """Load the drive-protocol DBC (default: the packaged bridge/fjr_drive.dbc) with strict checks."""
+    return cantools.database.load_file(str(path if path is not None else dbc_path()), strict=True)
+
+
+__all__ = [
+    "BACKENDS", "COUNTER_MODULUS", "DBC_NAME", "MESSAGE_SPECS", "NODE_IDS",
+    "CounterError", "CrcMismatchError", "DriveCodec", "DriveCounters", "DriveState", "DriveStatus",
+    "E2ECheck", "E2EReceiver", "E2EStatus", "FaultCode", "Feedback", "FeedbackLink", "FeedbackMotor",
+    "Frame", "FrameError", "LimitResult", "Message", "NonFiniteError", "OutOfRangeError",
+    "ProtocolDefinitionError", "Sync", "TorqueCommand", "TorqueLimitAck", "TorqueLimitConfig",
+    "UnknownFrameError", "WrongDlcError", "counter_for_cycle", "dbc_path", "join_feedback",
+    "load_database", "next_counter", "quantize_feedback", "quantize_torque", "quantize_torque_limit",
+    "verify_layout",
+]

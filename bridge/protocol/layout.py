@@ -1,0 +1,159 @@
+"""The fast codec's copy of the frame layout, and its check against the DBC.
+
+The DBC (bridge/fjr_drive.dbc) is the source of truth. This module restates its layout as constants so
+that the hot path can pack bits with integer operations instead of cantools; ``verify_layout(db)``
+compares every constant with the DBC and raises ProtocolDefinitionError on any difference, and
+DriveCodec calls it on construction, so the two cannot drift apart silently.
+
+Arbitration id (11 bit) = function_code << 7 | node_id (CiA 301 style: the function code gives the
+priority, the low 7 bits the node). Node ids 1..8 are defined in the DBC; 0 is the broadcast Sync.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from .errors import ProtocolDefinitionError
+
+NODE_IDS = tuple(range(1, 9))
+COUNTER_MODULUS = 15  # E2E Profile 1: counter 0..14, 15 is invalid
+CRC_SIGNAL = "CRC"
+COUNTER_SIGNAL = "Counter"
+
+
+@dataclass(frozen=True, slots=True)
+class FieldSpec:
+    """One signal: little-endian (Intel) bit field at ``start`` (LSB) of ``length`` bits."""
+
+    signal: str
+    start: int
+    length: int
+    signed: bool
+    scale: float  # 1 for integer/enum/bool fields
+    minimum: float
+    maximum: float
+
+    @property
+    def is_integer(self) -> bool:
+        return self.scale == 1 and isinstance(self.scale, int)
+
+
+@dataclass(frozen=True, slots=True)
+class MessageSpec:
+    """One message type: function code, DLC, FD flag and its data fields (after CRC and Counter)."""
+
+    name: str
+    function_code: int
+    dlc: int
+    fd: bool
+    fields: tuple[FieldSpec, ...]
+
+    def arbitration_id(self, node_id: int) -> int:
+        return self.function_code << 7 | node_id
+
+    def dbc_name(self, node_id: int) -> str:
+        return self.name if self.function_code == SYNC_FUNCTION else f"{self.name}_N{node_id}"
+
+
+SYNC_FUNCTION = 1
+TORQUE_NM = dict(scale=0.002, minimum=-524.288, maximum=524.286)
+TORQUE_LIMIT_NM = dict(scale=0.002, minimum=0, maximum=524.286)
+POSITION_RAD = dict(scale=2e-06, minimum=-16.777216, maximum=16.777214)
+VELOCITY_RAD_S = dict(scale=5e-05, minimum=-26.2144, maximum=26.21435)
+
+SYNC = MessageSpec("Sync", SYNC_FUNCTION, 5, False, (
+    FieldSpec("Cycle", 12, 28, False, 1, 0, 268435455),
+))
+TORQUE_COMMAND = MessageSpec("TorqueCommand", 2, 4, False, (
+    FieldSpec("Enable", 12, 1, False, 1, 0, 1),
+    FieldSpec("Torque", 13, 19, True, **TORQUE_NM),
+))
+FEEDBACK_LINK = MessageSpec("FeedbackLink", 3, 7, False, (
+    FieldSpec("LinkPosition", 12, 24, True, **POSITION_RAD),
+    FieldSpec("LinkVelocity", 36, 20, True, **VELOCITY_RAD_S),
+))
+FEEDBACK_MOTOR = MessageSpec("FeedbackMotor", 4, 7, False, (
+    FieldSpec("MotorPositionLink", 12, 24, True, **POSITION_RAD),
+    FieldSpec("MotorVelocityLink", 36, 20, True, **VELOCITY_RAD_S),
+))
+FEEDBACK_FD = MessageSpec("FeedbackFD", 5, 16, True, (
+    FieldSpec("LinkPosition", 12, 24, True, **POSITION_RAD),
+    FieldSpec("LinkVelocity", 36, 20, True, **VELOCITY_RAD_S),
+    FieldSpec("MotorPositionLink", 56, 24, True, **POSITION_RAD),
+    FieldSpec("MotorVelocityLink", 80, 20, True, **VELOCITY_RAD_S),
+))
+DRIVE_STATUS = MessageSpec("DriveStatus", 6, 8, False, (
+    FieldSpec("State", 12, 3, False, 1, 0, 2),
+    FieldSpec("Saturated", 15, 1, False, 1, 0, 1),
+    FieldSpec("WatchdogTripped", 16, 1, False, 1, 0, 1),
+    FieldSpec("FaultCode", 17, 7, False, 1, 0, 5),
+    FieldSpec("TorqueApplied", 24, 19, True, **TORQUE_NM),
+    FieldSpec("TorqueLimit", 43, 18, False, **TORQUE_LIMIT_NM),
+))
+DRIVE_COUNTERS = MessageSpec("DriveCounters", 7, 8, False, (
+    FieldSpec("RxOkCount", 16, 24, False, 1, 0, 16777215),
+    FieldSpec("RxErrorCount", 40, 12, False, 1, 0, 4095),
+    FieldSpec("RxLostCount", 52, 12, False, 1, 0, 4095),
+))
+TORQUE_LIMIT_CONFIG = MessageSpec("TorqueLimitConfig", 8, 4, False, (
+    FieldSpec("TorqueLimit", 14, 18, False, **TORQUE_LIMIT_NM),
+))
+TORQUE_LIMIT_ACK = MessageSpec("TorqueLimitAck", 9, 4, False, (
+    FieldSpec("Result", 12, 2, False, 1, 0, 2),
+    FieldSpec("TorqueLimit", 14, 18, False, **TORQUE_LIMIT_NM),
+))
+
+MESSAGE_SPECS: tuple[MessageSpec, ...] = (
+    SYNC, TORQUE_COMMAND, FEEDBACK_LINK, FEEDBACK_MOTOR, FEEDBACK_FD,
+    DRIVE_STATUS, DRIVE_COUNTERS, TORQUE_LIMIT_CONFIG, TORQUE_LIMIT_ACK,
+)
+E2E_FIELDS = (
+    FieldSpec(CRC_SIGNAL, 0, 8, False, 1, 0, 255),
+    FieldSpec(COUNTER_SIGNAL, 8, 4, False, 1, 0, COUNTER_MODULUS - 1),
+)
+
+
+def node_ids_of(spec: MessageSpec) -> tuple[int, ...]:
+    """Node ids a message exists for: 0 for the broadcast Sync, NODE_IDS otherwise."""
+    return (0,) if spec.function_code == SYNC_FUNCTION else NODE_IDS
+
+
+def verify_layout(db) -> None:  # db: cantools.database.can.Database
+    """Raise ProtocolDefinitionError unless every MESSAGE_SPECS entry matches the DBC exactly."""
+    problems: list[str] = []
+    expected_names = set()
+    for spec in MESSAGE_SPECS:
+        for node_id in node_ids_of(spec):
+            name = spec.dbc_name(node_id)
+            expected_names.add(name)
+            try:
+                message = db.get_message_by_name(name)
+            except KeyError:
+                problems.append(f"message {name} missing from the DBC")
+                continue
+            if message.frame_id != spec.arbitration_id(node_id) or message.is_extended_frame:
+                problems.append(f"{name}: expected 11-bit id 0x{spec.arbitration_id(node_id):03X}, "
+                                f"DBC has 0x{message.frame_id:X}")
+            if message.length != spec.dlc:
+                problems.append(f"{name}: expected DLC {spec.dlc}, DBC has {message.length}")
+            if bool(message.is_fd) != spec.fd:
+                problems.append(f"{name}: expected is_fd={spec.fd}, DBC has {message.is_fd}")
+            fields = E2E_FIELDS + spec.fields
+            dbc_signals = {signal.name: signal for signal in message.signals}
+            if set(dbc_signals) != {field.signal for field in fields}:
+                problems.append(f"{name}: expected signals {sorted(f.signal for f in fields)}, "
+                                f"DBC has {sorted(dbc_signals)}")
+                continue
+            for field in fields:
+                signal = dbc_signals[field.signal]
+                found = (signal.start, signal.length, signal.is_signed, signal.scale, signal.offset,
+                         signal.minimum, signal.maximum, signal.byte_order, signal.is_float)
+                wanted = (field.start, field.length, field.signed, field.scale, 0,
+                          field.minimum, field.maximum, "little_endian", False)
+                if found != wanted:
+                    problems.append(f"{name}.{field.signal}: expected {wanted}, DBC has {found}")
+    extra = {message.name for message in db.messages} - expected_names
+    if extra:
+        problems.append(f"DBC has messages the codec does not know: {sorted(extra)}")
+    if problems:
+        raise ProtocolDefinitionError("fast codec layout disagrees with the DBC: " + "; ".join(problems))
