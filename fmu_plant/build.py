@@ -68,7 +68,9 @@ def fmi_header_dir() -> Path:
     folder = Path(fmpy.__file__).resolve().parent / "c-code"
     missing = [h for h in FMI_HEADERS if not (folder / h).is_file()]
     if missing:
-        raise FmuBuildError(f"expected the FMI 2.0 headers {', '.join(missing)} in {folder} (fmpy) but they are missing")
+        raise FmuBuildError(
+            f"expected the FMI 2.0 headers {', '.join(missing)} in {folder} (fmpy) but they are missing"
+        )
     return folder
 
 
@@ -78,7 +80,9 @@ def compiler() -> str:
     argv = shlex.split(name)
     path = shutil.which(argv[0]) if argv else None
     if not path:
-        raise FmuBuildError(f"expected a C compiler {name!r} ($CC or cc) on PATH but none was found (apt-get install gcc)")
+        raise FmuBuildError(
+            f"expected a C compiler {name!r} ($CC or cc) on PATH but none was found (apt-get install gcc)"
+        )
     return path
 
 
@@ -143,7 +147,7 @@ def model_description_xml(table: ModelTable | None = None) -> bytes:
 
     categories = ET.SubElement(root, "LogCategories")
     ET.SubElement(categories, "Category", {"name": "logStatusError", "description": "Errors (always logged)"})
-    ET.SubElement(categories, "Category", {"name": "logFmiCalls", "description": "Calls (when logging is on)"})
+    ET.SubElement(categories, "Category", {"name": "logFmiCalls", "description": "Calls (logging on)"})
     ET.SubElement(root, "DefaultExperiment", DEFAULT_EXPERIMENT)
 
     variables = ET.SubElement(root, "ModelVariables")

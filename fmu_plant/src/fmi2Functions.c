@@ -20,10 +20,18 @@ static const unsigned char causalityOf[N_VARIABLES] = {FJR_VARIABLES(FJR_CAUSALI
 static void logMessage(const ModelInstance *comp, fmi2Status status, const char *category, const char *format,
                        va_list args) {
     char message[1024];
+    char escaped[2 * sizeof(message)];
+    size_t i, n = 0;
     if (!comp || !comp->callbacks.logger) return;
     vsnprintf(message, sizeof(message), format, args);
-    comp->callbacks.logger(comp->callbacks.componentEnvironment, comp->instanceName, status, category, "%s",
-                           message);
+    /* the message itself is passed as the format (no variadic arguments), so loggers that do not
+     * expand printf arguments (e.g. plain ctypes callbacks) still receive the full text */
+    for (i = 0; message[i] != '\0'; i++) {
+        if (message[i] == '%') escaped[n++] = '%';
+        escaped[n++] = message[i];
+    }
+    escaped[n] = '\0';
+    comp->callbacks.logger(comp->callbacks.componentEnvironment, comp->instanceName, status, category, escaped);
 }
 
 void logError(const ModelInstance *comp, const char *format, ...) {
