@@ -3,7 +3,8 @@
 ``bridge/fjr_drive.dbc`` is the single source of truth for the wire format; see docs/protocol.md.
 
 >>> codec = DriveCodec()
->>> arbitration_id, data = codec.encode_torque_command(TorqueCommand(1, torque_nm=-1.0, enable=True, counter=3))
+>>> command = TorqueCommand(1, torque_nm=-1.0, enable=True, counter=3)
+>>> arbitration_id, data = codec.encode_torque_command(command)
 >>> hex(arbitration_id), len(data)
 ('0x101', 4)
 >>> codec.decode(arbitration_id, data)
@@ -61,12 +62,44 @@ def load_database(path: str | Path | None = None) -> cantools.database.can.Datab
 
 
 __all__ = [
-    "BACKENDS", "COUNTER_MODULUS", "DBC_NAME", "MESSAGE_SPECS", "NODE_IDS",
-    "CounterError", "CrcMismatchError", "DriveCodec", "DriveCounters", "DriveState", "DriveStatus",
-    "E2ECheck", "E2EReceiver", "E2EStatus", "FaultCode", "Feedback", "FeedbackLink", "FeedbackMotor",
-    "Frame", "FrameError", "LimitResult", "Message", "NonFiniteError", "OutOfRangeError",
-    "ProtocolDefinitionError", "Sync", "TorqueCommand", "TorqueLimitAck", "TorqueLimitConfig",
-    "UnknownFrameError", "WrongDlcError", "counter_for_cycle", "dbc_path", "join_feedback",
-    "load_database", "next_counter", "quantize_feedback", "quantize_torque", "quantize_torque_limit",
+    "BACKENDS",
+    "COUNTER_MODULUS",
+    "DBC_NAME",
+    "MESSAGE_SPECS",
+    "NODE_IDS",
+    "CounterError",
+    "CrcMismatchError",
+    "DriveCodec",
+    "DriveCounters",
+    "DriveState",
+    "DriveStatus",
+    "E2ECheck",
+    "E2EReceiver",
+    "E2EStatus",
+    "FaultCode",
+    "Feedback",
+    "FeedbackLink",
+    "FeedbackMotor",
+    "Frame",
+    "FrameError",
+    "LimitResult",
+    "Message",
+    "NonFiniteError",
+    "OutOfRangeError",
+    "ProtocolDefinitionError",
+    "Sync",
+    "TorqueCommand",
+    "TorqueLimitAck",
+    "TorqueLimitConfig",
+    "UnknownFrameError",
+    "WrongDlcError",
+    "counter_for_cycle",
+    "dbc_path",
+    "join_feedback",
+    "load_database",
+    "next_counter",
+    "quantize_feedback",
+    "quantize_torque",
+    "quantize_torque_limit",
     "verify_layout",
 ]

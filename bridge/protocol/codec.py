@@ -45,9 +45,15 @@ from .messages import (
 Frame = tuple[int, bytes]
 BACKENDS = ("fast", "cantools")
 
-_UNITS = {"Torque": "N·m", "TorqueApplied": "N·m", "TorqueLimit": "N·m",
-          "LinkPosition": "rad", "MotorPositionLink": "rad",
-          "LinkVelocity": "rad/s", "MotorVelocityLink": "rad/s"}
+_UNITS = {
+    "Torque": "N·m",
+    "TorqueApplied": "N·m",
+    "TorqueLimit": "N·m",
+    "LinkPosition": "rad",
+    "MotorPositionLink": "rad",
+    "LinkVelocity": "rad/s",
+    "MotorVelocityLink": "rad/s",
+}
 
 
 def _where(spec: MessageSpec, node_id: int, field: str) -> str:
@@ -56,8 +62,10 @@ def _where(spec: MessageSpec, node_id: int, field: str) -> str:
 
 def _range_error(spec: MessageSpec, node_id: int, field: FieldSpec, value: Any) -> OutOfRangeError:
     unit = _UNITS.get(field.signal, "")
-    return OutOfRangeError(f"{_where(spec, node_id, field.signal)}: expected {field.minimum} <= value <= "
-                           f"{field.maximum}{' ' + unit if unit else ''}, found {value!r}")
+    return OutOfRangeError(
+        f"{_where(spec, node_id, field.signal)}: expected {field.minimum} <= value <= "
+        f"{field.maximum}{' ' + unit if unit else ''}, found {value!r}"
+    )
 
 
 class _FastPacker:
@@ -94,8 +102,11 @@ class _CantoolsPacker:
     """Reference path: cantools encodes and decodes every signal (CRC and Counter included)."""
 
     def __init__(self, db: cantools.database.can.Database) -> None:
-        self._messages = {(spec.function_code, node_id): db.get_message_by_name(spec.dbc_name(node_id))
-                          for spec in layout.MESSAGE_SPECS for node_id in layout.node_ids_of(spec)}
+        self._messages = {
+            (spec.function_code, node_id): db.get_message_by_name(spec.dbc_name(node_id))
+            for spec in layout.MESSAGE_SPECS
+            for node_id in layout.node_ids_of(spec)
+        }
 
     def pack(self, spec: MessageSpec, node_id: int, counter: int, values: Mapping[str, Any]) -> bytearray:
         message = self._messages[spec.function_code, node_id]
@@ -144,26 +155,39 @@ class DriveCodec:
     Stateless: alive counters are chosen by the sender and checked by an E2EReceiver per stream.
     """
 
-    def __init__(self, database: cantools.database.can.Database | None = None, *, backend: str = "fast",
-                 gear_ratio: float | Mapping[int, float] = 1.0, fd: bool = False) -> None:
+    def __init__(
+        self,
+        database: cantools.database.can.Database | None = None,
+        *,
+        backend: str = "fast",
+        gear_ratio: float | Mapping[int, float] = 1.0,
+        fd: bool = False,
+    ) -> None:
         if backend not in BACKENDS:
             raise ValueError(f"backend: expected one of {BACKENDS}, found {backend!r}")
         if database is None:
             from . import load_database
+
             database = load_database()
         layout.verify_layout(database)
         self.database = database
         self.backend = backend
         self.fd = fd
         self._packer = _FastPacker() if backend == "fast" else _CantoolsPacker(database)
-        ratios = dict(gear_ratio) if isinstance(gear_ratio, Mapping) else dict.fromkeys(layout.NODE_IDS, gear_ratio)
+        ratios = (
+            dict(gear_ratio)
+            if isinstance(gear_ratio, Mapping)
+            else dict.fromkeys(layout.NODE_IDS, gear_ratio)
+        )
         for node_id, ratio in ratios.items():
             if not (isinstance(ratio, (int, float)) and math.isfinite(ratio) and ratio > 0):
                 raise ValueError(f"gear_ratio[{node_id}]: expected a finite number > 0, found {ratio!r}")
         self._gear_ratio = ratios
         self._by_id: dict[int, tuple[MessageSpec, int]] = {
             spec.arbitration_id(node_id): (spec, node_id)
-            for spec in layout.MESSAGE_SPECS for node_id in layout.node_ids_of(spec)}
+            for spec in layout.MESSAGE_SPECS
+            for node_id in layout.node_ids_of(spec)
+        }
 
     # ---- helpers -------------------------------------------------------------------------------------
     def gear_ratio(self, node_id: int) -> float:
@@ -174,12 +198,19 @@ class DriveCodec:
             raise OutOfRangeError(f"gear_ratio: no ratio configured for node {node_id}") from None
 
     def _protect(self, spec: MessageSpec, node_id: int, counter: Any, values: Mapping[str, Any]) -> Frame:
-        if isinstance(node_id, bool) or not isinstance(node_id, int) or node_id not in layout.node_ids_of(spec):
-            raise OutOfRangeError(f"{spec.name}.node_id: expected one of {layout.node_ids_of(spec)}, "
-                                  f"found {node_id!r}")
+        if (
+            isinstance(node_id, bool)
+            or not isinstance(node_id, int)
+            or node_id not in layout.node_ids_of(spec)
+        ):
+            raise OutOfRangeError(
+                f"{spec.name}.node_id: expected one of {layout.node_ids_of(spec)}, found {node_id!r}"
+            )
         if isinstance(counter, bool) or not isinstance(counter, int) or not 0 <= counter < COUNTER_MODULUS:
-            raise OutOfRangeError(f"{spec.dbc_name(node_id)}.Counter: expected 0 <= counter <= "
-                                  f"{COUNTER_MODULUS - 1}, found {counter!r}")
+            raise OutOfRangeError(
+                f"{spec.dbc_name(node_id)}.Counter: expected 0 <= counter <= "
+                f"{COUNTER_MODULUS - 1}, found {counter!r}"
+            )
         data = self._packer.pack(spec, node_id, counter, values)
         arbitration_id = spec.arbitration_id(node_id)
         data[0] = e2e_p01_crc(arbitration_id, memoryview(data)[1:])
@@ -189,79 +220,123 @@ class DriveCodec:
     def encode_torque_command(self, msg: TorqueCommand) -> Frame:
         """Encode a TorqueCommand (DLC 4)."""
         spec, node = layout.TORQUE_COMMAND, msg.node_id
-        return self._protect(spec, node, msg.counter, {
-            "Enable": _check_int(spec, node, "Enable", msg.enable),
-            "Torque": _check_finite(spec, node, "Torque", msg.torque_nm)})
+        return self._protect(
+            spec,
+            node,
+            msg.counter,
+            {
+                "Enable": _check_int(spec, node, "Enable", msg.enable),
+                "Torque": _check_finite(spec, node, "Torque", msg.torque_nm),
+            },
+        )
 
     def _motor_values(self, spec: MessageSpec, node: int, qm: Any, qmd: Any) -> dict[str, float]:
         ratio = self.gear_ratio(node)
-        return {"MotorPositionLink": _check_finite(spec, node, "MotorPositionLink", qm) * ratio,
-                "MotorVelocityLink": _check_finite(spec, node, "MotorVelocityLink", qmd) * ratio}
+        return {
+            "MotorPositionLink": _check_finite(spec, node, "MotorPositionLink", qm) * ratio,
+            "MotorVelocityLink": _check_finite(spec, node, "MotorVelocityLink", qmd) * ratio,
+        }
 
     def encode_feedback_link(self, msg: FeedbackLink) -> Frame:
         """Encode a FeedbackLink (classic, DLC 7)."""
         spec, node = layout.FEEDBACK_LINK, msg.node_id
-        return self._protect(spec, node, msg.counter, {
-            "LinkPosition": _check_finite(spec, node, "LinkPosition", msg.q_rad),
-            "LinkVelocity": _check_finite(spec, node, "LinkVelocity", msg.qd_rad_s)})
+        return self._protect(
+            spec,
+            node,
+            msg.counter,
+            {
+                "LinkPosition": _check_finite(spec, node, "LinkPosition", msg.q_rad),
+                "LinkVelocity": _check_finite(spec, node, "LinkVelocity", msg.qd_rad_s),
+            },
+        )
 
     def encode_feedback_motor(self, msg: FeedbackMotor) -> Frame:
         """Encode a FeedbackMotor (classic, DLC 7); motor quantities are multiplied by r on the wire."""
         spec, node = layout.FEEDBACK_MOTOR, msg.node_id
         if node not in layout.NODE_IDS:
             raise OutOfRangeError(f"FeedbackMotor.node_id: expected one of {layout.NODE_IDS}, found {node!r}")
-        return self._protect(spec, node, msg.counter, self._motor_values(spec, node, msg.qm_rad, msg.qmd_rad_s))
+        return self._protect(
+            spec, node, msg.counter, self._motor_values(spec, node, msg.qm_rad, msg.qmd_rad_s)
+        )
 
     def encode_feedback(self, msg: Feedback) -> list[Frame]:
         """Encode a Feedback: one FeedbackFD frame if ``fd`` else FeedbackLink + FeedbackMotor frames."""
         if not self.fd:
-            return [self.encode_feedback_link(FeedbackLink(msg.node_id, msg.q_rad, msg.qd_rad_s, msg.counter)),
-                    self.encode_feedback_motor(FeedbackMotor(msg.node_id, msg.qm_rad, msg.qmd_rad_s, msg.counter))]
+            return [
+                self.encode_feedback_link(FeedbackLink(msg.node_id, msg.q_rad, msg.qd_rad_s, msg.counter)),
+                self.encode_feedback_motor(
+                    FeedbackMotor(msg.node_id, msg.qm_rad, msg.qmd_rad_s, msg.counter)
+                ),
+            ]
         spec, node = layout.FEEDBACK_FD, msg.node_id
         if node not in layout.NODE_IDS:
             raise OutOfRangeError(f"FeedbackFD.node_id: expected one of {layout.NODE_IDS}, found {node!r}")
-        values = {"LinkPosition": _check_finite(spec, node, "LinkPosition", msg.q_rad),
-                  "LinkVelocity": _check_finite(spec, node, "LinkVelocity", msg.qd_rad_s),
-                  **self._motor_values(spec, node, msg.qm_rad, msg.qmd_rad_s)}
+        values = {
+            "LinkPosition": _check_finite(spec, node, "LinkPosition", msg.q_rad),
+            "LinkVelocity": _check_finite(spec, node, "LinkVelocity", msg.qd_rad_s),
+            **self._motor_values(spec, node, msg.qm_rad, msg.qmd_rad_s),
+        }
         return [self._protect(spec, node, msg.counter, values)]
 
     def encode_drive_status(self, msg: DriveStatus) -> Frame:
         """Encode a DriveStatus (DLC 8)."""
         spec, node = layout.DRIVE_STATUS, msg.node_id
-        return self._protect(spec, node, msg.counter, {
-            "State": _check_int(spec, node, "State", msg.state),
-            "Saturated": _check_int(spec, node, "Saturated", msg.saturated),
-            "WatchdogTripped": _check_int(spec, node, "WatchdogTripped", msg.watchdog_tripped),
-            "FaultCode": _check_int(spec, node, "FaultCode", msg.fault_code),
-            "TorqueApplied": _check_finite(spec, node, "TorqueApplied", msg.tau_applied_nm),
-            "TorqueLimit": _check_finite(spec, node, "TorqueLimit", msg.torque_limit_nm)})
+        return self._protect(
+            spec,
+            node,
+            msg.counter,
+            {
+                "State": _check_int(spec, node, "State", msg.state),
+                "Saturated": _check_int(spec, node, "Saturated", msg.saturated),
+                "WatchdogTripped": _check_int(spec, node, "WatchdogTripped", msg.watchdog_tripped),
+                "FaultCode": _check_int(spec, node, "FaultCode", msg.fault_code),
+                "TorqueApplied": _check_finite(spec, node, "TorqueApplied", msg.tau_applied_nm),
+                "TorqueLimit": _check_finite(spec, node, "TorqueLimit", msg.torque_limit_nm),
+            },
+        )
 
     def encode_drive_counters(self, msg: DriveCounters) -> Frame:
         """Encode DriveCounters (DLC 8); the sender wraps counts modulo their field size."""
         spec, node = layout.DRIVE_COUNTERS, msg.node_id
-        return self._protect(spec, node, msg.counter, {
-            "RxOkCount": _check_int(spec, node, "RxOkCount", msg.rx_ok_count),
-            "RxErrorCount": _check_int(spec, node, "RxErrorCount", msg.rx_error_count),
-            "RxLostCount": _check_int(spec, node, "RxLostCount", msg.rx_lost_count)})
+        return self._protect(
+            spec,
+            node,
+            msg.counter,
+            {
+                "RxOkCount": _check_int(spec, node, "RxOkCount", msg.rx_ok_count),
+                "RxErrorCount": _check_int(spec, node, "RxErrorCount", msg.rx_error_count),
+                "RxLostCount": _check_int(spec, node, "RxLostCount", msg.rx_lost_count),
+            },
+        )
 
     def encode_torque_limit_config(self, msg: TorqueLimitConfig) -> Frame:
         """Encode a TorqueLimitConfig (DLC 4)."""
         spec, node = layout.TORQUE_LIMIT_CONFIG, msg.node_id
-        return self._protect(spec, node, msg.counter, {
-            "TorqueLimit": _check_finite(spec, node, "TorqueLimit", msg.torque_limit_nm)})
+        return self._protect(
+            spec,
+            node,
+            msg.counter,
+            {"TorqueLimit": _check_finite(spec, node, "TorqueLimit", msg.torque_limit_nm)},
+        )
 
     def encode_torque_limit_ack(self, msg: TorqueLimitAck) -> Frame:
         """Encode a TorqueLimitAck (DLC 4)."""
         spec, node = layout.TORQUE_LIMIT_ACK, msg.node_id
-        return self._protect(spec, node, msg.counter, {
-            "Result": _check_int(spec, node, "Result", msg.result),
-            "TorqueLimit": _check_finite(spec, node, "TorqueLimit", msg.torque_limit_nm)})
+        return self._protect(
+            spec,
+            node,
+            msg.counter,
+            {
+                "Result": _check_int(spec, node, "Result", msg.result),
+                "TorqueLimit": _check_finite(spec, node, "TorqueLimit", msg.torque_limit_nm),
+            },
+        )
 
     def encode_sync(self, msg: Sync) -> Frame:
         """Encode a Sync (DLC 5); its alive counter is ``cycle % 15``."""
         spec = layout.SYNC
         cycle = _check_int(spec, 0, "Cycle", msg.cycle)
-        counter = cycle % COUNTER_MODULUS if 0 <= cycle else 0
+        counter = cycle % COUNTER_MODULUS if cycle >= 0 else 0
         return self._protect(spec, 0, counter, {"Cycle": cycle})
 
     def encode(self, msg: Message) -> list[Frame]:
@@ -279,17 +354,22 @@ class DriveCodec:
         try:
             spec, node = self._by_id[arbitration_id]
         except (KeyError, TypeError):
-            raise UnknownFrameError(f"frame id: expected a drive-protocol id, found {arbitration_id!r}") from None
+            raise UnknownFrameError(
+                f"frame id: expected a drive-protocol id, found {arbitration_id!r}"
+            ) from None
         name = spec.dbc_name(node)
         if len(data) != spec.dlc:
-            raise WrongDlcError(f"{name} (0x{arbitration_id:03X}): expected DLC {spec.dlc}, found {len(data)}")
+            raise WrongDlcError(
+                f"{name} (0x{arbitration_id:03X}): expected DLC {spec.dlc}, found {len(data)}"
+            )
         crc = e2e_p01_crc(arbitration_id, memoryview(data)[1:])
         if crc != data[0]:
             raise CrcMismatchError(f"{name}.CRC: expected 0x{crc:02X}, found 0x{data[0]:02X}")
         counter, values = self._packer.unpack(spec, node, data)
         if counter >= COUNTER_MODULUS:
-            raise OutOfRangeError(f"{name}.Counter: expected 0 <= counter <= {COUNTER_MODULUS - 1}, "
-                                  f"found {counter}")
+            raise OutOfRangeError(
+                f"{name}.Counter: expected 0 <= counter <= {COUNTER_MODULUS - 1}, found {counter}"
+            )
         for field in spec.fields:
             if field.is_integer and values[field.signal] > field.maximum:
                 raise _range_error(spec, node, field, values[field.signal])
@@ -298,15 +378,23 @@ class DriveCodec:
 
 def _decode_sync(codec: DriveCodec, node: int, counter: int, v: dict[str, Any]) -> Sync:
     if counter != v["Cycle"] % COUNTER_MODULUS:
-        raise CounterError(f"Sync.Counter: expected Cycle % {COUNTER_MODULUS} = {v['Cycle'] % COUNTER_MODULUS}, "
-                           f"found {counter}")
+        raise CounterError(
+            f"Sync.Counter: expected Cycle % {COUNTER_MODULUS} = {v['Cycle'] % COUNTER_MODULUS}, "
+            f"found {counter}"
+        )
     return Sync(v["Cycle"])
 
 
 def _decode_feedback_fd(codec: DriveCodec, node: int, counter: int, v: dict[str, Any]) -> Feedback:
     ratio = codec.gear_ratio(node)
-    return Feedback(node, v["LinkPosition"], v["LinkVelocity"], v["MotorPositionLink"] / ratio,
-                    v["MotorVelocityLink"] / ratio, counter)
+    return Feedback(
+        node,
+        v["LinkPosition"],
+        v["LinkVelocity"],
+        v["MotorPositionLink"] / ratio,
+        v["MotorVelocityLink"] / ratio,
+        counter,
+    )
 
 
 def _decode_feedback_motor(codec: DriveCodec, node: int, counter: int, v: dict[str, Any]) -> FeedbackMotor:
@@ -316,19 +404,31 @@ def _decode_feedback_motor(codec: DriveCodec, node: int, counter: int, v: dict[s
 
 _DECODERS = {
     layout.SYNC.function_code: _decode_sync,
-    layout.TORQUE_COMMAND.function_code: lambda c, n, k, v: TorqueCommand(n, v["Torque"], bool(v["Enable"]), k),
+    layout.TORQUE_COMMAND.function_code: lambda c, n, k, v: TorqueCommand(
+        n, v["Torque"], bool(v["Enable"]), k
+    ),
     layout.FEEDBACK_LINK.function_code: lambda c, n, k, v: FeedbackLink(
-        n, v["LinkPosition"], v["LinkVelocity"], k),
+        n, v["LinkPosition"], v["LinkVelocity"], k
+    ),
     layout.FEEDBACK_MOTOR.function_code: _decode_feedback_motor,
     layout.FEEDBACK_FD.function_code: _decode_feedback_fd,
     layout.DRIVE_STATUS.function_code: lambda c, n, k, v: DriveStatus(
-        n, DriveState(v["State"]), FaultCode(v["FaultCode"]), bool(v["Saturated"]), bool(v["WatchdogTripped"]),
-        v["TorqueApplied"], v["TorqueLimit"], k),
+        n,
+        DriveState(v["State"]),
+        FaultCode(v["FaultCode"]),
+        bool(v["Saturated"]),
+        bool(v["WatchdogTripped"]),
+        v["TorqueApplied"],
+        v["TorqueLimit"],
+        k,
+    ),
     layout.DRIVE_COUNTERS.function_code: lambda c, n, k, v: DriveCounters(
-        n, v["RxOkCount"], v["RxErrorCount"], v["RxLostCount"], k),
+        n, v["RxOkCount"], v["RxErrorCount"], v["RxLostCount"], k
+    ),
     layout.TORQUE_LIMIT_CONFIG.function_code: lambda c, n, k, v: TorqueLimitConfig(n, v["TorqueLimit"], k),
     layout.TORQUE_LIMIT_ACK.function_code: lambda c, n, k, v: TorqueLimitAck(
-        n, LimitResult(v["Result"]), v["TorqueLimit"], k),
+        n, LimitResult(v["Result"]), v["TorqueLimit"], k
+    ),
 }
 
 _ENCODERS = {
@@ -347,8 +447,12 @@ _ENCODERS = {
 def join_feedback(link: FeedbackLink, motor: FeedbackMotor) -> Feedback:
     """Combine the two classic-CAN halves of one cycle's feedback; they must share node and counter."""
     if link.node_id != motor.node_id:
-        raise FrameError(f"join_feedback: expected the same node, found link {link.node_id} and motor {motor.node_id}")
+        raise FrameError(
+            f"join_feedback: expected the same node, found link {link.node_id} and motor {motor.node_id}"
+        )
     if link.counter != motor.counter:
-        raise CounterError(f"join_feedback node {link.node_id}: expected equal counters, found link "
-                           f"{link.counter} and motor {motor.counter}")
+        raise CounterError(
+            f"join_feedback node {link.node_id}: expected equal counters, found link "
+            f"{link.counter} and motor {motor.counter}"
+        )
     return Feedback(link.node_id, link.q_rad, link.qd_rad_s, motor.qm_rad, motor.qmd_rad_s, link.counter)

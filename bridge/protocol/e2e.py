@@ -68,7 +68,9 @@ class E2EReceiver:
 
     def __init__(self, name: str = "stream", max_delta_counter: int = 1) -> None:
         if not 1 <= max_delta_counter < COUNTER_MODULUS:
-            raise ValueError(f"max_delta_counter: expected 1..{COUNTER_MODULUS - 1}, found {max_delta_counter}")
+            raise ValueError(
+                f"max_delta_counter: expected 1..{COUNTER_MODULUS - 1}, found {max_delta_counter}"
+            )
         self.name = name
         self.max_delta_counter = max_delta_counter
         self.last_counter: int | None = None
@@ -85,7 +87,9 @@ class E2EReceiver:
     def check(self, counter: int) -> E2ECheck:
         """Classify ``counter`` against the previous one and update state and counts."""
         if isinstance(counter, bool) or not isinstance(counter, int) or not 0 <= counter < COUNTER_MODULUS:
-            raise OutOfRangeError(f"{self.name}.Counter: expected 0..{COUNTER_MODULUS - 1}, found {counter!r}")
+            raise OutOfRangeError(
+                f"{self.name}.Counter: expected 0..{COUNTER_MODULUS - 1}, found {counter!r}"
+            )
         self.received += 1
         last, self.last_counter = self.last_counter, counter
         if last is None:
@@ -109,10 +113,13 @@ class E2EReceiver:
         last = self.last_counter
         result = self.check(counter)
         if result.status is E2EStatus.REPEATED:
-            raise CounterError(f"{self.name}.Counter: expected {next_counter(last)}, found repeated {counter}",
-                               repeated=True)
+            raise CounterError(
+                f"{self.name}.Counter: expected {next_counter(last)}, found repeated {counter}", repeated=True
+            )
         if result.status is E2EStatus.WRONG_SEQUENCE:
-            raise CounterError(f"{self.name}.Counter: expected {next_counter(last)}, found {counter} "
-                               f"({result.lost} frames lost, more than {self.max_delta_counter - 1} allowed)",
-                               lost=result.lost)
+            raise CounterError(
+                f"{self.name}.Counter: expected {next_counter(last)}, found {counter} "
+                f"({result.lost} frames lost, more than {self.max_delta_counter - 1} allowed)",
+                lost=result.lost,
+            )
         return result

@@ -61,51 +61,98 @@ TORQUE_LIMIT_NM = dict(scale=0.002, minimum=0, maximum=524.286)
 POSITION_RAD = dict(scale=2e-06, minimum=-16.777216, maximum=16.777214)
 VELOCITY_RAD_S = dict(scale=5e-05, minimum=-26.2144, maximum=26.21435)
 
-SYNC = MessageSpec("Sync", SYNC_FUNCTION, 5, False, (
-    FieldSpec("Cycle", 12, 28, False, 1, 0, 268435455),
-))
-TORQUE_COMMAND = MessageSpec("TorqueCommand", 2, 4, False, (
-    FieldSpec("Enable", 12, 1, False, 1, 0, 1),
-    FieldSpec("Torque", 13, 19, True, **TORQUE_NM),
-))
-FEEDBACK_LINK = MessageSpec("FeedbackLink", 3, 7, False, (
-    FieldSpec("LinkPosition", 12, 24, True, **POSITION_RAD),
-    FieldSpec("LinkVelocity", 36, 20, True, **VELOCITY_RAD_S),
-))
-FEEDBACK_MOTOR = MessageSpec("FeedbackMotor", 4, 7, False, (
-    FieldSpec("MotorPositionLink", 12, 24, True, **POSITION_RAD),
-    FieldSpec("MotorVelocityLink", 36, 20, True, **VELOCITY_RAD_S),
-))
-FEEDBACK_FD = MessageSpec("FeedbackFD", 5, 16, True, (
-    FieldSpec("LinkPosition", 12, 24, True, **POSITION_RAD),
-    FieldSpec("LinkVelocity", 36, 20, True, **VELOCITY_RAD_S),
-    FieldSpec("MotorPositionLink", 56, 24, True, **POSITION_RAD),
-    FieldSpec("MotorVelocityLink", 80, 20, True, **VELOCITY_RAD_S),
-))
-DRIVE_STATUS = MessageSpec("DriveStatus", 6, 8, False, (
-    FieldSpec("State", 12, 3, False, 1, 0, 2),
-    FieldSpec("Saturated", 15, 1, False, 1, 0, 1),
-    FieldSpec("WatchdogTripped", 16, 1, False, 1, 0, 1),
-    FieldSpec("FaultCode", 17, 7, False, 1, 0, 5),
-    FieldSpec("TorqueApplied", 24, 19, True, **TORQUE_NM),
-    FieldSpec("TorqueLimit", 43, 18, False, **TORQUE_LIMIT_NM),
-))
-DRIVE_COUNTERS = MessageSpec("DriveCounters", 7, 8, False, (
-    FieldSpec("RxOkCount", 16, 24, False, 1, 0, 16777215),
-    FieldSpec("RxErrorCount", 40, 12, False, 1, 0, 4095),
-    FieldSpec("RxLostCount", 52, 12, False, 1, 0, 4095),
-))
-TORQUE_LIMIT_CONFIG = MessageSpec("TorqueLimitConfig", 8, 4, False, (
-    FieldSpec("TorqueLimit", 14, 18, False, **TORQUE_LIMIT_NM),
-))
-TORQUE_LIMIT_ACK = MessageSpec("TorqueLimitAck", 9, 4, False, (
-    FieldSpec("Result", 12, 2, False, 1, 0, 2),
-    FieldSpec("TorqueLimit", 14, 18, False, **TORQUE_LIMIT_NM),
-))
+SYNC = MessageSpec("Sync", SYNC_FUNCTION, 5, False, (FieldSpec("Cycle", 12, 28, False, 1, 0, 268435455),))
+TORQUE_COMMAND = MessageSpec(
+    "TorqueCommand",
+    2,
+    4,
+    False,
+    (
+        FieldSpec("Enable", 12, 1, False, 1, 0, 1),
+        FieldSpec("Torque", 13, 19, True, **TORQUE_NM),
+    ),
+)
+FEEDBACK_LINK = MessageSpec(
+    "FeedbackLink",
+    3,
+    7,
+    False,
+    (
+        FieldSpec("LinkPosition", 12, 24, True, **POSITION_RAD),
+        FieldSpec("LinkVelocity", 36, 20, True, **VELOCITY_RAD_S),
+    ),
+)
+FEEDBACK_MOTOR = MessageSpec(
+    "FeedbackMotor",
+    4,
+    7,
+    False,
+    (
+        FieldSpec("MotorPositionLink", 12, 24, True, **POSITION_RAD),
+        FieldSpec("MotorVelocityLink", 36, 20, True, **VELOCITY_RAD_S),
+    ),
+)
+FEEDBACK_FD = MessageSpec(
+    "FeedbackFD",
+    5,
+    16,
+    True,
+    (
+        FieldSpec("LinkPosition", 12, 24, True, **POSITION_RAD),
+        FieldSpec("LinkVelocity", 36, 20, True, **VELOCITY_RAD_S),
+        FieldSpec("MotorPositionLink", 56, 24, True, **POSITION_RAD),
+        FieldSpec("MotorVelocityLink", 80, 20, True, **VELOCITY_RAD_S),
+    ),
+)
+DRIVE_STATUS = MessageSpec(
+    "DriveStatus",
+    6,
+    8,
+    False,
+    (
+        FieldSpec("State", 12, 3, False, 1, 0, 2),
+        FieldSpec("Saturated", 15, 1, False, 1, 0, 1),
+        FieldSpec("WatchdogTripped", 16, 1, False, 1, 0, 1),
+        FieldSpec("FaultCode", 17, 7, False, 1, 0, 5),
+        FieldSpec("TorqueApplied", 24, 19, True, **TORQUE_NM),
+        FieldSpec("TorqueLimit", 43, 18, False, **TORQUE_LIMIT_NM),
+    ),
+)
+DRIVE_COUNTERS = MessageSpec(
+    "DriveCounters",
+    7,
+    8,
+    False,
+    (
+        FieldSpec("RxOkCount", 16, 24, False, 1, 0, 16777215),
+        FieldSpec("RxErrorCount", 40, 12, False, 1, 0, 4095),
+        FieldSpec("RxLostCount", 52, 12, False, 1, 0, 4095),
+    ),
+)
+TORQUE_LIMIT_CONFIG = MessageSpec(
+    "TorqueLimitConfig", 8, 4, False, (FieldSpec("TorqueLimit", 14, 18, False, **TORQUE_LIMIT_NM),)
+)
+TORQUE_LIMIT_ACK = MessageSpec(
+    "TorqueLimitAck",
+    9,
+    4,
+    False,
+    (
+        FieldSpec("Result", 12, 2, False, 1, 0, 2),
+        FieldSpec("TorqueLimit", 14, 18, False, **TORQUE_LIMIT_NM),
+    ),
+)
 
 MESSAGE_SPECS: tuple[MessageSpec, ...] = (
-    SYNC, TORQUE_COMMAND, FEEDBACK_LINK, FEEDBACK_MOTOR, FEEDBACK_FD,
-    DRIVE_STATUS, DRIVE_COUNTERS, TORQUE_LIMIT_CONFIG, TORQUE_LIMIT_ACK,
+    SYNC,
+    TORQUE_COMMAND,
+    FEEDBACK_LINK,
+    FEEDBACK_MOTOR,
+    FEEDBACK_FD,
+    DRIVE_STATUS,
+    DRIVE_COUNTERS,
+    TORQUE_LIMIT_CONFIG,
+    TORQUE_LIMIT_ACK,
 )
 E2E_FIELDS = (
     FieldSpec(CRC_SIGNAL, 0, 8, False, 1, 0, 255),
@@ -132,8 +179,10 @@ def verify_layout(db) -> None:  # db: cantools.database.can.Database
                 problems.append(f"message {name} missing from the DBC")
                 continue
             if message.frame_id != spec.arbitration_id(node_id) or message.is_extended_frame:
-                problems.append(f"{name}: expected 11-bit id 0x{spec.arbitration_id(node_id):03X}, "
-                                f"DBC has 0x{message.frame_id:X}")
+                problems.append(
+                    f"{name}: expected 11-bit id 0x{spec.arbitration_id(node_id):03X}, "
+                    f"DBC has 0x{message.frame_id:X}"
+                )
             if message.length != spec.dlc:
                 problems.append(f"{name}: expected DLC {spec.dlc}, DBC has {message.length}")
             if bool(message.is_fd) != spec.fd:
@@ -141,15 +190,35 @@ def verify_layout(db) -> None:  # db: cantools.database.can.Database
             fields = E2E_FIELDS + spec.fields
             dbc_signals = {signal.name: signal for signal in message.signals}
             if set(dbc_signals) != {field.signal for field in fields}:
-                problems.append(f"{name}: expected signals {sorted(f.signal for f in fields)}, "
-                                f"DBC has {sorted(dbc_signals)}")
+                problems.append(
+                    f"{name}: expected signals {sorted(f.signal for f in fields)}, "
+                    f"DBC has {sorted(dbc_signals)}"
+                )
                 continue
             for field in fields:
                 signal = dbc_signals[field.signal]
-                found = (signal.start, signal.length, signal.is_signed, signal.scale, signal.offset,
-                         signal.minimum, signal.maximum, signal.byte_order, signal.is_float)
-                wanted = (field.start, field.length, field.signed, field.scale, 0,
-                          field.minimum, field.maximum, "little_endian", False)
+                found = (
+                    signal.start,
+                    signal.length,
+                    signal.is_signed,
+                    signal.scale,
+                    signal.offset,
+                    signal.minimum,
+                    signal.maximum,
+                    signal.byte_order,
+                    signal.is_float,
+                )
+                wanted = (
+                    field.start,
+                    field.length,
+                    field.signed,
+                    field.scale,
+                    0,
+                    field.minimum,
+                    field.maximum,
+                    "little_endian",
+                    False,
+                )
                 if found != wanted:
                     problems.append(f"{name}.{field.signal}: expected {wanted}, DBC has {found}")
     extra = {message.name for message in db.messages} - expected_names

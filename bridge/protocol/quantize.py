@@ -23,8 +23,9 @@ def _quantize(values: ArrayLike, field: FieldSpec, what: str) -> np.ndarray:
     tolerance = field.scale * 1e-6
     bad = (array < field.minimum - tolerance) | (array > field.maximum + tolerance)
     if np.any(bad):
-        raise OutOfRangeError(f"{what}: expected {field.minimum} <= value <= {field.maximum}, "
-                              f"found {array[bad][:3]}")
+        raise OutOfRangeError(
+            f"{what}: expected {field.minimum} <= value <= {field.maximum}, found {array[bad][:3]}"
+        )
     return np.rint(array / field.scale) * field.scale
 
 
@@ -43,13 +44,16 @@ def quantize_torque_limit(limit_nm: ArrayLike) -> np.ndarray:
     return _quantize(limit_nm, _TORQUE_LIMIT, "TorqueLimit")
 
 
-def quantize_feedback(q: ArrayLike, qd: ArrayLike, qm: ArrayLike, qmd: ArrayLike,
-                      gear_ratio: ArrayLike = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def quantize_feedback(
+    q: ArrayLike, qd: ArrayLike, qm: ArrayLike, qmd: ArrayLike, gear_ratio: ArrayLike = 1.0
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Feedback (q, qd, qm, qmd) as the controller decodes it; ``gear_ratio`` r broadcasts (per joint)."""
     ratio = np.asarray(gear_ratio, dtype=np.float64)
     qm_link = np.asarray(qm, dtype=np.float64) * ratio
     qmd_link = np.asarray(qmd, dtype=np.float64) * ratio
-    return (_quantize(q, _FIELDS["LinkPosition"], "LinkPosition"),
-            _quantize(qd, _FIELDS["LinkVelocity"], "LinkVelocity"),
-            _quantize(qm_link, _FIELDS["MotorPositionLink"], "MotorPositionLink") / ratio,
-            _quantize(qmd_link, _FIELDS["MotorVelocityLink"], "MotorVelocityLink") / ratio)
+    return (
+        _quantize(q, _FIELDS["LinkPosition"], "LinkPosition"),
+        _quantize(qd, _FIELDS["LinkVelocity"], "LinkVelocity"),
+        _quantize(qm_link, _FIELDS["MotorPositionLink"], "MotorPositionLink") / ratio,
+        _quantize(qmd_link, _FIELDS["MotorVelocityLink"], "MotorVelocityLink") / ratio,
+    )
