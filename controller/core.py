@@ -9,7 +9,7 @@ Per joint i (the paper's unit-gain design; ``G0 = J0 = I`` unless ``input_gain_s
   ``x4d = -k3 w3 - G0^T w2 + x3c' - p3 l3``                                                      (30)
   ``u   = J0 (-Theta2^T Phi2 - k4 w4 - w3 + x4c' - p4 l4)`` (Fix A; ``-v3`` for fix_b/printed)   (40)
 * command filters ``tau_j xjc' + xjc = xjd``, with ``xjc' = (xjd - xjc)/tau_j``                (9), (19), (31)
-* compensating signals                                                                       (11), (21), (33), (42)
+* compensating signals (11), (21), (33), (42)
   ``z1' = -k1 z1 + z2 + (x2c - x2d)``, ``z2' = -k2 z2 - z1 + G0 z3 + G0 (x3c - x3d)``,
   ``z3' = -k3 z3 + z4 - G0^T z2 + (x4c - x4d)``, ``z4' = -k4 z4 - z3`` (fix_b: ``-k4 z4``)
 * auxiliary system ``l1' = l2 - p1 l1``, ``l2' = G0 l3 - p2 l2``, ``l3' = l4 - p3 l3``,
@@ -111,7 +111,9 @@ def _floats(values: Any, name: str, n_joint: int) -> list[float]:
             f"measurement.{name} must be a sequence of {n_joint} numbers, found {values!r}"
         ) from None
     if isinstance(out, float) or len(out) != n_joint:
-        raise ControllerInputError(f"measurement.{name} must have shape ({n_joint},), found {np.shape(values)}")
+        raise ControllerInputError(
+            f"measurement.{name} must have shape ({n_joint},), found {np.shape(values)}"
+        )
     if not math.isfinite(total):
         raise ControllerInputError(f"measurement.{name} must be finite numbers, found {out}")
     return out
@@ -147,8 +149,19 @@ class Controller:
         # Per-joint constants, unpacked in one go in the hot loop.
         self._joint_constants = list(
             zip(
-                self._k1, self._k2, self._k3, self._k4, self._p1, self._p2, self._p3, self._p4,
-                self._inv_tau2, self._inv_tau3, self._inv_tau4, self._limit, strict=True,
+                self._k1,
+                self._k2,
+                self._k3,
+                self._k4,
+                self._p1,
+                self._p2,
+                self._p3,
+                self._p4,
+                self._inv_tau2,
+                self._inv_tau3,
+                self._inv_tau4,
+                self._limit,
+                strict=True,
             )
         )
         self._fix_a = params.step4 == "fix_a"
@@ -306,11 +319,13 @@ class Controller:
         q_ref, q_ref_dot = self._reference.value_and_first(t)
         f1_hat, f2_hat = self._approx.estimates(q, qd, qm, qmd, q_ref)
         if self._scaled:
-            u, held, v2, v4, record = self._chain_scaled(s, first, q, qd, qm, qmd, q_ref, q_ref_dot,
-                                                         f1_hat, f2_hat)
+            u, held, v2, v4, record = self._chain_scaled(
+                s, first, q, qd, qm, qmd, q_ref, q_ref_dot, f1_hat, f2_hat
+            )
         else:
-            u, held, v2, v4, record = self._chain_unit_gain(s, first, q, qd, qm, qmd, q_ref, q_ref_dot,
-                                                            f1_hat, f2_hat)
+            u, held, v2, v4, record = self._chain_unit_gain(
+                s, first, q, qd, qm, qmd, q_ref, q_ref_dot, f1_hat, f2_hat
+            )
         if first:
             # Filters start at their inputs (paper-math.md §0 item 7).
             s[_C2 * n : (_C4 + 1) * n] = record[1]
@@ -351,7 +366,12 @@ class Controller:
             held[i], held[n + i], held[2 * n + i], held[3 * n + i] = x2d, x3d, x4d, sat_u - u_i
             x_c[i], x_c[n + i], x_c[2 * n + i] = x2c, x3c, x4c
             w[i], w[n + i], w[2 * n + i], w[3 * n + i] = w1, w2, w3, w4
-            v[i], v[n + i], v[2 * n + i], v[3 * n + i] = w1 - s[4 * n + i], w2 - s[5 * n + i], v3, w4 - s[7 * n + i]
+            v[i], v[n + i], v[2 * n + i], v[3 * n + i] = (
+                w1 - s[4 * n + i],
+                w2 - s[5 * n + i],
+                v3,
+                w4 - s[7 * n + i],
+            )
         return u, held, v[n : 2 * n], v[3 * n :], (w, x_c, v)
 
     def _chain_scaled(self, s, first, q, qd, qm, qmd, q_ref, q_ref_dot, f1_hat, f2_hat):
@@ -387,7 +407,10 @@ class Controller:
             x_c[n + i], x_c[2 * n + i] = x3c, x4c
             w[2 * n + i], w[3 * n + i] = w3, w4
             v[i], v[n + i], v[2 * n + i], v[3 * n + i] = (
-                w[i] - s[4 * n + i], w[n + i] - s[5 * n + i], v3, w4 - s[7 * n + i]
+                w[i] - s[4 * n + i],
+                w[n + i] - s[5 * n + i],
+                v3,
+                w4 - s[7 * n + i],
             )
         u = _matvec(self._j0, a4)
         for i, limit in enumerate(self._limit):

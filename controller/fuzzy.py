@@ -28,7 +28,9 @@ class FuzzyBasis:
     def __init__(self, centres_1: list[float], centres_2: list[float], width_1: float, width_2: float):
         for name, centres in (("centres_1", centres_1), ("centres_2", centres_2)):
             if len(centres) < 1 or not all(math.isfinite(c) for c in centres):
-                raise OperatorParameterError(f"{name} must be a non-empty list of finite numbers, found {centres}")
+                raise OperatorParameterError(
+                    f"{name} must be a non-empty list of finite numbers, found {centres}"
+                )
         for name, width in (("width_1", width_1), ("width_2", width_2)):
             if not (math.isfinite(width) and width > 0.0):
                 raise OperatorParameterError(f"{name} must be a finite number > 0, found {width}")

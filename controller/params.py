@@ -167,7 +167,12 @@ class ControllerParams(_Params):
     @model_validator(mode="after")
     def _check_consistency(self) -> ControllerParams:
         n = self.n_joint
-        groups = {"gains": self.gains, "aux": self.aux, "filters": self.filters, "adaptation": self.adaptation}
+        groups = {
+            "gains": self.gains,
+            "aux": self.aux,
+            "filters": self.filters,
+            "adaptation": self.adaptation,
+        }
         for group_name, group in groups.items():
             for field_name, value in group:
                 if isinstance(value, list) and len(value) != n:
