@@ -34,9 +34,10 @@ class Frame:
     :param data: payload; 0..8 bytes for classic CAN, one of the CAN FD lengths when ``is_fd``.
     :param is_fd: CAN FD frame.
     :param is_extended_id: 29-bit identifier.
-    :param timestamp: receive time in seconds on :func:`time.monotonic` (the clock of this
-        process), stamped by the transport when the frame arrived; 0.0 on frames built for
-        sending. Not part of equality.
+    :param timestamp: receive time in seconds on :func:`time.monotonic` (this process's clock),
+        stamped when the transport took the frame from its backend (python-can: in ``recv``;
+        Zenoh: when the receive pump took it from zenoh, i.e. before queueing); 0.0 on frames
+        built for sending. Not part of equality.
     :raises FrameError: on an id out of range or a bad payload length/type.
     """
 
