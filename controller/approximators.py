@@ -17,6 +17,7 @@ import math
 import numpy as np
 
 from controller.bss import BssOperator, BssRegressor
+from controller.errors import OperatorParameterError
 from controller.fuzzy import FuzzyBasis
 from controller.params import ControllerParams
 
@@ -136,7 +137,7 @@ class FuzzyApproximator:
         if self.basis_f1.centres_1.size != self.basis_f2.centres_1.size or (
             self.basis_f1.centres_2.size != self.basis_f2.centres_2.size
         ):
-            raise ValueError(
+            raise OperatorParameterError(
                 "fuzzy link and motor inputs must have the same number of membership functions, found "
                 f"{self.basis_f1.centres_1.size}/{self.basis_f1.centres_2.size} vs "
                 f"{self.basis_f2.centres_1.size}/{self.basis_f2.centres_2.size}"

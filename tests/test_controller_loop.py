@@ -209,7 +209,8 @@ def _chain_loop_error(dt: float, t_end: float) -> float:
     x[:, 0] = ref.value(0.0) + np.array([0.05, -0.04])
     x[:, 1] = ref.first(0.0)
     a_v = np.array([[-15.0, 1, 0, 0], [-1, -20.0, 1, 0], [0, -1, -18.0, 1], [0, 0, -1, -22.0]])
-    v0 = None
+    v_step = scipy.linalg.expm(a_v * dt)  # expected v(t_k) = expm(A_v t_k) v(0), propagated step by step
+    v0 = expected = None
     worst = 0.0
     for k in range(round(t_end / dt)):
         t = k * dt
@@ -217,9 +218,11 @@ def _chain_loop_error(dt: float, t_end: float) -> float:
         v = controller.diagnostics.v
         if v0 is None:
             v0 = v.copy()
+            expected = v0.T
             assert np.abs(v0).max() > 0.01
-        expected = (scipy.linalg.expm(a_v * t) @ v0.T).T
-        worst = max(worst, float(np.abs(v - expected).max() / np.abs(v0).max()))
+        else:
+            expected = v_step @ expected
+        worst = max(worst, float(np.abs(v - expected.T).max() / np.abs(v0).max()))
         augmented = np.hstack([x, u[:, None]])
         x = (step_matrix @ augmented.T).T[:, :4]
     return worst
