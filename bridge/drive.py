@@ -1,0 +1,97 @@
+"""The emulated servo drive's rules, one instance per joint, on simulation time only.
+
+State machine (docs/protocol.md): DISABLED → ENABLED on a valid command with enable = 1;
+ENABLED → DISABLED on enable = 0; any state → FAULT (safe torque off, torque 0) when no valid
+command arrived for ``watchdog_ms``; FAULT is latched until a valid command with enable = 0
+(acknowledge) followed by enable = 1. Invalid commands are never applied: they are counted and
+do not feed the watchdog. A valid command is held (zero-order hold) until the next one.
+
+Time is the simulation time of the control cycle, so the watchdog trips at the same cycle in
+every run of a lockstep scenario, whatever the wall clock does.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from bridge.protocol.messages import DriveState, FaultCode
+
+# Half a microsecond of slack so that k * dt reaching watchdog_ms exactly counts as expired.
+_TIME_EPS_S = 5e-7
+
+
+@dataclass
+class DriveUnit:
+    node_id: int
+    torque_limit_nm: float
+    watchdog_s: float
+    max_torque_limit_nm: float = 1000.0
+    state: DriveState = DriveState.DISABLED
+    fault_code: FaultCode = FaultCode.NONE
+    setpoint_nm: float = 0.0
+    last_valid_time_s: float | None = None
+    fault_acknowledged: bool = False
+    watchdog_trips: int = 0
+    watchdog_trip_times_s: list[float] = field(default_factory=list)
+    rx_ok: int = 0
+    rx_invalid: int = 0
+    saturated: bool = False
+    applied_nm: float = 0.0
+
+    def accept_command(self, time_s: float, torque_nm: float, enable: bool) -> None:
+        """A command that passed every check (CRC, counter, range, finite) for the cycle at ``time_s``."""
+        self.rx_ok += 1
+        self.last_valid_time_s = time_s
+        self.setpoint_nm = torque_nm
+        if self.state is DriveState.FAULT:
+            if not enable:
+                self.fault_acknowledged = True
+            elif self.fault_acknowledged:
+                self._clear_fault()
+                self.state = DriveState.ENABLED
+        elif enable:
+            self.state = DriveState.ENABLED
+        else:
+            self.state = DriveState.DISABLED
+
+    def reject_command(self) -> None:
+        self.rx_invalid += 1
+
+    def _clear_fault(self) -> None:
+        self.fault_code = FaultCode.NONE
+        self.fault_acknowledged = False
+
+    def trip(self, time_s: float, code: FaultCode) -> None:
+        if self.state is not DriveState.FAULT:
+            self.state = DriveState.FAULT
+            self.fault_code = code
+            self.fault_acknowledged = False
+            if code is FaultCode.WATCHDOG_EXPIRED:
+                self.watchdog_trips += 1
+                self.watchdog_trip_times_s.append(time_s)
+
+    def set_torque_limit(self, requested_nm: float) -> tuple[float, bool]:
+        """Apply a configured limit; returns (limit in force, whether it was clamped)."""
+        clamped = requested_nm > self.max_torque_limit_nm
+        self.torque_limit_nm = min(requested_nm, self.max_torque_limit_nm)
+        return self.torque_limit_nm, clamped
+
+    def torque_for_step(self, time_s: float) -> float:
+        """Torque to apply over the step starting at ``time_s`` (after the watchdog check)."""
+        if self.state is DriveState.ENABLED:
+            age = time_s - (self.last_valid_time_s if self.last_valid_time_s is not None else 0.0)
+            if age + _TIME_EPS_S >= self.watchdog_s:
+                self.trip(time_s, FaultCode.WATCHDOG_EXPIRED)
+        if self.state is not DriveState.ENABLED:
+            self.saturated = False
+            self.applied_nm = 0.0
+            return 0.0
+        limit = self.torque_limit_nm
+        value = self.setpoint_nm
+        self.saturated = abs(value) > limit
+        self.applied_nm = min(max(value, -limit), limit)
+        return self.applied_nm
+
+    @property
+    def watchdog_tripped(self) -> bool:
+        return self.state is DriveState.FAULT and self.fault_code is FaultCode.WATCHDOG_EXPIRED

@@ -1,0 +1,180 @@
+"""The plant as the drives see it: an FMI 2.0 co-simulation FMU loaded with fmpy.
+
+Works with the built-in FJR plant FMU or any third-party FMU whose variables are mapped in the
+scenario's ``[plant.variables]``. Everything an FMU can get wrong at load time (wrong FMI version,
+no co-simulation interface, missing or wrongly typed variables, unknown parameters) is reported as
+one :class:`PlantError` line naming the FMU and the variable; an FMU that fails during a step raises
+:class:`PlantStepError` so the host can stop cleanly with its files flushed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from bridge.scenario import VariableMap
+from fmu_plant.errors import FmuPlantError
+from fmu_plant.fastio import FastStepper, open_plant
+
+
+class PlantError(ValueError):
+    """The FMU cannot be used as configured (load-time problem)."""
+
+
+class PlantStepError(RuntimeError):
+    """The FMU reported an error while stepping (run-time problem)."""
+
+
+@dataclass(frozen=True)
+class PlantOutputs:
+    q: np.ndarray
+    qd: np.ndarray
+    qm: np.ndarray
+    qmd: np.ndarray
+    tau_applied: np.ndarray | None
+
+
+class FmuPlant:
+    """One FMU instance with its inputs and outputs resolved to value references once."""
+
+    def __init__(
+        self,
+        fmu_path: str | Path,
+        n_joint: int,
+        parameters: dict[str, float | int | bool] | None = None,
+        variables: VariableMap | None = None,
+        start_time: float = 0.0,
+        instance_name: str = "plant",
+    ) -> None:
+        from fmpy import read_model_description
+
+        self.fmu_path = Path(fmu_path)
+        if not self.fmu_path.is_file():
+            raise PlantError(f"plant FMU {self.fmu_path} not found")
+        variables = variables or VariableMap()
+        try:
+            description = read_model_description(str(self.fmu_path), validate=False)
+        except Exception as exc:  # fmpy raises plain Exceptions for unreadable archives/XML
+            raise PlantError(f"{self.fmu_path}: not a readable FMU ({exc})") from None
+        if description.fmiVersion != "2.0":
+            raise PlantError(f"{self.fmu_path}: expected an FMI 2.0 FMU, found FMI {description.fmiVersion}")
+        if description.coSimulation is None:
+            raise PlantError(f"{self.fmu_path}: expected a co-simulation FMU, found model exchange only")
+        self.description = description
+        self.n_joint = n_joint
+        by_name = {v.name: v for v in description.modelVariables}
+        self._by_name = by_name
+
+        def resolve(pattern: str | None, causality: tuple[str, ...], required: bool) -> list[int] | None:
+            if pattern is None:
+                return None
+            refs = []
+            for i in range(1, n_joint + 1):
+                name = pattern.format(i=i)
+                var = by_name.get(name)
+                if var is None:
+                    if not required:
+                        return None
+                    raise PlantError(
+                        f"{self.fmu_path.name}: expected a variable {name!r} "
+                        f"(map it in [plant.variables]), found none"
+                    )
+                if var.type != "Real":
+                    raise PlantError(
+                        f"{self.fmu_path.name}: expected {name!r} of type Real, found {var.type}"
+                    )
+                if var.causality not in causality:
+                    raise PlantError(
+                        f"{self.fmu_path.name}: expected {name!r} with causality {'/'.join(causality)}, "
+                        f"found {var.causality}"
+                    )
+                refs.append(var.valueReference)
+            return refs
+
+        inputs = ("input",)
+        outputs = ("output", "local")
+        self._vr_torque = resolve(variables.torque, inputs, True)
+        self._vr_d_link = resolve(variables.d_link, inputs, False)
+        self._vr_d_motor = resolve(variables.d_motor, inputs, False)
+        self._vr_outputs = (
+            resolve(variables.q, outputs, True)
+            + resolve(variables.qd, outputs, True)
+            + resolve(variables.qm, outputs, True)
+            + resolve(variables.qmd, outputs, True)
+        )
+        tau_applied = resolve(variables.tau_applied, outputs, False)
+        self.has_tau_applied = tau_applied is not None
+        if tau_applied:
+            self._vr_outputs += tau_applied
+        self._vr_inputs = list(self._vr_torque)
+        if self._vr_d_link:
+            self._vr_inputs += self._vr_d_link
+        if self._vr_d_motor:
+            self._vr_inputs += self._vr_d_motor
+
+        try:
+            self._plant = open_plant(
+                self.fmu_path, parameters, start_time=start_time, instance_name=instance_name
+            )
+        except FmuPlantError as exc:
+            raise PlantError(f"{self.fmu_path.name}: {exc}") from None
+        except Exception as exc:  # fmpy raises plain Exceptions (missing binary, bad platform …)
+            raise PlantError(f"{self.fmu_path.name}: cannot instantiate: {exc}") from None
+        self._fmu = self._plant.fmu
+        self._stepper = FastStepper(self._fmu, self._vr_inputs, self._vr_outputs, self._plant.messages)
+        self.time = start_time
+
+    def has_variable(self, name: str) -> bool:
+        return name in self._by_name
+
+    def outputs(self) -> PlantOutputs:
+        values = np.array(self._stepper.get_outputs(), dtype=float)
+        n = self.n_joint
+        return PlantOutputs(
+            q=values[0:n],
+            qd=values[n : 2 * n],
+            qm=values[2 * n : 3 * n],
+            qmd=values[3 * n : 4 * n],
+            tau_applied=values[4 * n : 5 * n] if self.has_tau_applied else None,
+        )
+
+    def step(
+        self,
+        dt: float,
+        torque_nm: np.ndarray,
+        d_link_nm: np.ndarray | None = None,
+        d_motor_nm: np.ndarray | None = None,
+    ) -> None:
+        """Hold the inputs over [time, time + dt] and advance the FMU by one communication step."""
+        n = self.n_joint
+        values = list(map(float, torque_nm))
+        if self._vr_d_link:
+            values += [0.0] * n if d_link_nm is None else list(map(float, d_link_nm))
+        if self._vr_d_motor:
+            values += [0.0] * n if d_motor_nm is None else list(map(float, d_motor_nm))
+        try:
+            self._stepper.set_inputs(values)
+            self._stepper.do_step(self.time, dt)
+        except FmuPlantError as exc:
+            raise PlantStepError(f"{self.fmu_path.name}: step at t={self.time:.6f} s failed: {exc}") from None
+        # Keep time as k * dt drift-free: the caller passes the same dt every cycle.
+        self.time += dt
+
+    @property
+    def messages(self) -> list[str]:
+        """What the FMU logged (its error messages say what was expected and what was found)."""
+        return self._plant.messages
+
+    def close(self) -> None:
+        plant = getattr(self, "_plant", None)
+        if plant is not None:
+            self._plant = None
+            plant.close()
+
+    def __enter__(self) -> FmuPlant:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

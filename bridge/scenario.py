@@ -1,0 +1,244 @@
+"""Scenario files: TOML data validated into one typed object.
+
+A scenario says which plant to run (the built-in FMU or a third-party one, a preset, parameter
+overrides, how the FMU's variables map onto the drive's signals), how the emulated drives behave,
+which transport and timing mode to use, which controller to run and what it tracks. Every table
+rejects unknown keys, so a typo is an error, not a silently ignored setting.
+
+Errors name the file, the field and what was expected, on one line::
+
+    scenarios/bad.toml: drive.torque_limit_nm: Input should be greater than 0 (found -5)
+"""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from controller import ControllerParams
+
+SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
+PRESET_DIR = SCENARIO_DIR / "presets"
+
+PositiveFloat = Annotated[float, Field(gt=0)]
+
+
+class ScenarioError(ValueError):
+    """A scenario file that cannot be read or does not validate."""
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class VariableMap(_Strict):
+    """Names of the FMU variables behind each drive signal; ``{i}`` is the 1-based joint index.
+
+    The defaults are the built-in plant's names; a third-party FMU maps its own here.
+    """
+
+    torque: str = "tau[{i}]"
+    q: str = "q[{i}]"
+    qd: str = "qd[{i}]"
+    qm: str = "qm[{i}]"
+    qmd: str = "qmd[{i}]"
+    d_link: str | None = "d_link[{i}]"
+    d_motor: str | None = "d_motor[{i}]"
+    tau_applied: str | None = "tau_applied[{i}]"
+
+    @field_validator("torque", "q", "qd", "qm", "qmd", "d_link", "d_motor", "tau_applied")
+    @classmethod
+    def _has_index(cls, value: str | None) -> str | None:
+        if value is not None and "{i}" not in value:
+            raise ValueError(f"expected a name pattern containing '{{i}}' (the joint index), found {value!r}")
+        return value
+
+
+class PlantSpec(_Strict):
+    fmu: str = Field("builtin", description="'builtin' or a path to an FMI 2.0 co-simulation FMU")
+    preset: str | None = Field(None, description="name of a file in scenarios/presets/ (without .toml)")
+    parameters: dict[str, float | int | bool] = Field(default_factory=dict)
+    variables: VariableMap = Field(default_factory=VariableMap)
+    initial_on_reference: bool = Field(
+        True, description="start the arm on the reference q_d(0), q̇_d(0), springs at equilibrium"
+    )
+
+
+class DriveSpec(_Strict):
+    node_ids: list[Annotated[int, Field(ge=1, le=31)]] = Field(default_factory=lambda: [1, 2])
+    torque_limit_nm: PositiveFloat = 50.0
+    watchdog_ms: PositiveFloat = 20.0
+    status_divider: Annotated[int, Field(ge=1, le=1000)] = 10
+    fd: bool = False
+    gear_ratio: list[PositiveFloat] | None = Field(
+        None, description="r per joint for the wire's link-referred motor values; default: the plant's r[i]"
+    )
+
+    @field_validator("node_ids")
+    @classmethod
+    def _unique(cls, ids: list[int]) -> list[int]:
+        if len(set(ids)) != len(ids):
+            raise ValueError(f"expected distinct node ids, found {ids}")
+        if not ids:
+            raise ValueError("expected at least one node id")
+        return ids
+
+
+class ZenohSpec(_Strict):
+    mode: Literal["peer", "client"] = "peer"
+    robot: str = "fjr"
+    listen: list[str] | None = Field(
+        None, description="endpoints the drive side listens on; default: free port"
+    )
+    connect: list[str] | None = Field(None, description="endpoints to connect to (client mode: the router)")
+
+
+class TransportSpec(_Strict):
+    kind: str = Field("zenoh", description="'zenoh' or a python-can interface name")
+    channel: str | None = None
+    bitrate: Annotated[int, Field(gt=0)] = 1_000_000
+    data_bitrate: Annotated[int, Field(gt=0)] | None = None
+    options: dict[str, Any] = Field(default_factory=dict)
+    zenoh: ZenohSpec = Field(default_factory=ZenohSpec)
+
+
+class TimingSpec(_Strict):
+    mode: Literal["lockstep", "realtime"] = "lockstep"
+    step_s: PositiveFloat = 0.001
+    duration_s: PositiveFloat = 20.0
+    lockstep_timeout_ms: PositiveFloat = Field(
+        200.0, description="wall time the drive waits for command k before counting it lost"
+    )
+    startup_timeout_s: PositiveFloat = Field(30.0, description="wall time to wait for the controller")
+    abort_after_lost_ms: PositiveFloat = Field(
+        100.0, description="simulated time without any valid command after which the drive ends the run"
+    )
+
+    @model_validator(mode="after")
+    def _step_fits(self) -> TimingSpec:
+        if self.step_s > self.duration_s:
+            raise ValueError(f"expected step_s <= duration_s, found {self.step_s} > {self.duration_s}")
+        return self
+
+
+class SignalSpec(_Strict):
+    """A named disturbance signal (controller.signals) at acceleration level, turned into torques.
+
+    ``link_inertia`` / ``motor_inertia`` (per joint) convert d₁, d₂ into the FMU's disturbance torque
+    inputs (τ = inertia · d). Default: the built-in plant's I + m·lc² (its D for decoupled joints; the
+    diagonal of D(q0) when coupled) and J.
+    """
+
+    signal: str = "zero"
+    scale: float = 1.0
+    link_inertia: list[PositiveFloat] | None = None
+    motor_inertia: list[PositiveFloat] | None = None
+
+
+class OutputSpec(_Strict):
+    plots: bool = True
+    bus_log: bool = True
+    csv: bool = True
+
+
+class Scenario(_Strict):
+    name: str
+    description: str = ""
+    plant: PlantSpec = Field(default_factory=PlantSpec)
+    drive: DriveSpec = Field(default_factory=DriveSpec)
+    transport: TransportSpec = Field(default_factory=TransportSpec)
+    timing: TimingSpec = Field(default_factory=TimingSpec)
+    controller: ControllerParams = Field(default_factory=ControllerParams)
+    disturbance: SignalSpec = Field(default_factory=SignalSpec)
+    outputs: OutputSpec = Field(default_factory=OutputSpec)
+    source: str | None = Field(None, exclude=True, description="file the scenario was read from")
+
+    @property
+    def n_joint(self) -> int:
+        return len(self.drive.node_ids)
+
+    @model_validator(mode="after")
+    def _joint_counts_agree(self) -> Scenario:
+        if self.controller.n_joint != self.n_joint:
+            raise ValueError(
+                f"expected controller.n_joint == len(drive.node_ids), found "
+                f"{self.controller.n_joint} != {self.n_joint}"
+            )
+        return self
+
+    def with_overrides(self, **overrides: Any) -> Scenario:
+        """A copy with dotted-path overrides (``{"transport.kind": "virtual"}``), re-validated."""
+        data = self.model_dump(mode="json")
+        for dotted, value in overrides.items():
+            node = data
+            *parents, leaf = dotted.split(".")
+            for key in parents:
+                node = node.setdefault(key, {})
+            node[leaf] = value
+        return _validate(data, self.source or "<overrides>")
+
+
+def _format_error(source: str, error: ValidationError) -> str:
+    parts = []
+    for item in error.errors():
+        loc = ".".join(str(p) for p in item["loc"]) or "<top level>"
+        found = item.get("input")
+        message = item["msg"]
+        if item["type"] == "extra_forbidden":
+            parts.append(f"{loc}: unknown field (not part of the scenario format)")
+        elif item["type"] == "missing":
+            parts.append(f"{loc}: required field is missing")
+        else:
+            parts.append(f"{loc}: {message} (found {found!r})")
+    return f"{source}: " + "; ".join(parts)
+
+
+def _validate(data: dict[str, Any], source: str) -> Scenario:
+    try:
+        scenario = Scenario.model_validate(data)
+    except ValidationError as exc:
+        raise ScenarioError(_format_error(source, exc)) from None
+    return scenario.model_copy(update={"source": source})
+
+
+def load_preset(name: str) -> dict[str, float | int | bool]:
+    """FMU parameter values of a named plant preset (``scenarios/presets/NAME.toml``)."""
+    path = PRESET_DIR / f"{name}.toml"
+    if not path.is_file():
+        known = sorted(p.stem for p in PRESET_DIR.glob("*.toml"))
+        raise ScenarioError(f"plant.preset: unknown preset {name!r}; expected one of {known}")
+    with path.open("rb") as handle:
+        data = tomllib.load(handle)
+    params = data.get("parameters")
+    if not isinstance(params, dict):
+        raise ScenarioError(f"{path}: expected a [parameters] table")
+    return params
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """Read and validate a scenario TOML file."""
+    path = Path(path)
+    if not path.is_file():
+        raise ScenarioError(f"{path}: scenario file not found")
+    try:
+        with path.open("rb") as handle:
+            data = tomllib.load(handle)
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{path}: not valid TOML: {exc}") from None
+    data.setdefault("name", path.stem)
+    scenario = _validate(data, str(path))
+    if scenario.plant.preset is not None:
+        load_preset(scenario.plant.preset)  # fail at load time, not mid-run
+    return scenario
+
+
+def plant_parameters(scenario: Scenario) -> dict[str, float | int | bool]:
+    """The preset's FMU parameters with the scenario's overrides applied on top."""
+    params: dict[str, float | int | bool] = {}
+    if scenario.plant.preset is not None:
+        params.update(load_preset(scenario.plant.preset))
+    params.update(scenario.plant.parameters)
+    return params

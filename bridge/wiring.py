@@ -1,0 +1,87 @@
+"""Which transport each side opens, from the scenario, and the drive protocol's Zenoh key layout.
+
+Zenoh keys (docs/transport.md): ``fjr/<robot>/n<node>/<message>`` for per-node messages, e.g.
+``fjr/arm/n1/torque_command``, and ``fjr/<robot>/all/sync`` for the broadcast Sync. The payload is
+the frame's data bytes, identical to CAN, so a gateway forwards 1:1.
+"""
+
+from __future__ import annotations
+
+import re
+from typing import Any
+
+from bridge.protocol import layout
+from bridge.scenario import Scenario
+from bridge.transport import Transport, open_transport
+from bridge.transport.keymap import KEY_PREFIX, check_segment
+
+ROLE_DRIVE = "drive"
+ROLE_CONTROLLER = "controller"
+
+
+def _snake(name: str) -> str:
+    return re.sub(r"(?<!^)(?=[A-Z])", "_", name).lower()
+
+
+class DriveKeyMap:
+    """Arbitration id ↔ ``fjr/<robot>/<n<node>|all>/<message>`` for every message of the DBC."""
+
+    def __init__(self, robot: str) -> None:
+        self.robot = check_segment(robot, "robot name")
+        self._key_by_id: dict[int, str] = {}
+        for spec in layout.MESSAGE_SPECS:
+            for node in layout.node_ids_of(spec):
+                where = "all" if spec.function_code == layout.SYNC_FUNCTION else f"n{node}"
+                self._key_by_id[spec.arbitration_id(node)] = (
+                    f"{KEY_PREFIX}/{self.robot}/{where}/{_snake(spec.name)}"
+                )
+        self._id_by_key = {key: arbitration_id for arbitration_id, key in self._key_by_id.items()}
+
+    def key_for(self, arbitration_id: int) -> str:
+        try:
+            return self._key_by_id[arbitration_id]
+        except KeyError:
+            raise KeyError(f"arbitration id 0x{arbitration_id:03x} is not a drive-protocol message") from None
+
+    def arbitration_id_for(self, key: str) -> int:
+        return self._id_by_key[key]
+
+    def __repr__(self) -> str:
+        return f"DriveKeyMap({self.robot!r})"
+
+
+def receive_ids(role: str, node_ids: list[int], fd: bool) -> list[int]:
+    """Arbitration ids a side listens to (the other side's messages for the configured nodes)."""
+    if role == ROLE_DRIVE:
+        specs = [layout.TORQUE_COMMAND, layout.TORQUE_LIMIT_CONFIG]
+        ids = []
+    else:
+        feedback = [layout.FEEDBACK_FD] if fd else [layout.FEEDBACK_LINK, layout.FEEDBACK_MOTOR]
+        specs = [*feedback, layout.DRIVE_STATUS, layout.DRIVE_COUNTERS, layout.TORQUE_LIMIT_ACK]
+        ids = [layout.SYNC.arbitration_id(0)]
+    return ids + [spec.arbitration_id(node) for spec in specs for node in node_ids]
+
+
+def open_for_role(scenario: Scenario, role: str, **extra: Any) -> Transport:
+    """Open the scenario's transport for ``role`` (``drive`` or ``controller``)."""
+    spec = scenario.transport
+    ids = receive_ids(role, scenario.drive.node_ids, scenario.drive.fd)
+    if spec.kind == "zenoh":
+        zenoh = spec.zenoh
+        options: dict[str, Any] = {
+            "role": role,
+            "mode": zenoh.mode,
+            "key_map": DriveKeyMap(zenoh.robot),
+            "receive_ids": ids,
+        }
+        if zenoh.mode == "peer" and role == ROLE_DRIVE:
+            options["listen"] = zenoh.listen
+        elif zenoh.mode == "peer":
+            options["connect"] = zenoh.connect or zenoh.listen
+        else:
+            options["connect"] = zenoh.connect
+        options.update(spec.options)
+        options.update(extra)
+        return open_transport("zenoh", zenoh.robot, **options)
+    options = {"fd": scenario.drive.fd, "receive_ids": ids, **spec.options, **extra}
+    return open_transport(spec.kind, spec.channel, **options)
