@@ -13,6 +13,10 @@ from collections.abc import Sequence
 
 from fmu_plant import cli as fmu_cli
 
+RUN_EPILOG = """exit codes: 0 completed; 2 bad input (scenario, FMU, transport); 3 peer lost
+(controller or drives stopped answering, watchdog); 4 plant FMU error; 5 controller error;
+130 interrupted. The run folder is written in every case."""
+
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
@@ -21,14 +25,122 @@ def build_parser() -> argparse.ArgumentParser:
     )
     subparsers = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     fmu_cli.register(subparsers)
+    _register_run(subparsers)
+    _register_hosts(subparsers)
+    _register_compare(subparsers)
     return parser
+
+
+def _register_run(subparsers: argparse._SubParsersAction) -> None:
+    run = subparsers.add_parser(
+        "run",
+        help="run a scenario end to end (drive emulator and controller as two processes)",
+        description="Run SCENARIO end to end: the drive emulator (plant FMU behind emulated drives) and "
+        "the controller as separate processes talking drive-protocol frames over the transport.",
+        epilog=RUN_EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    run.add_argument("scenario", help="scenario TOML file (see scenarios/ and docs/scenarios.md)")
+    run.add_argument(
+        "--transport",
+        help="'zenoh' or a python-can interface (socketcan, virtual, udp_multicast, …); overrides scenario",
+    )
+    run.add_argument("--channel", help="python-can channel, e.g. vcan0 (overrides the scenario)")
+    run.add_argument("--mode", choices=("lockstep", "realtime"), help="timing mode (overrides the scenario)")
+    run.add_argument("--duration", type=float, help="simulated seconds (overrides the scenario)")
+    run.add_argument("--controller", choices=("bss", "fuzzy"), help="approximator (overrides the scenario)")
+    run.add_argument("--out", help="run folder (default: runs/<scenario name>)")
+    run.add_argument("--no-progress", action="store_true", help="no progress bar")
+    run.set_defaults(handler=_cmd_run)
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from bridge.host_main import apply_cli_overrides
+    from bridge.run import run_scenario
+    from bridge.scenario import load_scenario
+
+    scenario = apply_cli_overrides(load_scenario(args.scenario), args)
+    if args.controller:
+        scenario = scenario.with_overrides(**{"controller.approximator": args.controller})
+    out_dir = Path(args.out) if args.out else Path("runs") / scenario.name
+    show = not args.no_progress and sys.stderr.isatty()
+    outcome = run_scenario(scenario, out_dir, show_progress=show)
+    _print_summary(outcome.summary)
+    if outcome.exit_code != 0:
+        print(f"fjr run: {outcome.message}", file=sys.stderr)
+    print(outcome.out_dir / "summary.json")
+    return outcome.exit_code
+
+
+def _print_summary(summary: dict) -> None:
+    tracking = summary.get("tracking") or {}
+    frames = summary.get("frames", {})
+    latency = summary.get("latency_us", {})
+
+    def fmt(values: object) -> str:
+        if isinstance(values, list):
+            return " / ".join(f"{v:.4g}" for v in values)
+        return f"{values:.4g}" if isinstance(values, float) else str(values)
+
+    lines = [
+        f"scenario {summary.get('scenario')}: {summary.get('controller')} over {summary.get('transport')}, "
+        f"{summary.get('mode')}, {summary.get('cycles_completed')}/{summary.get('cycles_planned')} cycles",
+        f"  rms error 5 s–end (rad): {fmt(tracking.get('rms_error_rad'))}",
+        f"  max error 5 s–end (rad): {fmt(tracking.get('max_error_after_5s_rad'))}",
+        f"  max |u| after 1 s (N·m): {fmt(tracking.get('max_abs_torque_after_1s_nm'))}",
+        f"  commands sent/received/lost/late: {frames.get('command', {}).get('sent')}/"
+        f"{frames.get('command', {}).get('received')}/{frames.get('command', {}).get('lost')}/"
+        f"{frames.get('command', {}).get('late')}",
+        f"  command latency p50/p99/max (µs): {fmt(latency.get('p50'))} / {fmt(latency.get('p99'))} / "
+        f"{fmt(latency.get('max'))}",
+        f"  deadline misses: {summary.get('deadline_misses')}, "
+        f"watchdog trips: {summary.get('watchdog_trips')}, "
+        f"real-time factor: {fmt(summary.get('real_time_factor'))}",
+        f"  bus load (if on CAN): {fmt(summary.get('bus_load_percent'))} %",
+    ]
+    warning = (summary.get("bus_load") or {}).get("warning")
+    if warning:
+        lines.append(f"  WARNING: {warning}")
+    print("\n".join(lines))
+
+
+def _register_hosts(subparsers: argparse._SubParsersAction) -> None:
+    from bridge.host_main import add_host_arguments
+
+    for name, help_text in (
+        ("controller", "run only the controller process (point it at emulated or real drives)"),
+        ("drive", "run only the drive emulator (plant FMU behind emulated drives)"),
+    ):
+        parser = subparsers.add_parser(name, help=help_text, description=help_text, epilog=RUN_EPILOG)
+        add_host_arguments(parser)
+        parser.set_defaults(handler=_cmd_host, role=name)
+
+
+def _cmd_host(args: argparse.Namespace) -> int:
+    from bridge.host_main import host_main
+    from bridge.wiring import ROLE_CONTROLLER, ROLE_DRIVE
+
+    return host_main(ROLE_CONTROLLER if args.role == "controller" else ROLE_DRIVE, args)
+
+
+def _register_compare(subparsers: argparse._SubParsersAction) -> None:
+    try:
+        from bridge import compare
+    except ImportError:  # compare lands with the reproduction work
+        return
+    compare.register(subparsers)
 
 
 def user_errors() -> tuple[type[BaseException], ...]:
     """Exception types that mean "your input is wrong": printed as one line, no traceback."""
+    from bridge.plant import PlantError
+    from bridge.scenario import ScenarioError
+    from bridge.transport import TransportError
     from fmu_plant.errors import FmuPlantError
 
-    return (FmuPlantError, FileNotFoundError, ValueError)
+    return (FmuPlantError, ScenarioError, PlantError, TransportError, FileNotFoundError, ValueError)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
