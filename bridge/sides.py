@@ -430,6 +430,7 @@ class ControllerSide:
         self._link_rx = [E2EReceiver(f"FeedbackLink_N{node}") for node in node_ids]
         self._motor_rx = [E2EReceiver(f"FeedbackMotor_N{node}") for node in node_ids]
         self.last_sync_cycle: int | None = None
+        self._pending_cycle: int | None = None
         self.stale_cycles = 0
         self.clipped_commands = 0
         self.feedback_age_us: list[float] = []
@@ -477,6 +478,8 @@ class ControllerSide:
             return []
         if isinstance(message, FeedbackLink | FeedbackMotor | Feedback):
             self._on_feedback(message, now)
+            if self._pending_cycle is not None:
+                return self._serve_pending(now)
         elif isinstance(message, Sync):
             return self._on_sync(message, now)
         elif isinstance(message, DriveStatus):
@@ -526,14 +529,25 @@ class ControllerSide:
             stats.lost += delta - 1
             k = self.last_sync_cycle + delta
         self.last_sync_cycle = k
+        if self._pending_cycle is not None:
+            # The previous cycle's feedback never completed before this Sync: that cycle goes
+            # unanswered (the drive holds its last command) and is counted.
+            self.stale_cycles += 1
+        self._pending_cycle = k
+        return self._serve_pending(now)
+
+    def _feedback_complete(self, k: int) -> bool:
         expected = counter_for_cycle(k)
-        fresh = all(c == expected for c in self._link_counter) and all(
+        return all(c == expected for c in self._link_counter) and all(
             c == expected for c in self._motor_counter
         )
-        if not fresh:
-            self.stale_cycles += 1
-        if np.any(np.isnan(self._q)) or np.any(np.isnan(self._qm)):
-            return []  # no feedback yet for some joint: nothing sensible to command
+
+    def _serve_pending(self, now: float) -> list[Frame]:
+        """Answer the pending cycle once both its Sync and all its feedback are in (any order)."""
+        k = self._pending_cycle
+        if k is None or not self._feedback_complete(k):
+            return []
+        self._pending_cycle = None
         if now:
             age = float(np.max(now - self._feedback_at)) * 1e6
             self.feedback_age_us.append(age)
@@ -543,10 +557,11 @@ class ControllerSide:
             q=self._q.copy(), qd=self._qd.copy(), qm=self._qm.copy(), qmd=self._qmd.copy()
         )
         torques = self.compute(k, measurement, now, age)
+        counter = counter_for_cycle(k)
         frames = []
         for i, node in enumerate(self.node_ids):
             frames += _to_frames(
-                [self.codec.encode_torque_command(TorqueCommand(node, float(torques[i]), True, expected))],
+                [self.codec.encode_torque_command(TorqueCommand(node, float(torques[i]), True, counter))],
                 False,
             )
         self.stats.streams["command"].sent += self.n
