@@ -43,13 +43,24 @@ def crc8_sae_j1850(data: bytes | bytearray | memoryview, init: int = 0xFF, xorou
     return crc8_update(init, data) ^ xorout
 
 
+CRC8_TABLE = _TABLE  # 256-entry lookup table of CRC-8/0x1D, for callers that inline the byte loop
+
+
+def e2e_p01_seed(data_id: int) -> int:
+    """The E2E Profile 1 CRC register after the two Data ID bytes (low, high), before the payload.
+
+    ``e2e_p01_crc(data_id, data) == crc8_update(e2e_p01_seed(data_id), data)``; a codec can compute
+    the seed once per arbitration id.
+    """
+    if not 0 <= data_id <= 0xFFFF:
+        raise ValueError(f"E2E Data ID must be a 16-bit unsigned integer, got {data_id}")
+    register = _TABLE[data_id & 0xFF]  # init 0x00: first byte indexes the table directly
+    return _TABLE[register ^ (data_id >> 8)]
+
+
 def e2e_p01_crc(data_id: int, data: bytes | bytearray | memoryview) -> int:
     """E2E Profile 1 CRC (Data ID mode BOTH) over the 16-bit ``data_id`` and ``data``.
 
     ``data`` is the frame without its CRC byte (for this project's layout: ``frame[1:]``).
     """
-    if not 0 <= data_id <= 0xFFFF:
-        raise ValueError(f"E2E Data ID must be a 16-bit unsigned integer, got {data_id}")
-    register = _TABLE[data_id & 0xFF]  # init 0x00: first byte indexes the table directly
-    register = _TABLE[register ^ (data_id >> 8)]
-    return crc8_update(register, data)
+    return crc8_update(e2e_p01_seed(data_id), data)

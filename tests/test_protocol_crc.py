@@ -7,7 +7,7 @@ from crccheck.crc import Crc8SaeJ1850  # crccheck ships with cantools; an indepe
 from hypothesis import given
 from hypothesis import strategies as st
 
-from bridge.crc import crc8_sae_j1850, e2e_p01_crc
+from bridge.crc import CRC8_TABLE, crc8_sae_j1850, crc8_update, e2e_p01_crc, e2e_p01_seed
 
 # AUTOSAR SWS CRC Library, CRC8 (SAE J1850) check values, and the catalogue check for "123456789".
 PUBLISHED_VECTORS = [
@@ -49,6 +49,14 @@ def test_p01_crc_is_plain_poly_over_id_then_data(data_id: int, data: bytes) -> N
     assert e2e_p01_crc(data_id, data) == expected
 
 
+@given(st.integers(0, 0xFFFF), st.binary(max_size=15))
+def test_p01_seed_is_the_register_after_the_data_id(data_id: int, data: bytes) -> None:
+    # the codec precomputes the seed per arbitration id and continues the table loop over the payload
+    assert e2e_p01_seed(data_id) == bitwise_crc8(bytes([data_id & 0xFF, data_id >> 8]), 0x00, 0x00)
+    assert crc8_update(e2e_p01_seed(data_id), data) == e2e_p01_crc(data_id, data)
+    assert [CRC8_TABLE[byte] for byte in range(256)] == [bitwise_crc8(bytes([b]), 0, 0) for b in range(256)]
+
+
 def test_p01_crc_against_autosar_e2e_package() -> None:
     p01 = pytest.importorskip("e2e.p01", reason="autosar-e2e (independent C implementation) not installed")
     for data_id in (0x0000, 0x0123, 0x0101, 0x0287, 0xFFFF):
@@ -71,3 +79,5 @@ def test_p01_zero_frame_value() -> None:
 def test_data_id_must_be_16_bit() -> None:
     with pytest.raises(ValueError, match="16-bit"):
         e2e_p01_crc(0x10000, b"")
+    with pytest.raises(ValueError, match="16-bit"):
+        e2e_p01_seed(-1)

@@ -20,34 +20,37 @@ from bridge.protocol import (
 )
 
 RATIOS = (1.0, 0.5, 0.1, 0.05, 0.01)
-CODEC = DriveCodec(gear_ratio={1: 1.0, 2: 0.5, 3: 0.1, 4: 0.05, 5: 0.01, 6: 1.0, 7: 1.0, 8: 1.0})
+RATIO_BY_NODE = {1: 1.0, 2: 0.5, 3: 0.1, 4: 0.05, 5: 0.01, 6: 1.0, 7: 1.0, 8: 1.0}
+CODEC = DriveCodec(gear_ratio=RATIO_BY_NODE)  # compact
+CODEC_SPLIT = DriveCodec(gear_ratio=RATIO_BY_NODE, feedback_layout="split")
 CODEC_FD = DriveCodec(gear_ratio=0.01, fd=True)
+# (link-side limit of q and of qd) per layout, slightly inside the wire range
+LIMITS = {"compact": (6.55, 10.23), "split": (16.7, 26.2)}
+
+
+def decode_feedback(codec: DriveCodec, feedback: Feedback) -> Feedback:
+    decoded = [codec.decode(*frame) for frame in codec.encode(feedback)]
+    return join_feedback(*decoded) if len(decoded) == 2 else decoded[0]
+
+
+unit = st.floats(-0.999, 0.999)
 
 
 @settings(max_examples=200, deadline=None)
 @given(
-    st.lists(
-        st.tuples(
-            st.integers(0, 4),
-            st.floats(-16.7, 16.7),
-            st.floats(-26.2, 26.2),
-            st.floats(-0.99, 0.99),
-            st.floats(-0.99, 0.99),
-        ),
-        min_size=1,
-        max_size=6,
-    )
+    st.sampled_from(["compact", "split"]),
+    st.lists(st.tuples(st.integers(0, 4), unit, unit, unit, unit), min_size=1, max_size=6),
 )
-def test_feedback_quantisation_is_bitwise_encode_decode(rows) -> None:
+def test_feedback_quantisation_is_bitwise_encode_decode(layout: str, rows) -> None:
+    codec = CODEC if layout == "compact" else CODEC_SPLIT
+    q_limit, qd_limit = LIMITS[layout]
     ratio = np.array([RATIOS[i] for i, *_ in rows])
-    q, qd = np.array([r[1] for r in rows]), np.array([r[2] for r in rows])
-    qm = np.array([r[3] for r in rows]) * 16.7 / ratio  # motor side: up to 1670 rad for r = 0.01
-    qmd = np.array([r[4] for r in rows]) * 26.2 / ratio
-    quantized = quantize_feedback(q, qd, qm, qmd, ratio)
+    q, qd = np.array([r[1] for r in rows]) * q_limit, np.array([r[2] for r in rows]) * qd_limit
+    qm = np.array([r[3] for r in rows]) * q_limit / ratio  # motor side: up to 100 * q_limit for r = 0.01
+    qmd = np.array([r[4] for r in rows]) * qd_limit / ratio
+    quantized = quantize_feedback(q, qd, qm, qmd, ratio, layout=layout)
     for j, (index, *_) in enumerate(rows):
-        node = index + 1
-        link, motor = (CODEC.decode(*f) for f in CODEC.encode(Feedback(node, q[j], qd[j], qm[j], qmd[j], 0)))
-        decoded = join_feedback(link, motor)
+        decoded = decode_feedback(codec, Feedback(index + 1, q[j], qd[j], qm[j], qmd[j], 0))
         assert (decoded.q_rad, decoded.qd_rad_s, decoded.qm_rad, decoded.qmd_rad_s) == tuple(
             float(a[j]) for a in quantized
         )
@@ -55,10 +58,11 @@ def test_feedback_quantisation_is_bitwise_encode_decode(rows) -> None:
 
 @settings(max_examples=100, deadline=None)
 @given(st.floats(-16.7, 16.7), st.floats(-26.2, 26.2), st.floats(-1670, 1670), st.floats(-2620, 2620))
-def test_fd_and_classic_quantise_identically(q, qd, qm, qmd) -> None:
-    (fd_frame,) = CODEC_FD.encode(Feedback(5, q, qd, qm, qmd, 1))
-    link, motor = (CODEC.decode(*f) for f in CODEC.encode(Feedback(5, q, qd, qm, qmd, 1)))
-    assert CODEC_FD.decode(*fd_frame) == join_feedback(link, motor)
+def test_fd_and_split_quantise_identically(q, qd, qm, qmd) -> None:
+    feedback = Feedback(5, q, qd, qm, qmd, 1)
+    assert decode_feedback(CODEC_FD, feedback) == decode_feedback(CODEC_SPLIT, feedback)
+    split = quantize_feedback(q, qd, qm, qmd, 0.01, layout="split")
+    assert tuple(map(float, quantize_feedback(q, qd, qm, qmd, 0.01, layout="fd"))) == tuple(map(float, split))
 
 
 @given(st.lists(st.floats(-524.288, 524.286), min_size=1, max_size=8))
@@ -72,11 +76,17 @@ def test_torque_quantisation_is_bitwise_encode_decode(values) -> None:
 
 
 def test_resolution_and_half_even_rounding() -> None:
-    # independent expectation: steps of 2e-6 rad / 5e-5 rad/s / 0.002 N·m, ties to even
+    # independent expectation: split/FD steps of 2e-6 rad / 5e-5 rad/s, compact steps of 5e-5 rad /
+    # 5e-3 rad/s, 0.002 N·m; ties go to even
     assert quantize_torque(0.003)[()] == pytest.approx(0.004)  # 1.5 steps -> 2
     assert quantize_torque(0.001)[()] == 0.0  # 0.5 steps -> 0
-    q, qd, qm, qmd = quantize_feedback(0.9e-6, 7.6e-5, 1.0, 0.0, 0.01)
+    q, qd, qm, qmd = quantize_feedback(0.9e-6, 7.6e-5, 1.0, 0.0, 0.01, layout="split")
     assert q == 0.0 and qd == pytest.approx(1e-4) and qm == pytest.approx(1.0) and qmd == 0.0
+    # compact; (k + 0.5) * step divides back to exactly k + 0.5 for these k
+    q, qd, qm, qmd = quantize_feedback(1.5 * 5e-5, 1.5 * 0.005, 2.5 * 5e-5, 0.5 * 0.005)
+    assert (q, qd, qm, qmd) == pytest.approx((1e-4, 0.01, 1e-4, 0.0), abs=1e-15)
+    q, qd, _, _ = quantize_feedback(0.5 * 5e-5, 2.6e-3, 0.0, 0.0)
+    assert q == 0.0 and qd == pytest.approx(0.005)
     assert quantize_torque_limit(50.0001)[()] == pytest.approx(50.0)
 
 
@@ -86,6 +96,15 @@ def test_rejects_like_the_encoder() -> None:
     with pytest.raises(OutOfRangeError, match="Torque"):
         quantize_torque(600.0)
     with pytest.raises(OutOfRangeError, match="MotorPositionLink"):
-        quantize_feedback(0.0, 0.0, 2000.0, 0.0, 0.01)  # 20 rad link-referred
+        quantize_feedback(0.0, 0.0, 2000.0, 0.0, 0.01, layout="split")  # 20 rad link-referred
+    with pytest.raises(OutOfRangeError, match="MotorPositionLink"):
+        quantize_feedback(0.0, 0.0, 700.0, 0.0, 0.01)  # 7 rad link-referred: beyond compact's 6.55 rad
+    with pytest.raises(OutOfRangeError, match="LinkVelocity"):
+        quantize_feedback(0.0, 11.0, 0.0, 0.0)
+    assert quantize_feedback(0.0, 11.0, 0.0, 0.0, layout="split")[1] == pytest.approx(11.0)
+    with pytest.raises(NonFiniteError):
+        quantize_feedback(0.0, 0.0, 0.0, np.inf)
+    with pytest.raises(ValueError, match="layout: expected one of"):
+        quantize_feedback(0.0, 0.0, 0.0, 0.0, layout="classic")
     with pytest.raises(OutOfRangeError, match="TorqueLimit"):
         quantize_torque_limit(-1.0)

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import cantools
 
-from .codec import BACKENDS, DriveCodec, Frame, join_feedback
+from .codec import BACKENDS, DriveCodec, FeedbackLayout, Frame, join_feedback
 from .e2e import E2ECheck, E2EReceiver, E2EStatus, counter_for_cycle, next_counter
 from .errors import (
     CounterError,
@@ -30,7 +30,14 @@ from .errors import (
     UnknownFrameError,
     WrongDlcError,
 )
-from .layout import COUNTER_MODULUS, MESSAGE_SPECS, NODE_IDS, verify_layout
+from .layout import (
+    COUNTER_MODULUS,
+    FEEDBACK_LAYOUTS,
+    MESSAGE_SPECS,
+    NODE_IDS,
+    SYNC_MODULUS,
+    verify_layout,
+)
 from .messages import (
     DriveCounters,
     DriveState,
@@ -65,8 +72,10 @@ __all__ = [
     "BACKENDS",
     "COUNTER_MODULUS",
     "DBC_NAME",
+    "FEEDBACK_LAYOUTS",
     "MESSAGE_SPECS",
     "NODE_IDS",
+    "SYNC_MODULUS",
     "CounterError",
     "CrcMismatchError",
     "DriveCodec",
@@ -78,6 +87,7 @@ __all__ = [
     "E2EStatus",
     "FaultCode",
     "Feedback",
+    "FeedbackLayout",
     "FeedbackLink",
     "FeedbackMotor",
     "Frame",

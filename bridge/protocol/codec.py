@@ -4,17 +4,22 @@ Both backends share the message <-> signal mapping, the E2E CRC and all validati
 checking; they differ only in how signal values become bits (``_FastPacker`` with shifts and masks,
 ``_CantoolsPacker`` with ``Message.encode(strict=True)`` / ``Message.decode``). The tests prove the two
 byte-identical for every message.
+
+The hot path (per cycle: Feedback and Sync on the drive, TorqueCommand on the controller) avoids
+per-call work: arbitration ids, CRC seeds (the register after the two Data ID bytes) and field masks
+are computed once, exact ``float``/``int`` inputs skip the general type checks, and the CRC is a
+256-entry table loop.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
-from typing import Any
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any, Literal
 
 import cantools
 
-from ..crc import e2e_p01_crc
+from ..crc import CRC8_TABLE, e2e_p01_crc, e2e_p01_seed
 from . import layout
 from .errors import (
     CounterError,
@@ -25,7 +30,7 @@ from .errors import (
     UnknownFrameError,
     WrongDlcError,
 )
-from .layout import COUNTER_MODULUS, FieldSpec, MessageSpec
+from .layout import COUNTER_MODULUS, FEEDBACK_LAYOUTS, SYNC_MODULUS, FieldSpec, MessageSpec
 from .messages import (
     DriveCounters,
     DriveState,
@@ -44,6 +49,7 @@ from .messages import (
 
 Frame = tuple[int, bytes]
 BACKENDS = ("fast", "cantools")
+FeedbackLayout = Literal["compact", "split", "fd"]
 
 _UNITS = {
     "Torque": "N·m",
@@ -53,6 +59,14 @@ _UNITS = {
     "MotorPositionLink": "rad",
     "LinkVelocity": "rad/s",
     "MotorVelocityLink": "rad/s",
+}
+# arbitration id per function code and node; E2E CRC register after the Data ID bytes per id
+_IDS: dict[int, dict[int, int]] = {
+    spec.function_code: {node: spec.arbitration_id(node) for node in layout.node_ids_of(spec)}
+    for spec in layout.MESSAGE_SPECS
+}
+_CRC_SEEDS: dict[int, int] = {
+    arbitration_id: e2e_p01_seed(arbitration_id) for ids in _IDS.values() for arbitration_id in ids.values()
 }
 
 
@@ -71,31 +85,49 @@ def _range_error(spec: MessageSpec, node_id: int, field: FieldSpec, value: Any) 
 class _FastPacker:
     """Bit packing with Python integers; range rule identical to cantools' strict encode."""
 
-    def pack(self, spec: MessageSpec, node_id: int, counter: int, values: Mapping[str, Any]) -> bytearray:
-        word = counter << 8
-        for field in spec.fields:
-            value = values[field.signal]
-            if field.is_integer:
-                if value < field.minimum or value > field.maximum:
-                    raise _range_error(spec, node_id, field, value)
-                raw = value
-            else:
-                tolerance = field.scale * 1e-6  # cantools accepts this much beyond [min, max]
-                if value < field.minimum - tolerance or value > field.maximum + tolerance:
-                    raise _range_error(spec, node_id, field, value)
-                raw = round(value / field.scale)
-            word |= (raw & ((1 << field.length) - 1)) << field.start
-        return bytearray(word.to_bytes(spec.dlc, "little"))
+    def __init__(self) -> None:
+        # function code -> (counter start, has CRC, DLC, (field, start, mask, is integer, scale, low, high))
+        self._encode_plan: dict[int, tuple[int | None, bool, int, tuple[tuple[Any, ...], ...]]] = {}
+        self._decode_fields: dict[int, tuple[tuple[int, int, int, float | None], ...]] = {}
+        for spec in layout.MESSAGE_SPECS:
+            encode, decode = [], []
+            for field in spec.fields:
+                mask = (1 << field.length) - 1
+                tolerance = 0 if field.is_integer else field.scale * 1e-6  # cantools' excess allowance
+                encode.append((field, field.start, mask, field.is_integer, field.scale,
+                               field.minimum - tolerance, field.maximum + tolerance))
+                sign_bit = 1 << (field.length - 1) if field.signed else 0
+                decode.append((field.start, mask, sign_bit, None if field.is_integer else field.scale))
+            self._encode_plan[spec.function_code] = (spec.counter_start, spec.crc, spec.dlc, tuple(encode))
+            self._decode_fields[spec.function_code] = tuple(decode)
 
-    def unpack(self, spec: MessageSpec, node_id: int, data: bytes) -> tuple[int, dict[str, Any]]:
+    def pack(
+        self, spec: MessageSpec, node_id: int, arbitration_id: int, counter: int | None, values: Sequence[Any]
+    ) -> bytes:
+        counter_start, crc, dlc, fields = self._encode_plan[spec.function_code]
+        word = 0 if counter_start is None else counter << counter_start
+        for (field, start, mask, integer, scale, low, high), value in zip(fields, values, strict=False):
+            if not low <= value <= high:
+                raise _range_error(spec, node_id, field, value)
+            word |= ((value if integer else round(value / scale)) & mask) << start
+        if not crc:
+            return word.to_bytes(dlc, "little")
+        body = (word >> 8).to_bytes(dlc - 1, "little")
+        register, table = _CRC_SEEDS[arbitration_id], CRC8_TABLE
+        for byte in body:
+            register = table[register ^ byte]
+        return bytes((register,)) + body
+
+    def unpack(self, spec: MessageSpec, arbitration_id: int, data: bytes) -> tuple[int | None, list[Any]]:
         word = int.from_bytes(data, "little")
-        values: dict[str, Any] = {}
-        for field in spec.fields:
-            raw = (word >> field.start) & ((1 << field.length) - 1)
-            if field.signed and raw >> (field.length - 1):
-                raw -= 1 << field.length
-            values[field.signal] = raw if field.is_integer else raw * field.scale
-        return (word >> 8) & 0xF, values
+        values = []
+        for start, mask, sign_bit, scale in self._decode_fields[spec.function_code]:
+            raw = (word >> start) & mask
+            if raw & sign_bit:
+                raw -= mask + 1
+            values.append(raw if scale is None else raw * scale)
+        counter = None if spec.counter_start is None else (word >> spec.counter_start) & 0xF
+        return counter, values
 
 
 class _CantoolsPacker:
@@ -103,27 +135,32 @@ class _CantoolsPacker:
 
     def __init__(self, db: cantools.database.can.Database) -> None:
         self._messages = {
-            (spec.function_code, node_id): db.get_message_by_name(spec.dbc_name(node_id))
+            spec.arbitration_id(node_id): db.get_message_by_name(spec.dbc_name(node_id))
             for spec in layout.MESSAGE_SPECS
             for node_id in layout.node_ids_of(spec)
         }
 
-    def pack(self, spec: MessageSpec, node_id: int, counter: int, values: Mapping[str, Any]) -> bytearray:
-        message = self._messages[spec.function_code, node_id]
-        signals = {layout.CRC_SIGNAL: 0, layout.COUNTER_SIGNAL: counter, **values}
+    def pack(
+        self, spec: MessageSpec, node_id: int, arbitration_id: int, counter: int | None, values: Sequence[Any]
+    ) -> bytes:
+        message = self._messages[arbitration_id]
+        signals = {field.signal: value for field, value in zip(spec.fields, values, strict=True)}
+        if spec.counter_start is not None:
+            signals[layout.COUNTER_SIGNAL] = counter
+        if spec.crc:
+            signals[layout.CRC_SIGNAL] = 0
         try:
-            unprotected = message.encode(signals, strict=True)
-            signals[layout.CRC_SIGNAL] = e2e_p01_crc(spec.arbitration_id(node_id), unprotected[1:])
-            return bytearray(message.encode(signals, strict=True))
+            data = message.encode(signals, strict=True)
+            if spec.crc:
+                signals[layout.CRC_SIGNAL] = e2e_p01_crc(arbitration_id, data[1:])
+                data = message.encode(signals, strict=True)
         except cantools.database.errors.EncodeError as error:
             raise OutOfRangeError(f"{spec.dbc_name(node_id)}: {error}") from None
+        return bytes(data)
 
-    def unpack(self, spec: MessageSpec, node_id: int, data: bytes) -> tuple[int, dict[str, Any]]:
-        message = self._messages[spec.function_code, node_id]
-        decoded = message.decode(bytes(data), decode_choices=False, scaling=True)
-        counter = decoded.pop(layout.COUNTER_SIGNAL)
-        decoded.pop(layout.CRC_SIGNAL)
-        return counter, decoded
+    def unpack(self, spec: MessageSpec, arbitration_id: int, data: bytes) -> tuple[int | None, list[Any]]:
+        decoded = self._messages[arbitration_id].decode(bytes(data), decode_choices=False, scaling=True)
+        return decoded.get(layout.COUNTER_SIGNAL), [decoded[field.signal] for field in spec.fields]
 
 
 def _check_finite(spec: MessageSpec, node_id: int, signal: str, value: Any) -> float:
@@ -142,17 +179,52 @@ def _check_int(spec: MessageSpec, node_id: int, signal: str, value: Any) -> int:
     return int(value)
 
 
+def _checked_id(spec: MessageSpec, node_id: Any) -> int:
+    """Arbitration id of ``spec`` for ``node_id`` (any int but bool), or OutOfRangeError."""
+    ids = _IDS[spec.function_code]
+    if isinstance(node_id, bool) or not isinstance(node_id, int) or node_id not in ids:
+        raise OutOfRangeError(f"{spec.name}.node_id: expected one of {tuple(ids)}, found {node_id!r}")
+    return ids[node_id]
+
+
+def _check_counter(spec: MessageSpec, node_id: int, counter: Any) -> None:
+    if isinstance(counter, bool) or not isinstance(counter, int) or not 0 <= counter < COUNTER_MODULUS:
+        raise OutOfRangeError(
+            f"{spec.dbc_name(node_id)}.Counter: expected 0 <= counter <= "
+            f"{COUNTER_MODULUS - 1}, found {counter!r}"
+        )
+
+
+def _resolve_feedback_layout(feedback_layout: str | None, fd: bool | None) -> str:
+    if feedback_layout is None:
+        return "fd" if fd else "compact"
+    if feedback_layout not in FEEDBACK_LAYOUTS:
+        raise ValueError(f"feedback_layout: expected one of {FEEDBACK_LAYOUTS}, found {feedback_layout!r}")
+    if fd is not None and bool(fd) != (feedback_layout == "fd"):
+        raise ValueError(
+            f"fd={fd!r} contradicts feedback_layout={feedback_layout!r}: "
+            "expected fd=True only with feedback_layout='fd' (or leave one of them out)"
+        )
+    return feedback_layout
+
+
 class DriveCodec:
     """Encode messages to ``(arbitration_id, data)`` and decode frames back, with E2E protection.
 
     Parameters:
-        database     cantools Database of bridge/fjr_drive.dbc (None: load the packaged DBC)
-        backend      "fast" (integer ops, default) or "cantools" (reference); byte-identical
-        gear_ratio   r per node (mapping node_id -> r) or one r for all; the wire carries motor
-                     quantities referred to the link side (r*qm, r*qmd); both ends must use the same r
-        fd           True: Feedback travels as one 16-byte CAN FD frame; False: FeedbackLink + FeedbackMotor
+        database         cantools Database of bridge/fjr_drive.dbc (None: load the packaged DBC)
+        backend          "fast" (integer ops, default) or "cantools" (reference); byte-identical
+        gear_ratio       r per node (mapping node_id -> r) or one r for all; the wire carries motor
+                         quantities referred to the link side (r*qm, r*qmd); both ends must use the same r
+        feedback_layout  how ``encode_feedback`` sends a Feedback (None = "compact"):
+                         "compact"  one 8-byte FeedbackCompact per joint (classic CAN, no CRC, 5e-5 rad)
+                         "split"    FeedbackLink + FeedbackMotor (classic CAN, E2E, 2e-6 rad)
+                         "fd"       one 16-byte FeedbackFD (CAN FD, E2E, 2e-6 rad)
+        fd               older spelling: True means feedback_layout="fd"; contradicting the layout is
+                         a ValueError
 
-    Stateless: alive counters are chosen by the sender and checked by an E2EReceiver per stream.
+    ``decode`` accepts every message of the protocol whatever the layout. Stateless: alive counters are
+    chosen by the sender and checked by an E2EReceiver per stream.
     """
 
     def __init__(
@@ -161,10 +233,12 @@ class DriveCodec:
         *,
         backend: str = "fast",
         gear_ratio: float | Mapping[int, float] = 1.0,
-        fd: bool = False,
+        feedback_layout: FeedbackLayout | None = None,
+        fd: bool | None = None,
     ) -> None:
         if backend not in BACKENDS:
             raise ValueError(f"backend: expected one of {BACKENDS}, found {backend!r}")
+        self.feedback_layout: str = _resolve_feedback_layout(feedback_layout, fd)
         if database is None:
             from . import load_database
 
@@ -172,7 +246,6 @@ class DriveCodec:
         layout.verify_layout(database)
         self.database = database
         self.backend = backend
-        self.fd = fd
         self._packer = _FastPacker() if backend == "fast" else _CantoolsPacker(database)
         ratios = (
             dict(gear_ratio)
@@ -183,11 +256,37 @@ class DriveCodec:
             if not (isinstance(ratio, (int, float)) and math.isfinite(ratio) and ratio > 0):
                 raise ValueError(f"gear_ratio[{node_id}]: expected a finite number > 0, found {ratio!r}")
         self._gear_ratio = ratios
-        self._by_id: dict[int, tuple[MessageSpec, int]] = {
-            spec.arbitration_id(node_id): (spec, node_id)
-            for spec in layout.MESSAGE_SPECS
-            for node_id in layout.node_ids_of(spec)
-        }
+        self._encode_feedback: Callable[[Feedback], list[Frame]] = {
+            "compact": lambda msg: [self._feedback_frame(layout.FEEDBACK_COMPACT, msg)],
+            "fd": lambda msg: [self._feedback_frame(layout.FEEDBACK_FD, msg)],
+            "split": self._split_feedback,
+        }[self.feedback_layout]
+        self._unpack = self._packer.unpack
+        # arbitration id -> (spec, node, DLC, CRC seed or None, integer fields to range-check, builder,
+        # r: the node's gear ratio for motor messages (None: not configured), 1.0 for the others)
+        self._rx: dict[int, tuple[MessageSpec, int, int, int | None, tuple[tuple[int, FieldSpec], ...],
+                                  Callable[..., Message], float | None]] = {}
+        for spec in layout.MESSAGE_SPECS:
+            checks = tuple(
+                (index, field)
+                for index, field in enumerate(spec.fields)
+                if field.is_integer and field.maximum < (1 << field.length) - 1
+            )
+            for node_id, arbitration_id in _IDS[spec.function_code].items():
+                self._rx[arbitration_id] = (
+                    spec,
+                    node_id,
+                    spec.dlc,
+                    _CRC_SEEDS[arbitration_id] if spec.crc else None,
+                    checks,
+                    _BUILDERS[spec.function_code],
+                    ratios.get(node_id) if spec.name in _MOTOR_MESSAGES else 1.0,
+                )
+
+    @property
+    def fd(self) -> bool:
+        """True if Feedback travels as CAN FD frames (``feedback_layout == "fd"``)."""
+        return self.feedback_layout == "fd"
 
     # ---- helpers -------------------------------------------------------------------------------------
     def gear_ratio(self, node_id: int) -> float:
@@ -197,238 +296,243 @@ class DriveCodec:
         except KeyError:
             raise OutOfRangeError(f"gear_ratio: no ratio configured for node {node_id}") from None
 
-    def _protect(self, spec: MessageSpec, node_id: int, counter: Any, values: Mapping[str, Any]) -> Frame:
-        if (
-            isinstance(node_id, bool)
-            or not isinstance(node_id, int)
-            or node_id not in layout.node_ids_of(spec)
-        ):
-            raise OutOfRangeError(
-                f"{spec.name}.node_id: expected one of {layout.node_ids_of(spec)}, found {node_id!r}"
-            )
-        if isinstance(counter, bool) or not isinstance(counter, int) or not 0 <= counter < COUNTER_MODULUS:
-            raise OutOfRangeError(
-                f"{spec.dbc_name(node_id)}.Counter: expected 0 <= counter <= "
-                f"{COUNTER_MODULUS - 1}, found {counter!r}"
-            )
-        data = self._packer.pack(spec, node_id, counter, values)
-        arbitration_id = spec.arbitration_id(node_id)
-        data[0] = e2e_p01_crc(arbitration_id, memoryview(data)[1:])
-        return arbitration_id, bytes(data)
+    def _frame(self, spec: MessageSpec, node_id: Any, counter: Any, values: Sequence[Any]) -> Frame:
+        arbitration_id = _IDS[spec.function_code].get(node_id) if type(node_id) is int else None
+        if arbitration_id is None:
+            arbitration_id = _checked_id(spec, node_id)
+        if spec.counter_start is not None and not (type(counter) is int and 0 <= counter < COUNTER_MODULUS):
+            _check_counter(spec, node_id, counter)
+        return arbitration_id, self._packer.pack(spec, node_id, arbitration_id, counter, values)
 
     # ---- encoders ------------------------------------------------------------------------------------
     def encode_torque_command(self, msg: TorqueCommand) -> Frame:
         """Encode a TorqueCommand (DLC 4)."""
         spec, node = layout.TORQUE_COMMAND, msg.node_id
-        return self._protect(
-            spec,
-            node,
-            msg.counter,
-            {
-                "Enable": _check_int(spec, node, "Enable", msg.enable),
-                "Torque": _check_finite(spec, node, "Torque", msg.torque_nm),
-            },
-        )
+        enable, torque = msg.enable, msg.torque_nm
+        if type(enable) is not bool:
+            enable = _check_int(spec, node, "Enable", enable)
+        if not (type(torque) is float and torque - torque == 0.0):
+            torque = _check_finite(spec, node, "Torque", torque)
+        return self._frame(spec, node, msg.counter, (int(enable), torque))
 
-    def _motor_values(self, spec: MessageSpec, node: int, qm: Any, qmd: Any) -> dict[str, float]:
-        ratio = self.gear_ratio(node)
-        return {
-            "MotorPositionLink": _check_finite(spec, node, "MotorPositionLink", qm) * ratio,
-            "MotorVelocityLink": _check_finite(spec, node, "MotorVelocityLink", qmd) * ratio,
-        }
+    def _feedback_frame(self, spec: MessageSpec, msg: Feedback) -> Frame:
+        """One frame carrying all four quantities (FeedbackCompact or FeedbackFD)."""
+        node = msg.node_id
+        ratio = self._gear_ratio.get(node) if type(node) is int else None
+        if ratio is None:
+            _checked_id(spec, node)  # a bad node id is reported as such, before a missing ratio
+            ratio = self.gear_ratio(node)
+        q, qd, qm, qmd = msg.q_rad, msg.qd_rad_s, msg.qm_rad, msg.qmd_rad_s
+        total = q + qd + qm + qmd if type(q) is type(qd) is type(qm) is type(qmd) is float else math.nan
+        if total - total != 0.0:  # not all finite floats (or an overflowing sum): check one by one
+            q = _check_finite(spec, node, "LinkPosition", q)
+            qd = _check_finite(spec, node, "LinkVelocity", qd)
+            qm = _check_finite(spec, node, "MotorPositionLink", qm)
+            qmd = _check_finite(spec, node, "MotorVelocityLink", qmd)
+        return self._frame(spec, node, msg.counter, (q, qd, qm * ratio, qmd * ratio))
+
+    def encode_feedback_compact(self, msg: Feedback) -> Frame:
+        """Encode a Feedback as one FeedbackCompact (classic, DLC 8, no CRC), whatever the layout."""
+        return self._feedback_frame(layout.FEEDBACK_COMPACT, msg)
+
+    def encode_feedback_fd(self, msg: Feedback) -> Frame:
+        """Encode a Feedback as one FeedbackFD (CAN FD, DLC 16), whatever the layout."""
+        return self._feedback_frame(layout.FEEDBACK_FD, msg)
 
     def encode_feedback_link(self, msg: FeedbackLink) -> Frame:
         """Encode a FeedbackLink (classic, DLC 7)."""
         spec, node = layout.FEEDBACK_LINK, msg.node_id
-        return self._protect(
+        return self._frame(
             spec,
             node,
             msg.counter,
-            {
-                "LinkPosition": _check_finite(spec, node, "LinkPosition", msg.q_rad),
-                "LinkVelocity": _check_finite(spec, node, "LinkVelocity", msg.qd_rad_s),
-            },
+            (
+                _check_finite(spec, node, "LinkPosition", msg.q_rad),
+                _check_finite(spec, node, "LinkVelocity", msg.qd_rad_s),
+            ),
         )
 
     def encode_feedback_motor(self, msg: FeedbackMotor) -> Frame:
         """Encode a FeedbackMotor (classic, DLC 7); motor quantities are multiplied by r on the wire."""
         spec, node = layout.FEEDBACK_MOTOR, msg.node_id
-        if node not in layout.NODE_IDS:
-            raise OutOfRangeError(f"FeedbackMotor.node_id: expected one of {layout.NODE_IDS}, found {node!r}")
-        return self._protect(
-            spec, node, msg.counter, self._motor_values(spec, node, msg.qm_rad, msg.qmd_rad_s)
+        _checked_id(spec, node)
+        ratio = self.gear_ratio(node)
+        return self._frame(
+            spec,
+            node,
+            msg.counter,
+            (
+                _check_finite(spec, node, "MotorPositionLink", msg.qm_rad) * ratio,
+                _check_finite(spec, node, "MotorVelocityLink", msg.qmd_rad_s) * ratio,
+            ),
         )
 
+    def _split_feedback(self, msg: Feedback) -> list[Frame]:
+        return [
+            self.encode_feedback_link(FeedbackLink(msg.node_id, msg.q_rad, msg.qd_rad_s, msg.counter)),
+            self.encode_feedback_motor(FeedbackMotor(msg.node_id, msg.qm_rad, msg.qmd_rad_s, msg.counter)),
+        ]
+
     def encode_feedback(self, msg: Feedback) -> list[Frame]:
-        """Encode a Feedback: one FeedbackFD frame if ``fd`` else FeedbackLink + FeedbackMotor frames."""
-        if not self.fd:
-            return [
-                self.encode_feedback_link(FeedbackLink(msg.node_id, msg.q_rad, msg.qd_rad_s, msg.counter)),
-                self.encode_feedback_motor(
-                    FeedbackMotor(msg.node_id, msg.qm_rad, msg.qmd_rad_s, msg.counter)
-                ),
-            ]
-        spec, node = layout.FEEDBACK_FD, msg.node_id
-        if node not in layout.NODE_IDS:
-            raise OutOfRangeError(f"FeedbackFD.node_id: expected one of {layout.NODE_IDS}, found {node!r}")
-        values = {
-            "LinkPosition": _check_finite(spec, node, "LinkPosition", msg.q_rad),
-            "LinkVelocity": _check_finite(spec, node, "LinkVelocity", msg.qd_rad_s),
-            **self._motor_values(spec, node, msg.qm_rad, msg.qmd_rad_s),
-        }
-        return [self._protect(spec, node, msg.counter, values)]
+        """Encode a Feedback per ``feedback_layout``: one frame (compact, fd) or two (split)."""
+        return self._encode_feedback(msg)
 
     def encode_drive_status(self, msg: DriveStatus) -> Frame:
         """Encode a DriveStatus (DLC 8)."""
         spec, node = layout.DRIVE_STATUS, msg.node_id
-        return self._protect(
+        return self._frame(
             spec,
             node,
             msg.counter,
-            {
-                "State": _check_int(spec, node, "State", msg.state),
-                "Saturated": _check_int(spec, node, "Saturated", msg.saturated),
-                "WatchdogTripped": _check_int(spec, node, "WatchdogTripped", msg.watchdog_tripped),
-                "FaultCode": _check_int(spec, node, "FaultCode", msg.fault_code),
-                "TorqueApplied": _check_finite(spec, node, "TorqueApplied", msg.tau_applied_nm),
-                "TorqueLimit": _check_finite(spec, node, "TorqueLimit", msg.torque_limit_nm),
-            },
+            (
+                _check_int(spec, node, "State", msg.state),
+                _check_int(spec, node, "Saturated", msg.saturated),
+                _check_int(spec, node, "WatchdogTripped", msg.watchdog_tripped),
+                _check_int(spec, node, "FaultCode", msg.fault_code),
+                _check_finite(spec, node, "TorqueApplied", msg.tau_applied_nm),
+                _check_finite(spec, node, "TorqueLimit", msg.torque_limit_nm),
+            ),
         )
 
     def encode_drive_counters(self, msg: DriveCounters) -> Frame:
         """Encode DriveCounters (DLC 8); the sender wraps counts modulo their field size."""
         spec, node = layout.DRIVE_COUNTERS, msg.node_id
-        return self._protect(
+        return self._frame(
             spec,
             node,
             msg.counter,
-            {
-                "RxOkCount": _check_int(spec, node, "RxOkCount", msg.rx_ok_count),
-                "RxErrorCount": _check_int(spec, node, "RxErrorCount", msg.rx_error_count),
-                "RxLostCount": _check_int(spec, node, "RxLostCount", msg.rx_lost_count),
-            },
+            (
+                _check_int(spec, node, "RxOkCount", msg.rx_ok_count),
+                _check_int(spec, node, "RxErrorCount", msg.rx_error_count),
+                _check_int(spec, node, "RxLostCount", msg.rx_lost_count),
+            ),
         )
 
     def encode_torque_limit_config(self, msg: TorqueLimitConfig) -> Frame:
         """Encode a TorqueLimitConfig (DLC 4)."""
         spec, node = layout.TORQUE_LIMIT_CONFIG, msg.node_id
-        return self._protect(
-            spec,
-            node,
-            msg.counter,
-            {"TorqueLimit": _check_finite(spec, node, "TorqueLimit", msg.torque_limit_nm)},
+        return self._frame(
+            spec, node, msg.counter, (_check_finite(spec, node, "TorqueLimit", msg.torque_limit_nm),)
         )
 
     def encode_torque_limit_ack(self, msg: TorqueLimitAck) -> Frame:
         """Encode a TorqueLimitAck (DLC 4)."""
         spec, node = layout.TORQUE_LIMIT_ACK, msg.node_id
-        return self._protect(
+        return self._frame(
             spec,
             node,
             msg.counter,
-            {
-                "Result": _check_int(spec, node, "Result", msg.result),
-                "TorqueLimit": _check_finite(spec, node, "TorqueLimit", msg.torque_limit_nm),
-            },
+            (
+                _check_int(spec, node, "Result", msg.result),
+                _check_finite(spec, node, "TorqueLimit", msg.torque_limit_nm),
+            ),
         )
 
     def encode_sync(self, msg: Sync) -> Frame:
-        """Encode a Sync (DLC 5); its alive counter is ``cycle % 15``."""
-        spec = layout.SYNC
-        cycle = _check_int(spec, 0, "Cycle", msg.cycle)
-        counter = cycle % COUNTER_MODULUS if cycle >= 0 else 0
-        return self._protect(spec, 0, counter, {"Cycle": cycle})
+        """Encode a Sync (DLC 1, no CRC/counter): any cycle count k >= 0 is sent as k % 256."""
+        spec, cycle = layout.SYNC, msg.cycle
+        if type(cycle) is not int or cycle < 0:
+            cycle = _check_int(spec, 0, "Cycle", cycle)
+            if cycle < 0:
+                raise OutOfRangeError(f"Sync.Cycle: expected a cycle count k >= 0, found {cycle}")
+        return self._frame(spec, 0, None, (cycle % SYNC_MODULUS,))
 
     def encode(self, msg: Message) -> list[Frame]:
-        """Encode any message; returns a list because classic-CAN Feedback needs two frames."""
+        """Encode any message; returns a list because split-layout Feedback needs two frames."""
         encoder = _ENCODERS.get(type(msg))
         if encoder is None:
             raise TypeError(f"encode: expected a protocol message, found {type(msg).__name__}")
-        if isinstance(msg, Feedback):
-            return self.encode_feedback(msg)
+        if encoder is DriveCodec.encode_feedback:
+            return self._encode_feedback(msg)
         return [encoder(self, msg)]
 
     # ---- decoder -------------------------------------------------------------------------------------
     def decode(self, arbitration_id: int, data: bytes | bytearray | memoryview) -> Message:
         """Check and decode one frame; raises a FrameError subclass for anything malformed."""
         try:
-            spec, node = self._by_id[arbitration_id]
+            spec, node, dlc, seed, checks, build, ratio = self._rx[arbitration_id]
         except (KeyError, TypeError):
             raise UnknownFrameError(
                 f"frame id: expected a drive-protocol id, found {arbitration_id!r}"
             ) from None
-        name = spec.dbc_name(node)
-        if len(data) != spec.dlc:
+        if len(data) != dlc:
             raise WrongDlcError(
-                f"{name} (0x{arbitration_id:03X}): expected DLC {spec.dlc}, found {len(data)}"
+                f"{spec.dbc_name(node)} (0x{arbitration_id:03X}): expected DLC {dlc}, found {len(data)}"
             )
-        crc = e2e_p01_crc(arbitration_id, memoryview(data)[1:])
-        if crc != data[0]:
-            raise CrcMismatchError(f"{name}.CRC: expected 0x{crc:02X}, found 0x{data[0]:02X}")
-        counter, values = self._packer.unpack(spec, node, data)
-        if counter >= COUNTER_MODULUS:
+        if seed is not None:
+            register, table = seed, CRC8_TABLE
+            for byte in data[1:]:
+                register = table[register ^ byte]
+            if register != data[0]:
+                raise CrcMismatchError(
+                    f"{spec.dbc_name(node)}.CRC: expected 0x{register:02X}, found 0x{data[0]:02X}"
+                )
+        counter, values = self._unpack(spec, arbitration_id, data)
+        if counter is not None and counter >= COUNTER_MODULUS:
             raise OutOfRangeError(
-                f"{name}.Counter: expected 0 <= counter <= {COUNTER_MODULUS - 1}, found {counter}"
+                f"{spec.dbc_name(node)}.Counter: expected 0 <= counter <= {COUNTER_MODULUS - 1}, "
+                f"found {counter}"
             )
-        for field in spec.fields:
-            if field.is_integer and values[field.signal] > field.maximum:
-                raise _range_error(spec, node, field, values[field.signal])
-        return _DECODERS[spec.function_code](self, node, counter, values)
+        for index, field in checks:
+            if values[index] > field.maximum:
+                raise _range_error(spec, node, field, values[index])
+        if ratio is None:
+            ratio = self.gear_ratio(node)  # raises: no ratio configured for this node
+        return build(node, counter, values, ratio)
 
 
-def _decode_sync(codec: DriveCodec, node: int, counter: int, v: dict[str, Any]) -> Sync:
-    if counter != v["Cycle"] % COUNTER_MODULUS:
-        raise CounterError(
-            f"Sync.Counter: expected Cycle % {COUNTER_MODULUS} = {v['Cycle'] % COUNTER_MODULUS}, "
-            f"found {counter}"
-        )
-    return Sync(v["Cycle"])
+_MOTOR_MESSAGES = frozenset(("FeedbackMotor", "FeedbackFD", "FeedbackCompact"))
 
 
-def _decode_feedback_fd(codec: DriveCodec, node: int, counter: int, v: dict[str, Any]) -> Feedback:
-    ratio = codec.gear_ratio(node)
-    return Feedback(
-        node,
-        v["LinkPosition"],
-        v["LinkVelocity"],
-        v["MotorPositionLink"] / ratio,
-        v["MotorVelocityLink"] / ratio,
-        counter,
-    )
+def _fast_feedback(node_id: int, q: float, qd: float, qm: float, qmd: float, counter: int) -> Feedback:
+    """Feedback(...) without the frozen dataclass ``__init__`` (0.8 us, half the decode time).
+
+    Sets the same slots through their member descriptors, which is what the generated ``__init__``
+    does via ``object.__setattr__``; the instance is equal to, and as immutable as, a normal one.
+    """
+    message = _new(Feedback)
+    _set_node(message, node_id)
+    _set_q(message, q)
+    _set_qd(message, qd)
+    _set_qm(message, qm)
+    _set_qmd(message, qmd)
+    _set_counter(message, counter)
+    return message
 
 
-def _decode_feedback_motor(codec: DriveCodec, node: int, counter: int, v: dict[str, Any]) -> FeedbackMotor:
-    ratio = codec.gear_ratio(node)
-    return FeedbackMotor(node, v["MotorPositionLink"] / ratio, v["MotorVelocityLink"] / ratio, counter)
+def _fast_torque_command(node_id: int, torque_nm: float, enable: bool, counter: int) -> TorqueCommand:
+    """TorqueCommand(...) without the frozen dataclass ``__init__``, as ``_fast_feedback``."""
+    message = _new(TorqueCommand)
+    _set_command_node(message, node_id)
+    _set_torque(message, torque_nm)
+    _set_enable(message, enable)
+    _set_command_counter(message, counter)
+    return message
 
 
-_DECODERS = {
-    layout.SYNC.function_code: _decode_sync,
-    layout.TORQUE_COMMAND.function_code: lambda c, n, k, v: TorqueCommand(
-        n, v["Torque"], bool(v["Enable"]), k
+_new = object.__new__
+_set_node, _set_q, _set_qd, _set_qm, _set_qmd, _set_counter = (
+    getattr(Feedback, name).__set__ for name in Feedback.__dataclass_fields__
+)
+_set_command_node, _set_torque, _set_enable, _set_command_counter = (
+    getattr(TorqueCommand, name).__set__ for name in TorqueCommand.__dataclass_fields__
+)
+# builders: (node, counter, values in spec.fields order, gear ratio) -> message
+_BUILDERS: dict[int, Callable[[int, Any, list[Any], Any], Message]] = {
+    layout.SYNC.function_code: lambda n, k, v, r: Sync(v[0]),
+    layout.TORQUE_COMMAND.function_code: lambda n, k, v, r: _fast_torque_command(n, v[1], v[0] == 1, k),
+    layout.FEEDBACK_LINK.function_code: lambda n, k, v, r: FeedbackLink(n, v[0], v[1], k),
+    layout.FEEDBACK_MOTOR.function_code: lambda n, k, v, r: FeedbackMotor(n, v[0] / r, v[1] / r, k),
+    layout.FEEDBACK_FD.function_code: lambda n, k, v, r: _fast_feedback(n, v[0], v[1], v[2] / r, v[3] / r, k),
+    layout.FEEDBACK_COMPACT.function_code: lambda n, k, v, r: _fast_feedback(
+        n, v[0], v[1], v[2] / r, v[3] / r, k
     ),
-    layout.FEEDBACK_LINK.function_code: lambda c, n, k, v: FeedbackLink(
-        n, v["LinkPosition"], v["LinkVelocity"], k
+    layout.DRIVE_STATUS.function_code: lambda n, k, v, r: DriveStatus(
+        n, DriveState(v[0]), FaultCode(v[3]), bool(v[1]), bool(v[2]), v[4], v[5], k
     ),
-    layout.FEEDBACK_MOTOR.function_code: _decode_feedback_motor,
-    layout.FEEDBACK_FD.function_code: _decode_feedback_fd,
-    layout.DRIVE_STATUS.function_code: lambda c, n, k, v: DriveStatus(
-        n,
-        DriveState(v["State"]),
-        FaultCode(v["FaultCode"]),
-        bool(v["Saturated"]),
-        bool(v["WatchdogTripped"]),
-        v["TorqueApplied"],
-        v["TorqueLimit"],
-        k,
-    ),
-    layout.DRIVE_COUNTERS.function_code: lambda c, n, k, v: DriveCounters(
-        n, v["RxOkCount"], v["RxErrorCount"], v["RxLostCount"], k
-    ),
-    layout.TORQUE_LIMIT_CONFIG.function_code: lambda c, n, k, v: TorqueLimitConfig(n, v["TorqueLimit"], k),
-    layout.TORQUE_LIMIT_ACK.function_code: lambda c, n, k, v: TorqueLimitAck(
-        n, LimitResult(v["Result"]), v["TorqueLimit"], k
-    ),
+    layout.DRIVE_COUNTERS.function_code: lambda n, k, v, r: DriveCounters(n, v[0], v[1], v[2], k),
+    layout.TORQUE_LIMIT_CONFIG.function_code: lambda n, k, v, r: TorqueLimitConfig(n, v[0], k),
+    layout.TORQUE_LIMIT_ACK.function_code: lambda n, k, v, r: TorqueLimitAck(n, LimitResult(v[0]), v[1], k),
 }
 
 _ENCODERS = {

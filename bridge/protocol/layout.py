@@ -7,6 +7,11 @@ DriveCodec calls it on construction, so the two cannot drift apart silently.
 
 Arbitration id (11 bit) = function_code << 7 | node_id (CiA 301 style: the function code gives the
 priority, the low 7 bits the node). Node ids 1..8 are defined in the DBC; 0 is the broadcast Sync.
+
+Most messages carry the E2E Profile 1 header (CRC at bits 0-7, alive counter at bits 8-11). Two do not:
+Sync (one byte, the cycle counter k mod 256, like the CiA 301 SYNC counter) and FeedbackCompact (alive
+counter at bits 0-3, no CRC, so that four values fit in 60 bits). ``MessageSpec.crc`` and
+``MessageSpec.counter_start`` say which header a message has.
 """
 
 from __future__ import annotations
@@ -40,13 +45,27 @@ class FieldSpec:
 
 @dataclass(frozen=True, slots=True)
 class MessageSpec:
-    """One message type: function code, DLC, FD flag and its data fields (after CRC and Counter)."""
+    """One message type: function code, DLC, FD flag, its data fields and its E2E header.
+
+    ``crc``: byte 0 is the E2E Profile 1 CRC-8. ``counter_start``: LSB of the 4-bit alive counter, or
+    None if the message has no counter (Sync).
+    """
 
     name: str
     function_code: int
     dlc: int
     fd: bool
     fields: tuple[FieldSpec, ...]
+    crc: bool = True
+    counter_start: int | None = 8
+
+    @property
+    def e2e_fields(self) -> tuple[FieldSpec, ...]:
+        """The CRC and Counter signals this message has (in the DBC like any other signal)."""
+        crc = (FieldSpec(CRC_SIGNAL, 0, 8, False, 1, 0, 255),) if self.crc else ()
+        if self.counter_start is None:
+            return crc
+        return crc + (FieldSpec(COUNTER_SIGNAL, self.counter_start, 4, False, 1, 0, COUNTER_MODULUS - 1),)
 
     def arbitration_id(self, node_id: int) -> int:
         return self.function_code << 7 | node_id
@@ -58,10 +77,21 @@ class MessageSpec:
 SYNC_FUNCTION = 1
 TORQUE_NM = dict(scale=0.002, minimum=-524.288, maximum=524.286)
 TORQUE_LIMIT_NM = dict(scale=0.002, minimum=0, maximum=524.286)
-POSITION_RAD = dict(scale=2e-06, minimum=-16.777216, maximum=16.777214)
-VELOCITY_RAD_S = dict(scale=5e-05, minimum=-26.2144, maximum=26.21435)
+POSITION_RAD = dict(scale=2e-06, minimum=-16.777216, maximum=16.777214)  # 24 bit (split, FD)
+VELOCITY_RAD_S = dict(scale=5e-05, minimum=-26.2144, maximum=26.21435)  # 20 bit (split, FD)
+COMPACT_POSITION_RAD = dict(scale=5e-05, minimum=-6.5536, maximum=6.55355)  # 18 bit
+COMPACT_VELOCITY_RAD_S = dict(scale=0.005, minimum=-10.24, maximum=10.235)  # 12 bit
+SYNC_MODULUS = 256  # Sync carries k mod 256 (CiA 301 SYNC counter byte)
 
-SYNC = MessageSpec("Sync", SYNC_FUNCTION, 5, False, (FieldSpec("Cycle", 12, 28, False, 1, 0, 268435455),))
+SYNC = MessageSpec(
+    "Sync",
+    SYNC_FUNCTION,
+    1,
+    False,
+    (FieldSpec("Cycle", 0, 8, False, 1, 0, SYNC_MODULUS - 1),),
+    crc=False,
+    counter_start=None,
+)
 TORQUE_COMMAND = MessageSpec(
     "TorqueCommand",
     2,
@@ -132,6 +162,20 @@ DRIVE_COUNTERS = MessageSpec(
 TORQUE_LIMIT_CONFIG = MessageSpec(
     "TorqueLimitConfig", 8, 4, False, (FieldSpec("TorqueLimit", 14, 18, False, **TORQUE_LIMIT_NM),)
 )
+FEEDBACK_COMPACT = MessageSpec(
+    "FeedbackCompact",
+    10,
+    8,
+    False,
+    (
+        FieldSpec("LinkPosition", 4, 18, True, **COMPACT_POSITION_RAD),
+        FieldSpec("LinkVelocity", 22, 12, True, **COMPACT_VELOCITY_RAD_S),
+        FieldSpec("MotorPositionLink", 34, 18, True, **COMPACT_POSITION_RAD),
+        FieldSpec("MotorVelocityLink", 52, 12, True, **COMPACT_VELOCITY_RAD_S),
+    ),
+    crc=False,
+    counter_start=0,
+)
 TORQUE_LIMIT_ACK = MessageSpec(
     "TorqueLimitAck",
     9,
@@ -153,11 +197,15 @@ MESSAGE_SPECS: tuple[MessageSpec, ...] = (
     DRIVE_COUNTERS,
     TORQUE_LIMIT_CONFIG,
     TORQUE_LIMIT_ACK,
+    FEEDBACK_COMPACT,
 )
-E2E_FIELDS = (
-    FieldSpec(CRC_SIGNAL, 0, 8, False, 1, 0, 255),
-    FieldSpec(COUNTER_SIGNAL, 8, 4, False, 1, 0, COUNTER_MODULUS - 1),
-)
+
+FEEDBACK_LAYOUTS = ("compact", "split", "fd")
+FEEDBACK_SPECS: dict[str, tuple[MessageSpec, ...]] = {
+    "compact": (FEEDBACK_COMPACT,),  # classic CAN, one 8-byte frame per joint, no CRC
+    "split": (FEEDBACK_LINK, FEEDBACK_MOTOR),  # classic CAN, two E2E frames per joint, full resolution
+    "fd": (FEEDBACK_FD,),  # CAN FD, one 16-byte E2E frame per joint, full resolution
+}
 
 
 def node_ids_of(spec: MessageSpec) -> tuple[int, ...]:
@@ -187,7 +235,7 @@ def verify_layout(db) -> None:  # db: cantools.database.can.Database
                 problems.append(f"{name}: expected DLC {spec.dlc}, DBC has {message.length}")
             if bool(message.is_fd) != spec.fd:
                 problems.append(f"{name}: expected is_fd={spec.fd}, DBC has {message.is_fd}")
-            fields = E2E_FIELDS + spec.fields
+            fields = spec.e2e_fields + spec.fields
             dbc_signals = {signal.name: signal for signal in message.signals}
             if set(dbc_signals) != {field.signal for field in fields}:
                 problems.append(

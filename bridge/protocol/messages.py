@@ -49,7 +49,11 @@ class TorqueCommand:
 
 @dataclass(frozen=True, slots=True)
 class Feedback:
-    """Drive -> controller, every cycle: link and motor state (one FD frame, or link + motor frames)."""
+    """Drive -> controller, every cycle: link and motor state.
+
+    On the wire: one FeedbackCompact (classic CAN default), one FeedbackFD (CAN FD), or FeedbackLink +
+    FeedbackMotor (classic CAN, full resolution; decoded separately, see ``join_feedback``).
+    """
 
     node_id: int
     q_rad: float
@@ -125,9 +129,13 @@ class TorqueLimitAck:
 
 @dataclass(frozen=True, slots=True)
 class Sync:
-    """Broadcast once per control cycle by the cycle owner (the drive emulator): carries cycle k."""
+    """Broadcast once per control cycle by the cycle owner (the drive emulator): carries cycle k.
 
-    cycle: int  # k modulo 2**28; the frame's alive counter is cycle % 15
+    Encoding takes any k >= 0 and sends the one byte k % 256 (as the CiA 301 SYNC counter); a decoded
+    Sync has ``cycle = k % 256``. Receivers unwrap it: ``k = k_prev + (c - c_prev) % 256``.
+    """
+
+    cycle: int
 
 
 Message = (

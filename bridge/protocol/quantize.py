@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike
 
-from . import layout
+from . import layout as wire_layout
 from .errors import NonFiniteError, OutOfRangeError
 from .layout import FieldSpec
 
@@ -29,9 +29,12 @@ def _quantize(values: ArrayLike, field: FieldSpec, what: str) -> np.ndarray:
     return np.rint(array / field.scale) * field.scale
 
 
-_FIELDS = {field.signal: field for field in layout.FEEDBACK_FD.fields}
-_TORQUE = layout.TORQUE_COMMAND.fields[1]
-_TORQUE_LIMIT = layout.TORQUE_LIMIT_CONFIG.fields[0]
+_FIELDS = {
+    name: {field.signal: field for spec in specs for field in spec.fields}
+    for name, specs in wire_layout.FEEDBACK_SPECS.items()
+}
+_TORQUE = wire_layout.TORQUE_COMMAND.fields[1]
+_TORQUE_LIMIT = wire_layout.TORQUE_LIMIT_CONFIG.fields[0]
 
 
 def quantize_torque(tau_nm: ArrayLike) -> np.ndarray:
@@ -45,15 +48,28 @@ def quantize_torque_limit(limit_nm: ArrayLike) -> np.ndarray:
 
 
 def quantize_feedback(
-    q: ArrayLike, qd: ArrayLike, qm: ArrayLike, qmd: ArrayLike, gear_ratio: ArrayLike = 1.0
+    q: ArrayLike,
+    qd: ArrayLike,
+    qm: ArrayLike,
+    qmd: ArrayLike,
+    gear_ratio: ArrayLike = 1.0,
+    layout: str = "compact",
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Feedback (q, qd, qm, qmd) as the controller decodes it; ``gear_ratio`` r broadcasts (per joint)."""
+    """Feedback (q, qd, qm, qmd) as the controller decodes it; ``gear_ratio`` r broadcasts (per joint).
+
+    ``layout`` is the codec's feedback layout: "compact" (5e-5 rad, 5e-3 rad/s) or "split"/"fd"
+    (2e-6 rad, 5e-5 rad/s; the two are identical).
+    """
+    try:
+        fields = _FIELDS[layout]
+    except KeyError:
+        raise ValueError(f"layout: expected one of {tuple(_FIELDS)}, found {layout!r}") from None
     ratio = np.asarray(gear_ratio, dtype=np.float64)
     qm_link = np.asarray(qm, dtype=np.float64) * ratio
     qmd_link = np.asarray(qmd, dtype=np.float64) * ratio
     return (
-        _quantize(q, _FIELDS["LinkPosition"], "LinkPosition"),
-        _quantize(qd, _FIELDS["LinkVelocity"], "LinkVelocity"),
-        _quantize(qm_link, _FIELDS["MotorPositionLink"], "MotorPositionLink") / ratio,
-        _quantize(qmd_link, _FIELDS["MotorVelocityLink"], "MotorVelocityLink") / ratio,
+        _quantize(q, fields["LinkPosition"], "LinkPosition"),
+        _quantize(qd, fields["LinkVelocity"], "LinkVelocity"),
+        _quantize(qm_link, fields["MotorPositionLink"], "MotorPositionLink") / ratio,
+        _quantize(qmd_link, fields["MotorVelocityLink"], "MotorVelocityLink") / ratio,
     )
