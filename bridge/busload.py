@@ -12,10 +12,11 @@ Frame lengths (bits, 11-bit identifiers, interframe space included):
   ``floor((22 + 8n - 1) / 4) - 4``, stuff count 4, CRC 17 (n <= 16) or 21, and the fixed stuff bits
   ``ceil((4 + crc) / 4)``. Payloads are padded to the next valid FD length (12, 16, 20, ...).
 
-Message rates per control cycle: Sync once, TorqueCommand and Feedback (FeedbackLink + FeedbackMotor on
-classic CAN, one FeedbackFD on CAN FD) once per joint, DriveStatus once per joint every
-``status_divider`` cycles and DriveCounters every ``counters_divider`` cycles. TorqueLimitConfig/Ack are
-event-driven and not counted. All DLCs come from the DBC-verified layout in bridge.protocol.layout.
+Message rates per control cycle: Sync once, TorqueCommand and Feedback once per joint (the feedback
+layout decides the frames: one FeedbackCompact, FeedbackLink + FeedbackMotor, or one FeedbackFD),
+DriveStatus once per joint every ``status_divider`` cycles (default 20: a 50 Hz heartbeat at 1 kHz) and
+DriveCounters every ``counters_divider`` cycles. TorqueLimitConfig/Ack are event-driven and not counted.
+All DLCs come from the DBC-verified layout in bridge.protocol.layout.
 """
 
 from __future__ import annotations
@@ -83,6 +84,7 @@ class BusLoad:
     bits_per_cycle: float
     time_per_cycle_s: float
     breakdown: tuple[FrameLoad, ...]
+    feedback_layout: str = "compact"
 
     @property
     def warn(self) -> bool:
@@ -106,32 +108,45 @@ class BusLoad:
         """Multi-line table: per-message frames/cycle, bits/frame, share of the bus."""
         lines = [f"bus load {self.percent:.2f} % ({'worst-case' if self.worst_case else 'no'} stuffing): "
                  f"{self.n_joints} joints at {self.rate_hz:g} Hz on {self.describe_bus()}, "
+                 f"{self.feedback_layout} feedback, "
                  f"{self.time_per_cycle_s * 1e6:.1f} us of bus time per cycle",
-                 f"  {'message':<14} {'bytes':>5} {'frames/cycle':>12} {'bits/frame':>10} {'share %':>8}"]
+                 f"  {'message':<16} {'bytes':>5} {'frames/cycle':>12} {'bits/frame':>10} {'share %':>8}"]
         for item in self.breakdown:
-            lines.append(f"  {item.name:<14} {item.payload_bytes:>5} {item.frames_per_cycle:>12.3f} "
+            lines.append(f"  {item.name:<16} {item.payload_bytes:>5} {item.frames_per_cycle:>12.3f} "
                          f"{item.bits_per_frame:>10} {item.percent:>8.2f}")
         if self.warning:
             lines.append(f"  WARNING: {self.warning}")
         return "\n".join(lines)
 
 
-def bus_load(n_joints: int, rate_hz: float, bitrate: int = 1_000_000, fd: bool = False,
-             data_bitrate: int | None = None, status_divider: int = 10, counters_divider: int = 100,
-             include_sync: bool = True, worst_case: bool = True) -> BusLoad:
+def bus_load(n_joints: int, rate_hz: float, bitrate: int = 1_000_000, fd: bool | None = None,
+             data_bitrate: int | None = None, status_divider: int = 20, counters_divider: int = 100,
+             include_sync: bool = True, worst_case: bool = True,
+             feedback_layout: str | None = None) -> BusLoad:
     """Bus load of the drive protocol for ``n_joints`` joints at ``rate_hz`` control cycles per second.
 
     Parameters:
         n_joints          number of drives (1..8)
         rate_hz           control rate (cycles per second)
         bitrate           nominal (arbitration) bit rate, bit/s
-        fd                CAN FD frames (one 16-byte FeedbackFD per joint) instead of classic CAN
+        fd                older spelling: True means feedback_layout="fd"
         data_bitrate      CAN FD data-phase bit rate (None: same as ``bitrate``, i.e. no speed-up)
         status_divider    DriveStatus every this many cycles per joint (0: not sent)
         counters_divider  DriveCounters every this many cycles per joint (0: not sent)
         include_sync      count the per-cycle Sync frame
         worst_case        worst-case bit stuffing (True) or none (False)
+        feedback_layout   "compact" (default; classic CAN), "split" (classic CAN) or "fd" (every frame
+                          is a CAN FD frame with bit-rate switch)
     """
+    if feedback_layout is None:
+        feedback_layout = "fd" if fd else "compact"
+    if feedback_layout not in layout.FEEDBACK_LAYOUTS:
+        raise ValueError(
+            f"feedback_layout: expected one of {layout.FEEDBACK_LAYOUTS}, found {feedback_layout!r}")
+    if fd is not None and bool(fd) != (feedback_layout == "fd"):
+        raise ValueError(f"fd={fd!r} contradicts feedback_layout={feedback_layout!r}: "
+                         "expected fd=True only with feedback_layout='fd'")
+    fd = feedback_layout == "fd"
     if not 1 <= n_joints <= len(layout.NODE_IDS):
         raise ValueError(f"n_joints: expected 1..{len(layout.NODE_IDS)}, found {n_joints}")
     if not (rate_hz > 0 and math.isfinite(rate_hz)):
@@ -143,12 +158,11 @@ def bus_load(n_joints: int, rate_hz: float, bitrate: int = 1_000_000, fd: bool =
             raise ValueError(f"{name}: expected >= 0 (0 = not sent), found {divider}")
     data_rate = data_bitrate if (fd and data_bitrate is not None) else bitrate
 
-    feedback = [layout.FEEDBACK_FD] if fd else [layout.FEEDBACK_LINK, layout.FEEDBACK_MOTOR]
     schedule: list[tuple[layout.MessageSpec, float]] = []
     if include_sync:
         schedule.append((layout.SYNC, 1.0))
     schedule.append((layout.TORQUE_COMMAND, float(n_joints)))
-    schedule += [(spec, float(n_joints)) for spec in feedback]
+    schedule += [(spec, float(n_joints)) for spec in layout.FEEDBACK_SPECS[feedback_layout]]
     if status_divider:
         schedule.append((layout.DRIVE_STATUS, n_joints / status_divider))
     if counters_divider:
@@ -171,4 +185,5 @@ def bus_load(n_joints: int, rate_hz: float, bitrate: int = 1_000_000, fd: bool =
         for spec, per_cycle, bits, frame_time in items)
     return BusLoad(n_joints, rate_hz, bitrate, data_rate, fd, worst_case,
                    100.0 * time_per_cycle * rate_hz,
-                   sum(per_cycle * bits for _, per_cycle, bits, _ in items), time_per_cycle, breakdown)
+                   sum(per_cycle * bits for _, per_cycle, bits, _ in items), time_per_cycle, breakdown,
+                   feedback_layout)

@@ -11,7 +11,8 @@ from bridge.busload import bus_load, classic_frame_bits, fd_frame_bits, fd_padde
 
 
 # notes/can-drives.md §3 (can-utils canframelen.h / Davis et al. 2007): nominal 47 + 8n, worst 55 + 10n
-@pytest.mark.parametrize(("dlc", "nominal", "worst"), [(0, 47, 55), (4, 79, 95), (6, 95, 115), (8, 111, 135)])
+@pytest.mark.parametrize(("dlc", "nominal", "worst"),
+                         [(0, 47, 55), (1, 55, 65), (4, 79, 95), (6, 95, 115), (8, 111, 135)])
 def test_classic_frame_lengths(dlc: int, nominal: int, worst: int) -> None:
     assert classic_frame_bits(dlc, worst_case=False) == nominal
     assert classic_frame_bits(dlc) == worst
@@ -69,36 +70,58 @@ def test_fd_frame_lengths_by_hand() -> None:
         fd_padded_length(65)
 
 
-def test_two_joints_classic_by_hand() -> None:
-    # per cycle: Sync (DLC 5) 105, 2 x TorqueCommand (4) 95, 2 x FeedbackLink (7) 125,
-    # 2 x FeedbackMotor (7) 125,
-    # DriveStatus (8) 135 x 2/10, DriveCounters (8) 135 x 2/100 -> 824.7 bit per 1 ms at 1 Mbit/s
+def test_two_joints_compact_meets_the_55_percent_goal() -> None:
+    # per cycle: Sync (DLC 1) 65, 2 x TorqueCommand (4) 95, 2 x FeedbackCompact (8) 135,
+    # DriveStatus (8) 135 x 2/20, DriveCounters (8) 135 x 2/100 -> 541.2 bit per 1 ms at 1 Mbit/s
     load = bus_load(2, 1000)
-    assert load.bits_per_cycle == pytest.approx(105 + 2 * 95 + 4 * 125 + 0.2 * 135 + 0.02 * 135)
-    assert load.percent == pytest.approx(82.47)
+    assert load.feedback_layout == "compact" and not load.fd
+    assert load.bits_per_cycle == pytest.approx(65 + 2 * 95 + 2 * 135 + 0.1 * 135 + 0.02 * 135)
+    assert load.percent == pytest.approx(54.12) and load.percent <= 55
+    assert not load.warn and load.warning is None
+    shares = {item.name: item.percent for item in load.breakdown}
+    assert shares == pytest.approx({"Sync": 6.5, "TorqueCommand": 19.0, "FeedbackCompact": 27.0,
+                                    "DriveStatus": 1.35, "DriveCounters": 0.27})
+    assert sum(item.percent for item in load.breakdown) == pytest.approx(load.percent)
+    summary = load.summary()
+    assert "compact feedback" in summary and "FeedbackCompact" in summary and "54.12 %" in summary
+    # without stuffing: 55 + 2 * 79 + 2 * 111 + 0.12 * 111
+    assert bus_load(2, 1000, worst_case=False).bits_per_cycle == pytest.approx(55 + 158 + 222 + 0.12 * 111)
+
+
+def test_two_joints_split_by_hand() -> None:
+    # Sync 65, 2 x TorqueCommand 95, 2 x FeedbackLink (7) 125, 2 x FeedbackMotor (7) 125, status/20, counters
+    load = bus_load(2, 1000, feedback_layout="split")
+    assert load.bits_per_cycle == pytest.approx(65 + 2 * 95 + 4 * 125 + 0.1 * 135 + 0.02 * 135)
+    assert load.percent == pytest.approx(77.12)
     assert load.warn and "exceeds 70 %" in load.warning
     assert {item.name: item.percent for item in load.breakdown}["FeedbackMotor"] == pytest.approx(25.0)
-    assert sum(item.percent for item in load.breakdown) == pytest.approx(load.percent)
+    # the earlier defaults (DriveStatus every 10th cycle) add 0.1 x 135 bit
+    assert bus_load(2, 1000, feedback_layout="split", status_divider=10).percent == pytest.approx(78.47)
 
 
 def test_two_joints_fd_meets_the_55_percent_goal() -> None:
     # 1 Mbit/s arbitration, 5 Mbit/s data: frame time = 34 us + data bits / 5 per us
+    # data phase: ESI + DLC 5, 8n data, dynamic stuff (22 + 8n - 1) // 4 - 4, stuff count 4 + CRC 17 + 6 fixed
     expected_us = (
         34
-        + (5 + 40 + 11 + 27) / 5  # Sync, 5 bytes: dynamic data stuff 61 // 4 - 4 = 11
+        + (5 + 8 + 3 + 27) / 5  # Sync, 1 byte: dynamic data stuff 29 // 4 - 4 = 3
         + 2 * (34 + (5 + 32 + 9 + 27) / 5)  # TorqueCommand
         + 2 * (34 + 193 / 5)  # FeedbackFD
-        + 0.22 * (34 + (5 + 64 + 17 + 27) / 5)
-    )  # DriveStatus + DriveCounters
+        + 0.12 * (34 + (5 + 64 + 17 + 27) / 5)
+    )  # DriveStatus (2/20) + DriveCounters (2/100)
     load = bus_load(2, 1000, fd=True, data_bitrate=5_000_000)
     assert load.time_per_cycle_s * 1e6 == pytest.approx(expected_us)
+    assert load.feedback_layout == "fd" and load.fd
     assert load.percent <= 55 and not load.warn and load.warning is None
+    assert bus_load(2, 1000, feedback_layout="fd", data_bitrate=5_000_000) == load
     assert bus_load(2, 1000, fd=True, data_bitrate=2_000_000).percent <= 55
 
 
 def test_rates_and_options_scale_the_load() -> None:
     base = bus_load(1, 1000, status_divider=0, counters_divider=0, include_sync=False)
-    assert base.percent == pytest.approx((95 + 2 * 125) / 10)  # 345 bit per ms -> 34.5 %
+    assert base.percent == pytest.approx((95 + 135) / 10)  # compact: 230 bit per ms -> 23.0 %
+    assert bus_load(1, 1000, status_divider=0, counters_divider=0, include_sync=False,
+                    feedback_layout="split").percent == pytest.approx((95 + 2 * 125) / 10)
     assert bus_load(
         1, 500, status_divider=0, counters_divider=0, include_sync=False
     ).percent == pytest.approx(base.percent / 2)
@@ -110,7 +133,9 @@ def test_rates_and_options_scale_the_load() -> None:
 
 
 @pytest.mark.parametrize(
-    "kwargs", [dict(n_joints=0), dict(n_joints=9), dict(rate_hz=0), dict(bitrate=0), dict(status_divider=-1)]
+    "kwargs", [dict(n_joints=0), dict(n_joints=9), dict(rate_hz=0), dict(bitrate=0), dict(status_divider=-1),
+               dict(feedback_layout="classic"), dict(fd=True, feedback_layout="compact"),
+               dict(fd=False, feedback_layout="fd")]
 )
 def test_invalid_arguments(kwargs) -> None:
     arguments = dict(n_joints=2, rate_hz=1000) | kwargs
