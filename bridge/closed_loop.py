@@ -134,7 +134,7 @@ def make_drive_side(scenario: Scenario, plant: FmuPlant, setup: PlantSetup) -> D
         disturbance = get_disturbance(scenario.disturbance.signal, scenario.n_joint)
     return DriveSide(
         plant,
-        make_codec(drive.node_ids, setup.gear_ratio, drive.fd),
+        make_codec(drive.node_ids, setup.gear_ratio, drive.feedback_layout),
         drive.node_ids,
         scenario.timing.step_s,
         drive.torque_limit_nm,
@@ -153,7 +153,7 @@ def make_controller_side(
     drive = scenario.drive
     return ControllerSide(
         make_controller(scenario.controller),
-        make_codec(drive.node_ids, gear_ratio, drive.fd),
+        make_codec(drive.node_ids, gear_ratio, drive.feedback_layout),
         drive.node_ids,
         scenario.timing.step_s,
         drive.torque_limit_nm,

@@ -122,7 +122,7 @@ def _open_recorder(transport: Transport, out_dir: Path) -> Any:
     from bridge.transport import BusRecorder
 
     writers = [can.CanutilsLogWriter(str(out_dir / "bus.log")), can.BLFWriter(str(out_dir / "bus.blf"))]
-    return BusRecorder(writers, channel="fjr0").attach(transport)
+    return BusRecorder(writers, channel="fjr0", buffered=True).attach(transport)
 
 
 def run_drive_host(scenario: Scenario, transport: Transport, options: HostOptions) -> int:

@@ -213,15 +213,13 @@ def _load_record(path: Path) -> ColumnRecorder | None:
 def _bus_load(scenario: Scenario) -> dict[str, Any]:
     from bridge.busload import bus_load
 
-    if scenario.transport.kind == "zenoh":
-        bitrate = scenario.transport.bitrate
-    else:
-        bitrate = scenario.transport.bitrate
+    # On Zenoh there is no CAN bus; the figure is what the same traffic needs on one (for a gateway).
+    bitrate = scenario.transport.bitrate
     load = bus_load(
         scenario.n_joint,
         1.0 / scenario.timing.step_s,
         bitrate=bitrate,
-        fd=scenario.drive.fd,
+        feedback_layout=scenario.drive.feedback_layout,
         data_bitrate=scenario.transport.data_bitrate,
         status_divider=scenario.drive.status_divider,
     )
@@ -340,7 +338,9 @@ def _write_plots(
     k_ctrl = ctrl_record.column("k").astype(int)
     _, i_drive, i_ctrl = np.intersect1d(k_drive, k_ctrl, return_indices=True)
     t = drive_record.column("t")[i_drive]
-    title = f"{scenario.name}: {scenario.controller.approximator}, {scenario.transport.kind}, {scenario.timing.mode}"
+    title = (
+        f"{scenario.name}: {scenario.controller.approximator}, {scenario.transport.kind}, {scenario.timing.mode}"
+    )
     plot_tracking(
         out_dir / "tracking.png",
         t,

@@ -71,11 +71,20 @@ class DriveSpec(_Strict):
     node_ids: list[Annotated[int, Field(ge=1, le=31)]] = Field(default_factory=lambda: [1, 2])
     torque_limit_nm: PositiveFloat = 50.0
     watchdog_ms: PositiveFloat = 20.0
-    status_divider: Annotated[int, Field(ge=1, le=1000)] = 10
-    fd: bool = False
+    status_divider: Annotated[int, Field(ge=1, le=1000)] = 20
+    feedback_layout: Literal["split", "compact", "fd"] = Field(
+        "split",
+        description="split: link + motor classic frames at the resolution the paper's gains need; "
+        "compact: one 8-byte classic frame per joint, coarser (the paper loop chatters on it); "
+        "fd: one 16-byte CAN FD frame at split resolution (docs/protocol.md)",
+    )
     gear_ratio: list[PositiveFloat] | None = Field(
         None, description="r per joint for the wire's link-referred motor values; default: the plant's r[i]"
     )
+
+    @property
+    def fd(self) -> bool:
+        return self.feedback_layout == "fd"
 
     @field_validator("node_ids")
     @classmethod

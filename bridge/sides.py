@@ -90,30 +90,35 @@ class SideStats:
         self.errors[name] = self.errors.get(name, 0) + 1
 
 
+_STREAM_OF_MESSAGE = {
+    "TorqueCommand": "command",
+    "FeedbackLink": "feedback",
+    "FeedbackMotor": "feedback",
+    "FeedbackFD": "feedback",
+    "FeedbackCompact": "feedback",
+    "DriveStatus": "status",
+    "DriveCounters": "status",
+    "Sync": "sync",
+    "TorqueLimitConfig": "config",
+    "TorqueLimitAck": "config",
+}
+_STREAM_OF_FUNCTION = {
+    spec.function_code: _STREAM_OF_MESSAGE[spec.name] for spec in protocol_layout.MESSAGE_SPECS
+}
+
+
 def _stream_of_id(arbitration_id: int) -> str:
-    function_code = arbitration_id >> 7
-    for spec, stream in (
-        (protocol_layout.TORQUE_COMMAND, "command"),
-        (protocol_layout.FEEDBACK_LINK, "feedback"),
-        (protocol_layout.FEEDBACK_MOTOR, "feedback"),
-        (protocol_layout.FEEDBACK_FD, "feedback"),
-        (protocol_layout.DRIVE_STATUS, "status"),
-        (protocol_layout.DRIVE_COUNTERS, "status"),
-        (protocol_layout.SYNC, "sync"),
-        (protocol_layout.TORQUE_LIMIT_CONFIG, "config"),
-        (protocol_layout.TORQUE_LIMIT_ACK, "config"),
-    ):
-        if spec.function_code == function_code:
-            return stream
-    return "unknown"
+    return _STREAM_OF_FUNCTION.get(arbitration_id >> 7, "unknown")
 
 
 def _to_frames(codec_frames: list[tuple[int, bytes]], fd: bool) -> list[Frame]:
     return [Frame(arbitration_id, data, is_fd=fd and len(data) > 8) for arbitration_id, data in codec_frames]
 
 
-def make_codec(node_ids: list[int], gear_ratios: list[float], fd: bool) -> DriveCodec:
-    return DriveCodec(gear_ratio=dict(zip(node_ids, gear_ratios, strict=True)), fd=fd)
+def make_codec(node_ids: list[int], gear_ratios: list[float], feedback_layout: str) -> DriveCodec:
+    return DriveCodec(
+        gear_ratio=dict(zip(node_ids, gear_ratios, strict=True)), feedback_layout=feedback_layout
+    )
 
 
 class DriveSide:
@@ -444,11 +449,11 @@ class ControllerSide:
             ["k", "t", "wall_s", "feedback_age_max_us"]
             + joint_columns("q_d", n)
             + joint_columns("e", n)
-            + joint_columns("u", n)
             + joint_columns("lambda1", n)
             + joint_columns("v1", n)
             + joint_columns("theta1_norm", n)
-            + joint_columns("theta2_norm", n),
+            + joint_columns("theta2_norm", n)
+            + joint_columns("u", n),
             capacity=4096,
         )
 
@@ -577,18 +582,9 @@ class ControllerSide:
             raise FloatingPointError(f"controller produced a non-finite torque {u.tolist()} at t={t:.6f} s")
         clipped = np.clip(u, -WIRE_TORQUE_MAX_NM, WIRE_TORQUE_MAX_NM)
         self.clipped_commands += int(np.count_nonzero(clipped != u))
-        diag = self.controller.diagnostics
-        self.record.append(
-            [k, t, now, feedback_age_us]
-            + np.asarray(diag.q_d).tolist()
-            + np.asarray(diag.e).tolist()
-            + clipped.tolist()
-            + diag.lambda_aux[:, 0].tolist()
-            + diag.v[:, 0].tolist()
-            + np.asarray(diag.theta1_norm).tolist()
-            + np.asarray(diag.theta2_norm).tolist()
-        )
+        self.record.append([k, t, now, feedback_age_us, *self.controller.log_values(), *clipped.tolist()])
         if self.record_theta:
+            diag = self.controller.diagnostics
             self.theta1.append(diag.theta1.copy())
             self.theta2.append(diag.theta2.copy())
         self.cycles_done += 1

@@ -50,14 +50,25 @@ class DriveKeyMap:
         return f"DriveKeyMap({self.robot!r})"
 
 
-def receive_ids(role: str, node_ids: list[int], fd: bool) -> list[int]:
+_FEEDBACK_SPECS = {
+    "compact": [layout.FEEDBACK_COMPACT],
+    "split": [layout.FEEDBACK_LINK, layout.FEEDBACK_MOTOR],
+    "fd": [layout.FEEDBACK_FD],
+}
+
+
+def receive_ids(role: str, node_ids: list[int], feedback_layout: str = "compact") -> list[int]:
     """Arbitration ids a side listens to (the other side's messages for the configured nodes)."""
     if role == ROLE_DRIVE:
         specs = [layout.TORQUE_COMMAND, layout.TORQUE_LIMIT_CONFIG]
         ids = []
     else:
-        feedback = [layout.FEEDBACK_FD] if fd else [layout.FEEDBACK_LINK, layout.FEEDBACK_MOTOR]
-        specs = [*feedback, layout.DRIVE_STATUS, layout.DRIVE_COUNTERS, layout.TORQUE_LIMIT_ACK]
+        specs = [
+            *_FEEDBACK_SPECS[feedback_layout],
+            layout.DRIVE_STATUS,
+            layout.DRIVE_COUNTERS,
+            layout.TORQUE_LIMIT_ACK,
+        ]
         ids = [layout.SYNC.arbitration_id(0)]
     return ids + [spec.arbitration_id(node) for spec in specs for node in node_ids]
 
@@ -65,7 +76,7 @@ def receive_ids(role: str, node_ids: list[int], fd: bool) -> list[int]:
 def open_for_role(scenario: Scenario, role: str, **extra: Any) -> Transport:
     """Open the scenario's transport for ``role`` (``drive`` or ``controller``)."""
     spec = scenario.transport
-    ids = receive_ids(role, scenario.drive.node_ids, scenario.drive.fd)
+    ids = receive_ids(role, scenario.drive.node_ids, scenario.drive.feedback_layout)
     if spec.kind == "zenoh":
         zenoh = spec.zenoh
         options: dict[str, Any] = {

@@ -418,6 +418,25 @@ class Controller:
             held[3 * n + i] = (limit if u_i > limit else (-limit if u_i < -limit else u_i)) - u_i
         return u, held, v[n : 2 * n], v[3 * n :], (w, x_c, v)
 
+    def log_values(self) -> list[float]:
+        """The per-cycle logging subset of :attr:`diagnostics`, flat and cheap to build.
+
+        Per joint, in this order: q_d, e = q − q_d, λ₁, v₁, ‖Θ̂₁‖, ‖Θ̂₂‖ (6·n_joint values).
+        """
+        if self._last is None:
+            raise ControllerError("log values are available only after the first step()")
+        _t, q_ref, _q_ref_dot, q, _f1, _f2, _u, s, (_w, _x_c, v) = self._last
+        n = self.n_joint
+        theta1, theta2 = self._approx.theta_arrays()
+        return [
+            *q_ref,
+            *(q[i] - q_ref[i] for i in range(n)),
+            *s[_L1 * n : (_L1 + 1) * n],
+            *v[:n],
+            *np.sqrt(np.einsum("ij,ij->i", theta1, theta1)).tolist(),
+            *np.sqrt(np.einsum("ij,ij->i", theta2, theta2)).tolist(),
+        ]
+
     @property
     def diagnostics(self) -> Diagnostics:
         """Signals at the last sample (built on access, so logging costs nothing when not used)."""

@@ -63,6 +63,7 @@ class BusRecorder:
         *,
         channel: str | None = "fjr0",
         timestamp_offset: float | None = None,
+        buffered: bool = False,
     ) -> None:
         self.writers = list(writers)
         if not self.writers:
@@ -75,6 +76,10 @@ class BusRecorder:
         self._lock = threading.Lock()
         self._stopped = False
         self._transports: list[Transport] = []
+        # Buffered: frames seen by attached transports are kept in memory and written at stop(),
+        # so the 1 kHz loop pays a list append instead of two log writers per frame.
+        self.buffered = buffered
+        self._pending: list[tuple[Frame, bool]] = []
 
     def attach(self, transport: Transport) -> Self:
         """Start recording ``transport``'s traffic; returns self for chaining."""
@@ -85,7 +90,10 @@ class BusRecorder:
         return self
 
     def _observe(self, frame: Frame, is_rx: bool) -> None:
-        self.record(frame, is_rx=is_rx)
+        if self.buffered:
+            self._pending.append((frame, is_rx))
+        else:
+            self.record(frame, is_rx=is_rx)
 
     def record(self, frame: Frame, *, is_rx: bool, timestamp: float | None = None) -> None:
         """Write one frame; ``timestamp`` (seconds, written as given) overrides the frame's stamp."""
@@ -111,6 +119,20 @@ class BusRecorder:
             transport.remove_observer(self._observe)
         self._transports.clear()
         first_error: BaseException | None = None
+        pending, self._pending = self._pending, []
+        try:
+            for frame, is_rx in pending:
+                message = frame_to_message(
+                    frame,
+                    is_rx=is_rx,
+                    channel=self.channel,
+                    timestamp=frame.timestamp + self.timestamp_offset,
+                )
+                for writer in self.writers:
+                    writer.on_message_received(message)
+                self.recorded += 1
+        except Exception as error:  # still close every writer below
+            first_error = error
         for writer in self.writers:
             try:
                 writer.stop()

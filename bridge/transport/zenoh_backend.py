@@ -165,24 +165,20 @@ class ZenohTransport(Transport):
                 f" connect={inserts['connect/endpoints']}) could not open: {error}"
             ) from error
         try:
-            keys = (
-                [frames_key_expr(self.robot)]
-                if receive_ids is None
-                else sorted({self.key_map.key_for(arbitration_id) for arbitration_id in receive_ids})
-            )
-            # A FIFO handler drained by one pump thread per subscription: measured ~6x lower
-            # round trip than a Python callback (zenoh runs callbacks via an extra thread hop).
+            # One wildcard subscription drained by one pump thread; the receive filter is applied
+            # here. Measured: one subscriber per key (one thread each) made every frame of a cycle
+            # cost a thread hand-off, ~4x the round trip of a lockstep cycle.
+            self._accepted = None if receive_ids is None else frozenset(receive_ids)
+            key = frames_key_expr(self.robot)
             self._subscribers = [
                 self.session.declare_subscriber(
                     key, zenoh.handlers.FifoChannel(PUMP_FIFO_CAPACITY), allowed_origin=zenoh.Locality.REMOTE
                 )
-                for key in keys
             ]
             self._pumps = [
                 threading.Thread(
-                    target=self._pump, args=(subscriber,), name=f"fjr-zenoh-rx-{key}", daemon=True
+                    target=self._pump, args=(self._subscribers[0],), name=f"fjr-zenoh-rx-{key}", daemon=True
                 )
-                for key, subscriber in zip(keys, self._subscribers, strict=True)
             ]
             for pump in self._pumps:
                 pump.start()
@@ -239,6 +235,8 @@ class ZenohTransport(Transport):
             return
         try:
             arbitration_id = self.key_map.arbitration_id_for(str(sample.key_expr))
+            if self._accepted is not None and arbitration_id not in self._accepted:
+                return
             attachment = sample.attachment
             flags = attachment.to_bytes()[0] if attachment is not None else 0
             frame = Frame(

@@ -1,0 +1,253 @@
+"""End to end with real separate processes: ``fjr run`` and the two hosts over Zenoh on 127.0.0.1,
+over python-can udp_multicast inside a network namespace the test creates, and over SocketCAN vcan0
+when this kernel has one. Zenoh sessions use explicit tcp/127.0.0.1 endpoints, no multicast scouting.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bridge.closed_loop import run_closed_loop
+from bridge.records import read_csv
+from bridge.scenario import SCENARIO_DIR, Scenario, load_scenario
+from bridge.transport import free_tcp_port
+
+FJR = [sys.executable, "-m", "bridge.cli"]
+STATE_COLUMNS = ("q[1]", "q[2]", "qd[1]", "qd[2]", "qm[1]", "qm[2]", "qmd[1]", "qmd[2]", "tau_applied[1]", "tau_applied[2]")
+
+
+def plant_columns(path: Path) -> dict[str, np.ndarray]:
+    header, data = read_csv(path)
+    return {name: data[:, header.index(name)] for name in header}
+
+
+def assert_equals_in_process(run_dir: Path, scenario: Scenario) -> None:
+    reference = run_closed_loop(scenario, quantize=True)
+    transported = plant_columns(run_dir / "plant.csv")
+    for name in STATE_COLUMNS:
+        np.testing.assert_allclose(transported[name], reference.drive_record.column(name), rtol=0, atol=1e-12)
+
+
+def fjr(*args: str, timeout: float = 240, cwd: Path | None = None) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([*FJR, *args], capture_output=True, text=True, timeout=timeout, check=False, cwd=cwd)
+
+
+def paper(duration_s: float, **overrides: object) -> Scenario:
+    base = load_scenario(SCENARIO_DIR / "paper.toml")
+    return base.with_overrides(**{"timing.duration_s": duration_s, **overrides})
+
+
+def test_zenoh_two_processes_lockstep_equals_in_process(tmp_path: Path) -> None:
+    result = fjr("run", str(SCENARIO_DIR / "paper.toml"), "--duration", "1.0", "--out", str(tmp_path))
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip().splitlines()[-1] == str(tmp_path / "summary.json")
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["transport"] == "zenoh"
+    assert summary["mode"] == "lockstep"
+    processes = summary["processes"]
+    assert processes["drive_emulator"]["exit_code"] == 0
+    assert processes["controller"]["exit_code"] == 0
+    assert processes["drive_emulator"]["pid"] != processes["controller"]["pid"] != os.getpid()
+    assert summary["frames"]["command"]["lost"] == 0
+    assert summary["frames"]["command"]["received"] == 2000
+    for key in ("p50", "p99", "max"):
+        assert summary["latency_us"][key] > 0
+    for name in ("timeseries.csv", "plant.csv", "controller.csv", "bus.log", "bus.blf", "tracking.png"):
+        assert (tmp_path / name).stat().st_size > 0, name
+    assert_equals_in_process(tmp_path, paper(1.0))
+
+
+def test_bus_log_holds_every_frame_the_drive_saw(tmp_path: Path) -> None:
+    import can
+
+    result = fjr("run", str(SCENARIO_DIR / "paper.toml"), "--duration", "0.2", "--transport", "virtual",
+                 "--out", str(tmp_path))  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    for log in ("bus.log", "bus.blf"):
+        messages = list(can.LogReader(str(tmp_path / log)))
+        rx = [m for m in messages if m.is_rx]
+        tx = [m for m in messages if not m.is_rx]
+        frames = summary["frames"]
+        assert len(rx) == frames["command"]["received"] + frames["config"]["received"], log
+        assert len(tx) == (
+            frames["feedback"]["sent"] + frames["sync"]["sent"] + frames["status"]["sent"] + frames["config"]["sent"]
+        ), log
+
+
+def test_realtime_run_reports_latency_and_deadlines(tmp_path: Path) -> None:
+    result = fjr("run", str(SCENARIO_DIR / "paper.toml"), "--duration", "2.0", "--mode", "realtime",
+                 "--out", str(tmp_path))  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["mode"] == "realtime"
+    assert summary["cycles_completed"] == 2000
+    commands = summary["frames"]["command"]
+    assert commands["received"] <= commands["sent"]
+    # Reliable loopback: whatever the controller sent before the drives stopped arrived.
+    assert commands["sent"] - commands["received"] <= 2 * 2
+    assert isinstance(summary["deadline_misses"], int)
+    assert summary["latency_us"]["count"] == commands["received"]
+    assert summary["latency_us"]["p50"] <= summary["latency_us"]["p99"] <= summary["latency_us"]["max"]
+    assert summary["timing"]["gc_disabled"] is True
+    assert np.isfinite(summary["tracking"]["max_error_0_5s_rad"]).all()
+
+
+def _wait_for_progress(process: subprocess.Popen[str], cycles: int, timeout: float) -> None:
+    deadline = time.monotonic() + timeout
+    assert process.stdout is not None
+    while time.monotonic() < deadline:
+        line = process.stdout.readline()
+        if not line:
+            break
+        if json.loads(line)["progress"] >= cycles:
+            return
+    raise AssertionError(f"drive host did not reach cycle {cycles} within {timeout} s")
+
+
+def test_killed_controller_trips_watchdog_and_ends_the_run_cleanly(tmp_path: Path) -> None:
+    port = free_tcp_port()
+    scenario = paper(30.0, **{"transport.zenoh.listen": [f"tcp/127.0.0.1:{port}"],
+                              "timing.lockstep_timeout_ms": 20.0})  # fmt: skip
+    scenario_file = tmp_path / "scenario.json"
+    scenario_file.write_text(scenario.model_dump_json())
+    drive = subprocess.Popen(
+        [sys.executable, "-m", "bridge.drive_host", str(scenario_file), "--out", str(tmp_path), "--progress"],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    controller = subprocess.Popen([sys.executable, "-m", "controller", str(scenario_file), "--out", str(tmp_path)])
+    try:
+        _wait_for_progress(drive, 300, timeout=60)
+        controller.send_signal(signal.SIGKILL)
+        controller.wait(10)
+        assert drive.wait(60) == 3
+    finally:
+        for process in (drive, controller):
+            if process.poll() is None:
+                process.kill()
+    report = json.loads((tmp_path / "drive.json").read_text())
+    assert report["exit_code"] == 3
+    assert "controller lost" in report["reason"]
+    assert report["watchdog_trips"] == 2
+    assert report["final_state"] == ["FAULT", "FAULT"]
+    plant = plant_columns(tmp_path / "plant.csv")
+    commanded = np.isfinite(plant["tau_cmd[1]"])
+    last_valid_t = plant["t"][commanded][-1]
+    expected_trip = last_valid_t + scenario.drive.watchdog_ms / 1000.0
+    assert report["watchdog_trip_times_s"] == [pytest.approx(expected_trip, abs=1e-9)] * 2
+    after = plant["t"] >= expected_trip - 1e-9
+    assert after.any()
+    assert np.all(plant["tau_applied[1]"][after] == 0.0)
+    assert np.all(plant["tau_applied[2]"][after] == 0.0)
+
+
+def _children_running(marker: str) -> dict[str, int]:
+    found = {}
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            cmdline = (entry / "cmdline").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        text = [part.decode(errors="replace") for part in cmdline]
+        if any(marker in part for part in text) and "-m" in text:
+            module = text[text.index("-m") + 1]
+            found[module] = int(entry.name)
+    return found
+
+
+def test_fjr_run_ends_non_zero_when_a_child_dies(tmp_path: Path) -> None:
+    run_dir = tmp_path / "crash-run"
+    process = subprocess.Popen(
+        [*FJR, "run", str(SCENARIO_DIR / "paper.toml"), "--duration", "60", "--out", str(run_dir), "--no-progress"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        deadline = time.monotonic() + 60
+        pids: dict[str, int] = {}
+        while time.monotonic() < deadline:
+            pids = _children_running(str(run_dir))
+            if "controller" in pids and (run_dir / "scenario.json").exists():
+                break
+            time.sleep(0.2)
+        assert "controller" in pids, "controller child never appeared"
+        time.sleep(3.0)
+        os.kill(pids["controller"], signal.SIGKILL)
+        stdout, stderr = process.communicate(timeout=120)
+    finally:
+        if process.poll() is None:
+            process.kill()
+    assert process.returncode == 3, stderr
+    assert "drive emulator exited with 3" in stderr
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["processes"]["controller"]["exit_code"] == -signal.SIGKILL
+    assert summary["watchdog_trips"] == 2
+    assert (run_dir / "plant.csv").stat().st_size > 0
+
+
+def test_udp_multicast_two_processes_in_a_network_namespace(netns: str, tmp_path: Path) -> None:
+    command = ["ip", "netns", "exec", netns, *FJR, "run", str(SCENARIO_DIR / "paper.toml"), "--duration", "1.0",
+               "--transport", "udp_multicast", "--out", str(tmp_path)]  # fmt: skip
+    result = subprocess.run(command, capture_output=True, text=True, timeout=240, check=False)
+    assert result.returncode == 0, result.stderr
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["transport"] == "udp_multicast"
+    assert summary["frames"]["command"]["lost"] == 0
+    assert_equals_in_process(tmp_path, paper(1.0))
+
+
+@pytest.mark.vcan
+@pytest.mark.skipif(not Path("/sys/class/net/vcan0").exists(), reason="vcan0 not present (this kernel has no CAN support)")
+def test_socketcan_vcan0_lockstep_equals_in_process(tmp_path: Path) -> None:
+    result = fjr("run", str(SCENARIO_DIR / "paper-vcan.toml"), "--duration", "1.0", "--out", str(tmp_path))
+    assert result.returncode == 0, result.stderr
+    assert_equals_in_process(tmp_path, paper(1.0))
+
+
+def test_bad_scenario_field_exits_2_with_one_line(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text('name = "bad"\n[drive]\nwatchdog_ms = "soon"\n')
+    result = fjr("run", str(bad), "--out", str(tmp_path / "run"))
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1
+    assert "drive.watchdog_ms" in lines[0] and str(bad) in lines[0]
+
+
+def test_wrong_fmu_exits_2_naming_the_file(tmp_path: Path) -> None:
+    not_an_fmu = tmp_path / "plant.fmu"
+    not_an_fmu.write_bytes(b"this is not a zip archive")
+    scenario = tmp_path / "s.toml"
+    scenario.write_text(f'name = "s"\n[plant]\nfmu = "{not_an_fmu}"\n[transport]\nkind = "virtual"\n')
+    result = fjr("run", str(scenario), "--out", str(tmp_path / "run"))
+    assert result.returncode == 2
+    assert "plant.fmu" in result.stderr and "not a readable FMU" in result.stderr
+
+
+def test_diverging_plant_stops_cleanly_with_files_flushed(tmp_path: Path) -> None:
+    # The FMU's default planar arm (stiff joints, D⁻¹rK ≫ 1) with the printed design diverges
+    # (paper-math §3.3): the drive must stop with a reason, not crash, and keep what it recorded.
+    scenario = tmp_path / "diverge.toml"
+    scenario.write_text('name = "diverge"\n[transport]\nkind = "virtual"\n[timing]\nduration_s = 3.0\n')
+    result = fjr("run", str(scenario), "--out", str(tmp_path / "run"))
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    if result.returncode == 0:
+        pytest.fail(f"expected the printed design to fail on the stiff planar arm; summary: {summary['tracking']}")
+    assert result.returncode in (4, 5), result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1
+    plant = plant_columns(tmp_path / "run" / "plant.csv")
+    assert 0 < len(plant["k"]) < 3000
+    assert summary["cycles_completed"] == len(plant["k"])
