@@ -148,6 +148,12 @@ def _run_processes(
     threading.Thread(target=_reader, args=(drive.stdout, lines), daemon=True).start()
     interrupted = False
     first_failure_at: float | None = None
+    terminated = killed = False
+    # A drive that lost its controller ends by itself once its watchdog and abort time have passed
+    # in lockstep time; give it that long (plus start-up slack) before stopping it from outside.
+    timing = scenario.timing
+    abort_cycles = timing.abort_after_lost_ms / 1000.0 / timing.step_s
+    grace_s = min(60.0, GRACE_S + abort_cycles * timing.lockstep_timeout_ms / 1000.0)
     try:
         while any(p.poll() is None for p in children.values()):
             try:
@@ -162,15 +168,18 @@ def _run_processes(
             failed = [p for p in children.values() if p.poll() not in (None, 0)]
             if failed and first_failure_at is None:
                 first_failure_at = time.monotonic()
-                # Give the other side its own chance to notice (watchdog, idle timeout) and flush.
-                for p in children.values():
-                    if p.poll() is None and p is controller:
-                        p.send_signal(signal.SIGTERM)
-            if first_failure_at is not None and time.monotonic() - first_failure_at > GRACE_S:
+                # The drives notice a dead controller themselves (watchdog → safe torque off, then
+                # the abort time); a controller whose drives died is stopped at once.
+                if controller.poll() is None:
+                    controller.send_signal(signal.SIGTERM)
+            elapsed = time.monotonic() - first_failure_at if first_failure_at is not None else 0.0
+            if first_failure_at is not None and elapsed > grace_s and not terminated:
+                terminated = True
                 for p in children.values():
                     if p.poll() is None:
                         p.send_signal(signal.SIGTERM)
-            if first_failure_at is not None and time.monotonic() - first_failure_at > 2 * GRACE_S:
+            if first_failure_at is not None and elapsed > grace_s + GRACE_S and not killed:
+                killed = True
                 for p in children.values():
                     if p.poll() is None:
                         p.kill()
@@ -338,9 +347,8 @@ def _write_plots(
     k_ctrl = ctrl_record.column("k").astype(int)
     _, i_drive, i_ctrl = np.intersect1d(k_drive, k_ctrl, return_indices=True)
     t = drive_record.column("t")[i_drive]
-    title = (
-        f"{scenario.name}: {scenario.controller.approximator}, {scenario.transport.kind}, {scenario.timing.mode}"
-    )
+    controller, transport = scenario.controller.approximator, scenario.transport.kind
+    title = f"{scenario.name}: {controller}, {transport}, {scenario.timing.mode}"
     plot_tracking(
         out_dir / "tracking.png",
         t,
@@ -390,9 +398,16 @@ def run_scenario(scenario: Scenario, out_dir: Path, show_progress: bool = True) 
     if processes.get("interrupted"):
         return RunOutcome(EXIT_INTERRUPTED, out_dir, summary, "interrupted; files flushed")
     failed = {name: code for name, code in codes.items() if code not in (0, None)}
-    if failed:
-        name, code = next(iter(sorted(failed.items(), key=lambda item: item[0] != "drive_emulator")))
-        reason = processes[name].get("reason", "")
-        message = f"{name.replace('_', ' ')} exited with {code}: {reason}"
-        return RunOutcome(int(code) if int(code) > 0 else 1, out_dir, summary, message)
+    # Prefer a side's own account (the drive's says what happened to the plant), then signals.
+    for name in ("drive_emulator", "controller"):
+        code = failed.get(name)
+        if code is not None and code > 0:
+            reason = processes[name].get("reason", "")
+            return RunOutcome(
+                code, out_dir, summary, f"{name.replace('_', ' ')} exited with {code}: {reason}"
+            )
+    for name, code in failed.items():
+        if code is not None and code < 0:
+            signame = signal.Signals(-code).name
+            return RunOutcome(1, out_dir, summary, f"{name.replace('_', ' ')} was killed by {signame}")
     return RunOutcome(0, out_dir, summary, "completed")

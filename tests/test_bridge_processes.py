@@ -184,7 +184,7 @@ def test_fjr_run_ends_non_zero_when_a_child_dies(tmp_path: Path) -> None:
                 break
             time.sleep(0.2)
         assert "controller" in pids, "controller child never appeared"
-        time.sleep(3.0)
+        time.sleep(8.0)  # past start-up (imports, Zenoh connect, configuration): the drives are cycling
         os.kill(pids["controller"], signal.SIGKILL)
         stdout, stderr = process.communicate(timeout=120)
     finally:
@@ -251,3 +251,34 @@ def test_diverging_plant_stops_cleanly_with_files_flushed(tmp_path: Path) -> Non
     plant = plant_columns(tmp_path / "run" / "plant.csv")
     assert 0 < len(plant["k"]) < 3000
     assert summary["cycles_completed"] == len(plant["k"])
+
+
+def test_ctrl_c_stops_both_processes_and_flushes_everything(tmp_path: Path) -> None:
+    run_dir = tmp_path / "interrupted"
+    # A terminal's Ctrl-C sends SIGINT to the whole foreground process group: do the same.
+    process = subprocess.Popen(
+        [*FJR, "run", str(SCENARIO_DIR / "paper.toml"), "--duration", "60", "--out", str(run_dir), "--no-progress"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and "controller" not in _children_running(str(run_dir)):
+            time.sleep(0.2)
+        time.sleep(3.0)
+        os.killpg(process.pid, signal.SIGINT)
+        _, stderr = process.communicate(timeout=60)
+    finally:
+        if process.poll() is None:
+            os.killpg(process.pid, signal.SIGKILL)
+    assert process.returncode == 130, stderr
+    assert not _children_running(str(run_dir))
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["processes"]["drive_emulator"]["exit_code"] == 130
+    assert summary["processes"]["controller"]["exit_code"] == 130
+    plant = plant_columns(run_dir / "plant.csv")
+    assert 0 < len(plant["k"]) < 60000
+    assert summary["cycles_completed"] == len(plant["k"])
+    assert (run_dir / "bus.log").stat().st_size > 0
