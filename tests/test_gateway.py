@@ -115,8 +115,11 @@ def test_frames_cross_both_ways_with_exact_bytes_ids_order_and_counts(
     to_zenoh_ids = _to_zenoh_ids()
     gateway = Gateway(gw_zenoh, gw_can, to_can_ids=TO_CAN_IDS, to_zenoh_ids=to_zenoh_ids)
     n_each = 300
-    downlink = [Frame(rng.choice(sorted(TO_CAN_IDS)), rng.randbytes(rng.randint(0, 8))) for _ in range(n_each)]
-    uplink = [Frame(rng.choice(sorted(to_zenoh_ids)), rng.randbytes(rng.randint(0, 8))) for _ in range(n_each)]
+
+    def random_frames(ids: set[int]) -> list[Frame]:
+        return [Frame(rng.choice(sorted(ids)), rng.randbytes(rng.randint(0, 8))) for _ in range(n_each)]
+
+    downlink, uplink = random_frames(TO_CAN_IDS), random_frames(to_zenoh_ids)
     with gateway:
         # Interleave the two directions so both threads work at the same time.
         for down, up in zip(downlink, uplink, strict=True):
@@ -181,14 +184,15 @@ def test_send_failure_is_counted_and_the_gateway_keeps_forwarding(
         drives.send(Frame(0x301, b"\x02"))
         assert [(f.arbitration_id, f.data) for f in _drain(ctrl, 1, 10.0)] == [(0x301, b"\x02")]
     stats = gateway.stats()[CAN_TO_ZENOH]
-    assert (stats["forwarded"], stats["dropped_send_failed"], stats["dropped"], stats["errors"]) == (1, 1, 1, 1)
+    counts = (stats["forwarded"], stats["dropped_send_failed"], stats["dropped"], stats["errors"])
+    assert counts == (1, 1, 1, 1)
     assert "0x7FF" in stats["last_error"]
 
 
 def test_stop_is_bounded_and_a_closed_side_is_reported_as_failure(
     bench: tuple[Transport, Transport, Transport, Transport],
 ) -> None:
-    ctrl, gw_zenoh, gw_can, drives = bench
+    _ctrl, gw_zenoh, gw_can, _drives = bench
     gateway = Gateway(gw_zenoh, gw_can, poll_s=0.05).start()
     assert gateway.running
     gw_can.close()  # the CAN side goes away under the gateway
@@ -204,7 +208,7 @@ def test_stop_is_bounded_and_a_closed_side_is_reported_as_failure(
 
 def test_bad_arguments_raise_gateway_error() -> None:
     with open_transport("virtual", "gw-bad") as bus:
-        with pytest.raises(GatewayError, match="must be a bridge.transport.Transport"):
+        with pytest.raises(GatewayError, match=r"must be a bridge\.transport\.Transport"):
             Gateway(object(), bus)  # type: ignore[arg-type]
         with pytest.raises(GatewayError, match="two different transports"):
             Gateway(bus, bus)
@@ -288,13 +292,20 @@ def test_controller_over_zenoh_gateway_virtual_bus_drive_threads_equals_in_proce
 
     def gateway_thread() -> None:
         codes["gateway"] = run_gateway(
-            scenario, out_dir=tmp_path, can_kind="virtual", can_channel=channel, zenoh_listen=[_endpoint(port)],
-            stop_event=stop, duration_s=120.0, ready=lambda _info: ready.set(),
-        )  # fmt: skip
+            scenario,
+            out_dir=tmp_path,
+            can_kind="virtual",
+            can_channel=channel,
+            zenoh_listen=[_endpoint(port)],
+            stop_event=stop,
+            duration_s=120.0,
+            ready=lambda _info: ready.set(),
+        )
 
     def drive_thread() -> None:
         with open_for_role(drive_scenario, ROLE_DRIVE) as transport:
-            codes["drive"] = run_drive_host(drive_scenario, transport, HostOptions(out_dir=tmp_path, bus_log=False))
+            options = HostOptions(out_dir=tmp_path, bus_log=False)
+            codes["drive"] = run_drive_host(drive_scenario, transport, options)
 
     threads = [threading.Thread(target=gateway_thread), threading.Thread(target=drive_thread)]
     threads[0].start()
@@ -332,18 +343,24 @@ def test_controller_over_zenoh_gateway_virtual_bus_drive_threads_equals_in_proce
 
 
 @pytest.mark.netns
-def test_controller_zenoh_gateway_udp_multicast_drive_in_netns_equals_in_process(netns: str, tmp_path: Path) -> None:
-    """The issue's test: three processes in a namespace; controller ⇄ Zenoh ⇄ gateway ⇄ udp_multicast ⇄ drive."""
+def test_controller_zenoh_gateway_udp_multicast_drive_in_netns_equals_in_process(
+    netns: str, tmp_path: Path
+) -> None:
+    """The issue's test: three processes in a namespace.
+
+    controller ⇄ Zenoh (tcp/127.0.0.1) ⇄ gateway ⇄ udp_multicast ⇄ drive emulator.
+    """
     port = free_tcp_port()  # a fresh namespace has no bound ports; any free number works
     endpoint = _endpoint(port)
     scenario = _paper(1.0, **{"transport.zenoh.listen": [endpoint]})
     scenario_file = tmp_path / "scenario.json"
     scenario_file.write_text(scenario.model_dump_json())
     common = {"stderr": subprocess.PIPE, "text": True}
+    gateway_args = ["-m", "bridge.gateway", str(scenario_file), "--can-interface", "udp_multicast",
+                    "--zenoh-listen", endpoint, "--out", str(tmp_path), "--idle-timeout", "3",
+                    "--duration", "180"]  # fmt: skip
     gateway = subprocess.Popen(
-        netns_command(netns, ["-m", "bridge.gateway", str(scenario_file), "--can-interface", "udp_multicast",
-                              "--zenoh-listen", endpoint, "--out", str(tmp_path), "--idle-timeout", "3",
-                              "--duration", "180"]),  # fmt: skip
+        netns_command(netns, gateway_args),
         stdout=subprocess.PIPE,
         **common,
     )
@@ -351,9 +368,10 @@ def test_controller_zenoh_gateway_udp_multicast_drive_in_netns_equals_in_process
     try:
         info = _read_ready(gateway, 30.0)
         assert info["zenoh_listen"] == [endpoint] and info["can"]["interface"] == "udp_multicast"
+        drive_args = ["-m", "bridge.drive_host", str(scenario_file), "--out", str(tmp_path),
+                      "--transport", "udp_multicast"]  # fmt: skip
         drive = subprocess.Popen(
-            netns_command(netns, ["-m", "bridge.drive_host", str(scenario_file), "--out", str(tmp_path),
-                                  "--transport", "udp_multicast"]),  # fmt: skip
+            netns_command(netns, drive_args),
             **common,
         )
         processes.append(drive)
@@ -397,12 +415,11 @@ def test_cli_rejects_bad_input_with_one_line(tmp_path: Path, capsys: pytest.Capt
 
 def test_cli_without_traffic_ends_after_idle_timeout_with_exit_3(tmp_path: Path) -> None:
     started = time.monotonic()
-    result = subprocess.run(
-        [sys.executable, "-m", "bridge.gateway", str(SCENARIO_DIR / "paper.toml"), "--can-channel",
-         f"gw-idle-{uuid.uuid4().hex[:6]}", "--zenoh-listen", _endpoint(free_tcp_port()), "--idle-timeout", "0.5",
-         "--out", str(tmp_path)],
-        capture_output=True, text=True, timeout=60, check=False,
-    )  # fmt: skip
+    channel = f"gw-idle-{uuid.uuid4().hex[:6]}"
+    command = [sys.executable, "-m", "bridge.gateway", str(SCENARIO_DIR / "paper.toml"),
+               "--can-channel", channel, "--zenoh-listen", _endpoint(free_tcp_port()),
+               "--idle-timeout", "0.5", "--out", str(tmp_path)]  # fmt: skip
+    result = subprocess.run(command, capture_output=True, text=True, timeout=60, check=False)
     assert result.returncode == 3, result.stderr
     assert time.monotonic() - started < 30
     assert json.loads(result.stdout.splitlines()[0])["ready"] is True
