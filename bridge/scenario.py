@@ -148,9 +148,8 @@ class SignalSpec(_Strict):
 
 
 class OutputSpec(_Strict):
-    plots: bool = True
-    bus_log: bool = True
-    csv: bool = True
+    plots: bool = Field(True, description="write tracking.png and torque.png into the run folder")
+    bus_log: bool = Field(True, description="write the drive side's bus log as bus.log (candump) and bus.blf")
 
 
 class Scenario(_Strict):
@@ -237,6 +236,8 @@ def load_scenario(path: str | Path) -> Scenario:
             data = tomllib.load(handle)
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(f"{path}: not valid TOML: {exc}") from None
+    if "source" in data:
+        raise ScenarioError(f"{path}: source: unknown field (not part of the scenario format)")
     data.setdefault("name", path.stem)
     scenario = _validate(data, str(path))
     if scenario.plant.preset is not None:

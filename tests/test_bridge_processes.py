@@ -22,7 +22,18 @@ from bridge.scenario import SCENARIO_DIR, Scenario, load_scenario
 from bridge.transport import free_tcp_port
 
 FJR = [sys.executable, "-m", "bridge.cli"]
-STATE_COLUMNS = ("q[1]", "q[2]", "qd[1]", "qd[2]", "qm[1]", "qm[2]", "qmd[1]", "qmd[2]", "tau_applied[1]", "tau_applied[2]")
+STATE_COLUMNS = (
+    "q[1]",
+    "q[2]",
+    "qd[1]",
+    "qd[2]",
+    "qm[1]",
+    "qm[2]",
+    "qmd[1]",
+    "qmd[2]",
+    "tau_applied[1]",
+    "tau_applied[2]",
+)
 
 
 def plant_columns(path: Path) -> dict[str, np.ndarray]:
@@ -38,7 +49,9 @@ def assert_equals_in_process(run_dir: Path, scenario: Scenario) -> None:
 
 
 def fjr(*args: str, timeout: float = 240, cwd: Path | None = None) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([*FJR, *args], capture_output=True, text=True, timeout=timeout, check=False, cwd=cwd)
+    return subprocess.run(
+        [*FJR, *args], capture_output=True, text=True, timeout=timeout, check=False, cwd=cwd
+    )
 
 
 def paper(duration_s: float, **overrides: object) -> Scenario:
@@ -80,7 +93,10 @@ def test_bus_log_holds_every_frame_the_drive_saw(tmp_path: Path) -> None:
         frames = summary["frames"]
         assert len(rx) == frames["command"]["received"] + frames["config"]["received"], log
         assert len(tx) == (
-            frames["feedback"]["sent"] + frames["sync"]["sent"] + frames["status"]["sent"] + frames["config"]["sent"]
+            frames["feedback"]["sent"]
+            + frames["sync"]["sent"]
+            + frames["status"]["sent"]
+            + frames["config"]["sent"]
         ), log
 
 
@@ -125,7 +141,9 @@ def test_killed_controller_trips_watchdog_and_ends_the_run_cleanly(tmp_path: Pat
         stdout=subprocess.PIPE,
         text=True,
     )
-    controller = subprocess.Popen([sys.executable, "-m", "controller", str(scenario_file), "--out", str(tmp_path)])
+    controller = subprocess.Popen(
+        [sys.executable, "-m", "controller", str(scenario_file), "--out", str(tmp_path)]
+    )
     try:
         _wait_for_progress(drive, 300, timeout=60)
         controller.send_signal(signal.SIGKILL)
@@ -170,7 +188,16 @@ def _children_running(marker: str) -> dict[str, int]:
 def test_fjr_run_ends_non_zero_when_a_child_dies(tmp_path: Path) -> None:
     run_dir = tmp_path / "crash-run"
     process = subprocess.Popen(
-        [*FJR, "run", str(SCENARIO_DIR / "paper.toml"), "--duration", "60", "--out", str(run_dir), "--no-progress"],
+        [
+            *FJR,
+            "run",
+            str(SCENARIO_DIR / "paper.toml"),
+            "--duration",
+            "60",
+            "--out",
+            str(run_dir),
+            "--no-progress",
+        ],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -186,7 +213,7 @@ def test_fjr_run_ends_non_zero_when_a_child_dies(tmp_path: Path) -> None:
         assert "controller" in pids, "controller child never appeared"
         time.sleep(8.0)  # past start-up (imports, Zenoh connect, configuration): the drives are cycling
         os.kill(pids["controller"], signal.SIGKILL)
-        stdout, stderr = process.communicate(timeout=120)
+        _, stderr = process.communicate(timeout=120)
     finally:
         if process.poll() is None:
             process.kill()
@@ -199,7 +226,8 @@ def test_fjr_run_ends_non_zero_when_a_child_dies(tmp_path: Path) -> None:
 
 
 def test_udp_multicast_two_processes_in_a_network_namespace(netns: str, tmp_path: Path) -> None:
-    command = ["ip", "netns", "exec", netns, *FJR, "run", str(SCENARIO_DIR / "paper.toml"), "--duration", "1.0",
+    scenario = str(SCENARIO_DIR / "paper.toml")
+    command = ["ip", "netns", "exec", netns, *FJR, "run", scenario, "--duration", "1.0",
                "--transport", "udp_multicast", "--out", str(tmp_path)]  # fmt: skip
     result = subprocess.run(command, capture_output=True, text=True, timeout=240, check=False)
     assert result.returncode == 0, result.stderr
@@ -210,7 +238,9 @@ def test_udp_multicast_two_processes_in_a_network_namespace(netns: str, tmp_path
 
 
 @pytest.mark.vcan
-@pytest.mark.skipif(not Path("/sys/class/net/vcan0").exists(), reason="vcan0 not present (this kernel has no CAN support)")
+@pytest.mark.skipif(
+    not Path("/sys/class/net/vcan0").exists(), reason="vcan0 not present (this kernel has no CAN support)"
+)
 def test_socketcan_vcan0_lockstep_equals_in_process(tmp_path: Path) -> None:
     result = fjr("run", str(SCENARIO_DIR / "paper-vcan.toml"), "--duration", "1.0", "--out", str(tmp_path))
     assert result.returncode == 0, result.stderr
@@ -245,7 +275,9 @@ def test_diverging_plant_stops_cleanly_with_files_flushed(tmp_path: Path) -> Non
     result = fjr("run", str(scenario), "--out", str(tmp_path / "run"))
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     if result.returncode == 0:
-        pytest.fail(f"expected the printed design to fail on the stiff planar arm; summary: {summary['tracking']}")
+        pytest.fail(
+            f"expected the printed design to fail on the stiff planar arm; summary: {summary['tracking']}"
+        )
     assert result.returncode in (4, 5), result.stderr
     assert len(result.stderr.strip().splitlines()) == 1
     plant = plant_columns(tmp_path / "run" / "plant.csv")
@@ -257,7 +289,16 @@ def test_ctrl_c_stops_both_processes_and_flushes_everything(tmp_path: Path) -> N
     run_dir = tmp_path / "interrupted"
     # A terminal's Ctrl-C sends SIGINT to the whole foreground process group: do the same.
     process = subprocess.Popen(
-        [*FJR, "run", str(SCENARIO_DIR / "paper.toml"), "--duration", "60", "--out", str(run_dir), "--no-progress"],
+        [
+            *FJR,
+            "run",
+            str(SCENARIO_DIR / "paper.toml"),
+            "--duration",
+            "60",
+            "--out",
+            str(run_dir),
+            "--no-progress",
+        ],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,

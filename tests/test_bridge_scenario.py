@@ -39,7 +39,10 @@ def write(tmp_path: Path, text: str, name: str = "bad.toml") -> Path:
 @pytest.mark.parametrize(
     ("text", "needle"),
     [
-        ('name = "x"\n[drive]\ntorque_limit_nm = -5\n', "drive.torque_limit_nm: Input should be greater than 0"),
+        (
+            'name = "x"\n[drive]\ntorque_limit_nm = -5\n',
+            "drive.torque_limit_nm: Input should be greater than 0",
+        ),
         ('name = "x"\n[drive]\ntorque_limit = 5\n', "drive.torque_limit: unknown field"),
         ('name = "x"\n[timing]\nmode = "fast"\n', "timing.mode: Input should be 'lockstep' or 'realtime'"),
         ('name = "x"\n[timing]\nstep_s = 2.0\nduration_s = 1.0\n', "expected step_s <= duration_s"),
@@ -71,5 +74,35 @@ def test_missing_file(tmp_path: Path) -> None:
 def test_overrides_are_validated(tmp_path: Path) -> None:
     scenario = load_scenario(SCENARIO_DIR / "paper.toml")
     assert scenario.with_overrides(**{"transport.kind": "virtual"}).transport.kind == "virtual"
-    with pytest.raises(ScenarioError, match="timing.mode"):
+    with pytest.raises(ScenarioError, match=r"timing\.mode"):
         scenario.with_overrides(**{"timing.mode": "sometimes"})
+
+
+def _field_paths(model: type, prefix: str = "") -> list[str]:
+    paths = []
+    for name, field in model.model_fields.items():
+        if field.exclude:
+            continue
+        sub = getattr(field.annotation, "model_fields", None)
+        if sub is not None and name != "controller":
+            paths += _field_paths(field.annotation, f"{prefix}{name}.")
+        else:
+            paths.append(prefix + name)
+    return paths
+
+
+def test_docs_describe_every_scenario_field() -> None:
+    from bridge.scenario import Scenario
+
+    text = (SCENARIO_DIR.parent / "docs" / "scenarios.md").read_text()
+    lines = text.splitlines()
+
+    def described(path: str) -> bool:
+        if f"`{path}`" in text:
+            return True
+        parent, _, leaf = path.rpartition(".")
+        # Grouped rows: "| `plant.variables.q`, `qd`, `qm` | …"
+        return any(f"`{parent}." in line and f"`{leaf}`" in line for line in lines)
+
+    missing = [path for path in _field_paths(Scenario) if not described(path)]
+    assert not missing, f"docs/scenarios.md does not describe: {missing}"
