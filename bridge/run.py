@@ -311,8 +311,24 @@ def merge_results(
         summary["bus_load"] = {k: v for k, v in load.items() if k != "table"}
     except ValueError as exc:
         summary["bus_load"] = {"error": str(exc)}
-    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2, default=_json_default) + "\n")
+    summary = _finite_or_null(summary)
+    (out_dir / "summary.json").write_text(
+        json.dumps(summary, indent=2, default=_json_default, allow_nan=False) + "\n"
+    )
     return summary
+
+
+def _finite_or_null(value: Any) -> Any:
+    """NaN/inf (e.g. a 5 s–end figure of a 3 s run) become null: summary.json stays strict JSON."""
+    if isinstance(value, float):
+        return value if np.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _finite_or_null(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_finite_or_null(v) for v in value]
+    if isinstance(value, np.generic):
+        return _finite_or_null(value.item())
+    return value
 
 
 def _json_default(value: Any) -> Any:
