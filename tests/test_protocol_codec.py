@@ -65,8 +65,8 @@ EXACT = [
     (TorqueLimitConfig(5, 50.0, 1), 0x405, "66016a18"),
     (TorqueLimitAck(6, LimitResult.CLAMPED, 40.0, 2), 0x486, "6e128813"),
     # FeedbackCompact, hand-packed below (test_compact_exact_bytes_by_hand); r = 0.5 doubles qm, qmd
-    (Feedback(1, 1.0, -0.5, 2.0, 1.0, 5), 0x501, "05e204e783384106"),
-    (Feedback(8, -6.5536, 10.235, 2 * 6.55355, 2 * -10.24, 14), 0x508, "0e00e0fffdff0780"),
+    (Feedback(1, 1.0, -0.5, 2.0, 1.0, 5), 0x501, "05093d78ecd14706"),
+    (Feedback(8, -4.194304, 6.5534, 2 * 4.095, 2 * -10.24, 14), 0x508, "0e0000fffffe1f80"),
     (Feedback(3, 0.0, 0.0, 0.0, 0.0, 0), 0x503, "0000000000000000"),
 ]
 
@@ -81,12 +81,13 @@ def hand_pack(dlc: int, fields: list[tuple[int, int, int]]) -> bytes:
 
 
 def test_compact_exact_bytes_by_hand() -> None:
-    # Counter 0|4, LinkPosition 4|18 @ 5e-5, LinkVelocity 22|12 @ 5e-3, MotorPositionLink 34|18 @ 5e-5,
-    # MotorVelocityLink 52|12 @ 5e-3 (link-referred r*qm, r*qmd with r = 0.5)
-    assert hand_pack(8, [(5, 0, 4), (20000, 4, 18), (-100, 22, 12), (20000, 34, 18), (100, 52, 12)]) == (
+    # Counter 0|4, LinkPosition 4|21 @ 4e-6, LinkVelocity 25|16 @ 2e-4, MotorPositionLink 41|13 @ 1e-3,
+    # MotorVelocityLink 54|10 @ 2e-2 (link-referred r*qm, r*qmd with r = 0.5)
+    # 1.0 rad = 250000 steps, -0.5 rad/s = -2500, wire 1.0 rad = 1000, wire 0.5 rad/s = 25
+    assert hand_pack(8, [(5, 0, 4), (250000, 4, 21), (-2500, 25, 16), (1000, 41, 13), (25, 54, 10)]) == (
         bytes.fromhex(EXACT[-3][2])
     )
-    extremes = [(14, 0, 4), (-131072, 4, 18), (2047, 22, 12), (131071, 34, 18), (-2048, 52, 12)]
+    extremes = [(14, 0, 4), (-(1 << 20), 4, 21), (32767, 25, 16), (4095, 41, 13), (-512, 54, 10)]
     assert hand_pack(8, extremes) == bytes.fromhex(EXACT[-2][2])
     assert hand_pack(1, [(64, 0, 8)]) == bytes.fromhex("40")  # Sync: the byte k mod 256
 
@@ -140,7 +141,7 @@ def test_layouts_and_the_fd_keyword() -> None:
 
 def test_decode_accepts_every_layout() -> None:
     # the layout only chooses what encode_feedback sends; any codec decodes all feedback messages
-    feedback = Feedback(4, 0.5, -0.25, 1.0, 0.5, 9)
+    feedback = Feedback(4, 0.5, -0.25, 1.0, 0.8, 9)  # on every layout's grid (r = 0.5)
     for name, (fast, _) in CODECS.items():
         frames = fast.encode(feedback)
         decoded = [FAST.decode(*frame) for frame in frames]
@@ -169,7 +170,7 @@ def test_compact_and_sync_carry_no_crc() -> None:
     # classic CAN's CRC-15 guards these on the wire; a flipped value bit decodes to a neighbour value
     arbitration_id, data = FAST.encode_feedback_compact(Feedback(1, 1.0, 0.0, 0.0, 0.0, 5))
     flipped = bytes([data[0] ^ 0x10]) + data[1:]  # bit 4: the LSB of LinkPosition
-    assert FAST.decode(arbitration_id, flipped).q_rad == pytest.approx(1.0 + 5e-5, abs=1e-12)
+    assert FAST.decode(arbitration_id, flipped).q_rad == pytest.approx(1.0 + 4e-6, abs=1e-12)
     assert REFERENCE.decode(arbitration_id, flipped) == FAST.decode(arbitration_id, flipped)
     assert data[0] & 0x0F == 5  # the alive counter is the low nibble of byte 0
 
@@ -187,12 +188,11 @@ torque = grid(-(1 << 18), (1 << 18) - 1, 0.002)
 limit = grid(0, (1 << 18) - 1, 0.002)
 position = grid(-(1 << 23), (1 << 23) - 1, 2e-06)
 velocity = grid(-(1 << 19), (1 << 19) - 1, 5e-05)
-compact_position = grid(-(1 << 17), (1 << 17) - 1, 5e-05)
-compact_velocity = grid(-(1 << 11), (1 << 11) - 1, 0.005)
 # motor values are sent as r*qm with r = 0.5 (exact in binary), so qm = wire / 0.5 stays on the grid
 compact_feedback = st.builds(
-    Feedback, nodes, compact_position, compact_velocity, compact_position.map(lambda x: x / 0.5),
-    compact_velocity.map(lambda x: x / 0.5), counters)
+    Feedback, nodes, grid(-(1 << 20), (1 << 20) - 1, 4e-06), grid(-(1 << 15), (1 << 15) - 1, 0.0002),
+    grid(-(1 << 12), (1 << 12) - 1, 0.001).map(lambda x: x / 0.5),
+    grid(-(1 << 9), (1 << 9) - 1, 0.02).map(lambda x: x / 0.5), counters)
 protected = st.one_of(
     st.builds(TorqueCommand, nodes, torque, st.booleans(), counters),
     st.builds(FeedbackLink, nodes, position, velocity, counters),
@@ -206,7 +206,7 @@ protected = st.one_of(
 anything = st.one_of(protected, compact_feedback, st.builds(Sync, st.integers(0, 255)))
 # physical ranges per layout (motor side with r = 0.5) and the worst-case quantisation error
 PHYSICAL = {
-    "compact": ((6.55, 10.23, 13.1, 20.4), (2.5e-5, 2.5e-3, 5e-5, 5e-3)),
+    "compact": ((4.19, 6.55, 8.19, 20.4), (2e-6, 1e-4, 1e-3, 2e-2)),
     "split": ((16.7, 26.2, 33.4, 52.4), (1e-6, 2.5e-5, 2e-6, 5e-5)),
 }
 PHYSICAL["fd"] = PHYSICAL["split"]
@@ -351,10 +351,12 @@ class TestRejected:
         TorqueLimitConfig(1, -0.01, 0), TorqueLimitAck(1, LimitResult.ACCEPTED, 524.3, 0),
         DriveCounters(1, 2**24, 0, 0, 0), DriveCounters(1, -1, 0, 0, 0), DriveCounters(1, 0, 4096, 0, 0),
         DriveStatus(1, 3, FaultCode.NONE, False, False, 0.0, 0.0, 0), Sync(-1),
-        # compact (r = 0.5): +-6.5536 rad and +-10.24 rad/s on the wire
-        Feedback(1, 6.554, 0.0, 0.0, 0.0, 0), Feedback(1, -6.5537, 0.0, 0.0, 0.0, 0),
-        Feedback(1, 0.0, 10.236, 0.0, 0.0, 0), Feedback(1, 0.0, -10.241, 0.0, 0.0, 0),
-        Feedback(1, 0.0, 0.0, 2 * 6.554, 0.0, 0), Feedback(1, 0.0, 0.0, 0.0, 2 * -10.241, 0),
+        # compact (r = 0.5): wire ranges [-4.194304, 4.1943] rad, [-6.5536, 6.5534] rad/s,
+        # [-4.096, 4.095] rad, [-10.24, 10.22] rad/s
+        Feedback(1, 4.19431, 0.0, 0.0, 0.0, 0), Feedback(1, -4.19431, 0.0, 0.0, 0.0, 0),
+        Feedback(1, 0.0, 6.5535, 0.0, 0.0, 0), Feedback(1, 0.0, -6.5537, 0.0, 0.0, 0),
+        Feedback(1, 0.0, 0.0, 2 * 4.0951, 0.0, 0), Feedback(1, 0.0, 0.0, 2 * -4.0961, 0.0, 0),
+        Feedback(1, 0.0, 0.0, 0.0, 2 * 10.221, 0), Feedback(1, 0.0, 0.0, 0.0, 2 * -10.241, 0),
     ])
     def test_out_of_range(self, codec: DriveCodec, message) -> None:
         with pytest.raises(OutOfRangeError):
@@ -382,9 +384,9 @@ class TestRejected:
 
 def test_compact_range_errors_name_field_and_limits() -> None:
     # fast path only: the cantools backend passes cantools' own wording through
-    expected = r"FeedbackCompact_N1\.LinkVelocity: expected -10\.24 <= value <= 10\.235 rad/s, found 10\.3"
+    expected = r"FeedbackCompact_N1\.LinkVelocity: expected -6\.5536 <= value <= 6\.5534 rad/s, found 7\.0"
     with pytest.raises(OutOfRangeError, match=expected):
-        FAST.encode(Feedback(1, 0.0, 10.3, 0.0, 0.0, 0))
+        FAST.encode(Feedback(1, 0.0, 7.0, 0.0, 0.0, 0))
 
 
 def test_errors_are_value_errors_with_one_line_messages() -> None:
@@ -452,8 +454,10 @@ def test_default_database_is_the_packaged_dbc() -> None:
     ("SG_ LinkPosition : 12|24@1-", "SG_ LinkPosition : 12|23@1-", "LinkPosition"),
     ("BO_ 128 Sync: 1", "BO_ 129 Sync: 1", "0x080"),
     ("BO_ 128 Sync: 1", "BO_ 128 Sync: 2", "Sync: expected DLC 1"),
-    ("SG_ LinkVelocity : 22|12@1- (0.005,0)", "SG_ LinkVelocity : 22|12@1- (0.004,0)",
+    ("SG_ LinkVelocity : 25|16@1- (0.0002,0)", "SG_ LinkVelocity : 25|16@1- (0.0001,0)",
      "FeedbackCompact_N1.LinkVelocity"),
+    ("SG_ MotorVelocityLink : 54|10@1-", "SG_ MotorVelocityLink : 54|9@1-",
+     "FeedbackCompact_N1.MotorVelocityLink"),
     ("SG_ Counter : 0|4@1+ (1,0) [0|14]", "SG_ Counter : 0|4@1+ (1,0) [0|15]", "FeedbackCompact_N1.Counter"),
 ])
 def test_layout_drift_from_dbc_is_detected(tmp_path: Path, old: str, new: str, problem: str) -> None:

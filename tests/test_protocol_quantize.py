@@ -25,7 +25,7 @@ CODEC = DriveCodec(gear_ratio=RATIO_BY_NODE)  # compact
 CODEC_SPLIT = DriveCodec(gear_ratio=RATIO_BY_NODE, feedback_layout="split")
 CODEC_FD = DriveCodec(gear_ratio=0.01, fd=True)
 # (link-side limit of q and of qd) per layout, slightly inside the wire range
-LIMITS = {"compact": (6.55, 10.23), "split": (16.7, 26.2)}
+LIMITS = {"compact": ((4.19, 6.55), (4.09, 10.2)), "split": ((16.7, 26.2), (16.7, 26.2))}
 
 
 def decode_feedback(codec: DriveCodec, feedback: Feedback) -> Feedback:
@@ -43,11 +43,11 @@ unit = st.floats(-0.999, 0.999)
 )
 def test_feedback_quantisation_is_bitwise_encode_decode(layout: str, rows) -> None:
     codec = CODEC if layout == "compact" else CODEC_SPLIT
-    q_limit, qd_limit = LIMITS[layout]
+    (q_limit, qd_limit), (qm_limit, qmd_limit) = LIMITS[layout]  # link side; motor link-referred
     ratio = np.array([RATIOS[i] for i, *_ in rows])
     q, qd = np.array([r[1] for r in rows]) * q_limit, np.array([r[2] for r in rows]) * qd_limit
-    qm = np.array([r[3] for r in rows]) * q_limit / ratio  # motor side: up to 100 * q_limit for r = 0.01
-    qmd = np.array([r[4] for r in rows]) * qd_limit / ratio
+    qm = np.array([r[3] for r in rows]) * qm_limit / ratio  # motor side: up to 100 * qm_limit for r = 0.01
+    qmd = np.array([r[4] for r in rows]) * qmd_limit / ratio
     quantized = quantize_feedback(q, qd, qm, qmd, ratio, layout=layout)
     for j, (index, *_) in enumerate(rows):
         decoded = decode_feedback(codec, Feedback(index + 1, q[j], qd[j], qm[j], qmd[j], 0))
@@ -76,17 +76,18 @@ def test_torque_quantisation_is_bitwise_encode_decode(values) -> None:
 
 
 def test_resolution_and_half_even_rounding() -> None:
-    # independent expectation: split/FD steps of 2e-6 rad / 5e-5 rad/s, compact steps of 5e-5 rad /
-    # 5e-3 rad/s, 0.002 N·m; ties go to even
+    # independent expectation: split/FD steps of 2e-6 rad / 5e-5 rad/s, compact steps of 4e-6 rad /
+    # 2e-4 rad/s (link) and 1e-3 rad / 2e-2 rad/s (r * motor), 0.002 N·m; ties go to even
     assert quantize_torque(0.003)[()] == pytest.approx(0.004)  # 1.5 steps -> 2
     assert quantize_torque(0.001)[()] == 0.0  # 0.5 steps -> 0
     q, qd, qm, qmd = quantize_feedback(0.9e-6, 7.6e-5, 1.0, 0.0, 0.01, layout="split")
     assert q == 0.0 and qd == pytest.approx(1e-4) and qm == pytest.approx(1.0) and qmd == 0.0
     # compact; (k + 0.5) * step divides back to exactly k + 0.5 for these k
-    q, qd, qm, qmd = quantize_feedback(1.5 * 5e-5, 1.5 * 0.005, 2.5 * 5e-5, 0.5 * 0.005)
-    assert (q, qd, qm, qmd) == pytest.approx((1e-4, 0.01, 1e-4, 0.0), abs=1e-15)
-    q, qd, _, _ = quantize_feedback(0.5 * 5e-5, 2.6e-3, 0.0, 0.0)
-    assert q == 0.0 and qd == pytest.approx(0.005)
+    q, qd, qm, qmd = quantize_feedback(1.5 * 4e-6, 1.5 * 2e-4, 2.5 * 1e-3, 0.5 * 0.02)
+    assert (q, qd, qm, qmd) == pytest.approx((8e-6, 4e-4, 2e-3, 0.0), abs=1e-15)
+    q, qd, qm, qmd = quantize_feedback(0.5 * 4e-6, 1.1e-4, 0.0151, 0.031, gear_ratio=0.5)
+    assert q == 0.0 and qd == pytest.approx(2e-4)
+    assert qm == pytest.approx(0.016) and qmd == pytest.approx(0.04)  # wire 0.00755 -> 0.008, 0.0155 -> 0.02
     assert quantize_torque_limit(50.0001)[()] == pytest.approx(50.0)
 
 
@@ -98,10 +99,10 @@ def test_rejects_like_the_encoder() -> None:
     with pytest.raises(OutOfRangeError, match="MotorPositionLink"):
         quantize_feedback(0.0, 0.0, 2000.0, 0.0, 0.01, layout="split")  # 20 rad link-referred
     with pytest.raises(OutOfRangeError, match="MotorPositionLink"):
-        quantize_feedback(0.0, 0.0, 700.0, 0.0, 0.01)  # 7 rad link-referred: beyond compact's 6.55 rad
+        quantize_feedback(0.0, 0.0, 420.0, 0.0, 0.01)  # 4.2 rad link-referred: beyond compact's 4.095 rad
     with pytest.raises(OutOfRangeError, match="LinkVelocity"):
-        quantize_feedback(0.0, 11.0, 0.0, 0.0)
-    assert quantize_feedback(0.0, 11.0, 0.0, 0.0, layout="split")[1] == pytest.approx(11.0)
+        quantize_feedback(0.0, 7.0, 0.0, 0.0)
+    assert quantize_feedback(0.0, 7.0, 0.0, 0.0, layout="split")[1] == pytest.approx(7.0)
     with pytest.raises(NonFiniteError):
         quantize_feedback(0.0, 0.0, 0.0, np.inf)
     with pytest.raises(ValueError, match="layout: expected one of"):

@@ -217,7 +217,7 @@ class DriveCodec:
         gear_ratio       r per node (mapping node_id -> r) or one r for all; the wire carries motor
                          quantities referred to the link side (r*qm, r*qmd); both ends must use the same r
         feedback_layout  how ``encode_feedback`` sends a Feedback (None = "compact"):
-                         "compact"  one 8-byte FeedbackCompact per joint (classic CAN, no CRC, 5e-5 rad)
+                         "compact"  one 8-byte FeedbackCompact per joint (classic CAN, no CRC, q 4e-6 rad)
                          "split"    FeedbackLink + FeedbackMotor (classic CAN, E2E, 2e-6 rad)
                          "fd"       one 16-byte FeedbackFD (CAN FD, E2E, 2e-6 rad)
         fd               older spelling: True means feedback_layout="fd"; contradicting the layout is

@@ -79,8 +79,12 @@ TORQUE_NM = dict(scale=0.002, minimum=-524.288, maximum=524.286)
 TORQUE_LIMIT_NM = dict(scale=0.002, minimum=0, maximum=524.286)
 POSITION_RAD = dict(scale=2e-06, minimum=-16.777216, maximum=16.777214)  # 24 bit (split, FD)
 VELOCITY_RAD_S = dict(scale=5e-05, minimum=-26.2144, maximum=26.21435)  # 20 bit (split, FD)
-COMPACT_POSITION_RAD = dict(scale=5e-05, minimum=-6.5536, maximum=6.55355)  # 18 bit
-COMPACT_VELOCITY_RAD_S = dict(scale=0.005, minimum=-10.24, maximum=10.235)  # 12 bit
+# FeedbackCompact: the controller amplifies noise on the link state far more than on the motor state
+# (docs/protocol.md, "Why these ranges and resolutions"), so the link values get most of the 60 bits
+COMPACT_LINK_POSITION_RAD = dict(scale=4e-06, minimum=-4.194304, maximum=4.1943)  # 21 bit
+COMPACT_LINK_VELOCITY_RAD_S = dict(scale=0.0002, minimum=-6.5536, maximum=6.5534)  # 16 bit
+COMPACT_MOTOR_POSITION_RAD = dict(scale=0.001, minimum=-4.096, maximum=4.095)  # 13 bit, r*qm
+COMPACT_MOTOR_VELOCITY_RAD_S = dict(scale=0.02, minimum=-10.24, maximum=10.22)  # 10 bit, r*qmd
 SYNC_MODULUS = 256  # Sync carries k mod 256 (CiA 301 SYNC counter byte)
 
 SYNC = MessageSpec(
@@ -168,10 +172,10 @@ FEEDBACK_COMPACT = MessageSpec(
     8,
     False,
     (
-        FieldSpec("LinkPosition", 4, 18, True, **COMPACT_POSITION_RAD),
-        FieldSpec("LinkVelocity", 22, 12, True, **COMPACT_VELOCITY_RAD_S),
-        FieldSpec("MotorPositionLink", 34, 18, True, **COMPACT_POSITION_RAD),
-        FieldSpec("MotorVelocityLink", 52, 12, True, **COMPACT_VELOCITY_RAD_S),
+        FieldSpec("LinkPosition", 4, 21, True, **COMPACT_LINK_POSITION_RAD),
+        FieldSpec("LinkVelocity", 25, 16, True, **COMPACT_LINK_VELOCITY_RAD_S),
+        FieldSpec("MotorPositionLink", 41, 13, True, **COMPACT_MOTOR_POSITION_RAD),
+        FieldSpec("MotorVelocityLink", 54, 10, True, **COMPACT_MOTOR_VELOCITY_RAD_S),
     ),
     crc=False,
     counter_start=0,

@@ -57,8 +57,8 @@ def quantize_feedback(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Feedback (q, qd, qm, qmd) as the controller decodes it; ``gear_ratio`` r broadcasts (per joint).
 
-    ``layout`` is the codec's feedback layout: "compact" (5e-5 rad, 5e-3 rad/s) or "split"/"fd"
-    (2e-6 rad, 5e-5 rad/s; the two are identical).
+    ``layout`` is the codec's feedback layout: "compact" (q 4e-6 rad, qd 2e-4 rad/s, r*qm 1e-3 rad,
+    r*qmd 2e-2 rad/s) or "split"/"fd" (2e-6 rad, 5e-5 rad/s for both; the two are identical).
     """
     try:
         fields = _FIELDS[layout]
