@@ -75,8 +75,8 @@ class DriveSpec(_Strict):
     feedback_layout: Literal["split", "compact", "fd"] = Field(
         "split",
         description="split: link + motor classic frames at the resolution the paper's gains need; "
-        "compact: one 8-byte classic frame per joint, coarser (the paper loop chatters on it); "
-        "fd: one 16-byte CAN FD frame at split resolution (docs/protocol.md)",
+        "compact: one 8-byte classic frame per joint, coarse motor side (meets the bus-load goal, "
+        "noisier torque); fd: one 16-byte CAN FD frame at split resolution (docs/protocol.md)",
     )
     gear_ratio: list[PositiveFloat] | None = Field(
         None, description="r per joint for the wire's link-referred motor values; default: the plant's r[i]"
