@@ -126,11 +126,10 @@ def _cmd_host(args: argparse.Namespace) -> int:
 
 
 def _register_compare(subparsers: argparse._SubParsersAction) -> None:
-    try:
-        from bridge import compare
-    except ImportError:  # compare lands with the reproduction work
-        return
+    from bridge import compare, gateway
+
     compare.register(subparsers)
+    gateway.register(subparsers)
 
 
 def user_errors() -> tuple[type[BaseException], ...]:
