@@ -129,6 +129,14 @@ class FmuPlant:
     def has_variable(self, name: str) -> bool:
         return name in self._by_name
 
+    def output_values(self) -> list[float]:
+        """The outputs as one flat list: q, qd, qm, qmd (n_joint each), then tau_applied if mapped.
+
+        The per-cycle path (bridge.sides) reads this instead of :meth:`outputs`: a list slice is
+        cheaper than numpy arrays for a few joints, and the floats are the same.
+        """
+        return self._stepper.get_outputs()[:]
+
     def outputs(self) -> PlantOutputs:
         values = np.array(self._stepper.get_outputs(), dtype=float)
         n = self.n_joint

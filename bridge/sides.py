@@ -47,6 +47,7 @@ from bridge.protocol import (
 from bridge.protocol import layout as protocol_layout
 from bridge.records import ColumnRecorder, joint_columns
 from bridge.transport import Frame
+from bridge.transport.frame import trusted_frame
 from controller import Controller, Measurement
 
 #: Commands are clipped to what the wire can carry (TorqueCommand.Torque range); the drive then
@@ -107,12 +108,19 @@ _STREAM_OF_FUNCTION = {
 }
 
 
+#: isinstance tuples built once (``A | B`` in a hot isinstance call builds a union object per call).
+_FEEDBACK_TYPES = (FeedbackLink, FeedbackMotor, Feedback)
+_LINK_TYPES = (FeedbackLink, Feedback)
+_MOTOR_TYPES = (FeedbackMotor, Feedback)
+
+
 def _stream_of_id(arbitration_id: int) -> str:
     return _STREAM_OF_FUNCTION.get(arbitration_id >> 7, "unknown")
 
 
 def _to_frames(codec_frames: list[tuple[int, bytes]], fd: bool) -> list[Frame]:
-    return [Frame(arbitration_id, data, is_fd=fd and len(data) > 8) for arbitration_id, data in codec_frames]
+    # The codec's ids and DLCs are valid by construction: skip Frame's checks (hot path).
+    return [trusted_frame(frame_id, data, fd and len(data) > 8) for frame_id, data in codec_frames]
 
 
 def make_codec(node_ids: list[int], gear_ratios: list[float], feedback_layout: str) -> DriveCodec:
@@ -176,23 +184,27 @@ class DriveSide:
             + joint_columns("d_motor", n),
             capacity=4096,
         )
-        self._outputs = plant.outputs()
+        # The plant's outputs as one flat list (q, qd, qm, qmd, n each): cheaper than numpy per cycle.
+        self._values = plant.output_values()
 
     # ---- what the plant looks like now -------------------------------------------------------
     def measurement(self) -> Measurement:
         """The exact plant state at the start of the current cycle (no wire quantization)."""
-        out = self._outputs
-        return Measurement(q=out.q, qd=out.qd, qm=out.qm, qmd=out.qmd)
+        values, n = self._values, self.n
+        return Measurement(
+            q=np.array(values[0:n]),
+            qd=np.array(values[n : 2 * n]),
+            qm=np.array(values[2 * n : 3 * n]),
+            qmd=np.array(values[3 * n : 4 * n]),
+        )
 
     def cycle_frames(self, now: float = 0.0) -> list[Frame]:
         """Feedback for every joint, a status every ``status_divider`` cycles, then Sync(k)."""
-        out = self._outputs
+        values, n = self._values, self.n
         counter = counter_for_cycle(self.cycle)
         frames: list[Frame] = []
         for i, node in enumerate(self.node_ids):
-            feedback = Feedback(
-                node, float(out.q[i]), float(out.qd[i]), float(out.qm[i]), float(out.qmd[i]), counter
-            )
+            feedback = Feedback(node, values[i], values[n + i], values[2 * n + i], values[3 * n + i], counter)
             try:
                 encoded = self.codec.encode_feedback(feedback)
             except FrameError as exc:
@@ -246,10 +258,10 @@ class DriveSide:
     # ---- what comes back -----------------------------------------------------------------------
     def on_frame(self, frame: Frame, now: float = 0.0, lockstep: bool = True) -> list[Frame]:
         """Handle one received frame; returns frames to send back (acknowledgements)."""
-        stream = _stream_of_id(frame.arbitration_id)
         try:
             message = self.codec.decode(frame.arbitration_id, frame.data)
         except FrameError as exc:
+            stream = _stream_of_id(frame.arbitration_id)
             self.stats.count_error(exc)
             if stream in self.stats.streams:
                 self.stats.streams[stream].corrupted += 1
@@ -332,24 +344,19 @@ class DriveSide:
         if lockstep:
             # In lockstep every cycle expects exactly one command per joint.
             self.stats.streams["command"].lost += self._have_command.count(False)
-        torques = np.empty(n)
-        for i, unit in enumerate(self.units):
-            torques[i] = unit.torque_for_step(self.time)
+        time_s = self.time
+        torques = [unit.torque_for_step(time_s) for unit in self.units]
         d_link = d_motor = None
         if self.disturbance is not None:
             link_inertia, motor_inertia = self.disturbance_inertia
             d_link, d_motor = self.disturbance.torques(self.time, link_inertia, motor_inertia)
             d_link = d_link * self.disturbance_scale
             d_motor = d_motor * self.disturbance_scale
-        out = self._outputs
         self.record.append(
             [self.cycle, self.time, now]
-            + out.q.tolist()
-            + out.qd.tolist()
-            + out.qm.tolist()
-            + out.qmd.tolist()
+            + self._values[: 4 * n]
             + self._command_for_cycle
-            + torques.tolist()
+            + torques
             + [float(u.saturated) for u in self.units]
             + [float(u.state) for u in self.units]
             + (d_link.tolist() if d_link is not None else [0.0] * n)
@@ -364,13 +371,8 @@ class DriveSide:
             raise
         self.cycle += 1
         self.time = self.plant.time
-        self._outputs = self.plant.outputs()
-        if not (
-            np.all(np.isfinite(self._outputs.q))
-            and np.all(np.isfinite(self._outputs.qm))
-            and np.all(np.isfinite(self._outputs.qd))
-            and np.all(np.isfinite(self._outputs.qmd))
-        ):
+        self._values = self.plant.output_values()
+        if not all(map(math.isfinite, self._values[: 4 * n])):
             self.fault = f"plant state became non-finite at t={self.time:.6f} s"
             raise PlantStepError(self.fault)
         if lockstep:
@@ -425,13 +427,14 @@ class ControllerSide:
         self.drive_state: dict[int, DriveState] = {}
         self.drive_fault: dict[int, FaultCode] = {}
         n = self.n
-        self._q = np.full(n, math.nan)
-        self._qd = np.full(n, math.nan)
-        self._qm = np.full(n, math.nan)
-        self._qmd = np.full(n, math.nan)
+        # Plain lists, not numpy: per-element writes and reads of a few joints are the hot path.
+        self._q = [math.nan] * n
+        self._qd = [math.nan] * n
+        self._qm = [math.nan] * n
+        self._qmd = [math.nan] * n
         self._link_counter = [-1] * n
         self._motor_counter = [-1] * n
-        self._feedback_at = np.zeros(n)
+        self._feedback_at = [0.0] * n
         self._link_rx = [E2EReceiver(f"FeedbackLink_N{node}") for node in node_ids]
         self._motor_rx = [E2EReceiver(f"FeedbackMotor_N{node}") for node in node_ids]
         self.last_sync_cycle: int | None = None
@@ -473,15 +476,15 @@ class ControllerSide:
         return len(self.acknowledged) == self.n
 
     def on_frame(self, frame: Frame, now: float = 0.0) -> list[Frame]:
-        stream = _stream_of_id(frame.arbitration_id)
         try:
             message = self.codec.decode(frame.arbitration_id, frame.data)
         except FrameError as exc:
+            stream = _stream_of_id(frame.arbitration_id)
             self.stats.count_error(exc)
             if stream in self.stats.streams:
                 self.stats.streams[stream].corrupted += 1
             return []
-        if isinstance(message, FeedbackLink | FeedbackMotor | Feedback):
+        if isinstance(message, _FEEDBACK_TYPES):
             self._on_feedback(message, now)
             if self._pending_cycle is not None:
                 return self._serve_pending(now)
@@ -504,7 +507,7 @@ class ControllerSide:
             return
         stats = self.stats.streams["feedback"]
         stats.received += 1
-        if isinstance(message, FeedbackLink | Feedback):
+        if isinstance(message, _LINK_TYPES):
             check = self._link_rx[index].check(message.counter)
             stats.lost += check.lost
             if check.usable:
@@ -512,7 +515,7 @@ class ControllerSide:
                 self._qd[index] = message.qd_rad_s
                 self._link_counter[index] = message.counter
                 self._feedback_at[index] = now
-        if isinstance(message, FeedbackMotor | Feedback):
+        if isinstance(message, _MOTOR_TYPES):
             check = self._motor_rx[index].check(message.counter)
             stats.lost += check.lost
             if check.usable:
@@ -543,9 +546,8 @@ class ControllerSide:
 
     def _feedback_complete(self, k: int) -> bool:
         expected = counter_for_cycle(k)
-        return all(c == expected for c in self._link_counter) and all(
-            c == expected for c in self._motor_counter
-        )
+        n = self.n
+        return self._link_counter.count(expected) == n and self._motor_counter.count(expected) == n
 
     def _serve_pending(self, now: float) -> list[Frame]:
         """Answer the pending cycle once both its Sync and all its feedback are in (any order)."""
@@ -554,21 +556,18 @@ class ControllerSide:
             return []
         self._pending_cycle = None
         if now:
-            age = float(np.max(now - self._feedback_at)) * 1e6
+            age = max([now - at for at in self._feedback_at]) * 1e6
             self.feedback_age_us.append(age)
         else:
             age = 0.0
-        measurement = Measurement(
-            q=self._q.copy(), qd=self._qd.copy(), qm=self._qm.copy(), qmd=self._qmd.copy()
-        )
-        torques = self.compute(k, measurement, now, age)
+        measurement = Measurement(q=self._q[:], qd=self._qd[:], qm=self._qm[:], qmd=self._qmd[:])
+        torques = self._compute_values(k, measurement, now, age)
         counter = counter_for_cycle(k)
-        frames = []
-        for i, node in enumerate(self.node_ids):
-            frames += _to_frames(
-                [self.codec.encode_torque_command(TorqueCommand(node, float(torques[i]), True, counter))],
-                False,
-            )
+        encode = self.codec.encode_torque_command
+        frames = _to_frames(
+            [encode(TorqueCommand(node, torques[i], True, counter)) for i, node in enumerate(self.node_ids)],
+            False,
+        )
         self.stats.streams["command"].sent += self.n
         return frames
 
@@ -576,13 +575,22 @@ class ControllerSide:
         self, k: int, measurement: Measurement, now: float = 0.0, feedback_age_us: float = 0.0
     ) -> np.ndarray:
         """Torque for cycle k (N·m), clipped to the wire range; records the controller's row."""
+        return np.array(self._compute_values(k, measurement, now, feedback_age_us))
+
+    def _compute_values(
+        self, k: int, measurement: Measurement, now: float = 0.0, feedback_age_us: float = 0.0
+    ) -> list[float]:
+        """:meth:`compute` as a list of floats (the per-cycle path: no numpy for a few joints)."""
         t = k * self.dt
         u = self.controller.step(t, measurement, self.dt)
-        if not np.all(np.isfinite(u)):
-            raise FloatingPointError(f"controller produced a non-finite torque {u.tolist()} at t={t:.6f} s")
-        clipped = np.clip(u, -WIRE_TORQUE_MAX_NM, WIRE_TORQUE_MAX_NM)
-        self.clipped_commands += int(np.count_nonzero(clipped != u))
-        self.record.append([k, t, now, feedback_age_us, *self.controller.log_values(), *clipped.tolist()])
+        u = u.tolist() if isinstance(u, np.ndarray) else [float(value) for value in u]
+        if not all(map(math.isfinite, u)):
+            raise FloatingPointError(f"controller produced a non-finite torque {u} at t={t:.6f} s")
+        high, low = WIRE_TORQUE_MAX_NM, -WIRE_TORQUE_MAX_NM
+        clipped = [high if value > high else (low if value < low else value) for value in u]
+        if clipped != u:
+            self.clipped_commands += sum(1 for a, b in zip(clipped, u, strict=True) if a != b)
+        self.record.append([k, t, now, feedback_age_us, *self.controller.log_values(), *clipped])
         if self.record_theta:
             diag = self.controller.diagnostics
             self.theta1.append(diag.theta1.copy())

@@ -65,3 +65,49 @@ class Frame:
                 raise FrameError(f"CAN FD data length {length} is not one of {sorted(FD_DATA_LENGTHS)}")
         elif length > CLASSIC_MAX_DATA:
             raise FrameError(f"classic CAN data length {length} > 8 (set is_fd=True for CAN FD)")
+
+
+_new_frame = object.__new__
+_set_id, _set_data, _set_fd, _set_extended, _set_timestamp = (
+    getattr(Frame, name).__set__ for name in Frame.__dataclass_fields__
+)
+
+
+def trusted_frame(
+    arbitration_id: int,
+    data: bytes,
+    is_fd: bool = False,
+    is_extended_id: bool = False,
+    timestamp: float = 0.0,
+) -> Frame:
+    """A :class:`Frame` WITHOUT the constructor's checks, for content already known to be valid.
+
+    For the hot paths only: frames the protocol codec just encoded (ids from the layout, DLCs of
+    the message table) and copies of existing frames. It sets the same slots the generated
+    ``__init__`` sets (through the slots' descriptors), so the result equals ``Frame(...)`` of the same
+    content; it just skips ~2 µs of validation and ``object.__setattr__`` per frame. Anything that came
+    from outside the process (a bus, the network) must go through ``Frame(...)`` or :func:`checked_frame`.
+    """
+    frame = _new_frame(Frame)
+    _set_id(frame, arbitration_id)
+    _set_data(frame, data)
+    _set_fd(frame, is_fd)
+    _set_extended(frame, is_extended_id)
+    _set_timestamp(frame, timestamp)
+    return frame
+
+
+def checked_frame(
+    arbitration_id: int, data: bytes, is_fd: bool, is_extended_id: bool, timestamp: float
+) -> Frame:
+    """``Frame(...)`` for received content: the common valid case checked inline, anything else
+    (wrong types, out-of-range id, bad length) handed to the full constructor so it raises the same
+    :class:`FrameError` with the same message."""
+    if (
+        type(data) is bytes
+        and type(arbitration_id) is int
+        and 0 <= arbitration_id <= (EXTENDED_ID_MAX if is_extended_id else STANDARD_ID_MAX)
+        and (len(data) in FD_DATA_LENGTHS if is_fd else len(data) <= CLASSIC_MAX_DATA)
+    ):
+        return trusted_frame(arbitration_id, data, bool(is_fd), bool(is_extended_id), timestamp)
+    return Frame(arbitration_id, data, is_fd=is_fd, is_extended_id=is_extended_id, timestamp=timestamp)
