@@ -436,3 +436,20 @@ def test_keys_the_gateway_subscribes_are_the_controller_messages() -> None:
                     "fjr/fjr/n2/torque_command", "fjr/fjr/n2/torque_limit_config"]  # fmt: skip
     assert key_map.key_for(layout.SYNC.arbitration_id(0)) == "fjr/fjr/all/sync"
     assert SYNC_ID in receive_ids(ROLE_CONTROLLER, NODES)
+
+
+def test_register_adds_the_gateway_subcommand() -> None:
+    import argparse
+
+    from bridge.gateway import cmd_gateway, register
+
+    parser = argparse.ArgumentParser(prog="fjr")
+    register(parser.add_subparsers(dest="command", required=True))
+    argv = ["gateway", "s.toml", "--can-interface", "socketcan", "--can-channel", "can0",
+            "--zenoh-connect", "tcp/127.0.0.1:7447", "--zenoh-connect", "tcp/127.0.0.1:7448",
+            "--duration", "2.5"]  # fmt: skip
+    args = parser.parse_args(argv)
+    assert args.handler is cmd_gateway
+    assert (args.scenario, args.can_interface, args.can_channel) == ("s.toml", "socketcan", "can0")
+    assert args.zenoh_connect == ["tcp/127.0.0.1:7447", "tcp/127.0.0.1:7448"] and args.zenoh_listen is None
+    assert (args.duration, args.idle_timeout, args.drive_silence, args.out) == (2.5, None, 2.0, ".")
