@@ -81,7 +81,9 @@ def _print_summary(summary: dict) -> None:
 
     def fmt(values: object) -> str:
         if isinstance(values, list):
-            return " / ".join(f"{v:.4g}" for v in values)
+            return " / ".join(fmt(v) for v in values)
+        if values is None:
+            return "–"
         return f"{values:.4g}" if isinstance(values, float) else str(values)
 
     lines = [

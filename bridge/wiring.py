@@ -20,7 +20,8 @@ ROLE_CONTROLLER = "controller"
 
 
 def _snake(name: str) -> str:
-    return re.sub(r"(?<!^)(?=[A-Z])", "_", name).lower()
+    # FeedbackLink -> feedback_link, FeedbackFD -> feedback_fd (an acronym stays one word).
+    return re.sub(r"(?<=[a-z0-9])(?=[A-Z])", "_", name).lower()
 
 
 class DriveKeyMap:
