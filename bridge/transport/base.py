@@ -13,12 +13,12 @@ import threading
 import time
 from abc import ABC, abstractmethod
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from types import TracebackType
 from typing import Self
 
 from bridge.transport.errors import TransportError
-from bridge.transport.frame import Frame
+from bridge.transport.frame import Frame, trusted_frame
 
 #: Called with (frame, is_rx) for every frame sent (is_rx=False) or received (is_rx=True).
 FrameObserver = Callable[[Frame, bool], None]
@@ -75,7 +75,10 @@ class Transport(ABC):
         self._send(frame)
         self._sent += 1
         if self._observers:
-            stamped = replace(frame, timestamp=time.monotonic())
+            # A copy of a valid frame: no need for dataclasses.replace's re-validation.
+            stamped = trusted_frame(
+                frame.arbitration_id, frame.data, frame.is_fd, frame.is_extended_id, time.monotonic()
+            )
             for observer in self._observers:
                 observer(stamped, False)
 

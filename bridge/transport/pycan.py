@@ -11,6 +11,15 @@ loopback on, so a bus receives its *own* frames even with ``receive_own_messages
 sends with a per-transport token in the ``channel`` field (which python-can's msgpack
 wire format carries) and discards frames carrying its own token, so all interfaces
 behave like socketcan: you never receive what you sent.
+
+Receive fast paths (same frames, same wire; measured per received frame on the 2-core test machine):
+
+* ``receive_ids`` on the ``virtual`` and ``udp_multicast`` interfaces, which filter in Python anyway,
+  is checked here with one set lookup instead of python-can's loop over one filter dict per id.
+* ``udp_multicast``: datagrams are read from the bus's own socket (a duplicate of ``bus.fileno()``)
+  and decoded from python-can's msgpack wire format straight into a :class:`Frame`, skipping the
+  ``can.Message`` python-can would build (and, for our own echoes, throw away). The frame is sent by
+  python-can as before, so what goes on the wire is python-can's own encoding.
 """
 
 from __future__ import annotations
@@ -18,6 +27,8 @@ from __future__ import annotations
 import importlib
 import inspect
 import os
+import select
+import socket
 import time
 import uuid
 from collections.abc import Iterable
@@ -27,7 +38,12 @@ import can
 
 from bridge.transport.base import Transport
 from bridge.transport.errors import TransportError
-from bridge.transport.frame import EXTENDED_ID_MAX, STANDARD_ID_MAX, Frame
+from bridge.transport.frame import EXTENDED_ID_MAX, STANDARD_ID_MAX, Frame, checked_frame
+
+#: Interfaces whose python-can backend applies ``can_filters`` in Python (no kernel/driver filter).
+SOFTWARE_FILTERED = frozenset({"virtual", "udp_multicast"})
+#: python-can's udp_multicast datagrams are < 200 bytes; this is its own receive buffer size.
+_UDP_MAX_DATAGRAM = 4096
 
 #: Options accepted for every interface (consumed by can.BusABC / our own code).
 GENERIC_OPTIONS = frozenset({"can_filters"})
@@ -115,10 +131,16 @@ class PythonCanTransport(Transport):
                     f"{interface} interface does not take option(s) {', '.join(unknown)}"
                     f" (accepted: {', '.join(sorted(accepted_options(bus_class)))})"
                 )
+        # (id, is_extended) pairs accepted, when filtered here instead of by python-can.
+        self._accepted: frozenset[tuple[int, bool]] | None = None
         if receive_ids is not None:
             if "can_filters" in options:
                 raise TransportError(f"{interface}: give receive_ids or can_filters, not both")
-            options["can_filters"] = filters_for_ids(receive_ids)
+            filters = filters_for_ids(receive_ids)
+            if interface in SOFTWARE_FILTERED:
+                self._accepted = frozenset((f["can_id"], f["extended"]) for f in filters)
+            else:
+                options["can_filters"] = filters
         if interface == "udp_multicast" and channel is None:
             channel = UDP_MULTICAST_DEFAULT_GROUP
         super().__init__(interface, repr(channel))
@@ -137,6 +159,18 @@ class PythonCanTransport(Transport):
         except (can.CanError, OSError, ValueError, TypeError, NotImplementedError) as error:
             where = f"{interface} interface {channel!r}" if channel is not None else f"{interface} interface"
             raise TransportError(f"{where} not available: {error}") from error
+        self._udp_socket: socket.socket | None = None
+        if interface == "udp_multicast":
+            try:
+                self._udp_socket = socket.socket(fileno=os.dup(self.bus.fileno()))
+            except (OSError, AttributeError, ValueError):
+                self._udp_socket = None  # fall back to bus.recv
+            try:
+                import msgpack
+
+                self._unpack = msgpack.unpackb
+            except ImportError:  # python-can's udp_multicast cannot run without it anyway
+                self._udp_socket = None
 
     def _send(self, frame: Frame) -> None:
         message = can.Message(
@@ -153,6 +187,9 @@ class PythonCanTransport(Transport):
             raise TransportError(f"{self.interface} {self.channel!r} send failed: {error}") from error
 
     def _recv(self, timeout: float | None) -> Frame | None:
+        if self._udp_socket is not None:
+            return self._recv_udp(timeout)
+        accepted = self._accepted
         deadline = None if timeout is None else time.monotonic() + timeout
         remaining = timeout
         while True:
@@ -164,17 +201,65 @@ class PythonCanTransport(Transport):
                 return None
             arrival = time.monotonic()
             own_echo = self._echo_token is not None and message.channel == self._echo_token
-            if not own_echo and not message.is_error_frame and not message.is_remote_frame:
-                return Frame(
-                    arbitration_id=message.arbitration_id,
-                    data=bytes(message.data),
-                    is_fd=message.is_fd,
-                    is_extended_id=message.is_extended_id,
-                    timestamp=arrival,
+            if (
+                not own_echo
+                and not message.is_error_frame
+                and not message.is_remote_frame
+                and (accepted is None or (message.arbitration_id, message.is_extended_id) in accepted)
+            ):
+                return checked_frame(
+                    message.arbitration_id,
+                    bytes(message.data),
+                    message.is_fd,
+                    message.is_extended_id,
+                    arrival,
                 )
             if deadline is not None:
                 # keep polling (recv(0) returns None once the queue is empty)
                 remaining = max(0.0, deadline - arrival)
 
+    def _recv_udp(self, timeout: float | None) -> Frame | None:
+        """udp_multicast receive straight from the socket (see the module docstring)."""
+        sock = self._udp_socket
+        monotonic = time.monotonic
+        deadline = None if timeout is None else monotonic() + timeout
+        token, accepted, fd_bus = self._echo_token, self._accepted, self.fd
+        where = f"{self.interface} {self.channel!r} receive failed"
+        while True:
+            try:
+                datagram = sock.recv(_UDP_MAX_DATAGRAM, socket.MSG_DONTWAIT)
+            except BlockingIOError:
+                remaining = None if deadline is None else deadline - monotonic()
+                if remaining is not None and remaining <= 0:
+                    return None
+                try:
+                    select.select((sock,), (), (), remaining)
+                except (OSError, ValueError) as error:
+                    raise TransportError(f"{where}: {error}") from error
+                continue
+            except OSError as error:
+                raise TransportError(f"{where}: {error}") from error
+            arrival = monotonic()
+            try:
+                fields = self._unpack(datagram, raw=False)
+                if fields.get("channel") == token:
+                    continue  # our own frame, looped back by multicast
+                if fields.get("is_error_frame") or fields.get("is_remote_frame"):
+                    continue
+                is_fd = bool(fields.get("is_fd", False))
+                if is_fd and not fd_bus:
+                    continue  # python-can drops FD frames on a classic bus the same way
+                arbitration_id = fields["arbitration_id"]
+                extended = bool(fields.get("is_extended_id", True))  # can.Message's default
+                if accepted is not None and (arbitration_id, extended) not in accepted:
+                    continue
+                data = fields.get("data", b"")
+                data = data if type(data) is bytes else bytes(data)
+            except Exception as error:  # not python-can's wire format
+                raise TransportError(f"{where}: could not unpack received message ({error})") from error
+            return checked_frame(arbitration_id, data, is_fd, extended, arrival)
+
     def _close(self) -> None:
+        if self._udp_socket is not None:
+            self._udp_socket.close()
         self.bus.shutdown()
