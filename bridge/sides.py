@@ -158,6 +158,12 @@ class DriveSide:
         self.disturbance = disturbance
         self.disturbance_inertia = disturbance_inertia
         self.disturbance_scale = disturbance_scale
+        # Per-joint (1-D) inertias take the list path of the disturbance (same products, no numpy).
+        self._inertia_lists: tuple[list[float], list[float]] | None = None
+        if disturbance_inertia is not None and hasattr(disturbance, "torque_lists"):
+            link_inertia, motor_inertia = (np.asarray(x, dtype=float) for x in disturbance_inertia)
+            if link_inertia.shape == motor_inertia.shape == (self.n,):
+                self._inertia_lists = (link_inertia.tolist(), motor_inertia.tolist())
         self.cycle = 0
         self.time = plant.time
         self.stats = SideStats()
@@ -347,11 +353,16 @@ class DriveSide:
         time_s = self.time
         torques = [unit.torque_for_step(time_s) for unit in self.units]
         d_link = d_motor = None
-        if self.disturbance is not None:
+        if self._inertia_lists is not None:
+            link_inertia, motor_inertia = self._inertia_lists
+            d_link, d_motor = self.disturbance.torque_lists(
+                time_s, link_inertia, motor_inertia, self.disturbance_scale
+            )
+        elif self.disturbance is not None:
             link_inertia, motor_inertia = self.disturbance_inertia
             d_link, d_motor = self.disturbance.torques(self.time, link_inertia, motor_inertia)
-            d_link = d_link * self.disturbance_scale
-            d_motor = d_motor * self.disturbance_scale
+            d_link = (d_link * self.disturbance_scale).tolist()
+            d_motor = (d_motor * self.disturbance_scale).tolist()
         self.record.append(
             [self.cycle, self.time, now]
             + self._values[: 4 * n]
@@ -359,8 +370,8 @@ class DriveSide:
             + torques
             + [float(u.saturated) for u in self.units]
             + [float(u.state) for u in self.units]
-            + (d_link.tolist() if d_link is not None else [0.0] * n)
-            + (d_motor.tolist() if d_motor is not None else [0.0] * n)
+            + (d_link if d_link is not None else [0.0] * n)
+            + (d_motor if d_motor is not None else [0.0] * n)
         )
         try:
             self.plant.step(self.dt, torques, d_link, d_motor)

@@ -61,6 +61,10 @@ class HarmonicSignal:
         """Signal value per joint."""
         return np.array(self._eval(t, 0))
 
+    def value_list(self, t: float) -> list[float]:
+        """:meth:`value` as a float list (same numbers; for per-cycle callers)."""
+        return self._eval(t, 0)
+
     def first(self, t: float) -> np.ndarray:
         """First time derivative per joint."""
         return np.array(self._eval(t, 1))
@@ -132,6 +136,26 @@ class Disturbance:
         decoupled normalised plant D = I. The caller chooses; nothing is hidden here.
         """
         return _apply_inertia(link_inertia, self.d_link(t)), _apply_inertia(motor_inertia, self.d_motor(t))
+
+    def torque_lists(
+        self, t: float, link_inertia: Sequence[float], motor_inertia: Sequence[float], scale: float = 1.0
+    ) -> tuple[list[float], list[float]]:
+        """:meth:`torques` for PER-JOINT inertias (one number per joint) as float lists, times ``scale``.
+
+        The same products as the array version (elementwise, so bit-identical), without numpy; the
+        per-cycle path of the drive emulator. Inertia matrices need :meth:`torques`.
+        """
+        link = self.link.value_list(t)
+        motor = self.motor.value_list(t)
+        if len(link_inertia) != len(link) or len(motor_inertia) != len(motor):
+            raise ControllerError(
+                f"per-joint inertia must have {len(link)} entries, "
+                f"found {len(link_inertia)} (link) and {len(motor_inertia)} (motor)"
+            )
+        return (
+            [inertia * value * scale for inertia, value in zip(link_inertia, link, strict=True)],
+            [inertia * value * scale for inertia, value in zip(motor_inertia, motor, strict=True)],
+        )
 
 
 def _apply_inertia(inertia: np.ndarray, acceleration: np.ndarray) -> np.ndarray:
