@@ -368,10 +368,29 @@ class DriveCodec:
         )
 
     def _split_feedback(self, msg: Feedback) -> list[Frame]:
-        return [
-            self.encode_feedback_link(FeedbackLink(msg.node_id, msg.q_rad, msg.qd_rad_s, msg.counter)),
-            self.encode_feedback_motor(FeedbackMotor(msg.node_id, msg.qm_rad, msg.qmd_rad_s, msg.counter)),
-        ]
+        # same checks and order as encode_feedback_link + encode_feedback_motor, without building the
+        # two intermediate frozen dataclasses
+        link, motor, node = layout.FEEDBACK_LINK, layout.FEEDBACK_MOTOR, msg.node_id
+        link_frame = self._frame(
+            link,
+            node,
+            msg.counter,
+            (
+                _check_finite(link, node, "LinkPosition", msg.q_rad),
+                _check_finite(link, node, "LinkVelocity", msg.qd_rad_s),
+            ),
+        )
+        ratio = self.gear_ratio(node)
+        motor_frame = self._frame(
+            motor,
+            node,
+            msg.counter,
+            (
+                _check_finite(motor, node, "MotorPositionLink", msg.qm_rad) * ratio,
+                _check_finite(motor, node, "MotorVelocityLink", msg.qmd_rad_s) * ratio,
+            ),
+        )
+        return [link_frame, motor_frame]
 
     def encode_feedback(self, msg: Feedback) -> list[Frame]:
         """Encode a Feedback per ``feedback_layout``: one frame (compact, fd) or two (split)."""
