@@ -72,11 +72,11 @@ class DriveSpec(_Strict):
     torque_limit_nm: PositiveFloat = 50.0
     watchdog_ms: PositiveFloat = 20.0
     status_divider: Annotated[int, Field(ge=1, le=1000)] = 20
-    feedback_layout: Literal["split", "compact", "fd"] = Field(
-        "split",
-        description="split: link + motor classic frames at the resolution the paper's gains need; "
-        "compact: one 8-byte classic frame per joint, coarse motor side (meets the bus-load goal, "
-        "noisier torque); fd: one 16-byte CAN FD frame at split resolution (docs/protocol.md)",
+    feedback_layout: Literal["compact", "split", "fd"] = Field(
+        "compact",
+        description="compact: one 8-byte classic frame per joint (54 % of 1 Mbit/s for 2 joints at 1 kHz); "
+        "split: link + motor frames at finer resolution, less torque noise, 77 %; "
+        "fd: one 16-byte CAN FD frame at split resolution (docs/protocol.md)",
     )
     gear_ratio: list[PositiveFloat] | None = Field(
         None, description="r per joint for the wire's link-referred motor values; default: the plant's r[i]"
