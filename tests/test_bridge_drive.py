@@ -28,7 +28,9 @@ def test_starts_disabled_and_applies_nothing() -> None:
     ("command", "applied", "saturated"),
     [(10.0, 10.0, False), (50.0, 50.0, False), (50.001, 50.0, True), (-80.0, -50.0, True), (0.0, 0.0, False)],
 )
-def test_clamps_to_limit_and_flags_exactly_when_clamping(command: float, applied: float, saturated: bool) -> None:
+def test_clamps_to_limit_and_flags_exactly_when_clamping(
+    command: float, applied: float, saturated: bool
+) -> None:
     drive = unit()
     drive.accept_command(0.0, command, enable=True)
     assert drive.torque_for_step(0.0) == applied

@@ -22,7 +22,18 @@ from bridge.run import run_scenario
 from bridge.scenario import SCENARIO_DIR, Scenario, load_scenario
 from bridge.transport import Frame, open_transport
 
-STATE_COLUMNS = ("q[1]", "q[2]", "qd[1]", "qd[2]", "qm[1]", "qm[2]", "qmd[1]", "qmd[2]", "tau_applied[1]", "tau_applied[2]")
+STATE_COLUMNS = (
+    "q[1]",
+    "q[2]",
+    "qd[1]",
+    "qd[2]",
+    "qm[1]",
+    "qm[2]",
+    "qmd[1]",
+    "qmd[2]",
+    "tau_applied[1]",
+    "tau_applied[2]",
+)
 
 
 def paper(duration_s: float = 1.0, **overrides: object) -> Scenario:
@@ -46,7 +57,13 @@ def test_virtual_lockstep_equals_in_process_loop_bit_for_bit(tmp_path: Path) -> 
         # CSV holds repr() of each float, so it round-trips exactly.
         np.testing.assert_array_equal(transported[name], reference.drive_record.column(name), err_msg=name)
     summary = outcome.summary
-    assert summary["frames"]["command"] == {"sent": 3000, "received": 3000, "lost": 0, "corrupted": 0, "late": 0}
+    assert summary["frames"]["command"] == {
+        "sent": 3000,
+        "received": 3000,
+        "lost": 0,
+        "corrupted": 0,
+        "late": 0,
+    }
     assert summary["watchdog_trips"] == 0
     assert summary["tracking"]["steps"] == 1500
 
