@@ -178,7 +178,8 @@ class Controller:
 
         eye = np.eye(n)
         self._scaled = params.input_gain_scaling == "nominal"
-        if self._scaled:
+        self._model = params.input_gain_scaling == "nominal_model"
+        if self._scaled or self._model:
             g0 = as_matrix(params.nominal_link_input_gain, n, "nominal_link_input_gain")
             j0 = as_matrix(params.nominal_motor_inertia, n, "nominal_motor_inertia")
         else:
@@ -188,12 +189,43 @@ class Controller:
         self._g0_inv = np.linalg.inv(g0).tolist()
         self._g0_t = g0.T.tolist()
         self._j0 = j0.tolist()
-        self._a_matrix, self._b_matrix = self._continuous_system(g0, np.linalg.inv(j0))
+        if self._model:
+            self._setup_nominal_model(params, g0, j0)
+            # Unit-gain chain in link-acceleration coordinates; sat(u) - u enters through G0 J0^-1.
+            self._a_matrix, self._b_matrix = self._continuous_system(eye, g0 @ np.linalg.inv(j0))
+        else:
+            self._a_matrix, self._b_matrix = self._continuous_system(g0, np.linalg.inv(j0))
         self._transition_h: float | None = None
         self._transition = np.zeros((_N_STATE_BLOCKS * n, (_N_STATE_BLOCKS + _N_INPUT_BLOCKS) * n))
         self.reset()
 
     # ----------------------------------------------------------------------------------------- setup
+    def _setup_nominal_model(self, params: ControllerParams, g0: np.ndarray, j0: np.ndarray) -> None:
+        """Constant matrices of ``input_gain_scaling = "nominal_model"`` (docs/controller.md §2).
+
+        Link-acceleration coordinates ``x3~ = G0 x3 - H0 x1``, ``x4~ = G0 x4 - H0 x2`` with the nominal
+        link spring reaction ``H0 = D0^-1 K0 = G0 (r0 K0)^+ K0`` (``= G0 r0^-1`` for invertible K0, 0 for
+        K0 = 0); torque ``u = J0 G0^-1 (a4 + H0 (x3~ + f1_hat)) + B0 x4 + r0 K0 (r0 x3 - x1)``.
+        """
+        n = self.n_joint
+        k0 = as_matrix(params.nominal_spring_stiffness, n, "nominal_spring_stiffness")
+        r0 = as_matrix(params.nominal_gear_ratio, n, "nominal_gear_ratio")
+        if params.nominal_motor_damping is None:
+            b0 = np.zeros((n, n))
+        else:
+            b0 = as_matrix(params.nominal_motor_damping, n, "nominal_motor_damping")
+        h0 = g0 @ np.linalg.pinv(r0 @ k0) @ k0
+        torque_of_control = j0 @ np.linalg.inv(g0)
+        self.spring_stiffness, self.gear_ratio, self.motor_damping = k0, r0, b0
+        self.link_spring_reaction = h0
+        self._g0 = g0.tolist()
+        self._h0 = h0.tolist()
+        self._torque_of_control = torque_of_control.tolist()
+        self._torque_of_accel = (torque_of_control @ h0).tolist()
+        self._r0 = r0.tolist()
+        self._r0_k0 = (r0 @ k0).tolist()
+        self._b0 = b0.tolist()
+
     def _continuous_system(self, g0: np.ndarray, j0_inv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``s' = A s + B w`` of s = (lambda1..4, z1..4, x2c..x4c), w = (x2d, x3d, x4d, sat(u) - u)."""
         n = self.n_joint
@@ -322,6 +354,10 @@ class Controller:
             u, held, v2, v4, record = self._chain_scaled(
                 s, first, q, qd, qm, qmd, q_ref, q_ref_dot, f1_hat, f2_hat
             )
+        elif self._model:
+            u, held, v2, v4, record = self._chain_nominal_model(
+                s, first, q, qd, qm, qmd, q_ref, q_ref_dot, f1_hat, f2_hat
+            )
         else:
             u, held, v2, v4, record = self._chain_unit_gain(
                 s, first, q, qd, qm, qmd, q_ref, q_ref_dot, f1_hat, f2_hat
@@ -417,6 +453,35 @@ class Controller:
             u_i = u[i]
             held[3 * n + i] = (limit if u_i > limit else (-limit if u_i < -limit else u_i)) - u_i
         return u, held, v[n : 2 * n], v[3 * n :], (w, x_c, v)
+
+    def _chain_nominal_model(self, s, first, q, qd, qm, qmd, q_ref, q_ref_dot, f1_hat, f2_hat):
+        """Steps 1-4 of ``"nominal_model"``: the unit-gain chain on x3~ = G0 x3 - H0 x1, x4~ = G0 x4 - H0 x2.
+
+        In these coordinates the nominal plant is x2' = x3~ + f1, x3~' = x4~,
+        x4~' = G0 J0^-1 (sat u - B0 x4 - r0 K0 (r0 x3 - x1)) - H0 x2' + G0 f2, so the printed unit-gain
+        steps apply unchanged; the torque adds the nominal spring reaction, damping and the motor
+        acceleration H0 (x3~ + f1_hat) that keeps the springs' link acceleration (docs/controller.md).
+        """
+        n = self.n_joint
+        g0_qm, h0_q = _matvec(self._g0, qm), _matvec(self._h0, q)
+        g0_qmd, h0_qd = _matvec(self._g0, qmd), _matvec(self._h0, qd)
+        x3 = [g0_qm[i] - h0_q[i] for i in range(n)]
+        x4 = [g0_qmd[i] - h0_qd[i] for i in range(n)]
+        a4, held, v2, v4, record = self._chain_unit_gain(
+            s, first, q, qd, x3, x4, q_ref, q_ref_dot, f1_hat, f2_hat
+        )
+        link_accel = [x3[i] + f1_hat[i] for i in range(n)]
+        deflection = _matvec(self._r0, qm)
+        deflection = [deflection[i] - q[i] for i in range(n)]
+        from_control = _matvec(self._torque_of_control, a4)
+        from_accel = _matvec(self._torque_of_accel, link_accel)
+        damping = _matvec(self._b0, qmd)
+        spring = _matvec(self._r0_k0, deflection)
+        u = [from_control[i] + from_accel[i] + damping[i] + spring[i] for i in range(n)]
+        for i, limit in enumerate(self._limit):
+            u_i = u[i]
+            held[3 * n + i] = (limit if u_i > limit else (-limit if u_i < -limit else u_i)) - u_i
+        return u, held, v2, v4, record
 
     def log_values(self) -> list[float]:
         """The per-cycle logging subset of :attr:`diagnostics`, flat and cheap to build.

@@ -145,7 +145,10 @@ class ControllerParams(_Params):
 
     ``input_gain_scaling = "nominal"`` scales the virtual controls by the nominal link-side input gain
     G0 = D0^-1 r K (``nominal_link_input_gain``) and motor inertia J0 (``nominal_motor_inertia``), each a
-    matrix or a per-joint diagonal; ``"none"`` is the printed unit-gain design. See docs/controller.md.
+    matrix or a per-joint diagonal; ``"none"`` is the printed unit-gain design. ``"nominal_model"`` also
+    uses the nominal spring model: stiffness K0 (``nominal_spring_stiffness``), gear ratio r0
+    (``nominal_gear_ratio``) and motor damping B0 (``nominal_motor_damping``, default 0), and runs the
+    unit-gain chain in link-acceleration coordinates. See docs/controller.md.
     """
 
     n_joint: Annotated[int, Field(ge=1)] = 2
@@ -160,9 +163,12 @@ class ControllerParams(_Params):
     bss: BssParams = Field(default_factory=BssParams)
     regressor_argument: RegressorArgumentParams = Field(default_factory=RegressorArgumentParams)
     fuzzy: FuzzyParams = Field(default_factory=FuzzyParams)
-    input_gain_scaling: Literal["none", "nominal"] = "none"
+    input_gain_scaling: Literal["none", "nominal", "nominal_model"] = "none"
     nominal_link_input_gain: MatrixOrDiagonal | None = None
     nominal_motor_inertia: MatrixOrDiagonal | None = None
+    nominal_spring_stiffness: MatrixOrDiagonal | None = None
+    nominal_gear_ratio: MatrixOrDiagonal | None = None
+    nominal_motor_damping: MatrixOrDiagonal | None = None
 
     @model_validator(mode="after")
     def _check_consistency(self) -> ControllerParams:
@@ -187,14 +193,30 @@ class ControllerParams(_Params):
             )
         if self.reference not in available_signals():
             raise ValueError(f"reference must be one of {available_signals()}, found {self.reference!r}")
-        if self.input_gain_scaling == "nominal":
-            for field_name in ("nominal_link_input_gain", "nominal_motor_inertia"):
+        scaling = self.input_gain_scaling
+        model_fields = ("nominal_spring_stiffness", "nominal_gear_ratio", "nominal_motor_damping")
+        if scaling in ("nominal", "nominal_model"):
+            required = ["nominal_link_input_gain", "nominal_motor_inertia"]
+            if scaling == "nominal_model":
+                required += ["nominal_spring_stiffness", "nominal_gear_ratio"]
+            for field_name in required:
                 value = getattr(self, field_name)
                 if value is None:
-                    raise ValueError(f"input_gain_scaling='nominal' needs {field_name}, found None")
+                    raise ValueError(f"input_gain_scaling={scaling!r} needs {field_name}, found None")
                 matrix = as_matrix(value, n, field_name)
+                if field_name == "nominal_spring_stiffness":
+                    continue  # K0 = 0 is allowed: no nominal spring (the variant then reduces, see docs)
                 if abs(np.linalg.det(matrix)) < 1e-12 * max(1.0, float(np.abs(matrix).max()) ** n):
                     raise ValueError(f"{field_name} must be an invertible matrix, found {value}")
+            if self.nominal_motor_damping is not None:
+                as_matrix(self.nominal_motor_damping, n, "nominal_motor_damping")
+        if scaling != "nominal_model":
+            for field_name in model_fields:
+                if getattr(self, field_name) is not None:
+                    raise ValueError(
+                        f"{field_name} is used only with input_gain_scaling='nominal_model', "
+                        f"found input_gain_scaling={scaling!r}"
+                    )
         return self
 
     def per_joint(self, value: float | list[float]) -> list[float]:
