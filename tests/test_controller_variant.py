@@ -255,3 +255,33 @@ def test_motor_damping_defaults_to_zero():
     controller = make_controller(params)
     np.testing.assert_array_equal(controller.motor_damping, np.zeros((2, 2)))
     np.testing.assert_allclose(controller.link_spring_reaction, LINK_SPRING, rtol=1e-12)
+
+
+def test_stiff_planar_arm_meets_the_acceptance_with_the_real_fmu():
+    """scenarios/planar-arm-scaled.toml (K = 200 / 150 N·m/rad, r = 1, coupled) with the plant FMU, 8 s.
+
+    Recomputed here from the drive's plant record and the analytic reference, not from bridge metrics.
+    """
+    from bridge.closed_loop import run_closed_loop
+    from bridge.scenario import load_scenario
+
+    scenario = load_scenario(ROOT / "scenarios" / "planar-arm-scaled.toml")
+    scenario = scenario.model_copy(
+        update={"timing": scenario.timing.model_copy(update={"duration_s": 8.0})}
+    )
+    result = run_closed_loop(scenario, quantize=False, record_theta=True)
+    t = result.drive_record.column("t")
+    q = result.drive_record.columns_matching("q")
+    tau = result.drive_record.columns_matching("tau_cmd")
+    assert len(t) == 8000 and np.isfinite(q).all()
+    ref = get_reference("paper_q_d")
+    q_d = np.array([ref.value(float(s)) for s in t])
+    error = q - q_d
+    after_5s, after_1s = t >= 5.0, t >= 1.0
+    assert np.abs(error[after_5s]).max() <= 0.05
+    assert np.abs(error).max() <= 0.05  # no large initial transient either
+    assert np.abs(tau[after_1s]).max() < 50.0
+    theta2 = np.linalg.norm(np.array(result.theta2), axis=2)
+    assert np.isfinite(theta2).all()
+    # Theta2 is in link-acceleration units (docs/controller.md): O(1e4-1e5), but it must not run away.
+    assert theta2[-1].max() < 2.0 * theta2[: len(theta2) // 2].max()
