@@ -107,7 +107,7 @@ def test_markdown_table_and_figures(paper_compare: tuple[Path, dict]) -> None:
 def test_diverging_run_is_reported_not_raised(tmp_path: Path) -> None:
     """The stiff planar arm with the nominal scaling diverges within ≈1 s (docs/reproduction.md)."""
     document = compare(
-        SCENARIO_DIR / "planar-arm-scaled.toml", tmp_path, duration_s=1.5, approximators=["bss"]
+        SCENARIO_DIR / "planar-arm-nominal.toml", tmp_path, duration_s=1.5, approximators=["bss"]
     )
     entry = document["bss"]
     assert entry["diverged"] is True
