@@ -96,7 +96,8 @@ def _run_one(scenario: Scenario, quantize: bool) -> ApproximatorRun:
 def nominal_input_gains(scenario: Scenario, q2_rad: float = 0.0) -> tuple[list[list[float]], list[float]]:
     """G0 = D0⁻¹·r·K of the built-in planar-arm plant at q2 = ``q2_rad``, and J0 = diag(J).
 
-    These are the values ``input_gain_scaling = "nominal"`` and ``"nominal_model"`` need (docs/controller.md); D0 is the
+    These are the values ``input_gain_scaling = "nominal"`` and ``"nominal_model"`` need
+    (docs/controller.md); D0 is the
     inertia matrix of docs/fmu.md (coupling = 1), or diag(I + m·lc²) for decoupled joints.
     Parameters missing from the preset/overrides take the FMU's defaults.
     """
