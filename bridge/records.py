@@ -29,7 +29,7 @@ class ColumnRecorder:
             grown = np.full((2 * self._data.shape[0], len(self.columns)), np.nan)
             grown[: self.rows] = self._data
             self._data = grown
-        self._data[self.rows] = list(values)
+        self._data[self.rows] = values if type(values) is list else list(values)
         self.rows += 1
 
     def column(self, name: str) -> np.ndarray:

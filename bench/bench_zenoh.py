@@ -1,0 +1,134 @@
+"""Zenoh benchmark (issue 5): lockstep over Zenoh beside CAN and in-process, and how close it is to 1/RTT.
+
+Prints, in one run (no asserts):
+
+* lockstep real-time factor and command round trip (Sync sent → commands received, p50/p99) of the
+  paper scenario over Zenoh between two processes on 127.0.0.1 (peer mode, explicit
+  ``tcp/127.0.0.1:PORT`` endpoints, multicast scouting off — the transport enforces it);
+* the same over python-can ``udp_multicast`` between two processes in a network namespace (needs
+  root; skipped with the reason otherwise), and in-process without a transport;
+* a bare ping-pong of one 8-byte frame over the same Zenoh transport between two processes, and the
+  bound it puts on lockstep: one cycle needs at least one round trip, so RTF ≤ 1 ms / RTT
+  (= 1 / (RTT·1000) with RTT in seconds). The ratio RTF / bound says how much of each cycle is spent
+  on something other than the round trip (codec, controller, FMU, and the frames of a cycle beyond
+  the first).
+
+Run: ``.venv/bin/python bench/bench_zenoh.py [--duration 3] [--pings 3000] [--repeat 1]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import bench_bridge  # noqa: E402  (sibling script: the shared run helpers)
+
+from bridge.transport import Frame, free_tcp_port, open_transport  # noqa: E402
+
+ROBOT = "bench"
+PING_ID, PONG_ID = 0x101, 0x181
+PAYLOAD = bytes(range(8))
+
+
+def percentiles_us(samples_s: list[float]) -> dict[str, float]:
+    ordered = sorted(samples_s)
+
+    def pick(q: float) -> float:
+        return ordered[min(len(ordered) - 1, int(q * len(ordered)))] * 1e6
+
+    return {"n": len(ordered), "p50": pick(0.50), "p99": pick(0.99), "max": ordered[-1] * 1e6}
+
+
+def echo_child(port: int, count: int) -> None:
+    """The pong side (child process): answer ``count`` pings, then leave."""
+    endpoint = [f"tcp/127.0.0.1:{port}"]
+    with open_transport("zenoh", ROBOT, role="echo", connect=endpoint, receive_ids=[PING_ID]) as transport:
+        if not transport.wait_for_peer("ping", 10.0):
+            sys.exit("ping peer did not come up")
+        for _ in range(count):
+            frame = transport.recv(timeout=5.0)
+            if frame is None:
+                return
+            transport.send(Frame(PONG_ID, frame.data))
+        time.sleep(0.2)  # let the last pong leave before the session closes
+
+
+def zenoh_ping(count: int, warmup: int = 300) -> dict[str, float]:
+    """Round trip of one frame over two ZenohTransport sessions in two processes."""
+    port = free_tcp_port()
+    child = subprocess.Popen(
+        [sys.executable, str(Path(__file__).resolve()), "--echo-child", str(port), str(count + warmup)]
+    )
+    try:
+        endpoint = [f"tcp/127.0.0.1:{port}"]
+        with open_transport("zenoh", ROBOT, role="ping", listen=endpoint, receive_ids=[PONG_ID]) as transport:
+            if not transport.wait_for_peer("echo", 10.0):
+                raise RuntimeError("zenoh echo peer did not come up")
+            time.sleep(0.2)  # subscriptions propagate after liveliness
+            samples = []
+            for index in range(count + warmup):
+                started = time.perf_counter()
+                transport.send(Frame(PING_ID, PAYLOAD))
+                reply = transport.recv(timeout=2.0)
+                elapsed = time.perf_counter() - started
+                if reply is None:
+                    raise RuntimeError(f"no pong for ping {index}")
+                if index >= warmup:
+                    samples.append(elapsed)
+        return percentiles_us(samples)
+    finally:
+        child.wait(timeout=30)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--duration", type=float, default=3.0, help="simulated seconds per lockstep run")
+    parser.add_argument("--pings", type=int, default=3000, help="round trips of the bare ping-pong")
+    parser.add_argument("--repeat", type=int, default=1, help="lockstep runs per figure; the best is shown")
+    parser.add_argument("--no-bus-log", action="store_true", help="runs without the bus.log/bus.blf recorder")
+    parser.add_argument("--echo-child", nargs=2, type=int, help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.echo_child:
+        echo_child(*args.echo_child)
+        return
+    bus_log = not args.no_bus_log
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    print(
+        f"python {sys.version.split()[0]}, {os.cpu_count()} CPUs, load {load:.2f}; paper scenario, "
+        f"lockstep {args.duration:g} s simulated, bus log {'on' if bus_log else 'off'}"
+    )
+    print("lockstep real-time factor (simulated s / wall s) and command round trip:")
+    result = bench_bridge.best_of(args.repeat, lambda: bench_bridge.in_process(args.duration, True))
+    bench_bridge.print_lockstep("in-process, quantize=True", result)
+    zenoh = bench_bridge.best_of(
+        args.repeat, lambda: bench_bridge.lockstep("zenoh", args.duration, None, bus_log)
+    )
+    bench_bridge.print_lockstep("zenoh (2 processes, 127.0.0.1)", zenoh)
+    try:
+        with bench_bridge.network_namespace() as netns:
+            result = bench_bridge.best_of(
+                args.repeat, lambda: bench_bridge.lockstep("udp_multicast", args.duration, netns, bus_log)
+            )
+            bench_bridge.print_lockstep("udp_multicast (2 processes, netns)", result)
+    except bench_bridge.SkippedError as exc:
+        print(f"  udp_multicast (2 processes, netns)  skipped: {exc}")
+    rtt = zenoh_ping(args.pings)
+    bound = 1e3 / rtt["p50"]  # 1 ms / RTT: at most this many cycles of 1 ms per wall ms
+    print(
+        f"zenoh bare ping-pong, one 8-byte frame, 2 processes: RTT p50 {rtt['p50']:.0f} us,"
+        f" p99 {rtt['p99']:.0f} us, max {rtt['max']:.0f} us (n={rtt['n']})"
+    )
+    rtf = zenoh["real_time_factor"]
+    print(
+        f"  bound 1/(RTT*1000) = {bound:.2f}; zenoh lockstep RTF {rtf:.2f} = {100 * rtf / bound:.0f} % of it"
+        f" (one cycle = {1e3 / rtf if rtf else float('inf'):.0f} us wall = {rtt['p50'] and 1e3 / rtf / rtt['p50']:.1f} RTT)"
+    )
+
+
+if __name__ == "__main__":
+    main()
