@@ -33,6 +33,8 @@ from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "scenarios" / "paper.toml"
+#: Scenario overrides applied to every run of this benchmark (set from the command line).
+COMMON_OVERRIDES: dict[str, Any] = {}
 
 
 class SkippedError(Exception):
@@ -57,7 +59,7 @@ def run_transported(
     overrides: dict[str, Any], netns: str | None = None, timeout: float = 900
 ) -> dict[str, Any]:
     """Run the paper scenario with ``overrides`` through ``run_scenario``; return its summary.json."""
-    spec = {"outputs.plots": False, **overrides}
+    spec = {"outputs.plots": False, **COMMON_OVERRIDES, **overrides}
     with tempfile.TemporaryDirectory(prefix="fjr-bench-") as tmp:
         command = [sys.executable, str(Path(__file__).resolve()), "--child-run", json.dumps(spec), tmp]
         if netns is not None:
@@ -101,7 +103,7 @@ def in_process(duration_s: float, quantize: bool) -> dict[str, Any]:
     from bridge.closed_loop import run_closed_loop
     from bridge.scenario import load_scenario
 
-    scenario = load_scenario(PAPER).with_overrides(**{"timing.duration_s": duration_s})
+    scenario = load_scenario(PAPER).with_overrides(**{**COMMON_OVERRIDES, "timing.duration_s": duration_s})
     run_closed_loop(scenario.with_overrides(**{"timing.duration_s": 0.1}), quantize=quantize)  # warm-up
     wall0, cpu0 = time.perf_counter(), time.process_time()
     result = run_closed_loop(scenario, quantize=quantize)
@@ -210,8 +212,26 @@ def print_realtime(label: str, result: dict[str, Any]) -> None:
         )
 
 
+def add_common_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--feedback-layout",
+        choices=("compact", "split", "fd"),
+        help="drive.feedback_layout for every run (default: the scenario's)",
+    )
+
+
+def apply_common_arguments(args: argparse.Namespace) -> str:
+    """Set COMMON_OVERRIDES from the arguments; returns the feedback layout in use."""
+    from bridge.scenario import load_scenario
+
+    if args.feedback_layout:
+        COMMON_OVERRIDES["drive.feedback_layout"] = args.feedback_layout
+    return load_scenario(PAPER).with_overrides(**COMMON_OVERRIDES).drive.feedback_layout
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    add_common_arguments(parser)
     parser.add_argument("--duration", type=float, default=3.0, help="simulated seconds per lockstep run")
     parser.add_argument(
         "--realtime-seconds", type=float, default=60.0, help="length of the realtime run (0: skip)"
@@ -230,10 +250,12 @@ def main() -> None:
         child_run(*args.child_run)
         return
     bus_log = not args.no_bus_log
+    layout = apply_common_arguments(args)
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(
         f"python {sys.version.split()[0]}, {os.cpu_count()} CPUs, load {load:.2f}; paper scenario, "
-        f"lockstep {args.duration:g} s simulated, bus log {'on' if bus_log else 'off'}"
+        f"{layout} feedback layout, lockstep {args.duration:g} s simulated,"
+        f" bus log {'on' if bus_log else 'off'}"
     )
     print("lockstep real-time factor (simulated s / wall s):")
     for quantize in (False, True):

@@ -26,9 +26,9 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-import bench_bridge  # noqa: E402  (sibling script: the shared run helpers)
+import bench_bridge  # sibling script: the shared run helpers
 
-from bridge.transport import Frame, free_tcp_port, open_transport  # noqa: E402
+from bridge.transport import Frame, free_tcp_port, open_transport
 
 ROBOT = "bench"
 PING_ID, PONG_ID = 0x101, 0x181
@@ -87,6 +87,7 @@ def zenoh_ping(count: int, warmup: int = 300) -> dict[str, float]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    bench_bridge.add_common_arguments(parser)
     parser.add_argument("--duration", type=float, default=3.0, help="simulated seconds per lockstep run")
     parser.add_argument("--pings", type=int, default=3000, help="round trips of the bare ping-pong")
     parser.add_argument("--repeat", type=int, default=1, help="lockstep runs per figure; the best is shown")
@@ -97,10 +98,12 @@ def main() -> None:
         echo_child(*args.echo_child)
         return
     bus_log = not args.no_bus_log
+    layout = bench_bridge.apply_common_arguments(args)
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(
         f"python {sys.version.split()[0]}, {os.cpu_count()} CPUs, load {load:.2f}; paper scenario, "
-        f"lockstep {args.duration:g} s simulated, bus log {'on' if bus_log else 'off'}"
+        f"{layout} feedback layout, lockstep {args.duration:g} s simulated,"
+        f" bus log {'on' if bus_log else 'off'}"
     )
     print("lockstep real-time factor (simulated s / wall s) and command round trip:")
     result = bench_bridge.best_of(args.repeat, lambda: bench_bridge.in_process(args.duration, True))
@@ -124,9 +127,10 @@ def main() -> None:
         f" p99 {rtt['p99']:.0f} us, max {rtt['max']:.0f} us (n={rtt['n']})"
     )
     rtf = zenoh["real_time_factor"]
+    cycle_us = 1e3 / rtf if rtf else float("inf")
     print(
         f"  bound 1/(RTT*1000) = {bound:.2f}; zenoh lockstep RTF {rtf:.2f} = {100 * rtf / bound:.0f} % of it"
-        f" (one cycle = {1e3 / rtf if rtf else float('inf'):.0f} us wall = {rtt['p50'] and 1e3 / rtf / rtt['p50']:.1f} RTT)"
+        f" (one cycle = {cycle_us:.0f} us wall = {cycle_us / rtt['p50']:.1f} RTT)"
     )
 
 
