@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from bridge.metrics import tracking_metrics
-from bridge.plant import FmuPlant, PlantError
+from bridge.plant import FmuPlant, PlantError, read_description
 from bridge.records import ColumnRecorder
 from bridge.scenario import Scenario, plant_parameters
 from bridge.sides import ControllerSide, DriveSide, make_codec
@@ -45,9 +45,7 @@ def fmu_path_of(scenario: Scenario) -> Path:
 
 
 def _start_values(fmu_path: Path) -> dict[str, Any]:
-    from fmpy import read_model_description
-
-    description = read_model_description(str(fmu_path), validate=False)
+    description = read_description(fmu_path)
     values: dict[str, Any] = {}
     for var in description.modelVariables:
         if var.start is None:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -36,6 +37,40 @@ class PlantOutputs:
     tau_applied: np.ndarray | None
 
 
+def _fmi_version(fmu_path: Path) -> str:
+    """fmiVersion of the archive's modelDescription.xml, read before fmpy picks a parser by it."""
+    import zipfile
+    from xml.etree import ElementTree
+
+    try:
+        with zipfile.ZipFile(fmu_path) as archive, archive.open("modelDescription.xml") as xml:
+            for _event, element in ElementTree.iterparse(xml, events=("start",)):
+                return element.get("fmiVersion", "unknown")
+    except (zipfile.BadZipFile, KeyError, ElementTree.ParseError, OSError) as exc:
+        raise PlantError(f"{fmu_path}: not a readable FMU ({type(exc).__name__}: {exc})") from None
+    return "unknown"
+
+
+def read_description(fmu_path: Path) -> Any:
+    """The FMU's model description, after the checks every plant FMU must pass (one-line errors)."""
+    from fmpy import read_model_description
+
+    if not fmu_path.is_file():
+        raise PlantError(f"plant FMU {fmu_path} not found")
+    version = _fmi_version(fmu_path)
+    if version != "2.0":
+        raise PlantError(f"{fmu_path}: expected an FMI 2.0 FMU, found FMI {version}")
+    try:
+        description = read_model_description(str(fmu_path), validate=False)
+    except Exception as exc:  # fmpy raises plain Exceptions (BadZipFile, XML errors) for unreadable FMUs
+        raise PlantError(f"{fmu_path}: not a readable FMU ({type(exc).__name__}: {exc})") from None
+    if description.fmiVersion != "2.0":
+        raise PlantError(f"{fmu_path}: expected an FMI 2.0 FMU, found FMI {description.fmiVersion}")
+    if description.coSimulation is None:
+        raise PlantError(f"{fmu_path}: expected a co-simulation FMU, found model exchange only")
+    return description
+
+
 class FmuPlant:
     """One FMU instance with its inputs and outputs resolved to value references once."""
 
@@ -48,20 +83,9 @@ class FmuPlant:
         start_time: float = 0.0,
         instance_name: str = "plant",
     ) -> None:
-        from fmpy import read_model_description
-
         self.fmu_path = Path(fmu_path)
-        if not self.fmu_path.is_file():
-            raise PlantError(f"plant FMU {self.fmu_path} not found")
         variables = variables or VariableMap()
-        try:
-            description = read_model_description(str(self.fmu_path), validate=False)
-        except Exception as exc:  # fmpy raises plain Exceptions for unreadable archives/XML
-            raise PlantError(f"{self.fmu_path}: not a readable FMU ({exc})") from None
-        if description.fmiVersion != "2.0":
-            raise PlantError(f"{self.fmu_path}: expected an FMI 2.0 FMU, found FMI {description.fmiVersion}")
-        if description.coSimulation is None:
-            raise PlantError(f"{self.fmu_path}: expected a co-simulation FMU, found model exchange only")
+        description = read_description(self.fmu_path)
         self.description = description
         self.n_joint = n_joint
         by_name = {v.name: v for v in description.modelVariables}

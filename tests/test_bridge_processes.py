@@ -15,48 +15,23 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from bridge.closed_loop import run_closed_loop
-from bridge.records import read_csv
-from bridge.scenario import SCENARIO_DIR, Scenario, load_scenario
-from bridge.transport import free_tcp_port
-
-FJR = [sys.executable, "-m", "bridge.cli"]
-STATE_COLUMNS = (
-    "q[1]",
-    "q[2]",
-    "qd[1]",
-    "qd[2]",
-    "qm[1]",
-    "qm[2]",
-    "qmd[1]",
-    "qmd[2]",
-    "tau_applied[1]",
-    "tau_applied[2]",
+from bridge_util import (
+    FJR,
+    assert_equals_in_process,
+    children_running,
+    paper,
+    plant_columns,
+    start_long_run,
 )
 
-
-def plant_columns(path: Path) -> dict[str, np.ndarray]:
-    header, data = read_csv(path)
-    return {name: data[:, header.index(name)] for name in header}
-
-
-def assert_equals_in_process(run_dir: Path, scenario: Scenario) -> None:
-    reference = run_closed_loop(scenario, quantize=True)
-    transported = plant_columns(run_dir / "plant.csv")
-    for name in STATE_COLUMNS:
-        np.testing.assert_allclose(transported[name], reference.drive_record.column(name), rtol=0, atol=1e-12)
+from bridge.scenario import SCENARIO_DIR
+from bridge.transport import free_tcp_port
 
 
 def fjr(*args: str, timeout: float = 240, cwd: Path | None = None) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
         [*FJR, *args], capture_output=True, text=True, timeout=timeout, check=False, cwd=cwd
     )
-
-
-def paper(duration_s: float, **overrides: object) -> Scenario:
-    base = load_scenario(SCENARIO_DIR / "paper.toml")
-    return base.with_overrides(**{"timing.duration_s": duration_s, **overrides})
 
 
 def test_zenoh_two_processes_lockstep_equals_in_process(tmp_path: Path) -> None:
@@ -169,49 +144,10 @@ def test_killed_controller_trips_watchdog_and_ends_the_run_cleanly(tmp_path: Pat
     assert np.all(plant["tau_applied[2]"][after] == 0.0)
 
 
-def _children_running(marker: str) -> dict[str, int]:
-    found = {}
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit():
-            continue
-        try:
-            cmdline = (entry / "cmdline").read_bytes().split(b"\0")
-        except OSError:
-            continue
-        text = [part.decode(errors="replace") for part in cmdline]
-        if any(marker in part for part in text) and "-m" in text:
-            module = text[text.index("-m") + 1]
-            found[module] = int(entry.name)
-    return found
-
-
 def test_fjr_run_ends_non_zero_when_a_child_dies(tmp_path: Path) -> None:
     run_dir = tmp_path / "crash-run"
-    process = subprocess.Popen(
-        [
-            *FJR,
-            "run",
-            str(SCENARIO_DIR / "paper.toml"),
-            "--duration",
-            "60",
-            "--out",
-            str(run_dir),
-            "--no-progress",
-        ],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
+    process, pids = start_long_run(run_dir)
     try:
-        deadline = time.monotonic() + 60
-        pids: dict[str, int] = {}
-        while time.monotonic() < deadline:
-            pids = _children_running(str(run_dir))
-            if "controller" in pids and (run_dir / "scenario.json").exists():
-                break
-            time.sleep(0.2)
-        assert "controller" in pids, "controller child never appeared"
-        time.sleep(8.0)  # past start-up (imports, Zenoh connect, configuration): the drives are cycling
         os.kill(pids["controller"], signal.SIGKILL)
         _, stderr = process.communicate(timeout=120)
     finally:
@@ -288,34 +224,15 @@ def test_diverging_plant_stops_cleanly_with_files_flushed(tmp_path: Path) -> Non
 def test_ctrl_c_stops_both_processes_and_flushes_everything(tmp_path: Path) -> None:
     run_dir = tmp_path / "interrupted"
     # A terminal's Ctrl-C sends SIGINT to the whole foreground process group: do the same.
-    process = subprocess.Popen(
-        [
-            *FJR,
-            "run",
-            str(SCENARIO_DIR / "paper.toml"),
-            "--duration",
-            "60",
-            "--out",
-            str(run_dir),
-            "--no-progress",
-        ],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        start_new_session=True,
-    )
+    process, _ = start_long_run(run_dir, new_session=True)
     try:
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline and "controller" not in _children_running(str(run_dir)):
-            time.sleep(0.2)
-        time.sleep(3.0)
         os.killpg(process.pid, signal.SIGINT)
         _, stderr = process.communicate(timeout=60)
     finally:
         if process.poll() is None:
             os.killpg(process.pid, signal.SIGKILL)
     assert process.returncode == 130, stderr
-    assert not _children_running(str(run_dir))
+    assert not children_running(str(run_dir))
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["processes"]["drive_emulator"]["exit_code"] == 130
     assert summary["processes"]["controller"]["exit_code"] == 130
