@@ -49,7 +49,7 @@ def test_model_exchange_only_fmu_is_refused(tmp_path: Path) -> None:
 
 def test_other_fmi_version_is_refused(tmp_path: Path) -> None:
     fmu = rewrite_fmu(tmp_path, "fmi3.fmu", lambda xml: xml.replace('fmiVersion="2.0"', 'fmiVersion="3.0"'))
-    with pytest.raises(PlantError, match="expected an FMI 2.0 FMU"):
+    with pytest.raises(PlantError, match=r"expected an FMI 2\.0 FMU, found FMI 3\.0"):
         FmuPlant(fmu, 2)
 
 
