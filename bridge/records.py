@@ -14,41 +14,64 @@ import numpy as np
 
 
 class ColumnRecorder:
-    """Fixed columns, rows appended into a preallocated float array that grows by doubling."""
+    """Fixed columns, rows appended into preallocated float blocks.
+
+    Storage grows by whole blocks of ``capacity`` rows and never copies what is already recorded
+    while rows are appended: a run that doubled (and copied) one array stalled the realtime loop
+    for milliseconds at rows 4096, 8192, 16384, … (16384 rows × 23 columns is a 3 MB copy plus
+    the page faults of a fresh 6 MB array), enough to trip the 20 ms drive watchdog. The blocks are
+    joined into one array the first time the data is read.
+    """
 
     def __init__(self, columns: Sequence[str], capacity: int = 1024) -> None:
         if len(set(columns)) != len(columns):
             raise ValueError(f"duplicate column names in {list(columns)}")
         self.columns = list(columns)
         self._index = {name: i for i, name in enumerate(self.columns)}
-        self._data = np.full((max(capacity, 1), len(self.columns)), np.nan)
+        self._block_rows = max(capacity, 1)
+        self._blocks = [self._new_block()]
+        self._current = self._blocks[0]
+        self._used = 0  # rows filled in the current (last) block
         self.rows = 0
 
+    def _new_block(self) -> np.ndarray:
+        return np.full((self._block_rows, len(self.columns)), np.nan)
+
     def append(self, values: Iterable[float]) -> None:
-        if self.rows == self._data.shape[0]:
-            grown = np.full((2 * self._data.shape[0], len(self.columns)), np.nan)
-            grown[: self.rows] = self._data
-            self._data = grown
-        self._data[self.rows] = values if type(values) is list else list(values)
+        if self._used == self._current.shape[0]:
+            self._current = self._new_block()
+            self._blocks.append(self._current)
+            self._used = 0
+        self._current[self._used] = values if type(values) is list else list(values)
+        self._used += 1
         self.rows += 1
 
+    def _joined(self) -> np.ndarray:
+        """All blocks as one array (joined once; appending afterwards continues in it or new blocks)."""
+        if len(self._blocks) > 1:
+            joined = np.concatenate(self._blocks)
+            self._blocks = [joined]
+            self._current = joined
+            self._used = self.rows
+        return self._blocks[0]
+
     def column(self, name: str) -> np.ndarray:
-        return self._data[: self.rows, self._index[name]]
+        return self._joined()[: self.rows, self._index[name]]
 
     def columns_matching(self, prefix: str) -> np.ndarray:
         """The (rows, n) block of columns named ``prefix[1]``, ``prefix[2]``, …"""
         names = [c for c in self.columns if c.startswith(prefix + "[")]
-        return self._data[: self.rows, [self._index[c] for c in names]]
+        return self._joined()[: self.rows, [self._index[c] for c in names]]
 
     @property
     def data(self) -> np.ndarray:
-        return self._data[: self.rows]
+        return self._joined()[: self.rows]
 
     def write_csv(self, path: Path) -> Path:
         with path.open("w", newline="") as handle:
             writer = csv.writer(handle)
             writer.writerow(self.columns)
-            for row in self._data[: self.rows]:
+            for row in self.data:
                 writer.writerow(repr(float(v)) for v in row)
         return path
 
