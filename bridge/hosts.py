@@ -220,7 +220,10 @@ def _drive_lockstep(
         now = monotonic()
         for frame in drive.cycle_frames(now):
             transport.send(frame)
-        deadline = now + timeout_s
+        # Zenoh liveliness: once the controller's token is gone, do not wait for its commands; the
+        # watchdog and the abort rule then end the run in simulated time without wall-clock waits.
+        controller_vanished = transport.peer_alive("controller") is False
+        deadline = now + (0.0 if controller_vanished else timeout_s)
         while not drive.commands_complete:
             remaining = deadline - monotonic()
             if remaining <= 0:
@@ -237,7 +240,8 @@ def _drive_lockstep(
             raise HostAbortError(
                 EXIT_PEER_LOST,
                 f"no valid command for {drive.cycles_without_command} cycles "
-                f"({drive.cycles_without_command * drive.dt * 1000:g} ms simulated): controller lost; "
+                f"({drive.cycles_without_command * drive.dt * 1000:g} ms simulated): controller lost"
+                f"{' (controller vanished: its liveliness token is gone)' if controller_vanished else ''}; "
                 f"drives in safe torque off since t={_first_trip(drive)}",
             )
         if options.progress is not None and now - last_progress > 0.1:
@@ -354,6 +358,11 @@ def run_controller_host(scenario: Scenario, transport: Transport, options: HostO
                     last_config = now
                 frame = transport.recv(0.1)
                 if frame is None:
+                    if side.configured and transport.peer_alive("drive") is False:
+                        raise HostAbortError(
+                            EXIT_PEER_LOST,
+                            "drive vanished: its liveliness token is gone (process ended or link lost)",
+                        )
                     if side.configured and monotonic() - last_frame > idle_s:
                         raise HostAbortError(EXIT_PEER_LOST, f"no frame from the drives for {idle_s:g} s")
                     continue

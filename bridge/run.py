@@ -137,12 +137,16 @@ def _reader(stream: Any, lines: queue.Queue) -> None:
 def _run_processes(
     scenario: Scenario, scenario_file: Path, out_dir: Path, progress: _Progress, extra: list[str]
 ) -> dict[str, Any]:
+    # One BLAS thread per host: the 2-joint numerics gain nothing from more, and an idle OpenBLAS
+    # worker spinning beside the loop cost ~60 µs of CPU per cycle (results are unchanged).
+    env = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}
     drive = subprocess.Popen(
         _child_command("bridge.drive_host", scenario_file, out_dir, ["--progress", *extra]),
         stdout=subprocess.PIPE,
         text=True,
+        env=env,
     )
-    controller = subprocess.Popen(_child_command("controller", scenario_file, out_dir, extra))
+    controller = subprocess.Popen(_child_command("controller", scenario_file, out_dir, extra), env=env)
     children = {"drive_emulator": drive, "controller": controller}
     lines: queue.Queue = queue.Queue()
     threading.Thread(target=_reader, args=(drive.stdout, lines), daemon=True).start()

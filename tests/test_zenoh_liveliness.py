@@ -144,19 +144,9 @@ def test_drive_host_that_gives_up_withdraws_its_token(
     assert "no controller configured" in json.loads((tmp_path / "drive.json").read_text())["reason"]
 
 
-# ---- hosts using liveliness (lead change, see the xfail reasons) --------------------------
-CONTROLLER_CHANGE = (
-    "needs lead change: run_controller_host ends with EXIT_PEER_LOST 'drive vanished …' as soon as "
-    "transport.peer_alive('drive') is False after configuration (today: 5 s idle timeout)"
-)
-DRIVE_CHANGE = (
-    "needs lead change: _drive_lockstep stops waiting lockstep_timeout_ms per cycle once "
-    "transport.peer_alive('controller') is False, so the watchdog/abort rule ends the run at once, "
-    "reason naming 'controller vanished' (today: 100 cycles x 200 ms = 20 s)"
-)
+# ---- hosts using liveliness: a vanished peer ends the wait at once ----------------------
 
 
-@pytest.mark.xfail(strict=True, reason=CONTROLLER_CHANGE)
 def test_controller_host_ends_early_when_the_drive_process_vanishes(
     tmp_path: Path, children: list[subprocess.Popen[str]]
 ) -> None:
@@ -178,7 +168,6 @@ def test_controller_host_ends_early_when_the_drive_process_vanishes(
     assert ended_s < 2.0, f"controller ended {ended_s:.2f} s after the drive was killed"
 
 
-@pytest.mark.xfail(strict=True, reason=DRIVE_CHANGE)
 def test_drive_host_ends_early_when_the_controller_process_vanishes(
     tmp_path: Path, children: list[subprocess.Popen[str]]
 ) -> None:
@@ -201,7 +190,6 @@ def test_drive_host_ends_early_when_the_controller_process_vanishes(
     assert ended_s < 3.0, f"drive host ended {ended_s:.2f} s after the controller was killed"
 
 
-@pytest.mark.xfail(strict=True, reason=CONTROLLER_CHANGE)
 def test_controller_behind_a_gateway_ends_early_when_the_drives_go_silent(
     tmp_path: Path, children: list[subprocess.Popen[str]]
 ) -> None:
