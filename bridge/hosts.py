@@ -69,6 +69,19 @@ def percentiles(values: list[float]) -> dict[str, float | None]:
     }
 
 
+def _finish_report(path: Path, result: dict[str, Any], transport: Transport, code: int, reason: str) -> None:
+    """Write a host's report with its transport counters, exit code and reason."""
+    counters = transport.counters
+    result["transport_counters"] = {
+        "sent": counters.sent,
+        "received": counters.received,
+        "dropped": counters.dropped,
+    }
+    result["exit_code"] = code
+    result["reason"] = reason
+    _write_json(path, result)
+
+
 def _write_json(path: Path, data: dict[str, Any]) -> None:
     tmp = path.with_suffix(path.suffix + ".tmp")
     tmp.write_text(json.dumps(data, indent=2, default=str) + "\n")
@@ -173,15 +186,7 @@ def run_drive_host(scenario: Scenario, transport: Transport, options: HostOption
             result["fmu_messages"] = plant.messages[-20:]
             plant.close()
         result["timing"] = timing_stats
-        result["transport_counters"] = (
-            transport.counters.__dict__ if hasattr(transport.counters, "__dict__") else {}
-        )
-        with contextlib.suppress(Exception):
-            c = transport.counters
-            result["transport_counters"] = {"sent": c.sent, "received": c.received, "dropped": c.dropped}
-        result["exit_code"] = code
-        result["reason"] = reason
-        _write_json(out_dir / "drive.json", result)
+        _finish_report(out_dir / "drive.json", result, transport, code, reason)
     return code
 
 
@@ -383,10 +388,5 @@ def run_controller_host(scenario: Scenario, transport: Transport, options: HostO
             result.update(side.summary())
             result["streams"] = {name: s.as_dict() for name, s in side.stats.streams.items()}
             result["feedback_age_us"] = percentiles(side.feedback_age_us)
-        with contextlib.suppress(Exception):
-            c = transport.counters
-            result["transport_counters"] = {"sent": c.sent, "received": c.received, "dropped": c.dropped}
-        result["exit_code"] = code
-        result["reason"] = reason
-        _write_json(out_dir / "controller.json", result)
+        _finish_report(out_dir / "controller.json", result, transport, code, reason)
     return code

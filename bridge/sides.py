@@ -422,7 +422,6 @@ class ControllerSide:
         node_ids: list[int],
         dt: float,
         torque_limit_nm: float,
-        stale_after_s: float | None = None,
         record_theta: bool = False,
     ) -> None:
         self.controller = controller
@@ -431,7 +430,6 @@ class ControllerSide:
         self.n = len(node_ids)
         self.dt = dt
         self.torque_limit_nm = torque_limit_nm
-        self.stale_after_s = stale_after_s if stale_after_s is not None else 2.5 * dt
         self._index = {node: i for i, node in enumerate(node_ids)}
         self.stats = SideStats()
         self.acknowledged: dict[int, float] = {}
@@ -455,7 +453,6 @@ class ControllerSide:
         self.feedback_age_us: list[float] = []
         self.cycles_done = 0
         self.last_cycle: int | None = None
-        self.finished = False
         self.record_theta = record_theta
         self.theta1: list[np.ndarray] = []
         self.theta2: list[np.ndarray] = []
