@@ -155,6 +155,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"fjr {args.command}: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        # `fjr fmu info | head`: the reader left; say nothing more (stdout is gone).
+        sys.stdout = None
+        return 0
 
 
 if __name__ == "__main__":
