@@ -92,6 +92,7 @@ def test_vcan_gated_tests_pass_inside_a_vm_with_real_vcan0() -> None:
     assert counts.get("passed", 0) >= len(GATED_TESTS), report
     for outcome in ("failed", "skipped", "error", "errors", "xfailed"):
         assert counts.get(outcome, 0) == 0, f"{outcome} inside the VM\n{report}"
+    print(report)  # timings and the in-VM pytest output, shown with -rA
 
 
 # ---- fast checks of the pieces (no VM boot) ------------------------------------------------------
