@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import fcntl
+import hashlib
 import os
 import platform
 import shlex
@@ -185,23 +186,28 @@ def _apt_install(packages: Sequence[str], log: Path) -> None:
                 )
 
 
-def _initramfs_config(config: Path) -> None:
-    """A private initramfs-tools config dir: only the listed modules, so the image stays small."""
+INITRAMFS_CONF = (
+    "# fjr-hil vcan VM: written by tools/vcan_vm.py\n"
+    "MODULES=list\nBUSYBOX=auto\nCOMPRESS=gzip\nDEVICE=\nNFSROOT=auto\nRUNSIZE=10%\nFSTYPE=auto\n"
+)
+
+
+def _initramfs_config(config: Path) -> str:
+    """Write a private initramfs-tools config dir (only the listed modules: a small image); its hash."""
     (config / "conf.d").mkdir(parents=True, exist_ok=True)
     (config / "hooks").mkdir(exist_ok=True)
     (config / "scripts").mkdir(exist_ok=True)
-    (config / "initramfs.conf").write_text(
-        "# fjr-hil vcan VM: written by tools/vcan_vm.py\n"
-        "MODULES=list\nBUSYBOX=auto\nCOMPRESS=gzip\nDEVICE=\nNFSROOT=auto\nRUNSIZE=10%\nFSTYPE=auto\n"
-    )
-    (config / "modules").write_text("\n".join(INITRAMFS_MODULES) + "\n")
+    modules = "\n".join(INITRAMFS_MODULES) + "\n"
+    (config / "initramfs.conf").write_text(INITRAMFS_CONF)
+    (config / "modules").write_text(modules)
+    return hashlib.sha256((INITRAMFS_CONF + modules).encode()).hexdigest()[:8]
 
 
 def prepare(install: bool = True) -> VmImage:
     """Make sure QEMU and a vcan-capable kernel are installed and the 9p initramfs exists.
 
     Installs missing Debian packages with apt-get when ``install`` (needs root), then builds
-    ``<cache>/initrd-<version>.img`` with ``mkinitramfs -d <cache>/initramfs-conf`` unless it is
+    ``<cache>/initrd-<version>-<config hash>.img`` with ``mkinitramfs -d <cache>/initramfs-conf`` unless it is
     already there. Idempotent and safe to call from several processes at once.
     Raises ``VcanVmUnavailableError`` when this cannot work here (one line naming the cause).
     """
@@ -222,10 +228,10 @@ def prepare(install: bool = True) -> VmImage:
         kernel = find_kernel()
         assert kernel is not None  # missing_packages() checked it
         version, vmlinuz = kernel
-        initrd = root / f"initrd-{version}.img"
+        config = root / "initramfs-conf"
+        # the config's hash in the name: a changed module list builds a new image
+        initrd = root / f"initrd-{version}-{_initramfs_config(config)}.img"
         if not initrd.is_file():
-            config = root / "initramfs-conf"
-            _initramfs_config(config)
             scratch = initrd.with_suffix(".tmp")
             command = ["mkinitramfs", "-d", str(config), "-o", str(scratch), version]
             environment = {**os.environ, "PATH": SAFE_PATH}
