@@ -13,6 +13,7 @@ run: $(STAMP)
 	$(VENV)/bin/fjr run scenarios/paper.toml --out runs/paper
 
 test: $(STAMP)
+	$(VENV)/bin/ruff check .
 	$(PY) -m pytest
 
 lint: $(STAMP)
