@@ -86,9 +86,14 @@ class SideStats:
     latency_us: list[float] = field(default_factory=list)
     errors: dict[str, int] = field(default_factory=dict)
 
-    def count_error(self, exc: Exception) -> None:
+    def count_corrupted(self, arbitration_id: int, exc: Exception) -> str:
+        """Count a frame that failed to decode, by error type and by stream; returns the stream."""
         name = type(exc).__name__
         self.errors[name] = self.errors.get(name, 0) + 1
+        stream = _stream_of_id(arbitration_id)
+        if stream in self.streams:
+            self.streams[stream].corrupted += 1
+        return stream
 
 
 _STREAM_OF_MESSAGE = {
@@ -267,10 +272,7 @@ class DriveSide:
         try:
             message = self.codec.decode(frame.arbitration_id, frame.data)
         except FrameError as exc:
-            stream = _stream_of_id(frame.arbitration_id)
-            self.stats.count_error(exc)
-            if stream in self.stats.streams:
-                self.stats.streams[stream].corrupted += 1
+            stream = self.stats.count_corrupted(frame.arbitration_id, exc)
             node = frame.arbitration_id & 0x7F
             if stream == "command" and node in self._index:
                 self.units[self._index[node]].reject_command()
@@ -487,10 +489,7 @@ class ControllerSide:
         try:
             message = self.codec.decode(frame.arbitration_id, frame.data)
         except FrameError as exc:
-            stream = _stream_of_id(frame.arbitration_id)
-            self.stats.count_error(exc)
-            if stream in self.stats.streams:
-                self.stats.streams[stream].corrupted += 1
+            self.stats.count_corrupted(frame.arbitration_id, exc)
             return []
         if isinstance(message, _FEEDBACK_TYPES):
             self._on_feedback(message, now)
