@@ -23,6 +23,50 @@ from bridge.scenario import Scenario
 from bridge.transport import Frame, open_transport
 
 
+def test_virtual_lockstep_equals_in_process_loop_bit_for_bit(tmp_path: Path) -> None:
+    scenario = paper(1.5, **{"transport.kind": "virtual"})
+    outcome = run_scenario(scenario, tmp_path, show_progress=False)
+    assert outcome.exit_code == 0, outcome.message
+    reference = run_closed_loop(scenario, quantize=True)
+    transported = plant_columns(tmp_path / "plant.csv")
+    assert len(transported["k"]) == 1500
+    for name in STATE_COLUMNS:
+        # CSV holds repr() of each float, so it round-trips exactly.
+        np.testing.assert_array_equal(transported[name], reference.drive_record.column(name), err_msg=name)
+    summary = outcome.summary
+    assert summary["frames"]["command"] == {
+        "sent": 3000,
+        "received": 3000,
+        "lost": 0,
+        "corrupted": 0,
+        "late": 0,
+    }
+    assert summary["watchdog_trips"] == 0
+    assert summary["tracking"]["steps"] == 1500
+
+
+def test_lockstep_runs_are_deterministic(tmp_path: Path) -> None:
+    scenario = paper(0.5, **{"transport.kind": "virtual"})
+    first = run_scenario(scenario, tmp_path / "a", show_progress=False)
+    second = run_scenario(scenario, tmp_path / "b", show_progress=False)
+    assert first.exit_code == second.exit_code == 0
+    a = plant_columns(tmp_path / "a" / "plant.csv")
+    b = plant_columns(tmp_path / "b" / "plant.csv")
+    for name in STATE_COLUMNS:
+        np.testing.assert_array_equal(a[name], b[name])
+
+
+def test_quantization_changes_tracking_only_slightly() -> None:
+    scenario = paper(2.0)
+    exact = run_closed_loop(scenario, quantize=False)
+    quantized = run_closed_loop(scenario, quantize=True)
+    q_exact = exact.drive_record.columns_matching("q")
+    q_quant = quantized.drive_record.columns_matching("q")
+    difference = np.max(np.abs(q_exact - q_quant))
+    # Not identical (the wire rounds), but far below the tracking error (~2e-2 rad).
+    assert 0 < difference < 1e-3
+
+
 def _in_process_pieces(scenario: Scenario):
     setup = plant_setup(scenario)
     plant = make_plant(scenario, setup)
