@@ -3,7 +3,7 @@
 
 The VM boots Debian's distribution kernel (``linux-image-amd64``, which has ``vcan`` as a
 module) under QEMU's TCG emulator with the HOST root file system as its root, shared
-read-only over 9p. A tiny init script (PID 1) mounts proc/sys/dev and a tmpfs on /tmp,
+read-only over 9p. A tiny init script (PID 1) mounts proc/sys/dev and scratch space (TMPDIR) on /run,
 creates ``vcan0`` (``modprobe vcan``; ``ip link add dev vcan0 type vcan``; mtu 72 for CAN FD),
 runs one command and writes its exit code and output to a second, writable 9p share, then
 powers the VM off. No network device at all (``-nic none``); KVM is not used (it hangs on
@@ -259,8 +259,10 @@ mkdir -p /dev/pts /dev/shm 2>/dev/null
 mountpoint -q /dev/pts || mount -t devpts devpts /dev/pts
 mountpoint -q /dev/shm || mount -t tmpfs -o mode=1777 tmpfs /dev/shm
 mountpoint -q /run || mount -t tmpfs -o mode=755 tmpfs /run
-mount -t tmpfs -o mode=1777 tmpfs /tmp
-R=/tmp/vm-results
+# Scratch space on the /run tmpfs; the host's /tmp stays visible (read-only), because the repository
+# under test may live there (CI clones into a temporary folder).
+mkdir -p /run/tmp && chmod 1777 /run/tmp
+R=/run/vm-results
 mkdir -p "$R"
 if ! mount -t 9p -o trans=virtio,version=9p2000.L,msize=@MSIZE@ @RESULTS_TAG@ "$R"; then
     echo "fjr-vcan-vm: cannot mount the results share" > /dev/console
@@ -303,10 +305,10 @@ def _guest_environment(extra: Mapping[str, str] | None) -> dict[str, str]:
         {
             # the host's PATH, so the same python/pip/fjr are found; the safe one as fallback
             "PATH": f"{os.environ.get('PATH', '')}:{SAFE_PATH}".strip(":"),
-            "TMPDIR": "/tmp",
+            "TMPDIR": "/run/tmp",
             # the root is read-only: no byte-code files, matplotlib caches on the tmpfs
             "PYTHONDONTWRITEBYTECODE": "1",
-            "MPLCONFIGDIR": "/tmp/matplotlib",
+            "MPLCONFIGDIR": "/run/tmp/matplotlib",
             "MPLBACKEND": "Agg",
             "FJR_HIL_IN_VCAN_VM": "1",
         }
@@ -367,8 +369,9 @@ def run_in_vm(
     """Boot the VM, create vcan0, run ``command`` inside (in ``cwd``), power off; return the result.
 
     ``command`` runs with the host's PATH/HOME and ``env`` on top; the host file system is
-    visible read-only at the same paths, /tmp is a fresh tmpfs. The whole boot-run-poweroff is
-    bounded by ``timeout_s`` of wall time: past it QEMU is killed and ``VcanVmTimeoutError`` raised.
+    visible read-only at the same paths (/tmp included); TMPDIR is a fresh tmpfs under /run. The
+    whole boot-run-poweroff is bounded by ``timeout_s`` of wall time: past it QEMU is killed and
+    ``VcanVmTimeoutError`` raised.
     Raises ``VcanVmError`` when the VM ended without the command's exit code (boot failure),
     ``VcanVmUnavailableError`` from ``prepare()`` when QEMU or the kernel cannot be had.
     """
