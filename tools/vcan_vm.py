@@ -11,7 +11,7 @@ these machines), so everything is emulated and slow (boot ~30 s).
 
     python tools/vcan_vm.py prepare                  # apt-get what is missing, build the initramfs
     python tools/vcan_vm.py run -- ip -details link show vcan0
-    python tools/vcan_vm.py run --cwd /work/main -- .venv/bin/python -m pytest -q -m vcan tests/...
+    python tools/vcan_vm.py run --cwd "$PWD" -- .venv/bin/python -m pytest -q -m vcan tests/...
 
 Cache: ``$FJR_HIL_VCAN_VM_DIR`` or ``$XDG_CACHE_HOME/fjr-hil/vcan-vm`` (``~/.cache/fjr-hil/vcan-vm``):
 the private initramfs-tools config dir, the initramfs and one folder per run (removed afterwards).
