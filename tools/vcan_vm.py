@@ -261,7 +261,8 @@ mountpoint -q /dev/shm || mount -t tmpfs -o mode=1777 tmpfs /dev/shm
 mountpoint -q /run || mount -t tmpfs -o mode=755 tmpfs /run
 # Scratch space on the /run tmpfs; the host's /tmp stays visible (read-only), because the repository
 # under test may live there (CI clones into a temporary folder).
-mkdir -p /run/tmp && chmod 1777 /run/tmp
+# Its own tmpfs: /run itself is mounted noexec, and the FMU's shared library is extracted here.
+mkdir -p /run/tmp && mount -t tmpfs -o mode=1777,exec tmpfs /run/tmp
 R=/run/vm-results
 mkdir -p "$R"
 if ! mount -t 9p -o trans=virtio,version=9p2000.L,msize=@MSIZE@ @RESULTS_TAG@ "$R"; then
