@@ -100,7 +100,7 @@ def network_namespace() -> Iterator[str]:
 # ---- measurements ------------------------------------------------------------------------------
 def in_process(duration_s: float, quantize: bool) -> dict[str, Any]:
     """run_closed_loop: wall and CPU time per cycle (the CPU figure is less sensitive to load)."""
-    from bridge.closed_loop import run_closed_loop
+    from bridge.cycle.loop import run_closed_loop
     from bridge.scenario import load_scenario
 
     scenario = load_scenario(PAPER).with_overrides(**{**COMMON_OVERRIDES, "timing.duration_s": duration_s})

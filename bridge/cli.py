@@ -2,7 +2,8 @@
 
 Each room exposes ``register(subparsers)`` that adds its subcommands; a subcommand's handler
 takes the parsed namespace and returns an exit code. Errors that are the user's (bad input,
-bad files) are raised as one of ``USER_ERRORS`` and printed as one line, exit code 2.
+bad files) are one of :func:`user_errors` and printed as one line, exit code 2; anything else is a
+bug, printed with its traceback, exit code 1.
 """
 
 from __future__ import annotations
@@ -13,9 +14,10 @@ from collections.abc import Sequence
 
 from fmu_plant import cli as fmu_cli
 
-RUN_EPILOG = """exit codes: 0 completed; 2 bad input (scenario, FMU, transport); 3 peer lost
-(controller or drives stopped answering, watchdog); 4 plant FMU error; 5 controller error;
-130 interrupted. The run folder is written in every case."""
+RUN_EPILOG = """exit codes: 0 completed; 1 internal error (a bug: traceback printed); 2 bad input
+(scenario, FMU, transport cannot be opened); 3 peer lost (controller or drives never appeared or
+stopped answering, watchdog); 4 plant FMU error; 5 controller error; 6 transport failed during the
+run; 130 interrupted. The run folder is written in every case (docs/results.md)."""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -28,6 +30,7 @@ def build_parser() -> argparse.ArgumentParser:
     _register_run(subparsers)
     _register_hosts(subparsers)
     _register_compare(subparsers)
+    _register_gateway(subparsers)
     return parser
 
 
@@ -40,7 +43,9 @@ def _register_run(subparsers: argparse._SubParsersAction) -> None:
         epilog=RUN_EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    run.add_argument("scenario", help="scenario TOML file (see scenarios/ and docs/scenarios.md)")
+    run.add_argument(
+        "scenario", help="scenario TOML file, or the name of a bundled one (e.g. paper; docs/scenarios.md)"
+    )
     run.add_argument(
         "--transport",
         help="'zenoh' or a python-can interface (socketcan, virtual, udp_multicast, …); overrides scenario",
@@ -57,7 +62,7 @@ def _register_run(subparsers: argparse._SubParsersAction) -> None:
 def _cmd_run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from bridge.host_main import apply_cli_overrides
+    from bridge.hosts.main import apply_cli_overrides
     from bridge.run import run_scenario
     from bridge.scenario import load_scenario
 
@@ -67,10 +72,14 @@ def _cmd_run(args: argparse.Namespace) -> int:
     out_dir = Path(args.out) if args.out else Path("runs") / scenario.name
     show = not args.no_progress and sys.stderr.isatty()
     outcome = run_scenario(scenario, out_dir, show_progress=show)
-    _print_summary(outcome.summary)
-    if outcome.exit_code != 0:
-        print(f"fjr run: {outcome.message}", file=sys.stderr)
+    if outcome.summary.get("cycles_completed"):
+        _print_summary(outcome.summary)  # figures only for a run that ran (none after a load error)
+        written = sorted(p.name for p in outcome.out_dir.iterdir() if p.suffix in (".png", ".csv", ".log", ".blf"))
+        print(f"  wrote: {', '.join(written)}")
+    # The last line of stdout is always the summary's path (scripts read it).
     print(outcome.out_dir / "summary.json")
+    if outcome.exit_code != 0:
+        print(f"fjr run: {outcome.message} (exit {outcome.exit_code})", file=sys.stderr)
     return outcome.exit_code
 
 
@@ -109,7 +118,7 @@ def _print_summary(summary: dict) -> None:
 
 
 def _register_hosts(subparsers: argparse._SubParsersAction) -> None:
-    from bridge.host_main import add_host_arguments
+    from bridge.hosts.main import add_host_arguments
 
     for name, help_text in (
         ("controller", "run only the controller process (point it at emulated or real drives)"),
@@ -121,27 +130,42 @@ def _register_hosts(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _cmd_host(args: argparse.Namespace) -> int:
-    from bridge.host_main import host_main
-    from bridge.wiring import ROLE_CONTROLLER, ROLE_DRIVE
+    from bridge.hosts.main import host_main
+    from bridge.hosts.wiring import ROLE_CONTROLLER, ROLE_DRIVE
 
     return host_main(ROLE_CONTROLLER if args.role == "controller" else ROLE_DRIVE, args)
 
 
 def _register_compare(subparsers: argparse._SubParsersAction) -> None:
-    from bridge import compare, gateway
+    from bridge import compare
 
     compare.register(subparsers)
+
+
+def _register_gateway(subparsers: argparse._SubParsersAction) -> None:
+    from bridge.hosts import gateway
+
     gateway.register(subparsers)
 
 
 def user_errors() -> tuple[type[BaseException], ...]:
     """Exception types that mean "your input is wrong": printed as one line, no traceback."""
-    from bridge.plant import PlantError
+    from bridge.cycle.plant import PlantError
     from bridge.scenario import ScenarioError
     from bridge.transport import TransportError
+    from controller.errors import OperatorParameterError, UnknownSignalError
     from fmu_plant.errors import FmuPlantError
 
-    return (FmuPlantError, ScenarioError, PlantError, TransportError, FileNotFoundError, ValueError)
+    # Validation errors only: a bare ValueError is a bug and keeps its traceback.
+    return (
+        FmuPlantError,
+        ScenarioError,
+        PlantError,
+        TransportError,
+        UnknownSignalError,
+        OperatorParameterError,
+        FileNotFoundError,
+    )
 
 
 def main(argv: Sequence[str] | None = None) -> int:

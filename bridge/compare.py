@@ -1,6 +1,6 @@
 """`fjr compare`: the paper's BSS controller and the fuzzy baseline on the same scenario.
 
-Both approximators run through the in-process loop (:func:`bridge.closed_loop.run_closed_loop`),
+Both approximators run through the in-process loop (:func:`bridge.cycle.loop.run_closed_loop`),
 with identical plant, gains, reference and disturbances; only Φ changes. The result is a folder::
 
     metrics.json            {"format": "fjr-hil/compare/1", ..., "bss": {...}, "fuzzy": {...}}
@@ -22,7 +22,6 @@ completed step and reported with ``"diverged": true`` and the time it diverged. 
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import statistics
 from collections.abc import Sequence
@@ -32,18 +31,21 @@ from typing import Any
 
 import numpy as np
 
-from bridge.closed_loop import LoopResult, run_closed_loop
-from bridge.plant import PlantStepError
+from bridge.cycle.loop import LoopResult, run_closed_loop
+from bridge.cycle.plant import PlantStepError
 from bridge.protocol import FrameError
+from bridge.results.jsonio import finite_or_null, write_json
+from bridge.results.metrics import percentile
+from bridge.results.plots import plot_error_compare, plot_theta, plot_torque, plot_tracking
 from bridge.scenario import Scenario, ScenarioError, load_scenario, plant_parameters
 from controller import ControllerInputError, make_controller
+from fmu_plant.nominal import default_parameters, inertia_matrix
 
 FORMAT = "fjr-hil/compare/1"
 APPROXIMATORS = ("bss", "fuzzy")
 #: The acceptance bounds of paper-math §6.4 (reported as a pass/fail per controller).
 ACCEPT_MAX_ERROR_RAD = 0.05
 ACCEPT_TORQUE_AFTER_S = 5.0
-FIGURE_DPI = 90
 
 #: Errors that mean "this closed loop diverged", not "the input is wrong".
 DIVERGENCE_ERRORS: tuple[type[BaseException], ...] = (
@@ -99,42 +101,13 @@ def nominal_input_gains(scenario: Scenario, q2_rad: float = 0.0) -> tuple[list[l
     These are the values ``input_gain_scaling = "nominal"`` and ``"nominal_model"`` need
     (docs/controller.md); D0 is the
     inertia matrix of docs/fmu.md (coupling = 1), or diag(I + m·lc²) for decoupled joints.
-    Parameters missing from the preset/overrides take the FMU's defaults.
+    Parameters missing from the preset/overrides take the built-in FMU's declared defaults.
     """
-    defaults: dict[str, float] = {
-        "m[1]": 2.0, "m[2]": 1.0, "l[1]": 0.5, "l[2]": 0.5, "lc[1]": 0.25, "lc[2]": 0.25,
-        "I[1]": 0.04, "I[2]": 0.02, "K[1]": 200.0, "K[2]": 150.0, "J[1]": 0.1, "J[2]": 0.05,
-        "r[1]": 1.0, "r[2]": 1.0, "coupling": 1,
-    }  # fmt: skip
-    p = {**defaults, **{k: float(v) for k, v in plant_parameters(scenario).items()}}
-    m1, m2, l1, lc1, lc2, i1, i2 = (p[k] for k in ("m[1]", "m[2]", "l[1]", "lc[1]", "lc[2]", "I[1]", "I[2]"))
-    if int(p["coupling"]) == 1:
-        d11 = i1 + i2 + m1 * lc1**2 + m2 * (l1**2 + lc2**2 + 2 * l1 * lc2 * math.cos(q2_rad))
-        d12 = i2 + m2 * (lc2**2 + l1 * lc2 * math.cos(q2_rad))
-        d22 = i2 + m2 * lc2**2
-        inertia = np.array([[d11, d12], [d12, d22]])
-    else:
-        inertia = np.diag([i1 + m1 * lc1**2, i2 + m2 * lc2**2])
-    r_k = np.diag([p["r[1]"] * p["K[1]"], p["r[2]"] * p["K[2]"]])
+    p = {**default_parameters(), **plant_parameters(scenario)}
+    inertia = inertia_matrix(p, q2_rad)
+    r_k = np.diag([float(p["r[1]"]) * float(p["K[1]"]), float(p["r[2]"]) * float(p["K[2]"])])
     gain = np.linalg.solve(inertia, r_k)
-    return gain.tolist(), [p["J[1]"], p["J[2]"]]
-
-
-def _finite_or_none(value: float) -> float | None:
-    return float(value) if math.isfinite(value) else None
-
-
-def _clean(value: Any) -> Any:
-    """JSON-safe: NaN/inf become null (the format says so), numpy scalars become floats."""
-    if isinstance(value, dict):
-        return {k: _clean(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_clean(v) for v in value]
-    if isinstance(value, np.floating | float):
-        return _finite_or_none(float(value))
-    if isinstance(value, np.integer):
-        return int(value)
-    return value
+    return gain.tolist(), [float(p["J[1]"]), float(p["J[2]"])]
 
 
 def _theta_stack(arrays: list[np.ndarray], n_joint: int) -> np.ndarray:
@@ -182,9 +155,8 @@ def _approximator_metrics(run: ApproximatorRun, scenario: Scenario) -> dict[str,
         metrics[f"{name}_max"] = np.max(norms, axis=0).tolist() if len(norms) else [math.nan] * n
         metrics[f"{name}_final"] = norms[-1].tolist() if len(norms) else [math.nan] * n
     if result.step_us:
-        ordered = sorted(result.step_us)
-        metrics["step_us_median"] = statistics.median(ordered)
-        metrics["step_us_p99"] = ordered[min(len(ordered) - 1, int(0.99 * len(ordered)))]
+        metrics["step_us_median"] = statistics.median(result.step_us)
+        metrics["step_us_p99"] = percentile(result.step_us, 99)
     else:
         metrics["step_us_median"] = None  # not timed with quantize=True (the codec is in the loop)
         metrics["step_us_p99"] = None
@@ -199,111 +171,6 @@ def _approximator_metrics(run: ApproximatorRun, scenario: Scenario) -> dict[str,
         "passed": bool(error_ok and torque_ok and not run.diverged),
     }
     return metrics
-
-
-# ---- figures ------------------------------------------------------------------------------------
-def _pyplot():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-def _finish(fig: Any, path: Path, title: str) -> Path:
-    plt = _pyplot()
-    if title:
-        fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=FIGURE_DPI)
-    plt.close(fig)
-    return path
-
-
-def _plot_tracking(path: Path, t: np.ndarray, q: np.ndarray, q_d: np.ndarray, title: str) -> Path:
-    plt = _pyplot()
-    n = q.shape[1]
-    fig, axes = plt.subplots(n + 1, 1, figsize=(8, 2.0 * (n + 1)), sharex=True, squeeze=False)
-    for j in range(n):
-        ax = axes[j, 0]
-        ax.plot(t, q_d[:, j], "k--", lw=1.2, label=f"$q_{{{j + 1}d}}$ (desired)")
-        ax.plot(t, q[:, j], lw=1.0, label=f"$q_{j + 1}$")
-        ax.set_ylabel("rad")
-        ax.legend(loc="upper right", fontsize=7)
-        ax.grid(alpha=0.3)
-    for j in range(n):
-        axes[n, 0].plot(t, q[:, j] - q_d[:, j], lw=0.9, label=f"$e_{j + 1}$")
-    axes[n, 0].set_ylabel("error (rad)")
-    axes[n, 0].set_xlabel("t (s)")
-    axes[n, 0].legend(loc="upper right", fontsize=7)
-    axes[n, 0].grid(alpha=0.3)
-    return _finish(fig, path, title)
-
-
-def _plot_torque(path: Path, t: np.ndarray, tau: np.ndarray, limit: float, title: str) -> Path:
-    plt = _pyplot()
-    n = tau.shape[1]
-    fig, axes = plt.subplots(n, 1, figsize=(8, 2.0 * n), sharex=True, squeeze=False)
-    for j in range(n):
-        ax = axes[j, 0]
-        ax.plot(t, tau[:, j], lw=0.8, label=f"$u_{j + 1}$ (commanded)")
-        for sign in (-1, 1):
-            ax.axhline(sign * limit, color="r", ls=":", lw=1.0)
-        ax.set_ylabel("N·m")
-        ax.legend(loc="upper right", fontsize=7)
-        ax.grid(alpha=0.3)
-        peak = float(np.max(np.abs(tau[:, j]))) if len(tau) else 0.0
-        if peak > 4 * limit:  # keep the limit lines readable when the command runs away
-            ax.set_ylim(-4 * limit, 4 * limit)
-    axes[-1, 0].set_xlabel("t (s)")
-    return _finish(fig, path, title)
-
-
-def _plot_theta(
-    path: Path, t: np.ndarray, theta1: np.ndarray, theta2: np.ndarray, norms: bool, title: str
-) -> Path:
-    """BSS: every weight of Θ̂1, Θ̂2 per joint (the paper's Θ̂ figures); fuzzy: ‖Θ̂‖ per subsystem."""
-    plt = _pyplot()
-    n = theta1.shape[1] if theta1.ndim == 3 else 0
-    fig, axes = plt.subplots(2, max(n, 1), figsize=(8, 4.4), sharex=True, squeeze=False)
-    for row, (name, theta) in enumerate((("1", theta1), ("2", theta2))):
-        for j in range(n):
-            ax = axes[row, j]
-            if len(theta) == 0:
-                continue
-            if norms:
-                ax.plot(t, np.linalg.norm(theta[:, j, :], axis=1), lw=0.9)
-                ax.set_title(
-                    f"$\\|\\hat\\Theta_{{{name}{j + 1}}}\\|$ (subsystem {name}, joint {j + 1})", fontsize=8
-                )
-            else:
-                ax.plot(t, theta[:, j, :], lw=0.7)
-                ax.set_title(f"$\\hat\\Theta_{{{name}{j + 1}}}$: {theta.shape[2]} weights", fontsize=8)
-            ax.grid(alpha=0.3)
-            if row == 1:
-                ax.set_xlabel("t (s)")
-    return _finish(fig, path, title)
-
-
-def _plot_error_compare(path: Path, runs: dict[str, ApproximatorRun], title: str) -> Path:
-    plt = _pyplot()
-    n = next(iter(runs.values())).result
-    n_joint = n.controller_record.columns_matching("e").shape[1] if n is not None else 2
-    fig, axes = plt.subplots(n_joint, 1, figsize=(8, 2.0 * n_joint), sharex=True, squeeze=False)
-    for name, run in runs.items():
-        if run.result is None:
-            continue
-        ctrl = run.result.controller_record
-        t, error = ctrl.column("t"), ctrl.columns_matching("e")
-        for j in range(n_joint):
-            axes[j, 0].plot(t, error[:, j], lw=0.8, label=name)
-    for j in range(n_joint):
-        axes[j, 0].set_ylabel(f"$e_{j + 1}$ (rad)")
-        axes[j, 0].grid(alpha=0.3)
-        axes[j, 0].legend(loc="upper right", fontsize=7)
-    axes[-1, 0].set_xlabel("t (s)")
-    return _finish(fig, path, title)
 
 
 # ---- table --------------------------------------------------------------------------------------
@@ -369,7 +236,7 @@ def compare(
         scenario = scenario.with_overrides(**{"timing.duration_s": float(duration_s)})
     unknown = [a for a in approximators if a not in APPROXIMATORS]
     if unknown:
-        raise ValueError(f"approximators: expected a subset of {list(APPROXIMATORS)}, found {unknown}")
+        raise ScenarioError(f"approximators: expected a subset of {list(APPROXIMATORS)}, found {unknown}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     runs: dict[str, ApproximatorRun] = {}
@@ -404,7 +271,7 @@ def compare(
         files.append(theta_path)
         label = f"{scenario.name}: {name}" + (" (diverged)" if run.diverged else "")
         files.append(
-            _plot_tracking(
+            plot_tracking(
                 out / f"tracking_{name}.png",
                 t,
                 drive.columns_matching("q"),
@@ -413,10 +280,10 @@ def compare(
             )
         )
         files.append(
-            _plot_torque(out / f"torque_{name}.png", t, drive.columns_matching("tau_cmd"), limit, label)
+            plot_torque(out / f"torque_{name}.png", t, drive.columns_matching("tau_cmd"), limit, label)
         )
         files.append(
-            _plot_theta(
+            plot_theta(
                 out / f"theta_{name}.png",
                 ctrl.column("t"),
                 theta1,
@@ -425,11 +292,17 @@ def compare(
                 title=label,
             )
         )
-    if any(run.result is not None for run in runs.values()):
-        files.append(_plot_error_compare(out / "error_compare.png", runs, f"{scenario.name}: tracking error"))
-    document = _clean(document)
-    metrics_path = out / "metrics.json"
-    metrics_path.write_text(json.dumps(document, indent=2) + "\n")
+    errors = {
+        name: (run.result.controller_record.column("t"), run.result.controller_record.columns_matching("e"))
+        for name, run in runs.items()
+        if run.result is not None
+    }
+    if errors:
+        files.append(
+            plot_error_compare(out / "error_compare.png", errors, f"{scenario.name}: tracking error")
+        )
+    document = finite_or_null(document)
+    metrics_path = write_json(out / "metrics.json", document)
     table_path = out / "metrics.md"
     table_path.write_text(markdown_table(document))
     document["files"] = [str(p) for p in [metrics_path, table_path, *files]]

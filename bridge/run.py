@@ -1,12 +1,14 @@
 """``fjr run``: one scenario end to end, drive emulator and controller as separate processes.
 
-The orchestrator resolves the scenario (command-line overrides, a free loopback port for Zenoh),
-writes it to the run folder, builds the FMU once, starts both hosts, shows progress, and when both
-have ended merges their files into ``summary.json``, ``timeseries.csv`` and plots. On the
-``virtual`` bus (in-process by nature) the two hosts run as threads of this process instead.
+The orchestrator resolves the scenario (command-line overrides, a free loopback port for Zenoh, the
+gear ratios both sides must agree on), writes it to the run folder, builds the FMU once, starts
+both hosts, shows progress, and when both have ended merges their files into ``summary.json``,
+``timeseries.csv`` and plots. On the ``virtual`` bus (in-process by nature) the two hosts run as
+threads of this process instead.
 
 A child that fails ends the run: the other is told to stop (SIGTERM, then SIGKILL after a grace
 period), everything written so far is kept, and the run exits non-zero with the child's reason.
+A child with no exit code (a host thread that died) is a failure, never a success.
 """
 
 from __future__ import annotations
@@ -19,20 +21,29 @@ import subprocess
 import sys
 import threading
 import time
+import traceback
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
-from bridge.closed_loop import merged_tracking, n_steps_of, plant_setup
-from bridge.hosts import EXIT_INTERRUPTED, HostOptions, percentiles, run_controller_host, run_drive_host
-from bridge.records import ColumnRecorder, read_csv
+from bridge.cycle.assembly import plant_setup
+from bridge.hosts.controller_host import run_controller_host
+from bridge.hosts.drive_host import run_drive_host
+from bridge.hosts.options import HostOptions
+from bridge.hosts.report import EXIT_INTERNAL, EXIT_INTERRUPTED, EXIT_MEANINGS
+from bridge.hosts.wiring import ROLE_CONTROLLER, ROLE_DRIVE, open_for_role
+from bridge.results.merge import merge_results
 from bridge.scenario import Scenario
-from bridge.wiring import ROLE_CONTROLLER, ROLE_DRIVE, open_for_role
+from bridge.transport import free_tcp_port
 
-SUMMARY_FORMAT = "fjr-hil/summary/1"
 GRACE_S = 10.0
+#: The host processes, by their name in summary.json's ``processes``.
+CHILD_MODULES = {
+    "drive_emulator": "bridge.hosts.drive_process",
+    "controller": "bridge.hosts.controller_process",
+}
+#: Files of an earlier run in the same folder that must not be mistaken for this run's.
+RUN_FILES = ("summary.json", "drive.json", "controller.json", "plant.csv", "controller.csv", "timeseries.csv")
 
 
 @dataclass
@@ -44,22 +55,22 @@ class RunOutcome:
 
 
 def resolve(scenario: Scenario) -> Scenario:
-    """Fill in what must be decided once for both processes (the Zenoh port)."""
+    """Fill in what must be decided once for both processes (the Zenoh port, the gear ratios)."""
     spec = scenario.transport
     if spec.kind == "zenoh" and spec.zenoh.mode == "peer" and not spec.zenoh.listen:
-        from bridge.transport import free_tcp_port
-
         endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
         scenario = scenario.with_overrides(**{"transport.zenoh.listen": [endpoint]})
     if spec.kind == "virtual" and not spec.channel:
         scenario = scenario.with_overrides(
             **{"transport.channel": f"fjr-{os.getpid()}-{time.monotonic_ns()}"}
         )
+    if scenario.drive.gear_ratio is None:
+        # Builds the FMU once here and fails early on a bad plant; the controller then reads the
+        # drives' gear ratios from the resolved scenario, never from the FMU.
+        scenario = scenario.with_overrides(**{"drive.gear_ratio": plant_setup(scenario).gear_ratio})
+    else:
+        plant_setup(scenario)
     return scenario
-
-
-def _child_command(module: str, scenario_file: Path, out_dir: Path, extra: list[str]) -> list[str]:
-    return [sys.executable, "-m", module, str(scenario_file), "--out", str(out_dir), *extra]
 
 
 class _Progress:
@@ -97,17 +108,24 @@ def _run_threads(scenario: Scenario, out_dir: Path, progress: _Progress) -> dict
     controller_transport = open_for_role(scenario, ROLE_CONTROLLER)
 
     def host(role: str) -> None:
-        if role == ROLE_DRIVE:
-            options = HostOptions(out_dir, stop, lambda k, n: progress.update(k), scenario.outputs.bus_log)
-            codes[role] = run_drive_host(scenario, drive_transport, options)
-        else:
-            codes[role] = run_controller_host(scenario, controller_transport, HostOptions(out_dir, stop))
+        try:
+            if role == ROLE_DRIVE:
+                options = HostOptions(
+                    out_dir, stop, lambda k, n: progress.update(k), scenario.outputs.bus_log
+                )
+                codes[role] = run_drive_host(scenario, drive_transport, options)
+            else:
+                codes[role] = run_controller_host(scenario, controller_transport, HostOptions(out_dir, stop))
+        except Exception:
+            traceback.print_exc()
+            codes[role] = EXIT_INTERNAL
         if codes[role] != 0:
             stop.set()
 
     threads = [
         threading.Thread(target=host, args=(role,), name=role) for role in (ROLE_DRIVE, ROLE_CONTROLLER)
     ]
+    interrupted = False
     try:
         for thread in threads:
             thread.start()
@@ -115,6 +133,7 @@ def _run_threads(scenario: Scenario, out_dir: Path, progress: _Progress) -> dict
             for thread in threads:
                 thread.join(0.1)
     except KeyboardInterrupt:
+        interrupted = True
         stop.set()
         for thread in threads:
             thread.join()
@@ -122,10 +141,13 @@ def _run_threads(scenario: Scenario, out_dir: Path, progress: _Progress) -> dict
         drive_transport.close()
         controller_transport.close()
     pid = os.getpid()
-    return {
+    result: dict[str, Any] = {
         "drive_emulator": {"pid": pid, "exit_code": codes.get(ROLE_DRIVE), "thread": True},
         "controller": {"pid": pid, "exit_code": codes.get(ROLE_CONTROLLER), "thread": True},
     }
+    if interrupted:
+        result["interrupted"] = True
+    return result
 
 
 def _reader(stream: Any, lines: queue.Queue) -> None:
@@ -135,18 +157,29 @@ def _reader(stream: Any, lines: queue.Queue) -> None:
 
 
 def _run_processes(
-    scenario: Scenario, scenario_file: Path, out_dir: Path, progress: _Progress, extra: list[str]
+    scenario: Scenario, scenario_file: Path, out_dir: Path, progress: _Progress
 ) -> dict[str, Any]:
     # One BLAS thread per host: the 2-joint numerics gain nothing from more, and an idle OpenBLAS
     # worker spinning beside the loop cost ~60 µs of CPU per cycle (results are unchanged).
     env = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}
+
+    def command(name: str, *extra: str) -> list[str]:
+        module = CHILD_MODULES[name]
+        return [
+            sys.executable,
+            "-m",
+            module,
+            str(scenario_file),
+            "--out",
+            str(out_dir),
+            "--quiet-exit",
+            *extra,
+        ]
+
     drive = subprocess.Popen(
-        _child_command("bridge.drive_host", scenario_file, out_dir, ["--progress", *extra]),
-        stdout=subprocess.PIPE,
-        text=True,
-        env=env,
+        command("drive_emulator", "--progress"), stdout=subprocess.PIPE, text=True, env=env
     )
-    controller = subprocess.Popen(_child_command("controller", scenario_file, out_dir, extra), env=env)
+    controller = subprocess.Popen(command("controller"), env=env)
     children = {"drive_emulator": drive, "controller": controller}
     lines: queue.Queue = queue.Queue()
     threading.Thread(target=_reader, args=(drive.stdout, lines), daemon=True).start()
@@ -200,234 +233,62 @@ def _run_processes(
                 p.kill()
     for p in children.values():
         p.wait()
-    result = {name: {"pid": p.pid, "exit_code": p.returncode} for name, p in children.items()}
+    result: dict[str, Any] = {name: {"pid": p.pid, "exit_code": p.returncode} for name, p in children.items()}
     if interrupted:
         result["interrupted"] = True
     return result
 
 
-def _load_json(path: Path) -> dict[str, Any]:
-    try:
-        return json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError):
-        return {}
+def verdict(processes: dict[str, Any]) -> tuple[int, str]:
+    """The run's exit code and its one line, from the hosts' recorded exit codes and reasons.
 
+    The drive's account comes first (it says what happened to the plant); a host stopped by the
+    orchestrator after the other failed (130) is not the cause. No exit code is a failure.
+    """
+    if processes.get("interrupted"):
+        return EXIT_INTERRUPTED, "interrupted; files flushed"
+    hosts = {name: info for name, info in processes.items() if isinstance(info, dict)}
+    codes = {name: info.get("exit_code") for name, info in hosts.items()}
+    if all(code == 0 for code in codes.values()):
+        return 0, "completed"
 
-def _load_record(path: Path) -> ColumnRecorder | None:
-    if not path.is_file():
-        return None
-    header, data = read_csv(path)
-    record = ColumnRecorder(header, capacity=max(1, len(data)))
-    for row in data:
-        record.append(row)
-    return record
+    def line(name: str) -> str:
+        code, reason = codes[name], hosts[name].get("reason", "")
+        label = name.replace("_", " ")
+        if code is None:
+            return f"{label} ended without an exit code ({reason})"
+        if code < 0:
+            return f"{label} was killed by {signal.Signals(-code).name}"
+        return f"{label} exited with {code} ({EXIT_MEANINGS.get(code, 'error')}): {reason}"
 
-
-def _bus_load(scenario: Scenario) -> dict[str, Any]:
-    from bridge.busload import bus_load
-
-    # On Zenoh there is no CAN bus; the figure is what the same traffic needs on one (for a gateway).
-    bitrate = scenario.transport.bitrate
-    load = bus_load(
-        scenario.n_joint,
-        1.0 / scenario.timing.step_s,
-        bitrate=bitrate,
-        feedback_layout=scenario.drive.feedback_layout,
-        data_bitrate=scenario.transport.data_bitrate,
-        status_divider=scenario.drive.status_divider,
-    )
-    return {
-        "percent": load.percent,
-        "bitrate": bitrate,
-        "fd": scenario.drive.fd,
-        "warning": load.warning,
-        "breakdown": {item.name: item.percent for item in load.breakdown},
-        "table": load.summary(),
-    }
-
-
-def merge_results(
-    scenario: Scenario, out_dir: Path, processes: dict[str, Any], wall_s: float
-) -> dict[str, Any]:
-    """Join both hosts' files on the cycle number and write summary.json, timeseries.csv, plots."""
-    drive = _load_json(out_dir / "drive.json")
-    ctrl = _load_json(out_dir / "controller.json")
-    drive_record = _load_record(out_dir / "plant.csv")
-    ctrl_record = _load_record(out_dir / "controller.csv")
-    tracking: dict[str, Any] = {}
-    if drive_record is not None and ctrl_record is not None and drive_record.rows and ctrl_record.rows:
-        tracking = merged_tracking(drive_record, ctrl_record)
-        _write_timeseries(out_dir / "timeseries.csv", drive_record, ctrl_record)
-        if scenario.outputs.plots:
-            _write_plots(scenario, out_dir, drive_record, ctrl_record)
-    streams: dict[str, Any] = {}
-    # Each stream is counted where it is received (lost/corrupted/late) and where it is sent.
-    direction = {"command": (ctrl, drive), "config": (ctrl, drive), "feedback": (drive, ctrl),
-                 "status": (drive, ctrl), "sync": (drive, ctrl)}  # fmt: skip
-    for name, (sender, receiver) in direction.items():
-        sent = sender.get("streams", {}).get(name, {})
-        got = receiver.get("streams", {}).get(name, {})
-        streams[name] = {
-            "sent": sent.get("sent", 0),
-            "received": got.get("received", 0),
-            "lost": got.get("lost", 0),
-            "corrupted": got.get("corrupted", 0),
-            "late": got.get("late", 0),
-        }
-    timing = drive.get("timing", {})
-    processes = dict(processes)
-    for name, report in (("drive_emulator", drive), ("controller", ctrl)):
-        processes.setdefault(name, {})
-        processes[name]["reason"] = report.get("reason", "no report written")
-    summary = {
-        "format": SUMMARY_FORMAT,
-        "scenario": scenario.name,
-        "scenario_file": scenario.source,
-        "transport": scenario.transport.kind,
-        "channel": scenario.transport.channel,
-        "mode": scenario.timing.mode,
-        "step_s": scenario.timing.step_s,
-        "duration_s": scenario.timing.duration_s,
-        "cycles_planned": n_steps_of(scenario),
-        "cycles_completed": drive.get("cycles", 0),
-        "controller": scenario.controller.approximator,
-        "tracking": tracking,
-        "frames": streams,
-        "latency_us": drive.get("latency_us", percentiles([])),
-        "feedback_age_us": ctrl.get("feedback_age_us", percentiles([])),
-        "deadline_misses": timing.get("deadline_misses", 0),
-        "timing": timing,
-        "real_time_factor": timing.get("real_time_factor"),
-        "bus_load_percent": None,
-        "bus_load": None,
-        "watchdog_trips": drive.get("watchdog_trips", 0),
-        "watchdog_trip_times_s": drive.get("watchdog_trip_times_s", []),
-        "commands_rejected": drive.get("commands_rejected", 0),
-        "stale_feedback_cycles": ctrl.get("stale_feedback_cycles", 0),
-        "clipped_commands": ctrl.get("clipped_commands", 0),
-        "drive_final_state": drive.get("final_state"),
-        "processes": processes,
-        "wall_s": wall_s,
-    }
-    try:
-        load = _bus_load(scenario)
-        summary["bus_load_percent"] = load["percent"]
-        summary["bus_load"] = {k: v for k, v in load.items() if k != "table"}
-    except ValueError as exc:
-        summary["bus_load"] = {"error": str(exc)}
-    summary = _finite_or_null(summary)
-    (out_dir / "summary.json").write_text(
-        json.dumps(summary, indent=2, default=_json_default, allow_nan=False) + "\n"
-    )
-    return summary
-
-
-def _finite_or_null(value: Any) -> Any:
-    """NaN/inf (e.g. a 5 s–end figure of a 3 s run) become null: summary.json stays strict JSON."""
-    if isinstance(value, float):
-        return value if np.isfinite(value) else None
-    if isinstance(value, dict):
-        return {k: _finite_or_null(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_finite_or_null(v) for v in value]
-    if isinstance(value, np.generic):
-        return _finite_or_null(value.item())
-    return value
-
-
-def _json_default(value: Any) -> Any:
-    if isinstance(value, np.generic):
-        return value.item()
-    return str(value)
-
-
-def _write_timeseries(path: Path, drive_record: ColumnRecorder, ctrl_record: ColumnRecorder) -> None:
-    k_drive = drive_record.column("k").astype(int)
-    k_ctrl = ctrl_record.column("k").astype(int)
-    position = {k: i for i, k in enumerate(k_ctrl)}
-    extra = [c for c in ctrl_record.columns if c not in ("k", "t", "wall_s")]
-    columns = [*drive_record.columns, *(f"ctrl_{c}" if c in drive_record.columns else c for c in extra)]
-    merged = ColumnRecorder(columns, capacity=max(1, drive_record.rows))
-    ctrl_data = ctrl_record.data
-    extra_index = [ctrl_record.columns.index(c) for c in extra]
-    nan_row = [float("nan")] * len(extra)
-    for i, k in enumerate(k_drive):
-        j = position.get(int(k))
-        tail = nan_row if j is None else ctrl_data[j, extra_index].tolist()
-        merged.append([*drive_record.data[i].tolist(), *tail])
-    merged.write_csv(path)
-
-
-def _write_plots(
-    scenario: Scenario, out_dir: Path, drive_record: ColumnRecorder, ctrl_record: ColumnRecorder
-) -> None:
-    from bridge.plots import plot_torque, plot_tracking
-
-    k_drive = drive_record.column("k").astype(int)
-    k_ctrl = ctrl_record.column("k").astype(int)
-    _, i_drive, i_ctrl = np.intersect1d(k_drive, k_ctrl, return_indices=True)
-    t = drive_record.column("t")[i_drive]
-    controller, transport = scenario.controller.approximator, scenario.transport.kind
-    title = f"{scenario.name}: {controller}, {transport}, {scenario.timing.mode}"
-    plot_tracking(
-        out_dir / "tracking.png",
-        t,
-        drive_record.columns_matching("q")[i_drive],
-        ctrl_record.columns_matching("q_d")[i_ctrl],
-        title,
-    )
-    plot_torque(
-        out_dir / "torque.png",
-        drive_record.column("t"),
-        drive_record.columns_matching("tau_applied"),
-        scenario.drive.torque_limit_nm,
-        title + " (applied torque)",
-    )
+    failed = [name for name in ("drive_emulator", "controller") if codes.get(name) != 0]
+    causes = [name for name in failed if codes[name] not in (EXIT_INTERRUPTED, None) and codes[name] > 0]
+    name = (causes or failed)[0]
+    code = codes[name]
+    return (code if code is not None and code > 0 else EXIT_INTERNAL), line(name)
 
 
 def run_scenario(scenario: Scenario, out_dir: Path, show_progress: bool = True) -> RunOutcome:
     """Run ``scenario`` end to end into ``out_dir``; never raises for a failed run (see exit_code)."""
     out_dir.mkdir(parents=True, exist_ok=True)
-    for stale in (
-        "summary.json",
-        "drive.json",
-        "controller.json",
-        "plant.csv",
-        "controller.csv",
-        "timeseries.csv",
-    ):
+    for stale in RUN_FILES:
         (out_dir / stale).unlink(missing_ok=True)
     scenario = resolve(scenario)
-    plant_setup(scenario)  # builds the FMU once here and fails early on a bad plant
     scenario_file = out_dir / "scenario.json"
     data = scenario.model_dump(mode="json")
     data["source"] = scenario.source
     scenario_file.write_text(json.dumps(data, indent=2) + "\n")
-    progress = _Progress(show_progress, n_steps_of(scenario), f"{scenario.name} [{scenario.transport.kind}]")
+    progress = _Progress(
+        show_progress, scenario.timing.n_steps, f"{scenario.name} [{scenario.transport.kind}]"
+    )
     started = time.monotonic()
     try:
         if scenario.transport.kind == "virtual":
             processes = _run_threads(scenario, out_dir, progress)
         else:
-            processes = _run_processes(scenario, scenario_file, out_dir, progress, [])
+            processes = _run_processes(scenario, scenario_file, out_dir, progress)
     finally:
         progress.close()
-    wall = time.monotonic() - started
-    summary = merge_results(scenario, out_dir, processes, wall)
-    codes = {name: info.get("exit_code") for name, info in processes.items() if isinstance(info, dict)}
-    if processes.get("interrupted"):
-        return RunOutcome(EXIT_INTERRUPTED, out_dir, summary, "interrupted; files flushed")
-    failed = {name: code for name, code in codes.items() if code not in (0, None)}
-    # Prefer a side's own account (the drive's says what happened to the plant), then signals.
-    for name in ("drive_emulator", "controller"):
-        code = failed.get(name)
-        if code is not None and code > 0:
-            reason = processes[name].get("reason", "")
-            return RunOutcome(
-                code, out_dir, summary, f"{name.replace('_', ' ')} exited with {code}: {reason}"
-            )
-    for name, code in failed.items():
-        if code is not None and code < 0:
-            signame = signal.Signals(-code).name
-            return RunOutcome(1, out_dir, summary, f"{name.replace('_', ' ')} was killed by {signame}")
-    return RunOutcome(0, out_dir, summary, "completed")
+    summary = merge_results(scenario, out_dir, processes, time.monotonic() - started)
+    code, message = verdict(summary["processes"])
+    return RunOutcome(code, out_dir, summary, message)

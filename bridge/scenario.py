@@ -19,8 +19,11 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from controller import ControllerParams
+from fmu_plant.variables import BUILTIN_SIGNAL_NAMES
 
-SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
+#: The scenarios and plant presets shipped with the package (the repository's scenarios/ links here),
+#: so an installed wheel has them too.
+SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
 PRESET_DIR = SCENARIO_DIR / "presets"
 
 PositiveFloat = Annotated[float, Field(gt=0)]
@@ -40,14 +43,14 @@ class VariableMap(_Strict):
     The defaults are the built-in plant's names; a third-party FMU maps its own here.
     """
 
-    torque: str = "tau[{i}]"
-    q: str = "q[{i}]"
-    qd: str = "qd[{i}]"
-    qm: str = "qm[{i}]"
-    qmd: str = "qmd[{i}]"
-    d_link: str | None = "d_link[{i}]"
-    d_motor: str | None = "d_motor[{i}]"
-    tau_applied: str | None = "tau_applied[{i}]"
+    torque: str = BUILTIN_SIGNAL_NAMES["torque"]
+    q: str = BUILTIN_SIGNAL_NAMES["q"]
+    qd: str = BUILTIN_SIGNAL_NAMES["qd"]
+    qm: str = BUILTIN_SIGNAL_NAMES["qm"]
+    qmd: str = BUILTIN_SIGNAL_NAMES["qmd"]
+    d_link: str | None = BUILTIN_SIGNAL_NAMES["d_link"]
+    d_motor: str | None = BUILTIN_SIGNAL_NAMES["d_motor"]
+    tau_applied: str | None = BUILTIN_SIGNAL_NAMES["tau_applied"]
 
     @field_validator("torque", "q", "qd", "qm", "qmd", "d_link", "d_motor", "tau_applied")
     @classmethod
@@ -125,6 +128,11 @@ class TimingSpec(_Strict):
     abort_after_lost_ms: PositiveFloat = Field(
         100.0, description="simulated time without any valid command after which the drive ends the run"
     )
+
+    @property
+    def n_steps(self) -> int:
+        """Control cycles of the run: duration / step, rounded."""
+        return round(self.duration_s / self.step_s)
 
     @model_validator(mode="after")
     def _step_fits(self) -> TimingSpec:
@@ -226,11 +234,27 @@ def load_preset(name: str) -> dict[str, float | int | bool]:
     return params
 
 
+def bundled_scenarios() -> list[str]:
+    """Names of the scenarios shipped with the package (``fjr run NAME`` finds them)."""
+    return sorted(p.stem for p in SCENARIO_DIR.glob("*.toml"))
+
+
+def scenario_path(name_or_path: str | Path) -> Path:
+    """A scenario file: the path if it exists, else the bundled scenario of that name."""
+    path = Path(name_or_path)
+    if path.is_file():
+        return path
+    bundled = SCENARIO_DIR / f"{path.stem}.toml"
+    if path.parent == Path(".") and path.suffix in ("", ".toml") and bundled.is_file():
+        return bundled
+    raise ScenarioError(
+        f"{path}: scenario file not found (bundled scenarios: {', '.join(bundled_scenarios())})"
+    )
+
+
 def load_scenario(path: str | Path) -> Scenario:
-    """Read and validate a scenario TOML file."""
-    path = Path(path)
-    if not path.is_file():
-        raise ScenarioError(f"{path}: scenario file not found")
+    """Read and validate a scenario TOML file (or a bundled scenario by name, e.g. ``paper``)."""
+    path = scenario_path(path)
     try:
         with path.open("rb") as handle:
             data = tomllib.load(handle)

@@ -9,8 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
-from bridge.closed_loop import run_closed_loop
-from bridge.records import read_csv
+from bridge.cycle.loop import run_closed_loop
+from bridge.results.records import read_csv
 from bridge.scenario import SCENARIO_DIR, Scenario, load_scenario
 
 FJR = [sys.executable, "-m", "bridge.cli"]
@@ -40,7 +40,11 @@ def assert_equals_in_process(run_dir: Path, scenario: Scenario, atol: float = 1e
 
 
 def children_running(marker: str) -> dict[str, int]:
-    """``python -m MODULE`` processes whose command line mentions ``marker``: {module: pid}."""
+    """``python -m MODULE`` processes whose command line mentions ``marker``: {role: pid}.
+
+    The role is the module's last part without ``_process`` (``bridge.hosts.controller_process`` →
+    ``controller``, ``bridge.hosts.drive_process`` → ``drive``).
+    """
     found = {}
     for entry in Path("/proc").iterdir():
         if not entry.name.isdigit():
@@ -51,7 +55,8 @@ def children_running(marker: str) -> dict[str, int]:
             continue
         text = [part.decode(errors="replace") for part in cmdline]
         if any(marker in part for part in text) and "-m" in text:
-            found[text[text.index("-m") + 1]] = int(entry.name)
+            module = text[text.index("-m") + 1]
+            found[module.rsplit(".", 1)[-1].removesuffix("_process")] = int(entry.name)
     return found
 
 

@@ -1,4 +1,4 @@
-"""The emulated drive's rules (bridge.drive.DriveUnit) on simulation time.
+"""The emulated drive's rules (bridge.cycle.drive_unit.DriveUnit) on simulation time.
 
 Expected behaviour is written out from the rules in docs/protocol.md (state machine, watchdog,
 clamp), not taken from the implementation.
@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import pytest
 
-from bridge.drive import DriveUnit
+from bridge.cycle.drive_unit import DriveUnit
 from bridge.protocol import DriveState, FaultCode
 
 DT = 0.001

@@ -1,6 +1,6 @@
 """The cycle logic across a real python-can bus (``virtual``), against the in-process loop.
 
-The in-process loop with frame quantization (bridge.closed_loop.run_closed_loop(quantize=True))
+The in-process loop with frame quantization (bridge.cycle.loop.run_closed_loop(quantize=True))
 is the reference; a lockstep run whose frames cross a python-can bus must reproduce it to 1e-12
 (the design makes it bit-identical). Watchdog and malformed-frame behaviour are checked in lockstep
 (simulated) time, where they are deterministic.
@@ -16,7 +16,8 @@ import numpy as np
 import pytest
 from bridge_util import STATE_COLUMNS, paper, plant_columns
 
-from bridge.closed_loop import make_controller_side, make_drive_side, make_plant, plant_setup, run_closed_loop
+from bridge.cycle.assembly import make_controller_side, make_drive_side, make_plant, plant_setup
+from bridge.cycle.loop import run_closed_loop
 from bridge.protocol import DriveState, FaultCode, TorqueCommand
 from bridge.run import run_scenario
 from bridge.scenario import Scenario

@@ -14,8 +14,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bridge.closed_loop import run_closed_loop
-from bridge.plant import FmuPlant, PlantError
+from bridge.cycle.loop import run_closed_loop
+from bridge.cycle.plant import FmuPlant, PlantError
 from bridge.scenario import SCENARIO_DIR, VariableMap, load_scenario
 from fmu_plant import default_fmu_path
 

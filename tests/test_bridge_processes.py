@@ -112,12 +112,20 @@ def test_killed_controller_trips_watchdog_and_ends_the_run_cleanly(tmp_path: Pat
     scenario_file = tmp_path / "scenario.json"
     scenario_file.write_text(scenario.model_dump_json())
     drive = subprocess.Popen(
-        [sys.executable, "-m", "bridge.drive_host", str(scenario_file), "--out", str(tmp_path), "--progress"],
+        [
+            sys.executable,
+            "-m",
+            "bridge.hosts.drive_process",
+            str(scenario_file),
+            "--out",
+            str(tmp_path),
+            "--progress",
+        ],
         stdout=subprocess.PIPE,
         text=True,
     )
     controller = subprocess.Popen(
-        [sys.executable, "-m", "controller", str(scenario_file), "--out", str(tmp_path)]
+        [sys.executable, "-m", "bridge.hosts.controller_process", str(scenario_file), "--out", str(tmp_path)]
     )
     try:
         _wait_for_progress(drive, 300, timeout=60)

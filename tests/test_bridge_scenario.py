@@ -94,7 +94,7 @@ def _field_paths(model: type, prefix: str = "") -> list[str]:
 def test_docs_describe_every_scenario_field() -> None:
     from bridge.scenario import Scenario
 
-    text = (SCENARIO_DIR.parent / "docs" / "scenarios.md").read_text()
+    text = (Path(__file__).resolve().parents[1] / "docs" / "scenarios.md").read_text()
     lines = text.splitlines()
 
     def described(path: str) -> bool:

@@ -1,4 +1,4 @@
-"""Acceptance checks of paper-math §6.4 through the REAL plant FMU (fmpy) and bridge.closed_loop.
+"""Acceptance checks of paper-math §6.4 through the REAL plant FMU (fmpy) and bridge.cycle.loop.
 
 Plant: scenarios/paper.toml (the normalised preset, D⁻¹rK = I, gravity 10 cos q), the paper's gains,
 reference and disturbances, controller at 1 ms. Runs are 8 s (the checks concern 5 s onwards);
@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from bridge.closed_loop import LoopResult, run_closed_loop
+from bridge.cycle.loop import LoopResult, run_closed_loop
 from bridge.scenario import SCENARIO_DIR, load_scenario
 
 DURATION_S = 8.0
@@ -42,7 +42,7 @@ def _late(result: LoopResult) -> np.ndarray:
 def test_tracking_error_after_5s(exact_run: tuple[str, LoopResult]) -> None:
     name, result = exact_run
     # Recompute e = q − q_d from the plant's own q and the analytic reference, independent of the
-    # controller's diagnostics and of bridge.metrics.
+    # controller's diagnostics and of bridge.results.metrics.
     t = result.drive_record.column("t")
     q = result.drive_record.columns_matching("q")
     q_d = np.column_stack(

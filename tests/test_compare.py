@@ -13,7 +13,7 @@ from matplotlib.image import imread
 
 from bridge import cli
 from bridge.compare import FORMAT, compare, nominal_input_gains
-from bridge.records import read_csv
+from bridge.results.records import read_csv
 from bridge.scenario import SCENARIO_DIR, ScenarioError, load_scenario
 
 DURATION_S = 6.0  # the 5 s–T window must exist

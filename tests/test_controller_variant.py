@@ -262,13 +262,11 @@ def test_stiff_planar_arm_meets_the_acceptance_with_the_real_fmu():
 
     Recomputed here from the drive's plant record and the analytic reference, not from bridge metrics.
     """
-    from bridge.closed_loop import run_closed_loop
+    from bridge.cycle.loop import run_closed_loop
     from bridge.scenario import load_scenario
 
     scenario = load_scenario(ROOT / "scenarios" / "planar-arm-scaled.toml")
-    scenario = scenario.model_copy(
-        update={"timing": scenario.timing.model_copy(update={"duration_s": 8.0})}
-    )
+    scenario = scenario.model_copy(update={"timing": scenario.timing.model_copy(update={"duration_s": 8.0})})
     result = run_closed_loop(scenario, quantize=False, record_theta=True)
     t = result.drive_record.column("t")
     q = result.drive_record.columns_matching("q")

@@ -21,8 +21,9 @@ import numpy as np
 import pytest
 from netns_util import netns_command
 
-from bridge.closed_loop import run_closed_loop
-from bridge.gateway import (
+from bridge.cycle.loop import run_closed_loop
+from bridge.hosts.drive_host import run_drive_host
+from bridge.hosts.gateway import (
     CAN_TO_ZENOH,
     ZENOH_TO_CAN,
     Gateway,
@@ -32,12 +33,12 @@ from bridge.gateway import (
     main,
     run_gateway,
 )
-from bridge.hosts import HostOptions, run_drive_host
+from bridge.hosts.options import HostOptions
+from bridge.hosts.wiring import ROLE_CONTROLLER, ROLE_DRIVE, DriveKeyMap, open_for_role, receive_ids
 from bridge.protocol import layout
-from bridge.records import read_csv
+from bridge.results.records import read_csv
 from bridge.scenario import SCENARIO_DIR, Scenario, load_scenario
 from bridge.transport import Frame, Transport, free_tcp_port, open_transport
-from bridge.wiring import ROLE_CONTROLLER, ROLE_DRIVE, DriveKeyMap, open_for_role, receive_ids
 
 ROBOT = "gw"
 NODES = [1, 2]
@@ -312,7 +313,7 @@ def test_controller_over_zenoh_gateway_virtual_bus_drive_threads_equals_in_proce
     assert ready.wait(20.0), "gateway did not open both sides"
     threads[1].start()
     controller = subprocess.Popen(
-        [sys.executable, "-m", "controller", str(scenario_file), "--out", str(tmp_path)],
+        [sys.executable, "-m", "bridge.hosts.controller_process", str(scenario_file), "--out", str(tmp_path)],
         stderr=subprocess.PIPE,
         text=True,
     )
@@ -356,7 +357,7 @@ def test_controller_zenoh_gateway_udp_multicast_drive_in_netns_equals_in_process
     scenario_file = tmp_path / "scenario.json"
     scenario_file.write_text(scenario.model_dump_json())
     common = {"stderr": subprocess.PIPE, "text": True}
-    gateway_args = ["-m", "bridge.gateway", str(scenario_file), "--can-interface", "udp_multicast",
+    gateway_args = ["-m", "bridge.hosts.gateway", str(scenario_file), "--can-interface", "udp_multicast",
                     "--zenoh-listen", endpoint, "--out", str(tmp_path), "--idle-timeout", "3",
                     "--duration", "180"]  # fmt: skip
     gateway = subprocess.Popen(
@@ -368,7 +369,7 @@ def test_controller_zenoh_gateway_udp_multicast_drive_in_netns_equals_in_process
     try:
         info = _read_ready(gateway, 30.0)
         assert info["zenoh_listen"] == [endpoint] and info["can"]["interface"] == "udp_multicast"
-        drive_args = ["-m", "bridge.drive_host", str(scenario_file), "--out", str(tmp_path),
+        drive_args = ["-m", "bridge.hosts.drive_process", str(scenario_file), "--out", str(tmp_path),
                       "--transport", "udp_multicast"]  # fmt: skip
         drive = subprocess.Popen(
             netns_command(netns, drive_args),
@@ -376,7 +377,10 @@ def test_controller_zenoh_gateway_udp_multicast_drive_in_netns_equals_in_process
         )
         processes.append(drive)
         controller = subprocess.Popen(
-            netns_command(netns, ["-m", "controller", str(scenario_file), "--out", str(tmp_path)]), **common
+            netns_command(
+                netns, ["-m", "bridge.hosts.controller_process", str(scenario_file), "--out", str(tmp_path)]
+            ),
+            **common,
         )
         processes.append(controller)
         for process, name in ((controller, "controller"), (drive, "drive host"), (gateway, "gateway")):
@@ -416,7 +420,7 @@ def test_cli_rejects_bad_input_with_one_line(tmp_path: Path, capsys: pytest.Capt
 def test_cli_without_traffic_ends_after_idle_timeout_with_exit_3(tmp_path: Path) -> None:
     started = time.monotonic()
     channel = f"gw-idle-{uuid.uuid4().hex[:6]}"
-    command = [sys.executable, "-m", "bridge.gateway", str(SCENARIO_DIR / "paper.toml"),
+    command = [sys.executable, "-m", "bridge.hosts.gateway", str(SCENARIO_DIR / "paper.toml"),
                "--can-channel", channel, "--zenoh-listen", _endpoint(free_tcp_port()),
                "--idle-timeout", "0.5", "--out", str(tmp_path)]  # fmt: skip
     result = subprocess.run(command, capture_output=True, text=True, timeout=60, check=False)
@@ -441,7 +445,7 @@ def test_keys_the_gateway_subscribes_are_the_controller_messages() -> None:
 def test_register_adds_the_gateway_subcommand() -> None:
     import argparse
 
-    from bridge.gateway import cmd_gateway, register
+    from bridge.hosts.gateway import cmd_gateway, register
 
     parser = argparse.ArgumentParser(prog="fjr")
     register(parser.add_subparsers(dest="command", required=True))

@@ -6,8 +6,8 @@ import random
 
 import pytest
 
-from bridge import busload
-from bridge.busload import bus_load, classic_frame_bits, fd_frame_bits, fd_padded_length
+from bridge.protocol import busload
+from bridge.protocol.busload import bus_load, classic_frame_bits, fd_frame_bits, fd_padded_length
 
 
 # notes/can-drives.md §3 (can-utils canframelen.h / Davis et al. 2007): nominal 47 + 8n, worst 55 + 10n

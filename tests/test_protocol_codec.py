@@ -9,7 +9,6 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from bridge.crc import e2e_p01_crc
 from bridge.protocol import (
     NODE_IDS,
     CounterError,
@@ -37,6 +36,7 @@ from bridge.protocol import (
     join_feedback,
     load_database,
 )
+from bridge.protocol.crc import e2e_p01_crc
 
 DB = load_database()
 GEAR = dict.fromkeys(NODE_IDS, 0.5)
@@ -443,7 +443,7 @@ def test_unknown_backend() -> None:
 
 
 def test_default_database_is_the_packaged_dbc() -> None:
-    assert dbc_path() == Path(__file__).resolve().parents[1] / "bridge" / "fjr_drive.dbc"
+    assert dbc_path() == Path(__file__).resolve().parents[1] / "bridge" / "protocol" / "fjr_drive.dbc"
     codec = DriveCodec()
     assert codec.encode(EXACT[0][0]) == [(0x101, bytes.fromhex("0893c1ff"))]
 

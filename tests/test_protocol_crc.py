@@ -7,7 +7,7 @@ from crccheck.crc import Crc8SaeJ1850  # crccheck ships with cantools; an indepe
 from hypothesis import given
 from hypothesis import strategies as st
 
-from bridge.crc import CRC8_TABLE, crc8_sae_j1850, crc8_update, e2e_p01_crc, e2e_p01_seed
+from bridge.protocol.crc import CRC8_TABLE, crc8_sae_j1850, crc8_update, e2e_p01_crc, e2e_p01_seed
 
 # AUTOSAR SWS CRC Library, CRC8 (SAE J1850) check values, and the catalogue check for "123456789".
 PUBLISHED_VECTORS = [

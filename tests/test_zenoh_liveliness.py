@@ -1,7 +1,7 @@
 """Zenoh liveliness between real host processes: a vanished drive or controller is noticed.
 
 Every session uses explicit tcp/127.0.0.1 endpoints with multicast scouting disabled (the transport
-enforces it). The processes are the real hosts (``python -m bridge.drive_host``, ``python -m
+enforces it). The processes are the real hosts (``python -m bridge.hosts.drive_process``, ``python -m
 controller``); the test's own session is a real Zenoh transport with the drive-protocol key map.
 """
 
@@ -20,11 +20,12 @@ from pathlib import Path
 
 import pytest
 
-from bridge.gateway import run_gateway
-from bridge.hosts import HostOptions, run_drive_host
+from bridge.hosts.drive_host import run_drive_host
+from bridge.hosts.gateway import run_gateway
+from bridge.hosts.options import HostOptions
+from bridge.hosts.wiring import ROLE_CONTROLLER, ROLE_DRIVE, DriveKeyMap, open_for_role, receive_ids
 from bridge.scenario import SCENARIO_DIR, Scenario, load_scenario
 from bridge.transport import Transport, free_tcp_port, open_transport
-from bridge.wiring import ROLE_CONTROLLER, ROLE_DRIVE, DriveKeyMap, open_for_role, receive_ids
 
 #: A killed process closes its TCP link at once; zenoh reports the token gone in milliseconds.
 NOTICE_KILLED_S = 2.0
@@ -100,7 +101,7 @@ def test_killed_drive_host_is_noticed_by_a_controller_session(
     tmp_path: Path, children: list[subprocess.Popen[str]]
 ) -> None:
     scenario, scenario_file, endpoint = _scenario(tmp_path, 1.0, **{"timing.startup_timeout_s": 20.0})
-    drive = _start(children, "bridge.drive_host", scenario_file, tmp_path)
+    drive = _start(children, "bridge.hosts.drive_process", scenario_file, tmp_path)
     with _observer(ROLE_CONTROLLER, scenario, endpoint, listen=False) as controller:
         assert controller.wait_for_peer(ROLE_DRIVE, 20.0), "drive host never announced itself"
         assert controller.alive_roles() == {ROLE_DRIVE, ROLE_CONTROLLER}
@@ -119,7 +120,7 @@ def test_killed_controller_is_noticed_by_a_drive_session(
     scenario, scenario_file, endpoint = _scenario(tmp_path, 1.0, **{"timing.startup_timeout_s": 20.0})
     # This session plays the drives (listening, as the drive emulator does); the controller connects.
     with _observer(ROLE_DRIVE, scenario, endpoint, listen=True) as drive:
-        controller = _start(children, "controller", scenario_file, tmp_path)
+        controller = _start(children, "bridge.hosts.controller_process", scenario_file, tmp_path)
         assert drive.wait_for_peer(ROLE_CONTROLLER, 20.0), "controller never announced itself"
         # The controller is really talking: its torque-limit configuration arrives on our keys.
         frame = drive.recv(10.0)
@@ -136,7 +137,7 @@ def test_drive_host_that_gives_up_withdraws_its_token(
 ) -> None:
     # No controller configures the drives: the host ends by itself (exit 3) and closes its session.
     scenario, scenario_file, endpoint = _scenario(tmp_path, 1.0, **{"timing.startup_timeout_s": 1.5})
-    drive = _start(children, "bridge.drive_host", scenario_file, tmp_path)
+    drive = _start(children, "bridge.hosts.drive_process", scenario_file, tmp_path)
     with _observer(ROLE_CONTROLLER, scenario, endpoint, listen=False) as controller:
         assert controller.wait_for_peer(ROLE_DRIVE, 20.0)
         assert controller.wait_for_peer_gone(ROLE_DRIVE, 20.0)
@@ -151,9 +152,11 @@ def test_controller_host_ends_early_when_the_drive_process_vanishes(
     tmp_path: Path, children: list[subprocess.Popen[str]]
 ) -> None:
     _, scenario_file, _ = _scenario(tmp_path, 30.0)
-    drive = _start(children, "bridge.drive_host", scenario_file, tmp_path, "--progress", "--no-bus-log")
+    drive = _start(
+        children, "bridge.hosts.drive_process", scenario_file, tmp_path, "--progress", "--no-bus-log"
+    )
     progress = _Lines(drive)
-    controller = _start(children, "controller", scenario_file, tmp_path)
+    controller = _start(children, "bridge.hosts.controller_process", scenario_file, tmp_path)
     progress.wait_for_progress(300, timeout=60)
     killed_at = time.monotonic()
     drive.send_signal(signal.SIGKILL)
@@ -172,9 +175,11 @@ def test_drive_host_ends_early_when_the_controller_process_vanishes(
     tmp_path: Path, children: list[subprocess.Popen[str]]
 ) -> None:
     _, scenario_file, _ = _scenario(tmp_path, 30.0)  # default lockstep_timeout_ms = 200
-    drive = _start(children, "bridge.drive_host", scenario_file, tmp_path, "--progress", "--no-bus-log")
+    drive = _start(
+        children, "bridge.hosts.drive_process", scenario_file, tmp_path, "--progress", "--no-bus-log"
+    )
     progress = _Lines(drive)
-    controller = _start(children, "controller", scenario_file, tmp_path)
+    controller = _start(children, "bridge.hosts.controller_process", scenario_file, tmp_path)
     progress.wait_for_progress(300, timeout=60)
     killed_at = time.monotonic()
     controller.send_signal(signal.SIGKILL)
@@ -225,7 +230,7 @@ def test_controller_behind_a_gateway_ends_early_when_the_drives_go_silent(
     try:
         assert ready.wait(20.0)
         drive.start()
-        controller = _start(children, "controller", scenario_file, tmp_path)
+        controller = _start(children, "bridge.hosts.controller_process", scenario_file, tmp_path)
         deadline = time.monotonic() + 60
         while (not cycles or cycles[-1] < 300) and time.monotonic() < deadline:
             time.sleep(0.05)

@@ -1,6 +1,6 @@
 """The fjr-hil servo-drive CAN protocol: DBC, typed messages, E2E-protected codec, counter checking.
 
-``bridge/fjr_drive.dbc`` is the single source of truth for the wire format; see docs/protocol.md.
+``bridge/protocol/fjr_drive.dbc`` is the single source of truth for the wire format; see docs/protocol.md.
 
 >>> codec = DriveCodec()
 >>> command = TorqueCommand(1, torque_nm=-1.0, enable=True, counter=3)
@@ -13,12 +13,8 @@ TorqueCommand(node_id=1, torque_nm=-1.0, enable=True, counter=3)
 
 from __future__ import annotations
 
-from importlib import resources
-from pathlib import Path
-
-import cantools
-
 from .codec import BACKENDS, DriveCodec, FeedbackLayout, Frame, join_feedback
+from .dbc import DBC_NAME, dbc_path, load_database
 from .e2e import E2ECheck, E2EReceiver, E2EStatus, counter_for_cycle, next_counter
 from .errors import (
     CounterError,
@@ -54,19 +50,6 @@ from .messages import (
     TorqueLimitConfig,
 )
 from .quantize import quantize_feedback, quantize_torque, quantize_torque_limit
-
-DBC_NAME = "fjr_drive.dbc"
-
-
-def dbc_path() -> Path:
-    """Filesystem path of the packaged bridge/fjr_drive.dbc."""
-    return Path(str(resources.files("bridge").joinpath(DBC_NAME)))
-
-
-def load_database(path: str | Path | None = None) -> cantools.database.can.Database:
-    """Load the drive-protocol DBC (default: the packaged bridge/fjr_drive.dbc) with strict checks."""
-    return cantools.database.load_file(str(path if path is not None else dbc_path()), strict=True)
-
 
 __all__ = [
     "BACKENDS",

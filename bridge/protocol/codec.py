@@ -19,8 +19,9 @@ from typing import Any, Literal
 
 import cantools
 
-from ..crc import CRC8_TABLE, e2e_p01_crc, e2e_p01_seed
 from . import layout
+from .crc import CRC8_TABLE, e2e_p01_crc, e2e_p01_seed
+from .dbc import load_database
 from .errors import (
     CounterError,
     CrcMismatchError,
@@ -212,7 +213,7 @@ class DriveCodec:
     """Encode messages to ``(arbitration_id, data)`` and decode frames back, with E2E protection.
 
     Parameters:
-        database         cantools Database of bridge/fjr_drive.dbc (None: load the packaged DBC)
+        database         cantools Database of protocol/fjr_drive.dbc (None: load the packaged DBC)
         backend          "fast" (integer ops, default) or "cantools" (reference); byte-identical
         gear_ratio       r per node (mapping node_id -> r) or one r for all; the wire carries motor
                          quantities referred to the link side (r*qm, r*qmd); both ends must use the same r
@@ -240,8 +241,6 @@ class DriveCodec:
             raise ValueError(f"backend: expected one of {BACKENDS}, found {backend!r}")
         self.feedback_layout: str = _resolve_feedback_layout(feedback_layout, fd)
         if database is None:
-            from . import load_database
-
             database = load_database()
         layout.verify_layout(database)
         self.database = database

@@ -1,6 +1,6 @@
 """The fast codec's copy of the frame layout, and its check against the DBC.
 
-The DBC (bridge/fjr_drive.dbc) is the source of truth. This module restates its layout as constants so
+The DBC (protocol/fjr_drive.dbc) is the source of truth. This module restates its layout as constants so
 that the hot path can pack bits with integer operations instead of cantools; ``verify_layout(db)``
 compares every constant with the DBC and raises ProtocolDefinitionError on any difference, and
 DriveCodec calls it on construction, so the two cannot drift apart silently.

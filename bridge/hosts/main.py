@@ -1,12 +1,14 @@
-"""Process entry points of the two hosts.
+"""Process entry points of the two hosts: ``fjr drive`` / ``fjr controller`` and their ``python -m`` forms.
 
-``python -m bridge.drive_host --scenario FILE --out DIR`` runs the drive emulator;
-``python -m controller --scenario FILE --out DIR`` (or ``fjr controller``) runs the controller.
-``FILE`` is a scenario TOML or the resolved ``scenario.json`` that ``fjr run`` writes into the run
-folder. ``--transport/--channel/--mode`` override the scenario, so the same controller can be pointed
-at real drives (``--transport socketcan --channel can0``) by configuration alone.
+``python -m bridge.hosts.drive_process SCENARIO --out DIR`` runs the drive emulator;
+``python -m bridge.hosts.controller_process SCENARIO --out DIR`` (or ``fjr controller``) the
+controller. ``SCENARIO`` is a scenario TOML, a bundled scenario's name, or the resolved
+``scenario.json`` that ``fjr run`` writes into the run folder. ``--transport/--channel/--mode``
+and ``--listen/--connect`` override the scenario, so the same controller can be pointed at real
+drives (``--transport socketcan --channel can0``) by configuration alone.
 
 SIGINT and SIGTERM end the loop at the next cycle; the host still writes its files and exits 130.
+A host prints one line when it fails, with the exit code it returns (bridge.hosts.report).
 """
 
 from __future__ import annotations
@@ -20,20 +22,18 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-from bridge.hosts import (
-    EXIT_CONFIG,
-    HostOptions,
-    ProgressFn,
-    run_controller_host,
-    run_drive_host,
-)
+from bridge.hosts.controller_host import run_controller_host
+from bridge.hosts.drive_host import run_drive_host
+from bridge.hosts.options import HostOptions, ProgressFn
+from bridge.hosts.report import EXIT_CONFIG
+from bridge.hosts.wiring import ROLE_DRIVE, open_for_role, zenoh_endpoints
+from bridge.results.jsonio import read_json
 from bridge.scenario import Scenario, ScenarioError, load_scenario
 from bridge.transport import Transport, TransportError
-from bridge.wiring import ROLE_CONTROLLER, ROLE_DRIVE, open_for_role
 
 
 def load_any(path: str | Path) -> Scenario:
-    """A scenario from TOML, or from the resolved JSON a run folder holds."""
+    """A scenario from TOML (or a bundled name), or from the resolved JSON a run folder holds."""
     path = Path(path)
     if path.suffix == ".json":
         try:
@@ -41,7 +41,10 @@ def load_any(path: str | Path) -> Scenario:
         except (OSError, json.JSONDecodeError) as exc:
             raise ScenarioError(f"{path}: cannot read resolved scenario: {exc}") from None
         source = data.pop("source", None) or str(path)
-        scenario = Scenario.model_validate(data)
+        try:
+            scenario = Scenario.model_validate(data)
+        except ValueError as exc:  # pydantic's ValidationError: a hand-edited or foreign JSON
+            raise ScenarioError(f"{path}: not a resolved scenario: {exc}") from None
         return scenario.model_copy(update={"source": source})
     return load_scenario(path)
 
@@ -56,11 +59,15 @@ def apply_cli_overrides(scenario: Scenario, args: argparse.Namespace) -> Scenari
         overrides["timing.mode"] = args.mode
     if getattr(args, "duration", None):
         overrides["timing.duration_s"] = args.duration
+    if getattr(args, "listen", None):
+        overrides["transport.zenoh.listen"] = args.listen
+    if getattr(args, "connect", None):
+        overrides["transport.zenoh.connect"] = args.connect
     return scenario.with_overrides(**overrides) if overrides else scenario
 
 
 def add_host_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("scenario", nargs="?", help="scenario TOML or resolved scenario.json")
+    parser.add_argument("scenario", nargs="?", help="scenario TOML, bundled scenario name, or scenario.json")
     parser.add_argument("--scenario", dest="scenario_option", help=argparse.SUPPRESS)
     parser.add_argument("--out", default=".", help="folder for this host's files (default: .)")
     parser.add_argument("--transport", help="'zenoh' or a python-can interface name (overrides the scenario)")
@@ -69,9 +76,19 @@ def add_host_arguments(parser: argparse.ArgumentParser) -> None:
         "--mode", choices=("lockstep", "realtime"), help="timing mode (overrides the scenario)"
     )
     parser.add_argument("--duration", type=float, help="simulated seconds (overrides the scenario)")
+    parser.add_argument(
+        "--listen", action="append", metavar="ENDPOINT",
+        help="Zenoh endpoint the drive side listens on (default tcp/127.0.0.1:7447; repeatable)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--connect", action="append", metavar="ENDPOINT",
+        help="Zenoh endpoint the controller connects to (default: the drive's listen endpoint)",
+    )  # fmt: skip
     parser.add_argument("--no-bus-log", action="store_true", help="do not write bus.log/bus.blf")
     parser.add_argument("--progress", action="store_true", help="print progress as JSON lines on stdout")
     parser.add_argument("--sched-fifo", type=int, metavar="PRIORITY", help="try SCHED_FIFO at this priority")
+    # Started by `fjr run`, which prints the run's one line itself.
+    parser.add_argument("--quiet-exit", action="store_true", help=argparse.SUPPRESS)
 
 
 def _progress_printer() -> ProgressFn:
@@ -81,11 +98,11 @@ def _progress_printer() -> ProgressFn:
     return progress
 
 
+def _say(role: str, text: str) -> None:
+    print(f"fjr {role}: {text}", file=sys.stderr, flush=True)
+
+
 def host_main(role: str, args: argparse.Namespace) -> int:
-    source = args.scenario or args.scenario_option
-    if not source:
-        print(f"fjr {role}: error: a scenario file is required", file=sys.stderr)
-        return EXIT_CONFIG
     stop = threading.Event()
 
     def on_signal(signum: int, _frame: Any) -> None:
@@ -93,10 +110,14 @@ def host_main(role: str, args: argparse.Namespace) -> int:
 
     for signum in (signal.SIGINT, signal.SIGTERM):
         signal.signal(signum, on_signal)
+    source = args.scenario or args.scenario_option
+    if not source:
+        _say(role, f"error: a scenario file is required (exit {EXIT_CONFIG})")
+        return EXIT_CONFIG
     try:
         scenario = apply_cli_overrides(load_any(source), args)
     except ScenarioError as exc:
-        print(f"fjr {role}: error: {exc}", file=sys.stderr)
+        _say(role, f"error: {exc} (exit {EXIT_CONFIG})")
         return EXIT_CONFIG
     out_dir = Path(args.out)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -113,34 +134,26 @@ def host_main(role: str, args: argparse.Namespace) -> int:
     try:
         transport = open_for_role(scenario, role)
     except TransportError as exc:
-        print(f"fjr {role}: error: {exc}", file=sys.stderr)
+        _say(role, f"error: cannot open the transport: {exc} (exit {EXIT_CONFIG})")
         return EXIT_CONFIG
+    if scenario.transport.kind == "zenoh" and scenario.transport.zenoh.mode == "peer" and not args.quiet_exit:
+        endpoints = ", ".join(zenoh_endpoints(scenario, role))
+        verb = "listening on" if role == ROLE_DRIVE else "connecting to"
+        _say(role, f"Zenoh peer {verb} {endpoints}")
     with transport:
         code = runner(scenario, transport, options)
-    report = out_dir / ("drive.json" if role == ROLE_DRIVE else "controller.json")
-    if code != 0:
-        try:
-            reason = json.loads(report.read_text()).get("reason", "")
-        except (OSError, json.JSONDecodeError):
-            reason = ""
-        print(f"fjr {role}: {reason} (exit {code})", file=sys.stderr)
+    if code != 0 and not args.quiet_exit:
+        reason = read_json(out_dir / f"{role}.json").get("reason", "")
+        _say(role, f"{reason} (exit {code})")
     return code
 
 
 def main(role: str, argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
-        prog="python -m bridge.drive_host" if role == ROLE_DRIVE else "python -m controller",
+        prog=f"python -m bridge.hosts.{role}_process",
         description="fjr-hil drive emulator (plant side)"
         if role == ROLE_DRIVE
         else "fjr-hil controller process",
     )
     add_host_arguments(parser)
     return host_main(role, parser.parse_args(argv))
-
-
-def drive_main(argv: Sequence[str] | None = None) -> int:
-    return main(ROLE_DRIVE, argv)
-
-
-def controller_main(argv: Sequence[str] | None = None) -> int:
-    return main(ROLE_CONTROLLER, argv)

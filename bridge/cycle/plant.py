@@ -9,15 +9,14 @@ one :class:`PlantError` line naming the FMU and the variable; an FMU that fails 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from types import SimpleNamespace
+from typing import Any, Protocol
 
-import numpy as np
-
-from bridge.scenario import VariableMap
 from fmu_plant.errors import FmuPlantError
 from fmu_plant.fastio import FastStepper, open_plant
+from fmu_plant.variables import BUILTIN_SIGNAL_NAMES
 
 
 class PlantError(ValueError):
@@ -28,13 +27,17 @@ class PlantStepError(RuntimeError):
     """The FMU reported an error while stepping (run-time problem)."""
 
 
-@dataclass(frozen=True)
-class PlantOutputs:
-    q: np.ndarray
-    qd: np.ndarray
-    qm: np.ndarray
-    qmd: np.ndarray
-    tau_applied: np.ndarray | None
+class SignalNames(Protocol):
+    """FMU variable name patterns per drive signal (the scenario's ``[plant.variables]``)."""
+
+    torque: str
+    q: str
+    qd: str
+    qm: str
+    qmd: str
+    d_link: str | None
+    d_motor: str | None
+    tau_applied: str | None
 
 
 def _fmi_version(fmu_path: Path) -> str:
@@ -79,17 +82,16 @@ class FmuPlant:
         fmu_path: str | Path,
         n_joint: int,
         parameters: dict[str, float | int | bool] | None = None,
-        variables: VariableMap | None = None,
+        variables: SignalNames | None = None,
         start_time: float = 0.0,
         instance_name: str = "plant",
     ) -> None:
         self.fmu_path = Path(fmu_path)
-        variables = variables or VariableMap()
+        variables = variables or SimpleNamespace(**BUILTIN_SIGNAL_NAMES)
         description = read_description(self.fmu_path)
         self.description = description
         self.n_joint = n_joint
         by_name = {v.name: v for v in description.modelVariables}
-        self._by_name = by_name
 
         def resolve(pattern: str | None, causality: tuple[str, ...], required: bool) -> list[int] | None:
             if pattern is None:
@@ -150,34 +152,19 @@ class FmuPlant:
         self._stepper = FastStepper(self._fmu, self._vr_inputs, self._vr_outputs, self._plant.messages)
         self.time = start_time
 
-    def has_variable(self, name: str) -> bool:
-        return name in self._by_name
-
     def output_values(self) -> list[float]:
         """The outputs as one flat list: q, qd, qm, qmd (n_joint each), then tau_applied if mapped.
 
-        The per-cycle path (bridge.sides) reads this instead of :meth:`outputs`: a list slice is
-        cheaper than numpy arrays for a few joints, and the floats are the same.
+        A list, not numpy arrays: for a few joints a list slice is the cheaper per-cycle path.
         """
         return self._stepper.get_outputs()[:]
-
-    def outputs(self) -> PlantOutputs:
-        values = np.array(self._stepper.get_outputs(), dtype=float)
-        n = self.n_joint
-        return PlantOutputs(
-            q=values[0:n],
-            qd=values[n : 2 * n],
-            qm=values[2 * n : 3 * n],
-            qmd=values[3 * n : 4 * n],
-            tau_applied=values[4 * n : 5 * n] if self.has_tau_applied else None,
-        )
 
     def step(
         self,
         dt: float,
-        torque_nm: np.ndarray,
-        d_link_nm: np.ndarray | None = None,
-        d_motor_nm: np.ndarray | None = None,
+        torque_nm: Sequence[float],
+        d_link_nm: Sequence[float] | None = None,
+        d_motor_nm: Sequence[float] | None = None,
     ) -> None:
         """Hold the inputs over [time, time + dt] and advance the FMU by one communication step."""
         n = self.n_joint

@@ -87,3 +87,14 @@ def read_csv(path: Path) -> tuple[list[str], np.ndarray]:
         header = next(reader)
         rows = [[float(v) for v in row] for row in reader]
     return header, np.asarray(rows, dtype=float).reshape(len(rows), len(header))
+
+
+def load_record(path: Path) -> ColumnRecorder | None:
+    """A recorder back from its CSV, or None when the file was never written."""
+    if not path.is_file():
+        return None
+    header, data = read_csv(path)
+    record = ColumnRecorder(header, capacity=max(1, len(data)))
+    for row in data:
+        record.append(row.tolist())
+    return record

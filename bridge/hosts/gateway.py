@@ -5,7 +5,7 @@ Topology (docs/zenoh.md)::
     controller (host A) ──Zenoh──▶ gateway (host B) ──can0 / vcan0 / udp_multicast──▶ drives
 
 Frames are forwarded 1:1: the Zenoh payload *is* the CAN data field and the key maps back to
-the same arbitration id (:class:`bridge.wiring.DriveKeyMap`), so neither side can tell that a
+the same arbitration id (:class:`bridge.hosts.wiring.DriveKeyMap`), so neither side can tell that a
 gateway is in the path. Two threads, one per direction:
 
 * Zenoh → CAN: the controller's messages (``receive_ids(ROLE_DRIVE, …)``: torque commands and
@@ -19,7 +19,7 @@ drives behind it, also a ``drive`` token (:class:`LivelinessStandIn`), so a cont
 CAN, ``drive_silence_s`` of silence withdraws the ``drive`` token (the controller sees the drives
 vanish, as it would over Zenoh); the next CAN frame declares it again.
 
-``python -m bridge.gateway SCENARIO --can-interface udp_multicast --zenoh-listen tcp/127.0.0.1:7448``
+``python -m bridge.hosts.gateway SCENARIO --can-interface udp_multicast --zenoh-listen tcp/127.0.0.1:7448``
 (also ``fjr gateway``) runs :func:`run_gateway` and writes ``gateway.json`` into ``--out``.
 """
 
@@ -38,10 +38,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from bridge.hosts import EXIT_CONFIG, EXIT_INTERRUPTED, EXIT_OK, EXIT_PEER_LOST, percentiles
+from bridge.hosts.main import load_any
+from bridge.hosts.report import EXIT_CONFIG, EXIT_INTERRUPTED, EXIT_OK, EXIT_PEER_LOST
+from bridge.hosts.wiring import ROLE_CONTROLLER, ROLE_DRIVE, DriveKeyMap, receive_ids
+from bridge.results.jsonio import read_json, write_json
+from bridge.results.metrics import percentiles
 from bridge.scenario import Scenario, ScenarioError
 from bridge.transport import Transport, TransportError, free_tcp_port, open_transport
-from bridge.wiring import ROLE_CONTROLLER, ROLE_DRIVE, DriveKeyMap, receive_ids
 
 ROLE_GATEWAY = "gateway"
 ZENOH_TO_CAN = "zenoh_to_can"
@@ -334,12 +337,6 @@ def _endpoints(value: Sequence[str] | str | None) -> list[str]:
     return [value] if isinstance(value, str) else list(value)
 
 
-def _write_json(path: Path, data: dict[str, Any]) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2, default=str) + "\n")
-    tmp.replace(path)
-
-
 def run_gateway(
     scenario: Scenario,
     *,
@@ -452,7 +449,7 @@ def run_gateway(
         report["wall_s"] = time.monotonic() - started
         report["exit_code"] = code
         report["reason"] = reason
-        _write_json(out / "gateway.json", report)
+        write_json(out / "gateway.json", report)
     return code
 
 
@@ -540,9 +537,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def cmd_gateway(args: argparse.Namespace) -> int:
-    """Handler of ``fjr gateway`` / ``python -m bridge.gateway``."""
-    from bridge.host_main import load_any
-
+    """Handler of ``fjr gateway`` / ``python -m bridge.hosts.gateway``."""
     for name in ("duration", "idle_timeout", "drive_silence"):
         value = getattr(args, name)
         if value is not None and value < 0:
@@ -578,18 +573,15 @@ def cmd_gateway(args: argparse.Namespace) -> int:
         ready=announce,
     )
     if code != EXIT_OK:
-        try:
-            reason = json.loads((Path(args.out) / "gateway.json").read_text()).get("reason", "")
-        except (OSError, json.JSONDecodeError):
-            reason = ""
+        reason = read_json(Path(args.out) / "gateway.json").get("reason", "")
         print(f"fjr gateway: {reason} (exit {code})", file=sys.stderr)
     return code
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m bridge.gateway``."""
+    """``python -m bridge.hosts.gateway``."""
     parser = argparse.ArgumentParser(
-        prog="python -m bridge.gateway", description="fjr-hil Zenoh <-> CAN gateway"
+        prog="python -m bridge.hosts.gateway", description="fjr-hil Zenoh <-> CAN gateway"
     )
     add_gateway_arguments(parser)
     return cmd_gateway(parser.parse_args(argv))

@@ -18,6 +18,11 @@ from bridge.transport.keymap import KEY_PREFIX, check_segment
 ROLE_DRIVE = "drive"
 ROLE_CONTROLLER = "controller"
 
+#: Where the drive side listens and the controller connects when the scenario names no endpoint,
+#: so ``fjr drive S`` and ``fjr controller S`` started by hand meet (Zenoh's usual port, loopback
+#: only). ``fjr run`` instead gives each run a free port of its own.
+DEFAULT_ZENOH_ENDPOINT = "tcp/127.0.0.1:7447"
+
 
 def _snake(name: str) -> str:
     # FeedbackLink -> feedback_link, FeedbackFD -> feedback_fd (an acronym stays one word).
@@ -74,6 +79,14 @@ def receive_ids(role: str, node_ids: list[int], feedback_layout: str = "compact"
     return ids + [spec.arbitration_id(node) for spec in specs for node in node_ids]
 
 
+def zenoh_endpoints(scenario: Scenario, role: str) -> list[str]:
+    """Peer mode: the endpoints the drive listens on, or the controller connects to."""
+    zenoh = scenario.transport.zenoh
+    if role == ROLE_DRIVE:
+        return list(zenoh.listen or [DEFAULT_ZENOH_ENDPOINT])
+    return list(zenoh.connect or zenoh.listen or [DEFAULT_ZENOH_ENDPOINT])
+
+
 def open_for_role(scenario: Scenario, role: str, **extra: Any) -> Transport:
     """Open the scenario's transport for ``role`` (``drive`` or ``controller``)."""
     spec = scenario.transport
@@ -87,9 +100,9 @@ def open_for_role(scenario: Scenario, role: str, **extra: Any) -> Transport:
             "receive_ids": ids,
         }
         if zenoh.mode == "peer" and role == ROLE_DRIVE:
-            options["listen"] = zenoh.listen
+            options["listen"] = zenoh_endpoints(scenario, role)
         elif zenoh.mode == "peer":
-            options["connect"] = zenoh.connect or zenoh.listen
+            options["connect"] = zenoh_endpoints(scenario, role)
         else:
             options["connect"] = zenoh.connect
         options.update(spec.options)

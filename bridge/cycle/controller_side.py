@@ -1,0 +1,247 @@
+"""The controller end of one control cycle, free of transports and clocks.
+
+:class:`ControllerSide` decodes feedback, and once it holds Sync k *and* all feedback of cycle k
+(Zenoh does not keep order across keys, CAN does) computes the torque for cycle k and encodes one
+command per joint with alive counter ``k mod 15``. It knows nothing of the FMU: the only plant fact
+it needs is each joint's gear ratio, for the wire's link-referred motor values.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from bridge.cycle.drive_side import to_frames
+from bridge.cycle.stats import SideStats
+from bridge.protocol import (
+    SYNC_MODULUS,
+    DriveCodec,
+    DriveState,
+    DriveStatus,
+    E2EReceiver,
+    FaultCode,
+    Feedback,
+    FeedbackLink,
+    FeedbackMotor,
+    FrameError,
+    Sync,
+    TorqueCommand,
+    TorqueLimitAck,
+    TorqueLimitConfig,
+    counter_for_cycle,
+)
+from bridge.results.records import ColumnRecorder, joint_columns
+from bridge.transport import Frame
+from controller import Controller, Measurement
+
+#: Commands are clipped to what the wire can carry (TorqueCommand.Torque range); the drive then
+#: applies its own, smaller, limit and reports saturation. Clipping is counted.
+WIRE_TORQUE_MAX_NM = 524.286
+
+#: isinstance tuples built once (``A | B`` in a hot isinstance call builds a union object per call).
+_FEEDBACK_TYPES = (FeedbackLink, FeedbackMotor, Feedback)
+_LINK_TYPES = (FeedbackLink, Feedback)
+_MOTOR_TYPES = (FeedbackMotor, Feedback)
+
+
+class ControllerSide:
+    """The controller behind the drive protocol: knows nothing of the FMU."""
+
+    def __init__(
+        self,
+        controller: Controller,
+        codec: DriveCodec,
+        node_ids: list[int],
+        dt: float,
+        torque_limit_nm: float,
+        record_theta: bool = False,
+    ) -> None:
+        self.controller = controller
+        self.codec = codec
+        self.node_ids = list(node_ids)
+        self.n = len(node_ids)
+        self.dt = dt
+        self.torque_limit_nm = torque_limit_nm
+        self._index = {node: i for i, node in enumerate(node_ids)}
+        self.stats = SideStats()
+        self.acknowledged: dict[int, float] = {}
+        self.drive_state: dict[int, DriveState] = {}
+        self.drive_fault: dict[int, FaultCode] = {}
+        n = self.n
+        # Plain lists, not numpy: per-element writes and reads of a few joints are the hot path.
+        self._q = [math.nan] * n
+        self._qd = [math.nan] * n
+        self._qm = [math.nan] * n
+        self._qmd = [math.nan] * n
+        self._link_counter = [-1] * n
+        self._motor_counter = [-1] * n
+        self._feedback_at = [0.0] * n
+        self._link_rx = [E2EReceiver(f"FeedbackLink_N{node}") for node in node_ids]
+        self._motor_rx = [E2EReceiver(f"FeedbackMotor_N{node}") for node in node_ids]
+        self.last_sync_cycle: int | None = None
+        self._pending_cycle: int | None = None
+        self.stale_cycles = 0
+        self.clipped_commands = 0
+        self.feedback_age_us: list[float] = []
+        self.cycles_done = 0
+        self.last_cycle: int | None = None
+        self.record_theta = record_theta
+        self.theta1: list[np.ndarray] = []
+        self.theta2: list[np.ndarray] = []
+        self.record = ColumnRecorder(
+            ["k", "t", "wall_s", "feedback_age_max_us"]
+            + joint_columns("q_d", n)
+            + joint_columns("e", n)
+            + joint_columns("lambda1", n)
+            + joint_columns("v1", n)
+            + joint_columns("theta1_norm", n)
+            + joint_columns("theta2_norm", n)
+            + joint_columns("u", n),
+            capacity=4096,
+        )
+
+    def startup_frames(self) -> list[Frame]:
+        """Configure every drive's torque limit; the drives start cycling once all have answered."""
+        frames = []
+        for node in self.node_ids:
+            frames += to_frames(
+                [self.codec.encode_torque_limit_config(TorqueLimitConfig(node, self.torque_limit_nm, 0))],
+            )
+            self.stats.streams["config"].sent += 1
+        return frames
+
+    @property
+    def configured(self) -> bool:
+        return len(self.acknowledged) == self.n
+
+    def on_frame(self, frame: Frame, now: float = 0.0) -> list[Frame]:
+        try:
+            message = self.codec.decode(frame.arbitration_id, frame.data)
+        except FrameError as exc:
+            self.stats.count_corrupted(frame.arbitration_id, exc)
+            return []
+        if isinstance(message, _FEEDBACK_TYPES):
+            self._on_feedback(message, now)
+            if self._pending_cycle is not None:
+                return self._serve_pending(now)
+        elif isinstance(message, Sync):
+            return self._on_sync(message, now)
+        elif isinstance(message, DriveStatus):
+            if message.node_id in self._index:
+                self.stats.streams["status"].received += 1
+                self.drive_state[message.node_id] = message.state
+                self.drive_fault[message.node_id] = message.fault_code
+        elif isinstance(message, TorqueLimitAck):
+            if message.node_id in self._index:
+                self.stats.streams["config"].received += 1
+                self.acknowledged[message.node_id] = message.torque_limit_nm
+        return []
+
+    def _on_feedback(self, message: Any, now: float) -> None:
+        index = self._index.get(message.node_id)
+        if index is None:
+            return
+        stats = self.stats.streams["feedback"]
+        stats.received += 1
+        if isinstance(message, _LINK_TYPES):
+            check = self._link_rx[index].check(message.counter)
+            stats.lost += check.lost
+            if check.usable:
+                self._q[index] = message.q_rad
+                self._qd[index] = message.qd_rad_s
+                self._link_counter[index] = message.counter
+                self._feedback_at[index] = now
+        if isinstance(message, _MOTOR_TYPES):
+            check = self._motor_rx[index].check(message.counter)
+            stats.lost += check.lost
+            if check.usable:
+                self._qm[index] = message.qm_rad
+                self._qmd[index] = message.qmd_rad_s
+                self._motor_counter[index] = message.counter
+
+    def _on_sync(self, message: Sync, now: float) -> list[Frame]:
+        stats = self.stats.streams["sync"]
+        stats.received += 1
+        # Sync carries k modulo SYNC_MODULUS (CANopen-style counter byte): unwrap against the last cycle.
+        wrapped = message.cycle % SYNC_MODULUS
+        if self.last_sync_cycle is None:
+            k = message.cycle
+        else:
+            delta = (wrapped - self.last_sync_cycle) % SYNC_MODULUS
+            if delta == 0:
+                return []  # a repeated Sync: already answered
+            stats.lost += delta - 1
+            k = self.last_sync_cycle + delta
+        self.last_sync_cycle = k
+        if self._pending_cycle is not None:
+            # The previous cycle's feedback never completed before this Sync: that cycle goes
+            # unanswered (the drive holds its last command) and is counted.
+            self.stale_cycles += 1
+        self._pending_cycle = k
+        return self._serve_pending(now)
+
+    def _feedback_complete(self, k: int) -> bool:
+        expected = counter_for_cycle(k)
+        n = self.n
+        return self._link_counter.count(expected) == n and self._motor_counter.count(expected) == n
+
+    def _serve_pending(self, now: float) -> list[Frame]:
+        """Answer the pending cycle once both its Sync and all its feedback are in (any order)."""
+        k = self._pending_cycle
+        if k is None or not self._feedback_complete(k):
+            return []
+        self._pending_cycle = None
+        if now:
+            age = max([now - at for at in self._feedback_at]) * 1e6
+            self.feedback_age_us.append(age)
+        else:
+            age = 0.0
+        measurement = Measurement(q=self._q[:], qd=self._qd[:], qm=self._qm[:], qmd=self._qmd[:])
+        torques = self._compute_values(k, measurement, now, age)
+        counter = counter_for_cycle(k)
+        encode = self.codec.encode_torque_command
+        frames = to_frames(
+            [encode(TorqueCommand(node, torques[i], True, counter)) for i, node in enumerate(self.node_ids)]
+        )
+        self.stats.streams["command"].sent += self.n
+        return frames
+
+    def compute(
+        self, k: int, measurement: Measurement, now: float = 0.0, feedback_age_us: float = 0.0
+    ) -> np.ndarray:
+        """Torque for cycle k (N·m), clipped to the wire range; records the controller's row."""
+        return np.array(self._compute_values(k, measurement, now, feedback_age_us))
+
+    def _compute_values(
+        self, k: int, measurement: Measurement, now: float = 0.0, feedback_age_us: float = 0.0
+    ) -> list[float]:
+        """:meth:`compute` as a list of floats (the per-cycle path: no numpy for a few joints)."""
+        t = k * self.dt
+        u = self.controller.step(t, measurement, self.dt)
+        u = u.tolist() if isinstance(u, np.ndarray) else [float(value) for value in u]
+        if not all(map(math.isfinite, u)):
+            raise FloatingPointError(f"controller produced a non-finite torque {u} at t={t:.6f} s")
+        high, low = WIRE_TORQUE_MAX_NM, -WIRE_TORQUE_MAX_NM
+        clipped = [high if value > high else (low if value < low else value) for value in u]
+        if clipped != u:
+            self.clipped_commands += sum(1 for a, b in zip(clipped, u, strict=True) if a != b)
+        self.record.append([k, t, now, feedback_age_us, *self.controller.log_values(), *clipped])
+        if self.record_theta:
+            diag = self.controller.diagnostics
+            self.theta1.append(diag.theta1.copy())
+            self.theta2.append(diag.theta2.copy())
+        self.cycles_done += 1
+        self.last_cycle = k
+        return clipped
+
+    def summary(self) -> dict[str, Any]:
+        return {
+            "cycles": self.cycles_done,
+            "stale_feedback_cycles": self.stale_cycles,
+            "clipped_commands": self.clipped_commands,
+            "decode_errors": dict(self.stats.errors),
+            "drive_state": {str(k): v.name for k, v in self.drive_state.items()},
+            "drive_fault": {str(k): v.name for k, v in self.drive_fault.items()},
+        }

@@ -1,0 +1,421 @@
+"""The plant end of one control cycle, free of transports and clocks.
+
+:class:`DriveSide` is the FMU behind one emulated drive per joint. It owns simulation time. Per
+cycle k it encodes feedback (and every ``status_divider``-th cycle a status) plus a Sync carrying k,
+takes the torque commands that come back, and steps the FMU. Its parts each do one job:
+
+* :class:`~bridge.cycle.drive_unit.DriveUnit` per joint: torque limit, watchdog, state machine;
+* :class:`CommandSlots`: which joint has its command for this cycle, and what was commanded;
+* :class:`DisturbanceTorques`: the scenario's disturbance as the FMU's torque inputs;
+* :class:`DriveRecorder`: one row per cycle (plant.csv);
+* :class:`~bridge.cycle.stats.SideStats`: frame accounting; the plant adaptor steps the FMU.
+
+Hosts (bridge.hosts) move the frames over a transport, in lockstep or paced by the wall clock; the
+in-process loop (bridge.cycle.loop) hands them over directly. Because every run goes through these
+same objects, a lockstep run over any transport reproduces the in-process loop bit for bit.
+Wall-clock times are passed in by the host (``now`` arguments, seconds on :func:`time.monotonic`);
+only statistics use them, never the simulation.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from bridge.cycle.drive_unit import DriveUnit
+from bridge.cycle.plant import FmuPlant, PlantStepError
+from bridge.cycle.stats import SideStats
+from bridge.protocol import (
+    COUNTER_MODULUS,
+    DriveCodec,
+    DriveCounters,
+    DriveStatus,
+    E2EReceiver,
+    E2EStatus,
+    FaultCode,
+    Feedback,
+    FrameError,
+    LimitResult,
+    Sync,
+    TorqueCommand,
+    TorqueLimitAck,
+    TorqueLimitConfig,
+    counter_for_cycle,
+)
+from bridge.results.records import ColumnRecorder, joint_columns
+from bridge.transport import Frame
+from bridge.transport.frame import trusted_frame
+from controller import Measurement
+
+#: DriveCounters every this many cycles (the bus-load figure assumes the same).
+COUNTERS_DIVIDER = 100
+#: Widths of the DriveCounters fields (DBC): the counts are sent modulo these.
+RX_OK_MODULUS = 1 << 24
+RX_INVALID_MODULUS = 1 << 12
+LOST_MODULUS = 1 << 12
+
+
+def to_frames(codec_frames: list[tuple[int, bytes]], fd: bool = False) -> list[Frame]:
+    """Frames from the codec's (id, data) pairs; ``fd`` marks data longer than 8 bytes as CAN FD."""
+    # The codec's ids and DLCs are valid by construction: skip Frame's checks (hot path).
+    return [trusted_frame(frame_id, data, fd and len(data) > 8) for frame_id, data in codec_frames]
+
+
+def make_codec(node_ids: Sequence[int], gear_ratios: Sequence[float], feedback_layout: str) -> DriveCodec:
+    return DriveCodec(
+        gear_ratio=dict(zip(node_ids, gear_ratios, strict=True)), feedback_layout=feedback_layout
+    )
+
+
+@dataclass(frozen=True)
+class DriveConfig:
+    """How the emulated drives behave (the scenario's ``[drive]`` table and the control period)."""
+
+    node_ids: tuple[int, ...]
+    step_s: float
+    torque_limit_nm: float
+    watchdog_ms: float
+    status_divider: int
+    fd: bool = False
+
+
+class DisturbanceTorques:
+    """The scenario's disturbance signal as torque inputs of the FMU: τ = inertia · d(t) · scale."""
+
+    def __init__(
+        self, signal: Any, link_inertia: np.ndarray, motor_inertia: np.ndarray, scale: float = 1.0
+    ) -> None:
+        self.signal = signal
+        self.link_inertia = np.asarray(link_inertia, dtype=float)
+        self.motor_inertia = np.asarray(motor_inertia, dtype=float)
+        self.scale = scale
+        # Per-joint (1-D) inertias take the list path of the signal (same products, no numpy).
+        self._lists: tuple[list[float], list[float]] | None = None
+        if hasattr(signal, "torque_lists") and self.link_inertia.shape == self.motor_inertia.shape:
+            if self.link_inertia.ndim == 1:
+                self._lists = (self.link_inertia.tolist(), self.motor_inertia.tolist())
+
+    def at(self, time_s: float) -> tuple[list[float], list[float]]:
+        """Link-side and motor-side disturbance torques (N·m per joint) over the step from ``time_s``."""
+        if self._lists is not None:
+            return self.signal.torque_lists(time_s, self._lists[0], self._lists[1], self.scale)
+        d_link, d_motor = self.signal.torques(time_s, self.link_inertia, self.motor_inertia)
+        return (d_link * self.scale).tolist(), (d_motor * self.scale).tolist()
+
+
+class CommandSlots:
+    """The commands of the current cycle: which joint has one, what it asked for, when one last came.
+
+    Both ways a command arrives — decoded from the wire, or handed over in process without a wire —
+    go through :meth:`accept`, so the bookkeeping is written once.
+    """
+
+    def __init__(self, units: list[DriveUnit]) -> None:
+        self.units = units
+        n = len(units)
+        self.have = [False] * n
+        self.torque_nm = [math.nan] * n
+        self.last_valid_cycle = -1
+
+    def accept(self, index: int, torque_nm: float, enable: bool, cycle: int, time_s: float) -> None:
+        self.units[index].accept_command(time_s, torque_nm, enable)
+        self.have[index] = True
+        self.torque_nm[index] = torque_nm
+        self.last_valid_cycle = cycle
+
+    @property
+    def complete(self) -> bool:
+        return all(self.have)
+
+    def missing(self) -> int:
+        return self.have.count(False)
+
+    def next_cycle(self, hold: bool) -> None:
+        """Clear for the next cycle; with ``hold`` the last command stays in force (and is logged)."""
+        n = len(self.units)
+        self.have = [False] * n
+        if not hold:
+            self.torque_nm = [math.nan] * n
+
+
+class DriveRecorder(ColumnRecorder):
+    """plant.csv: one row per cycle, written before the FMU steps over it."""
+
+    def __init__(self, n_joint: int) -> None:
+        n = n_joint
+        super().__init__(
+            ["k", "t", "wall_s"]
+            + joint_columns("q", n)
+            + joint_columns("qd", n)
+            + joint_columns("qm", n)
+            + joint_columns("qmd", n)
+            + joint_columns("tau_cmd", n)
+            + joint_columns("tau_applied", n)
+            + joint_columns("saturated", n)
+            + joint_columns("drive_state", n)
+            + joint_columns("d_link", n)
+            + joint_columns("d_motor", n),
+            capacity=4096,
+        )
+        self._zeros = [0.0] * n
+
+    def add_cycle(
+        self,
+        cycle: int,
+        time_s: float,
+        wall_s: float,
+        plant_state: list[float],
+        commanded: list[float],
+        applied: list[float],
+        units: list[DriveUnit],
+        d_link: list[float] | None,
+        d_motor: list[float] | None,
+    ) -> None:
+        self.append(
+            [cycle, time_s, wall_s]
+            + plant_state
+            + commanded
+            + applied
+            + [float(u.saturated) for u in units]
+            + [float(u.state) for u in units]
+            + (d_link if d_link is not None else self._zeros)
+            + (d_motor if d_motor is not None else self._zeros)
+        )
+
+
+class DriveSide:
+    """Emulated drives around one FMU instance; steps only when told to."""
+
+    def __init__(
+        self,
+        plant: FmuPlant,
+        codec: DriveCodec,
+        config: DriveConfig,
+        disturbance: DisturbanceTorques | None = None,
+    ) -> None:
+        self.plant = plant
+        self.codec = codec
+        self.config = config
+        self.node_ids = list(config.node_ids)
+        self.n = len(self.node_ids)
+        self.dt = config.step_s
+        watchdog_s = config.watchdog_ms / 1000.0
+        self.units = [DriveUnit(node, config.torque_limit_nm, watchdog_s) for node in self.node_ids]
+        self._index = {node: i for i, node in enumerate(self.node_ids)}
+        self.commands = CommandSlots(self.units)
+        self._command_rx = [E2EReceiver(f"TorqueCommand_N{node}") for node in self.node_ids]
+        self._sync_sent_at = [math.nan] * COUNTER_MODULUS
+        self.disturbance = disturbance
+        self.record = DriveRecorder(self.n)
+        self.stats = SideStats()
+        self.configured: set[int] = set()
+        self.fault: str | None = None
+        self.cycle = 0
+        self.time = plant.time
+        # The plant's outputs as one flat list (q, qd, qm, qmd, n each): cheaper than numpy per cycle.
+        self._values = plant.output_values()
+
+    # ---- what the plant looks like now -------------------------------------------------------
+    def measurement(self) -> Measurement:
+        """The exact plant state at the start of the current cycle (no wire quantization)."""
+        values, n = self._values, self.n
+        return Measurement(
+            q=np.array(values[0:n]),
+            qd=np.array(values[n : 2 * n]),
+            qm=np.array(values[2 * n : 3 * n]),
+            qmd=np.array(values[3 * n : 4 * n]),
+        )
+
+    def cycle_frames(self, now: float = 0.0) -> list[Frame]:
+        """Feedback for every joint, a status every ``status_divider`` cycles, then Sync(k)."""
+        values, n = self._values, self.n
+        counter = counter_for_cycle(self.cycle)
+        frames: list[Frame] = []
+        for i, node in enumerate(self.node_ids):
+            feedback = Feedback(node, values[i], values[n + i], values[2 * n + i], values[3 * n + i], counter)
+            try:
+                encoded = self.codec.encode_feedback(feedback)
+            except FrameError as exc:
+                # The plant left the encodable range: the drive faults rather than lie about it.
+                self.units[i].trip(self.time, FaultCode.FEEDBACK_RANGE)
+                self.fault = f"feedback of node {node} not encodable at t={self.time:.6f} s: {exc}"
+                raise
+            frames += to_frames(encoded, self.config.fd)
+            self.stats.streams["feedback"].sent += len(encoded)
+        if self.cycle % self.config.status_divider == 0:
+            frames += self.status_frames(counter_for_cycle(self.cycle // self.config.status_divider))
+        if self.cycle % COUNTERS_DIVIDER == 0:
+            frames += self.counter_frames(counter_for_cycle(self.cycle // COUNTERS_DIVIDER))
+        frames += to_frames([self.codec.encode_sync(Sync(self.cycle))])
+        self.stats.streams["sync"].sent += 1
+        self._sync_sent_at[counter] = now
+        return frames
+
+    def status_frames(self, counter: int) -> list[Frame]:
+        frames = []
+        for unit in self.units:
+            status = DriveStatus(
+                unit.node_id,
+                unit.state,
+                unit.fault_code,
+                unit.saturated,
+                unit.watchdog_tripped,
+                float(unit.applied_nm),
+                float(unit.torque_limit_nm),
+                counter,
+            )
+            frames += to_frames([self.codec.encode_drive_status(status)])
+            self.stats.streams["status"].sent += 1
+        return frames
+
+    def counter_frames(self, counter: int) -> list[Frame]:
+        lost = self.stats.streams["command"].lost
+        frames = []
+        for unit in self.units:
+            counts = DriveCounters(
+                unit.node_id,
+                unit.rx_ok % RX_OK_MODULUS,
+                unit.rx_invalid % RX_INVALID_MODULUS,
+                lost % LOST_MODULUS,
+                counter,
+            )
+            frames += to_frames([self.codec.encode_drive_counters(counts)])
+            self.stats.streams["status"].sent += 1
+        return frames
+
+    # ---- what comes back -----------------------------------------------------------------------
+    def on_frame(self, frame: Frame, now: float = 0.0, lockstep: bool = True) -> list[Frame]:
+        """Handle one received frame; returns frames to send back (acknowledgements)."""
+        try:
+            message = self.codec.decode(frame.arbitration_id, frame.data)
+        except FrameError as exc:
+            stream = self.stats.count_corrupted(frame.arbitration_id, exc)
+            node = frame.arbitration_id & 0x7F
+            if stream == "command" and node in self._index:
+                self.units[self._index[node]].reject_command()
+            return []
+        if isinstance(message, TorqueCommand):
+            self._on_command(message, now, lockstep)
+            return []
+        if isinstance(message, TorqueLimitConfig):
+            return self._on_limit_config(message)
+        # Frames of our own kinds (another drive's feedback on a shared bus) are not for us.
+        return []
+
+    def _on_command(self, message: TorqueCommand, now: float, lockstep: bool) -> None:
+        index = self._index.get(message.node_id)
+        if index is None:
+            return
+        stats = self.stats.streams["command"]
+        stats.received += 1
+        check = self._command_rx[index].check(message.counter)
+        expected = counter_for_cycle(self.cycle)
+        if lockstep:
+            if message.counter != expected or self.commands.have[index]:
+                # An answer to an earlier cycle (arrived after its timeout) or a duplicate: never applied.
+                stats.late += 1
+                self.units[index].reject_command()
+                return
+        elif check.status is E2EStatus.REPEATED:
+            self.units[index].reject_command()
+            return
+        elif message.counter != expected:
+            stats.late += 1  # fresh but for an earlier cycle: applied (zero-order hold), counted late
+        sent_at = self._sync_sent_at[message.counter]
+        if not math.isnan(sent_at) and now:
+            self.stats.latency_us.append((now - sent_at) * 1e6)
+        self.commands.accept(index, message.torque_nm, message.enable, self.cycle, self.time)
+
+    def _on_limit_config(self, message: TorqueLimitConfig) -> list[Frame]:
+        index = self._index.get(message.node_id)
+        if index is None:
+            return []
+        self.stats.streams["config"].received += 1
+        limit, clamped = self.units[index].set_torque_limit(message.torque_limit_nm)
+        self.configured.add(message.node_id)
+        ack = TorqueLimitAck(
+            message.node_id,
+            LimitResult.CLAMPED if clamped else LimitResult.ACCEPTED,
+            limit,
+            message.counter,
+        )
+        self.stats.streams["config"].sent += 1
+        return to_frames([self.codec.encode_torque_limit_ack(ack)])
+
+    def accept_torques(self, torques: Sequence[float]) -> None:
+        """In-process path without a wire: valid commands (enable = 1) for every joint this cycle."""
+        for i in range(self.n):
+            self.commands.accept(i, float(torques[i]), True, self.cycle, self.time)
+
+    @property
+    def commands_complete(self) -> bool:
+        return self.commands.complete
+
+    @property
+    def cycles_without_command(self) -> int:
+        return self.cycle - self.commands.last_valid_cycle
+
+    # ---- the step ------------------------------------------------------------------------------
+    def finish_cycle(self, now: float = 0.0, lockstep: bool = True) -> None:
+        """Apply the drive rules and step the FMU over [t_k, t_k + dt]; then k → k + 1."""
+        if lockstep:
+            # In lockstep every cycle expects exactly one command per joint.
+            self.stats.streams["command"].lost += self.commands.missing()
+        time_s = self.time
+        torques = [unit.torque_for_step(time_s) for unit in self.units]
+        d_link, d_motor = self.disturbance.at(time_s) if self.disturbance is not None else (None, None)
+        plant_state = self._values[: 4 * self.n]
+        self.record.add_cycle(
+            self.cycle,
+            time_s,
+            now,
+            plant_state,
+            self.commands.torque_nm,
+            torques,
+            self.units,
+            d_link,
+            d_motor,
+        )
+        self._step_plant(torques, d_link, d_motor)
+        # Zero-order hold in realtime: the last valid command stays in force, so is logged again.
+        self.commands.next_cycle(hold=not lockstep)
+
+    def _step_plant(
+        self, torques: list[float], d_link: list[float] | None, d_motor: list[float] | None
+    ) -> None:
+        try:
+            self.plant.step(self.dt, torques, d_link, d_motor)
+        except PlantStepError as exc:
+            for unit in self.units:
+                unit.trip(self.time, FaultCode.FMU_ERROR)
+            self.fault = str(exc)
+            raise
+        self.cycle += 1
+        self.time = self.plant.time
+        self._values = self.plant.output_values()
+        if not all(map(math.isfinite, self._values[: 4 * self.n])):
+            self.fault = f"plant state became non-finite at t={self.time:.6f} s"
+            raise PlantStepError(self.fault)
+
+    # ---- what it says at the end ---------------------------------------------------------------
+    @property
+    def watchdog_trips(self) -> int:
+        return sum(u.watchdog_trips for u in self.units)
+
+    def summary(self) -> dict[str, Any]:
+        return {
+            "cycles": self.cycle,
+            "sim_time_s": self.time,
+            "watchdog_trips": self.watchdog_trips,
+            "watchdog_trip_times_s": [t for u in self.units for t in u.watchdog_trip_times_s],
+            "commands_rejected": sum(u.rx_invalid for u in self.units),
+            "commands_applied": sum(u.rx_ok for u in self.units),
+            "final_state": [u.state.name for u in self.units],
+            "fault_code": [u.fault_code.name for u in self.units],
+            "decode_errors": dict(self.stats.errors),
+            "fault": self.fault,
+        }

@@ -1,0 +1,113 @@
+"""The controller's host loop: configure the drives, then answer every Sync with torque commands.
+
+It needs only the scenario — not the plant FMU, not a C compiler — so it can be pointed at real
+drives on a machine of their own. Exit codes and the report: bridge.hosts.report.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from typing import Any
+
+from bridge.cycle.assembly import make_controller_side
+from bridge.cycle.controller_side import ControllerSide
+from bridge.hosts.options import HostOptions, realtime_section
+from bridge.hosts.report import (
+    EXIT_CONFIG,
+    EXIT_CONTROLLER,
+    EXIT_INTERNAL,
+    EXIT_INTERRUPTED,
+    EXIT_OK,
+    EXIT_PEER_LOST,
+    EXIT_TRANSPORT,
+    HostAbortError,
+    finish_report,
+)
+from bridge.protocol import FrameError
+from bridge.results.metrics import percentiles
+from bridge.scenario import Scenario, ScenarioError
+from bridge.transport import Transport, TransportError
+from controller import ControllerError, ControllerInputError
+
+#: How often the torque-limit configuration is re-sent until every drive has acknowledged it.
+CONFIG_RESEND_S = 0.5
+#: Receive poll while waiting: bounds how late a stop request or a vanished peer is noticed.
+POLL_S = 0.1
+
+
+def run_controller_host(scenario: Scenario, transport: Transport, options: HostOptions) -> int:
+    """The controller process: configure the drives, then answer every Sync with torque commands."""
+    out_dir = options.out_dir
+    timing = scenario.timing
+    result: dict[str, Any] = {"role": "controller", "pid": os.getpid(), "mode": timing.mode}
+    side: ControllerSide | None = None
+    code, reason = EXIT_INTERNAL, "internal error (traceback on stderr)"
+    try:
+        try:
+            side = make_controller_side(scenario)
+        except (ScenarioError, ControllerError) as exc:
+            raise HostAbortError(EXIT_CONFIG, str(exc)) from None
+        with realtime_section(timing.mode == "realtime", options.fifo_priority):
+            _serve(side, transport, scenario, options)
+        code, reason = EXIT_OK, "completed"
+    except HostAbortError as exc:
+        code, reason = exc.code, str(exc)
+    except FrameError as exc:
+        code, reason = EXIT_CONFIG, str(exc)
+    except (FloatingPointError, ControllerInputError) as exc:
+        code, reason = EXIT_CONTROLLER, str(exc)
+    except TransportError as exc:
+        where = f" at cycle {side.last_cycle}" if side is not None and side.last_cycle is not None else ""
+        code, reason = EXIT_TRANSPORT, f"transport failed{where}: {exc}"
+    except KeyboardInterrupt:
+        code, reason = EXIT_INTERRUPTED, "interrupted"
+    except Exception as exc:
+        reason = f"internal error: {type(exc).__name__}: {exc}"
+        raise
+    finally:
+        if side is not None:
+            side.record.write_csv(out_dir / "controller.csv")
+            result.update(side.summary())
+            result["streams"] = side.stats.streams_dict()
+            result["feedback_age_us"] = percentiles(side.feedback_age_us)
+        finish_report(out_dir / "controller.json", result, transport, code, reason)
+    return code
+
+
+def _serve(side: ControllerSide, transport: Transport, scenario: Scenario, options: HostOptions) -> None:
+    timing = scenario.timing
+    n_steps = timing.n_steps
+    idle_s = max(5.0, 20 * timing.lockstep_timeout_ms / 1000.0)
+    monotonic = time.monotonic
+    started = monotonic()
+    last_config = -math.inf
+    last_frame = monotonic()
+    while side.last_cycle is None or side.last_cycle < n_steps - 1:
+        if options.stopped:
+            raise HostAbortError(EXIT_INTERRUPTED, "interrupted")
+        now = monotonic()
+        if not side.configured and now - last_config > CONFIG_RESEND_S:
+            if now - started > timing.startup_timeout_s:
+                raise HostAbortError(
+                    EXIT_PEER_LOST,
+                    f"no drive acknowledged the torque-limit configuration within "
+                    f"{timing.startup_timeout_s:g} s (are the drives on this transport/channel?)",
+                )
+            for frame in side.startup_frames():
+                transport.send(frame)
+            last_config = now
+        frame = transport.recv(POLL_S)
+        if frame is None:
+            if side.configured and transport.peer_alive("drive") is False:
+                raise HostAbortError(
+                    EXIT_PEER_LOST,
+                    "drive vanished: its liveliness token is gone (process ended or link lost)",
+                )
+            if side.configured and monotonic() - last_frame > idle_s:
+                raise HostAbortError(EXIT_PEER_LOST, f"no frame from the drives for {idle_s:g} s")
+            continue
+        last_frame = frame.timestamp or monotonic()
+        for reply in side.on_frame(frame, last_frame):
+            transport.send(reply)

@@ -1,0 +1,232 @@
+"""The drive emulator's host loop: FMU + drives on a transport, owning the cycle and simulation time.
+
+Lockstep: cycle k sends feedback + Sync k, waits (bounded by ``lockstep_timeout_ms``) for command k,
+steps. Realtime: cycle k is released at ``t0 + k·dt`` on the monotonic clock (no drift); the latest
+valid command is applied (zero-order hold); late commands and deadline misses are counted. Exit codes
+and the report: bridge.hosts.report.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from typing import Any
+
+from bridge.cycle.assembly import make_drive_side, make_plant, plant_setup
+from bridge.cycle.drive_side import DriveSide
+from bridge.cycle.plant import PlantError, PlantStepError
+from bridge.hosts.options import HostOptions, open_bus_recorder, realtime_section
+from bridge.hosts.report import (
+    EXIT_CONFIG,
+    EXIT_INTERNAL,
+    EXIT_INTERRUPTED,
+    EXIT_OK,
+    EXIT_PEER_LOST,
+    EXIT_PLANT,
+    EXIT_TRANSPORT,
+    HostAbortError,
+    finish_report,
+)
+from bridge.protocol import FrameError
+from bridge.results.metrics import percentiles
+from bridge.scenario import Scenario, ScenarioError
+from bridge.transport import Transport, TransportError
+
+
+def run_drive_host(scenario: Scenario, transport: Transport, options: HostOptions) -> int:
+    """The drive emulator: FMU + drives on ``transport`` until the scenario's duration is done."""
+    out_dir = options.out_dir
+    timing = scenario.timing
+    result: dict[str, Any] = {"role": "drive", "pid": os.getpid(), "mode": timing.mode}
+    recorder = None
+    drive: DriveSide | None = None
+    plant = None
+    # Until the loop says otherwise, an end is a bug (an exception nobody expected).
+    code, reason = EXIT_INTERNAL, "internal error (traceback on stderr)"
+    timing_stats: dict[str, Any] = {}
+    try:
+        setup = plant_setup(scenario)
+        plant = make_plant(scenario, setup)
+        drive = make_drive_side(scenario, plant, setup)
+        if options.bus_log:
+            recorder = open_bus_recorder(transport, out_dir)
+        _wait_for_configuration(drive, transport, timing.startup_timeout_s, options)
+        abort_cycles = max(1, round(timing.abort_after_lost_ms / 1000.0 / timing.step_s))
+        if timing.mode == "lockstep":
+            timing_stats = _drive_lockstep(drive, transport, timing.n_steps, abort_cycles, options, timing)
+        else:
+            with realtime_section(True, options.fifo_priority) as rt_info:
+                timing_stats = _drive_realtime(drive, transport, timing.n_steps, abort_cycles, options)
+            timing_stats.update(rt_info)
+        code, reason = EXIT_OK, "completed"
+    except HostAbortError as exc:
+        code, reason = exc.code, str(exc)
+    except (PlantError, FrameError, ScenarioError) as exc:
+        code, reason = (EXIT_CONFIG if drive is None else EXIT_PLANT), str(exc)
+    except PlantStepError as exc:
+        code, reason = EXIT_PLANT, str(exc)
+    except TransportError as exc:
+        where = f" at cycle {drive.cycle}" if drive is not None else ""
+        code, reason = EXIT_TRANSPORT, f"transport failed{where}: {exc}"
+    except KeyboardInterrupt:
+        code, reason = EXIT_INTERRUPTED, "interrupted"
+    except Exception as exc:
+        reason = f"internal error: {type(exc).__name__}: {exc}"
+        raise
+    finally:
+        if recorder is not None:
+            recorder.stop()
+        if drive is not None:
+            drive.record.write_csv(out_dir / "plant.csv")
+            result.update(drive.summary())
+            result["streams"] = drive.stats.streams_dict()
+            result["latency_us"] = percentiles(drive.stats.latency_us)
+        if plant is not None:
+            result["fmu_messages"] = plant.messages[-20:]
+            plant.close()
+        result["timing"] = timing_stats
+        finish_report(out_dir / "drive.json", result, transport, code, reason)
+    return code
+
+
+def _wait_for_configuration(
+    drive: DriveSide, transport: Transport, timeout_s: float, options: HostOptions
+) -> None:
+    deadline = time.monotonic() + timeout_s
+    wanted = set(drive.node_ids)
+    while not wanted <= drive.configured:
+        if options.stopped:
+            raise HostAbortError(EXIT_INTERRUPTED, "interrupted while waiting for the controller")
+        remaining = deadline - time.monotonic()
+        if remaining <= 0:
+            missing = sorted(wanted - drive.configured)
+            raise HostAbortError(
+                EXIT_PEER_LOST,
+                f"no controller configured drive(s) {missing} within {timeout_s:g} s "
+                f"(is it running on the same transport and channel?)",
+            )
+        frame = transport.recv(min(remaining, 0.1))
+        if frame is None:
+            continue
+        for reply in drive.on_frame(frame, frame.timestamp or time.monotonic()):
+            transport.send(reply)
+
+
+def _first_trip(drive: DriveSide) -> str:
+    times = [t for u in drive.units for t in u.watchdog_trip_times_s]
+    return f"{min(times):.6f} s" if times else "(not tripped)"
+
+
+def _drive_lockstep(
+    drive: DriveSide, transport: Transport, n_steps: int, abort_cycles: int, options: HostOptions, timing: Any
+) -> dict[str, Any]:
+    timeout_s = timing.lockstep_timeout_ms / 1000.0
+    monotonic = time.monotonic
+    wall_start = monotonic()
+    last_progress = 0.0
+    timeouts = 0
+    for k in range(n_steps):
+        if options.stopped:
+            raise HostAbortError(EXIT_INTERRUPTED, f"interrupted at cycle {k}")
+        now = monotonic()
+        for frame in drive.cycle_frames(now):
+            transport.send(frame)
+        # Zenoh liveliness: once the controller's token is gone, do not wait for its commands; the
+        # watchdog and the abort rule then end the run in simulated time without wall-clock waits.
+        controller_vanished = transport.peer_alive("controller") is False
+        deadline = now + (0.0 if controller_vanished else timeout_s)
+        while not drive.commands_complete:
+            remaining = deadline - monotonic()
+            if remaining <= 0:
+                timeouts += 1
+                break
+            frame = transport.recv(remaining)
+            if frame is None:
+                timeouts += 1
+                break
+            for reply in drive.on_frame(frame, frame.timestamp or monotonic(), True):
+                transport.send(reply)
+        drive.finish_cycle(now, True)
+        if drive.cycles_without_command >= abort_cycles:
+            raise HostAbortError(
+                EXIT_PEER_LOST,
+                f"no valid command for {drive.cycles_without_command} cycles "
+                f"({drive.cycles_without_command * drive.dt * 1000:g} ms simulated): controller lost"
+                f"{' (controller vanished: its liveliness token is gone)' if controller_vanished else ''}; "
+                f"drives in safe torque off since t={_first_trip(drive)}",
+            )
+        if options.progress is not None and now - last_progress > 0.1:
+            options.progress(k + 1, n_steps)
+            last_progress = now
+    if options.progress is not None:
+        options.progress(n_steps, n_steps)
+    wall = monotonic() - wall_start
+    return {
+        "wall_s": wall,
+        "real_time_factor": (n_steps * drive.dt / wall) if wall > 0 else math.inf,
+        "lockstep_timeouts": timeouts,
+        "deadline_misses": 0,
+    }
+
+
+def _drive_realtime(
+    drive: DriveSide, transport: Transport, n_steps: int, abort_cycles: int, options: HostOptions
+) -> dict[str, Any]:
+    """Wall-clock paced: cycle k starts at t0 + k·dt (absolute schedule: no drift accumulates)."""
+    monotonic = time.monotonic
+    dt = drive.dt
+    lateness_us: list[float] = []
+    work_us: list[float] = []
+    misses = 0
+    t0 = monotonic() + 0.01
+    last_progress = 0.0
+    for k in range(n_steps):
+        if options.stopped:
+            raise HostAbortError(EXIT_INTERRUPTED, f"interrupted at cycle {k}")
+        release = t0 + k * dt
+        # Wait for the release time, handling frames that arrive meanwhile.
+        while True:
+            remaining = release - monotonic()
+            if remaining <= 0:
+                break
+            frame = transport.recv(remaining)
+            if frame is not None:
+                for reply in drive.on_frame(frame, frame.timestamp or monotonic(), False):
+                    transport.send(reply)
+        start = monotonic()
+        if k > 0:
+            drive.finish_cycle(start, False)  # apply the latest valid command over [t_{k-1}, t_k]
+            if drive.cycles_without_command >= abort_cycles:
+                raise HostAbortError(
+                    EXIT_PEER_LOST,
+                    f"no valid command for {drive.cycles_without_command} cycles: controller lost; "
+                    f"drives in safe torque off since t={_first_trip(drive)}",
+                )
+        for frame in drive.cycle_frames(start):
+            transport.send(frame)
+        done = monotonic()
+        late = start - release
+        lateness_us.append(late * 1e6)
+        work_us.append((done - start) * 1e6)
+        if late + (done - start) > dt:
+            misses += 1
+        if options.progress is not None and start - last_progress > 0.1:
+            options.progress(k + 1, n_steps)
+            last_progress = start
+    # The last cycle's commands: collect until its period ends, then step it.
+    end = t0 + n_steps * dt
+    while (remaining := end - monotonic()) > 0:
+        frame = transport.recv(remaining)
+        if frame is not None:
+            drive.on_frame(frame, frame.timestamp or monotonic(), False)
+    drive.finish_cycle(monotonic(), False)
+    if options.progress is not None:
+        options.progress(n_steps, n_steps)
+    return {
+        "wall_s": monotonic() - t0,
+        "real_time_factor": 1.0,
+        "deadline_misses": misses,
+        "release_lateness_us": percentiles(lateness_us),
+        "cycle_work_us": percentiles(work_us),
+    }

@@ -1,0 +1,67 @@
+"""What every host loop is given (out folder, stop event, progress), and the realtime section."""
+
+from __future__ import annotations
+
+import contextlib
+import gc
+import os
+import threading
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from bridge.transport import Transport
+
+ProgressFn = Callable[[int, int], None]
+
+
+@dataclass
+class HostOptions:
+    out_dir: Path
+    stop: threading.Event | None = None
+    progress: ProgressFn | None = None
+    bus_log: bool = True
+    fifo_priority: int | None = None
+
+    @property
+    def stopped(self) -> bool:
+        return self.stop is not None and self.stop.is_set()
+
+
+@contextlib.contextmanager
+def realtime_section(enabled: bool, fifo_priority: int | None) -> Iterator[dict[str, Any]]:
+    """GC off and (if asked and permitted) SCHED_FIFO for the duration of a paced loop."""
+    info: dict[str, Any] = {"gc_disabled": enabled, "sched_fifo": False}
+    old_policy = None
+    if enabled:
+        gc.collect()
+        gc.freeze()  # objects from start-up are never scanned again
+        gc.disable()
+        if fifo_priority is not None and hasattr(os, "sched_setscheduler"):
+            try:
+                old_policy = (os.sched_getscheduler(0), os.sched_getparam(0))
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(fifo_priority))
+                info["sched_fifo"] = True
+            except (PermissionError, OSError) as exc:
+                info["sched_fifo_error"] = str(exc)
+                old_policy = None
+    try:
+        yield info
+    finally:
+        if enabled:
+            gc.enable()
+            gc.unfreeze()
+            if old_policy is not None:
+                with contextlib.suppress(OSError):
+                    os.sched_setscheduler(0, old_policy[0], old_policy[1])
+
+
+def open_bus_recorder(transport: Transport, out_dir: Path) -> Any:
+    """bus.log (candump) and bus.blf of every frame the transport sends and receives."""
+    import can
+
+    from bridge.transport import BusRecorder
+
+    writers = [can.CanutilsLogWriter(str(out_dir / "bus.log")), can.BLFWriter(str(out_dir / "bus.blf"))]
+    return BusRecorder(writers, channel="fjr0", buffered=True).attach(transport)

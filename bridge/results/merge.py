@@ -1,0 +1,164 @@
+"""One run folder from the two hosts' files: summary.json, timeseries.csv and plots.
+
+Each host writes its own report (drive.json, controller.json) and record (plant.csv,
+controller.csv); :func:`merge_results` joins them on the cycle number k (docs/results.md).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from bridge.protocol.busload import bus_load
+from bridge.results.jsonio import read_json, write_json
+from bridge.results.metrics import join_on_cycle, merged_tracking, percentiles
+from bridge.results.plots import plot_torque, plot_tracking
+from bridge.results.records import ColumnRecorder, load_record
+from bridge.scenario import Scenario
+
+SUMMARY_FORMAT = "fjr-hil/summary/1"
+
+#: Each stream is counted where it is sent and where it is received (lost/corrupted/late).
+STREAM_DIRECTION = {
+    "command": ("controller", "drive"),
+    "config": ("controller", "drive"),
+    "feedback": ("drive", "controller"),
+    "status": ("drive", "controller"),
+    "sync": ("drive", "controller"),
+}
+
+
+def bus_load_summary(scenario: Scenario) -> dict[str, Any]:
+    """What the scenario's traffic needs on one CAN bus (on Zenoh: what a gateway's bus would carry)."""
+    bitrate = scenario.transport.bitrate
+    load = bus_load(
+        scenario.n_joint,
+        1.0 / scenario.timing.step_s,
+        bitrate=bitrate,
+        feedback_layout=scenario.drive.feedback_layout,
+        data_bitrate=scenario.transport.data_bitrate,
+        status_divider=scenario.drive.status_divider,
+    )
+    return {
+        "percent": load.percent,
+        "bitrate": bitrate,
+        "fd": scenario.drive.fd,
+        "warning": load.warning,
+        "breakdown": {item.name: item.percent for item in load.breakdown},
+    }
+
+
+def merge_results(
+    scenario: Scenario, out_dir: Path, processes: dict[str, Any], wall_s: float
+) -> dict[str, Any]:
+    """Join both hosts' files on the cycle number and write summary.json, timeseries.csv, plots."""
+    reports = {
+        "drive": read_json(out_dir / "drive.json"),
+        "controller": read_json(out_dir / "controller.json"),
+    }
+    drive, ctrl = reports["drive"], reports["controller"]
+    drive_record = load_record(out_dir / "plant.csv")
+    ctrl_record = load_record(out_dir / "controller.csv")
+    tracking: dict[str, Any] = {}
+    if drive_record is not None and ctrl_record is not None and drive_record.rows and ctrl_record.rows:
+        tracking = merged_tracking(drive_record, ctrl_record)
+        write_timeseries(out_dir / "timeseries.csv", drive_record, ctrl_record)
+        if scenario.outputs.plots:
+            write_plots(scenario, out_dir, drive_record, ctrl_record)
+    streams: dict[str, Any] = {}
+    for name, (sender, receiver) in STREAM_DIRECTION.items():
+        sent = reports[sender].get("streams", {}).get(name, {})
+        got = reports[receiver].get("streams", {}).get(name, {})
+        streams[name] = {
+            "sent": sent.get("sent", 0),
+            "received": got.get("received", 0),
+            "lost": got.get("lost", 0),
+            "corrupted": got.get("corrupted", 0),
+            "late": got.get("late", 0),
+        }
+    timing = drive.get("timing", {})
+    processes = {name: dict(info) if isinstance(info, dict) else info for name, info in processes.items()}
+    for name, report in (("drive_emulator", drive), ("controller", ctrl)):
+        processes.setdefault(name, {})
+        processes[name]["reason"] = report.get("reason", "no report written")
+    summary: dict[str, Any] = {
+        "format": SUMMARY_FORMAT,
+        "scenario": scenario.name,
+        "scenario_file": scenario.source,
+        "transport": scenario.transport.kind,
+        "channel": scenario.transport.channel,
+        "mode": scenario.timing.mode,
+        "step_s": scenario.timing.step_s,
+        "duration_s": scenario.timing.duration_s,
+        "cycles_planned": scenario.timing.n_steps,
+        "cycles_completed": drive.get("cycles", 0),
+        "controller": scenario.controller.approximator,
+        "tracking": tracking,
+        "frames": streams,
+        "latency_us": drive.get("latency_us", percentiles([])),
+        "feedback_age_us": ctrl.get("feedback_age_us", percentiles([])),
+        "deadline_misses": timing.get("deadline_misses", 0),
+        "timing": timing,
+        "real_time_factor": timing.get("real_time_factor"),
+        "bus_load_percent": None,
+        "bus_load": None,
+        "watchdog_trips": drive.get("watchdog_trips", 0),
+        "watchdog_trip_times_s": drive.get("watchdog_trip_times_s", []),
+        "commands_rejected": drive.get("commands_rejected", 0),
+        "stale_feedback_cycles": ctrl.get("stale_feedback_cycles", 0),
+        "clipped_commands": ctrl.get("clipped_commands", 0),
+        "drive_final_state": drive.get("final_state"),
+        "processes": processes,
+        "wall_s": wall_s,
+    }
+    try:
+        load = bus_load_summary(scenario)
+        summary["bus_load_percent"] = load["percent"]
+        summary["bus_load"] = load
+    except ValueError as exc:  # a layout/bitrate combination the bus cannot carry at all
+        summary["bus_load"] = {"error": str(exc)}
+    write_json(out_dir / "summary.json", summary)
+    return summary
+
+
+def write_timeseries(path: Path, drive_record: ColumnRecorder, ctrl_record: ColumnRecorder) -> Path:
+    """Every drive row with the controller's columns of the same k (NaN where it has none)."""
+    position = {int(k): i for i, k in enumerate(ctrl_record.column("k"))}
+    extra = [c for c in ctrl_record.columns if c not in ("k", "t", "wall_s")]
+    columns = [*drive_record.columns, *(f"ctrl_{c}" if c in drive_record.columns else c for c in extra)]
+    merged = ColumnRecorder(columns, capacity=max(1, drive_record.rows))
+    ctrl_data = ctrl_record.data
+    extra_index = [ctrl_record.columns.index(c) for c in extra]
+    nan_row = [float("nan")] * len(extra)
+    for i, k in enumerate(drive_record.column("k")):
+        j = position.get(int(k))
+        tail = nan_row if j is None else ctrl_data[j, extra_index].tolist()
+        merged.append([*drive_record.data[i].tolist(), *tail])
+    return merged.write_csv(path)
+
+
+def write_plots(
+    scenario: Scenario, out_dir: Path, drive_record: ColumnRecorder, ctrl_record: ColumnRecorder
+) -> list[Path]:
+    """tracking.png (q against q_d on the cycles both hosts recorded) and torque.png (applied)."""
+    i_drive, i_ctrl = join_on_cycle(drive_record, ctrl_record)
+    title = (
+        f"{scenario.name}: {scenario.controller.approximator}, {scenario.transport.kind}, "
+        f"{scenario.timing.mode}"
+    )
+    return [
+        plot_tracking(
+            out_dir / "tracking.png",
+            drive_record.column("t")[i_drive],
+            drive_record.columns_matching("q")[i_drive],
+            ctrl_record.columns_matching("q_d")[i_ctrl],
+            title,
+        ),
+        plot_torque(
+            out_dir / "torque.png",
+            drive_record.column("t"),
+            drive_record.columns_matching("tau_applied"),
+            scenario.drive.torque_limit_nm,
+            title + " (applied torque)",
+        ),
+    ]
