@@ -74,7 +74,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
     outcome = run_scenario(scenario, out_dir, show_progress=show)
     if outcome.summary.get("cycles_completed"):
         _print_summary(outcome.summary)  # figures only for a run that ran (none after a load error)
-        written = sorted(p.name for p in outcome.out_dir.iterdir() if p.suffix in (".png", ".csv", ".log", ".blf"))
+        written = sorted(
+            p.name for p in outcome.out_dir.iterdir() if p.suffix in (".png", ".csv", ".log", ".blf")
+        )
         print(f"  wrote: {', '.join(written)}")
     # The last line of stdout is always the summary's path (scripts read it).
     print(outcome.out_dir / "summary.json")

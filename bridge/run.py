@@ -184,6 +184,7 @@ def _run_processes(
     lines: queue.Queue = queue.Queue()
     threading.Thread(target=_reader, args=(drive.stdout, lines), daemon=True).start()
     interrupted = False
+    drive_cycling = False
     first_failure_at: float | None = None
     terminated = killed = False
     # A drive that lost its controller ends by itself once its watchdog and abort time have passed
@@ -200,15 +201,19 @@ def _run_processes(
             if line:
                 try:
                     progress.update(int(json.loads(line)["progress"]))
+                    drive_cycling = True
                 except (ValueError, KeyError, TypeError):
                     print(line, end="")
             failed = [p for p in children.values() if p.poll() not in (None, 0)]
             if failed and first_failure_at is None:
                 first_failure_at = time.monotonic()
                 # The drives notice a dead controller themselves (watchdog → safe torque off, then
-                # the abort time); a controller whose drives died is stopped at once.
+                # the abort time); a controller whose drives died is stopped at once, and so are
+                # drives still waiting at start-up for a controller that failed.
                 if controller.poll() is None:
                     controller.send_signal(signal.SIGTERM)
+                elif not drive_cycling and drive.poll() is None:
+                    drive.send_signal(signal.SIGTERM)
             elapsed = time.monotonic() - first_failure_at if first_failure_at is not None else 0.0
             if first_failure_at is not None and elapsed > grace_s and not terminated:
                 terminated = True

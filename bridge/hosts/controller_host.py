@@ -17,18 +17,16 @@ from bridge.hosts.options import HostOptions, realtime_section
 from bridge.hosts.report import (
     EXIT_CONFIG,
     EXIT_CONTROLLER,
-    EXIT_INTERNAL,
     EXIT_INTERRUPTED,
-    EXIT_OK,
     EXIT_PEER_LOST,
-    EXIT_TRANSPORT,
+    Ending,
     HostAbortError,
     finish_report,
+    recorded_ending,
 )
-from bridge.protocol import FrameError
 from bridge.results.metrics import percentiles
 from bridge.scenario import Scenario, ScenarioError
-from bridge.transport import Transport, TransportError
+from bridge.transport import Transport
 from controller import ControllerError, ControllerInputError
 
 #: How often the torque-limit configuration is re-sent until every drive has acknowledged it.
@@ -43,37 +41,27 @@ def run_controller_host(scenario: Scenario, transport: Transport, options: HostO
     timing = scenario.timing
     result: dict[str, Any] = {"role": "controller", "pid": os.getpid(), "mode": timing.mode}
     side: ControllerSide | None = None
-    code, reason = EXIT_INTERNAL, "internal error (traceback on stderr)"
+    ending = Ending()
     try:
-        try:
-            side = make_controller_side(scenario)
-        except (ScenarioError, ControllerError) as exc:
-            raise HostAbortError(EXIT_CONFIG, str(exc)) from None
-        with realtime_section(timing.mode == "realtime", options.fifo_priority):
-            _serve(side, transport, scenario, options)
-        code, reason = EXIT_OK, "completed"
-    except HostAbortError as exc:
-        code, reason = exc.code, str(exc)
-    except FrameError as exc:
-        code, reason = EXIT_CONFIG, str(exc)
-    except (FloatingPointError, ControllerInputError) as exc:
-        code, reason = EXIT_CONTROLLER, str(exc)
-    except TransportError as exc:
-        where = f" at cycle {side.last_cycle}" if side is not None and side.last_cycle is not None else ""
-        code, reason = EXIT_TRANSPORT, f"transport failed{where}: {exc}"
-    except KeyboardInterrupt:
-        code, reason = EXIT_INTERRUPTED, "interrupted"
-    except Exception as exc:
-        reason = f"internal error: {type(exc).__name__}: {exc}"
-        raise
+        with recorded_ending(ending, lambda: side.last_cycle if side is not None else None):
+            try:
+                side = make_controller_side(scenario)
+            except (ScenarioError, ControllerError) as exc:
+                raise HostAbortError(EXIT_CONFIG, str(exc)) from None
+            try:
+                with realtime_section(timing.mode == "realtime", options.fifo_priority):
+                    _serve(side, transport, scenario, options)
+            except (FloatingPointError, ControllerInputError) as exc:
+                raise HostAbortError(EXIT_CONTROLLER, str(exc)) from None
+            ending.complete()
     finally:
         if side is not None:
             side.record.write_csv(out_dir / "controller.csv")
             result.update(side.summary())
             result["streams"] = side.stats.streams_dict()
             result["feedback_age_us"] = percentiles(side.feedback_age_us)
-        finish_report(out_dir / "controller.json", result, transport, code, reason)
-    return code
+        finish_report(out_dir / "controller.json", result, transport, ending.code, ending.reason)
+    return ending.code
 
 
 def _serve(side: ControllerSide, transport: Transport, scenario: Scenario, options: HostOptions) -> None:

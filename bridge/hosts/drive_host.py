@@ -19,19 +19,18 @@ from bridge.cycle.plant import PlantError, PlantStepError
 from bridge.hosts.options import HostOptions, open_bus_recorder, realtime_section
 from bridge.hosts.report import (
     EXIT_CONFIG,
-    EXIT_INTERNAL,
     EXIT_INTERRUPTED,
-    EXIT_OK,
     EXIT_PEER_LOST,
     EXIT_PLANT,
-    EXIT_TRANSPORT,
+    Ending,
     HostAbortError,
     finish_report,
+    recorded_ending,
 )
 from bridge.protocol import FrameError
 from bridge.results.metrics import percentiles
 from bridge.scenario import Scenario, ScenarioError
-from bridge.transport import Transport, TransportError
+from bridge.transport import Transport
 
 
 def run_drive_host(scenario: Scenario, transport: Transport, options: HostOptions) -> int:
@@ -42,38 +41,34 @@ def run_drive_host(scenario: Scenario, transport: Transport, options: HostOption
     recorder = None
     drive: DriveSide | None = None
     plant = None
-    # Until the loop says otherwise, an end is a bug (an exception nobody expected).
-    code, reason = EXIT_INTERNAL, "internal error (traceback on stderr)"
+    ending = Ending()
     timing_stats: dict[str, Any] = {}
     try:
-        setup = plant_setup(scenario)
-        plant = make_plant(scenario, setup)
-        drive = make_drive_side(scenario, plant, setup)
-        if options.bus_log:
-            recorder = open_bus_recorder(transport, out_dir)
-        _wait_for_configuration(drive, transport, timing.startup_timeout_s, options)
-        abort_cycles = max(1, round(timing.abort_after_lost_ms / 1000.0 / timing.step_s))
-        if timing.mode == "lockstep":
-            timing_stats = _drive_lockstep(drive, transport, timing.n_steps, abort_cycles, options, timing)
-        else:
-            with realtime_section(True, options.fifo_priority) as rt_info:
-                timing_stats = _drive_realtime(drive, transport, timing.n_steps, abort_cycles, options)
-            timing_stats.update(rt_info)
-        code, reason = EXIT_OK, "completed"
-    except HostAbortError as exc:
-        code, reason = exc.code, str(exc)
-    except (PlantError, FrameError, ScenarioError) as exc:
-        code, reason = (EXIT_CONFIG if drive is None else EXIT_PLANT), str(exc)
-    except PlantStepError as exc:
-        code, reason = EXIT_PLANT, str(exc)
-    except TransportError as exc:
-        where = f" at cycle {drive.cycle}" if drive is not None else ""
-        code, reason = EXIT_TRANSPORT, f"transport failed{where}: {exc}"
-    except KeyboardInterrupt:
-        code, reason = EXIT_INTERRUPTED, "interrupted"
-    except Exception as exc:
-        reason = f"internal error: {type(exc).__name__}: {exc}"
-        raise
+        with recorded_ending(ending, lambda: drive.cycle if drive is not None else None):
+            try:
+                setup = plant_setup(scenario)
+                plant = make_plant(scenario, setup)
+                drive = make_drive_side(scenario, plant, setup)
+            except (PlantError, ScenarioError) as exc:
+                raise HostAbortError(EXIT_CONFIG, str(exc)) from None
+            if options.bus_log:
+                recorder = open_bus_recorder(transport, out_dir)
+            _wait_for_configuration(drive, transport, timing.startup_timeout_s, options)
+            abort_cycles = max(1, round(timing.abort_after_lost_ms / 1000.0 / timing.step_s))
+            try:
+                if timing.mode == "lockstep":
+                    timing_stats = _drive_lockstep(
+                        drive, transport, timing.n_steps, abort_cycles, options, timing
+                    )
+                else:
+                    with realtime_section(True, options.fifo_priority) as rt_info:
+                        timing_stats = _drive_realtime(
+                            drive, transport, timing.n_steps, abort_cycles, options
+                        )
+                    timing_stats.update(rt_info)
+            except (PlantStepError, FrameError) as exc:  # the FMU failed, or left the wire's range
+                raise HostAbortError(EXIT_PLANT, str(exc)) from None
+            ending.complete()
     finally:
         if recorder is not None:
             recorder.stop()
@@ -86,8 +81,8 @@ def run_drive_host(scenario: Scenario, transport: Transport, options: HostOption
             result["fmu_messages"] = plant.messages[-20:]
             plant.close()
         result["timing"] = timing_stats
-        finish_report(out_dir / "drive.json", result, transport, code, reason)
-    return code
+        finish_report(out_dir / "drive.json", result, transport, ending.code, ending.reason)
+    return ending.code
 
 
 def _wait_for_configuration(

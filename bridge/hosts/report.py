@@ -16,11 +16,14 @@ Exit codes of every host process and of ``fjr run`` (docs/results.md):
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from bridge.results.jsonio import write_json
-from bridge.transport import Transport
+from bridge.transport import Transport, TransportError
 
 EXIT_OK = 0
 EXIT_INTERNAL = 1
@@ -49,6 +52,38 @@ class HostAbortError(Exception):
     def __init__(self, code: int, reason: str) -> None:
         super().__init__(reason)
         self.code = code
+
+
+@dataclass
+class Ending:
+    """How a host loop ended. Until the loop says it completed, an end is a bug."""
+
+    code: int = EXIT_INTERNAL
+    reason: str = "internal error (traceback on stderr)"
+
+    def complete(self) -> None:
+        self.code, self.reason = EXIT_OK, "completed"
+
+
+@contextlib.contextmanager
+def recorded_ending(ending: Ending, cycle: Callable[[], int | None]) -> Iterator[None]:
+    """Record how the host loop inside ends; a bug is recorded and re-raised with its traceback.
+
+    ``cycle`` says where the loop was, for the reason of a transport failure.
+    """
+    try:
+        yield
+    except HostAbortError as exc:
+        ending.code, ending.reason = exc.code, str(exc)
+    except TransportError as exc:
+        k = cycle()
+        where = f" at cycle {k}" if k is not None else ""
+        ending.code, ending.reason = EXIT_TRANSPORT, f"transport failed{where}: {exc}"
+    except KeyboardInterrupt:
+        ending.code, ending.reason = EXIT_INTERRUPTED, "interrupted"
+    except Exception as exc:
+        ending.reason = f"internal error: {type(exc).__name__}: {exc}"
+        raise
 
 
 def finish_report(path: Path, result: dict[str, Any], transport: Transport, code: int, reason: str) -> None:

@@ -1,0 +1,114 @@
+"""The hosts started by hand, as the README's route to real drives says (issue 8, defects 2 and 7).
+
+* ``fjr drive S`` and ``fjr controller S`` in two terminals on the default Zenoh meet without any
+  endpoint in the scenario or on the command line (the drive says where it listens).
+* The controller starts from the scenario alone: ``plant.fmu`` names a file that does not exist,
+  no C compiler is on PATH and the FMU cache is empty, against drives emulated by another process.
+Both lockstep runs must equal the in-process loop bit for bit.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from bridge_util import assert_equals_in_process, paper
+
+from bridge.hosts.wiring import DEFAULT_ZENOH_ENDPOINT
+from bridge.scenario import SCENARIO_DIR
+from bridge.transport import free_tcp_port
+
+FJR = [sys.executable, "-m", "bridge.cli"]
+DURATION_S = "0.5"
+
+
+def _port_free(port: int) -> bool:
+    with socket.socket() as probe:
+        try:
+            probe.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+    return True
+
+
+def _run_pair(drive_cmd: list[str], controller_cmd: list[str], controller_env: dict[str, str] | None = None):
+    # The controller first, as a user might: it must wait for the drives, not fail.
+    controller = subprocess.Popen(
+        controller_cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=controller_env
+    )
+    drive = subprocess.Popen(drive_cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        drive_out = drive.communicate(timeout=180)
+        controller_out = controller.communicate(timeout=60)
+    finally:
+        for process in (drive, controller):
+            if process.poll() is None:
+                process.kill()
+    return (drive.returncode, *drive_out), (controller.returncode, *controller_out)
+
+
+def test_drive_and_controller_started_by_hand_meet_on_the_default(tmp_path: Path) -> None:
+    port = int(DEFAULT_ZENOH_ENDPOINT.rsplit(":", 1)[1])
+    if not _port_free(port):
+        pytest.skip(f"port {port} of the default endpoint is taken on this machine")
+    scenario = str(SCENARIO_DIR / "paper.toml")
+    drive, controller = _run_pair(
+        [*FJR, "drive", scenario, "--out", str(tmp_path / "drive"), "--duration", DURATION_S],
+        [*FJR, "controller", scenario, "--out", str(tmp_path / "controller"), "--duration", DURATION_S],
+    )
+    assert drive[0] == 0, drive[2]
+    assert controller[0] == 0, controller[2]
+    assert f"listening on {DEFAULT_ZENOH_ENDPOINT}" in drive[2]
+    assert f"connecting to {DEFAULT_ZENOH_ENDPOINT}" in controller[2]
+    assert_equals_in_process(tmp_path / "drive", paper(float(DURATION_S)))
+
+
+def test_controller_needs_neither_the_fmu_nor_a_compiler(tmp_path: Path) -> None:
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    controller_scenario = tmp_path / "controller.toml"
+    text = (
+        (SCENARIO_DIR / "paper.toml").read_text().replace('fmu = "builtin"', 'fmu = "/nonexistent/plant.fmu"')
+    )
+    assert "/nonexistent/plant.fmu" in text
+    controller_scenario.write_text(text)
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    # No cc on PATH, no $CC, an empty FMU cache: any attempt to read or build an FMU fails.
+    env = {k: v for k, v in os.environ.items() if k not in ("CC", "FJR_HIL_BUILD_DIR")}
+    env.update(PATH=str(empty), XDG_CACHE_HOME=str(empty), HOME=str(empty))
+    drive, controller = _run_pair(
+        [
+            *FJR,
+            "drive",
+            str(SCENARIO_DIR / "paper.toml"),
+            "--out",
+            str(tmp_path / "drive"),
+            "--duration",
+            DURATION_S,
+            "--listen",
+            endpoint,
+        ],
+        [
+            *FJR,
+            "controller",
+            str(controller_scenario),
+            "--out",
+            str(tmp_path / "controller"),
+            "--duration",
+            DURATION_S,
+            "--connect",
+            endpoint,
+        ],
+        controller_env=env,
+    )
+    assert controller[0] == 0, controller[2]
+    assert drive[0] == 0, drive[2]
+    report = json.loads((tmp_path / "controller" / "controller.json").read_text())
+    assert report["exit_code"] == 0 and report["cycles"] == 500
+    assert not list(empty.iterdir()), "the controller wrote into the FMU cache"
+    assert_equals_in_process(tmp_path / "drive", paper(float(DURATION_S)))
