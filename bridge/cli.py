@@ -17,7 +17,8 @@ from fmu_plant import cli as fmu_cli
 RUN_EPILOG = """exit codes: 0 completed; 1 internal error (a bug: traceback printed); 2 bad input
 (scenario, FMU, transport cannot be opened); 3 peer lost (controller or drives never appeared or
 stopped answering, watchdog); 4 plant FMU error; 5 controller error; 6 transport failed during the
-run; 130 interrupted. The run folder is written in every case (docs/results.md)."""
+run; 7 drive fault (a drive was torque-off after start-up); 130 interrupted (SIGINT); 143 terminated
+(SIGTERM). The run folder is written in every case (docs/results.md)."""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -153,6 +154,7 @@ def _register_gateway(subparsers: argparse._SubParsersAction) -> None:
 def user_errors() -> tuple[type[BaseException], ...]:
     """Exception types that mean "your input is wrong": printed as one line, no traceback."""
     from bridge.cycle.plant import PlantError
+    from bridge.results.folder import RunFolderError
     from bridge.scenario import ScenarioError
     from bridge.transport import TransportError
     from controller.errors import OperatorParameterError, UnknownSignalError
@@ -163,6 +165,7 @@ def user_errors() -> tuple[type[BaseException], ...]:
         FmuPlantError,
         ScenarioError,
         PlantError,
+        RunFolderError,
         TransportError,
         UnknownSignalError,
         OperatorParameterError,

@@ -13,6 +13,7 @@ A child with no exit code (a host thread that died) is a failure, never a succes
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import queue
@@ -30,8 +31,9 @@ from bridge.cycle.assembly import plant_setup
 from bridge.hosts.controller_host import run_controller_host
 from bridge.hosts.drive_host import run_drive_host
 from bridge.hosts.options import HostOptions
-from bridge.hosts.report import EXIT_INTERNAL, EXIT_INTERRUPTED, EXIT_MEANINGS
+from bridge.hosts.report import EXIT_INTERNAL, EXIT_INTERRUPTED, EXIT_MEANINGS, EXIT_TERMINATED
 from bridge.hosts.wiring import ROLE_CONTROLLER, ROLE_DRIVE, open_for_role
+from bridge.results.folder import check_run_folder, estimated_run_bytes
 from bridge.results.merge import merge_results
 from bridge.scenario import Scenario
 from bridge.transport import free_tcp_port
@@ -44,6 +46,36 @@ CHILD_MODULES = {
 }
 #: Files of an earlier run in the same folder that must not be mistaken for this run's.
 RUN_FILES = ("summary.json", "drive.json", "controller.json", "plant.csv", "controller.csv", "timeseries.csv")
+
+
+class _Terminated(KeyboardInterrupt):
+    """SIGTERM to ``fjr run``, raised in the main thread: handled as Ctrl-C is, with its own code."""
+
+
+def _stop_signal_of(exc: KeyboardInterrupt) -> signal.Signals:
+    return signal.SIGTERM if isinstance(exc, _Terminated) else signal.SIGINT
+
+
+@contextlib.contextmanager
+def _sigterm_as_interrupt() -> Any:
+    """While the hosts run, SIGTERM interrupts like SIGINT (forwarded, files flushed, exit 143)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    raised = False
+
+    def on_sigterm(_signum: int, _frame: Any) -> None:
+        nonlocal raised
+        if not raised:  # a second SIGTERM while the children wind down changes nothing
+            raised = True
+            raise _Terminated()
+
+    previous = signal.signal(signal.SIGTERM, on_sigterm)
+    try:
+        yield
+    finally:
+        # Until the run folder is merged, a late SIGTERM must not cut the merge short.
+        signal.signal(signal.SIGTERM, signal.SIG_IGN if raised else previous)
 
 
 @dataclass
@@ -98,6 +130,7 @@ class _Progress:
     def close(self) -> None:
         if self._bar is not None:
             self._bar.stop()
+            self._bar = None
 
 
 def _run_threads(scenario: Scenario, out_dir: Path, progress: _Progress) -> dict[str, Any]:
@@ -125,15 +158,15 @@ def _run_threads(scenario: Scenario, out_dir: Path, progress: _Progress) -> dict
     threads = [
         threading.Thread(target=host, args=(role,), name=role) for role in (ROLE_DRIVE, ROLE_CONTROLLER)
     ]
-    interrupted = False
+    interrupted: str | None = None
     try:
         for thread in threads:
             thread.start()
         while any(t.is_alive() for t in threads):
             for thread in threads:
                 thread.join(0.1)
-    except KeyboardInterrupt:
-        interrupted = True
+    except KeyboardInterrupt as exc:
+        interrupted = _stop_signal_of(exc).name
         stop.set()
         for thread in threads:
             thread.join()
@@ -146,7 +179,7 @@ def _run_threads(scenario: Scenario, out_dir: Path, progress: _Progress) -> dict
         "controller": {"pid": pid, "exit_code": codes.get(ROLE_CONTROLLER), "thread": True},
     }
     if interrupted:
-        result["interrupted"] = True
+        result["interrupted"] = interrupted
     return result
 
 
@@ -183,7 +216,7 @@ def _run_processes(
     children = {"drive_emulator": drive, "controller": controller}
     lines: queue.Queue = queue.Queue()
     threading.Thread(target=_reader, args=(drive.stdout, lines), daemon=True).start()
-    interrupted = False
+    interrupted: str | None = None
     drive_cycling = False
     first_failure_at: float | None = None
     terminated = killed = False
@@ -225,11 +258,12 @@ def _run_processes(
                 for p in children.values():
                     if p.poll() is None:
                         p.kill()
-    except KeyboardInterrupt:
-        interrupted = True
+    except KeyboardInterrupt as exc:
+        stop_signal = _stop_signal_of(exc)
+        interrupted = stop_signal.name
         for p in children.values():
             if p.poll() is None:
-                p.send_signal(signal.SIGINT)
+                p.send_signal(stop_signal)
         deadline = time.monotonic() + GRACE_S
         for p in children.values():
             try:
@@ -240,7 +274,7 @@ def _run_processes(
         p.wait()
     result: dict[str, Any] = {name: {"pid": p.pid, "exit_code": p.returncode} for name, p in children.items()}
     if interrupted:
-        result["interrupted"] = True
+        result["interrupted"] = interrupted
     return result
 
 
@@ -250,6 +284,8 @@ def verdict(processes: dict[str, Any]) -> tuple[int, str]:
     The drive's account comes first (it says what happened to the plant); a host stopped by the
     orchestrator after the other failed (130) is not the cause. No exit code is a failure.
     """
+    if processes.get("interrupted") == "SIGTERM":
+        return EXIT_TERMINATED, "terminated (SIGTERM); files flushed"
     if processes.get("interrupted"):
         return EXIT_INTERRUPTED, "interrupted; files flushed"
     hosts = {name: info for name, info in processes.items() if isinstance(info, dict)}
@@ -274,8 +310,12 @@ def verdict(processes: dict[str, Any]) -> tuple[int, str]:
 
 
 def run_scenario(scenario: Scenario, out_dir: Path, show_progress: bool = True) -> RunOutcome:
-    """Run ``scenario`` end to end into ``out_dir``; never raises for a failed run (see exit_code)."""
-    out_dir.mkdir(parents=True, exist_ok=True)
+    """Run ``scenario`` end to end into ``out_dir``; never raises for a failed run (see exit_code).
+
+    Raises :class:`~bridge.results.folder.RunFolderError` before anything runs when the folder
+    cannot take the run, and the scenario's own load errors.
+    """
+    check_run_folder(out_dir, estimated_run_bytes(scenario))
     for stale in RUN_FILES:
         (out_dir / stale).unlink(missing_ok=True)
     scenario = resolve(scenario)
@@ -287,13 +327,18 @@ def run_scenario(scenario: Scenario, out_dir: Path, show_progress: bool = True) 
         show_progress, scenario.timing.n_steps, f"{scenario.name} [{scenario.transport.kind}]"
     )
     started = time.monotonic()
+    previous_sigterm = signal.getsignal(signal.SIGTERM)
     try:
-        if scenario.transport.kind == "virtual":
-            processes = _run_threads(scenario, out_dir, progress)
-        else:
-            processes = _run_processes(scenario, scenario_file, out_dir, progress)
+        with _sigterm_as_interrupt():
+            if scenario.transport.kind == "virtual":
+                processes = _run_threads(scenario, out_dir, progress)
+            else:
+                processes = _run_processes(scenario, scenario_file, out_dir, progress)
+        progress.close()
+        summary = merge_results(scenario, out_dir, processes, time.monotonic() - started)
     finally:
         progress.close()
-    summary = merge_results(scenario, out_dir, processes, time.monotonic() - started)
+        if threading.current_thread() is threading.main_thread():
+            signal.signal(signal.SIGTERM, previous_sigterm)
     code, message = verdict(summary["processes"])
     return RunOutcome(code, out_dir, summary, message)

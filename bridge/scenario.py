@@ -18,6 +18,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from bridge.protocol.layout import NODE_IDS
 from controller import ControllerParams
 from fmu_plant.variables import BUILTIN_SIGNAL_NAMES
 
@@ -33,8 +34,13 @@ class ScenarioError(ValueError):
     """A scenario file that cannot be read or does not validate."""
 
 
+#: The longest run a scenario may ask for (one day of simulated time); longer is almost surely a typo.
+MAX_DURATION_S = 86_400.0
+
+
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    # strict: "0.001" or true is not a number, 1.0 is not a node id (ints are still accepted as floats)
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
 
 
 class VariableMap(_Strict):
@@ -71,7 +77,7 @@ class PlantSpec(_Strict):
 
 
 class DriveSpec(_Strict):
-    node_ids: list[Annotated[int, Field(ge=1, le=31)]] = Field(default_factory=lambda: [1, 2])
+    node_ids: list[int] = Field(default_factory=lambda: [1, 2])
     torque_limit_nm: PositiveFloat = 50.0
     watchdog_ms: PositiveFloat = 20.0
     status_divider: Annotated[int, Field(ge=1, le=1000)] = 20
@@ -80,6 +86,11 @@ class DriveSpec(_Strict):
         description="compact: one 8-byte classic frame per joint (54 % of 1 Mbit/s for 2 joints at 1 kHz); "
         "split: link + motor frames at finer resolution, less torque noise, 77 %; "
         "fd: one 16-byte CAN FD frame at split resolution (docs/protocol.md)",
+    )
+    command_max_age_cycles: Annotated[int, Field(ge=0, le=7)] = Field(
+        3,
+        description="realtime: a command answering a cycle older than this many cycles is stale and never "
+        "applied (alive counter mod 15, so at most 7 is unambiguous)",
     )
     gear_ratio: list[PositiveFloat] | None = Field(
         None, description="r per joint for the wire's link-referred motor values; default: the plant's r[i]"
@@ -92,10 +103,16 @@ class DriveSpec(_Strict):
     @field_validator("node_ids")
     @classmethod
     def _unique(cls, ids: list[int]) -> list[int]:
-        if len(set(ids)) != len(ids):
-            raise ValueError(f"expected distinct node ids, found {ids}")
         if not ids:
             raise ValueError("expected at least one node id")
+        if len(set(ids)) != len(ids):
+            raise ValueError(f"expected distinct node ids, found {ids}")
+        outside = [node for node in ids if node not in NODE_IDS]
+        if outside:
+            raise ValueError(
+                f"expected node ids {NODE_IDS[0]}..{NODE_IDS[-1]} (the nodes of the drive protocol's DBC), "
+                f"found {outside}"
+            )
         return ids
 
 
@@ -120,7 +137,7 @@ class TransportSpec(_Strict):
 class TimingSpec(_Strict):
     mode: Literal["lockstep", "realtime"] = "lockstep"
     step_s: PositiveFloat = 0.001
-    duration_s: PositiveFloat = 20.0
+    duration_s: Annotated[float, Field(gt=0, le=MAX_DURATION_S)] = 20.0
     lockstep_timeout_ms: PositiveFloat = Field(
         200.0, description="wall time the drive waits for command k before counting it lost"
     )
@@ -197,18 +214,27 @@ class Scenario(_Strict):
         return _validate(data, self.source or "<overrides>")
 
 
+def _found(value: Any) -> str:
+    """What was found, briefly: never a whole table (a model-level check sees the whole scenario)."""
+    if isinstance(value, dict):
+        return ""
+    text = repr(value)
+    return f" (found {text if len(text) <= 60 else text[:57] + '...'})"
+
+
 def _format_error(source: str, error: ValidationError) -> str:
     parts = []
     for item in error.errors():
-        loc = ".".join(str(p) for p in item["loc"]) or "<top level>"
-        found = item.get("input")
-        message = item["msg"]
+        loc = ".".join(str(p) for p in item["loc"])
+        where = f"{loc}: " if loc else ""
+        message = item["msg"].removeprefix("Value error, ")
         if item["type"] == "extra_forbidden":
-            parts.append(f"{loc}: unknown field (not part of the scenario format)")
+            parts.append(f"{where}unknown field (not part of the scenario format)")
         elif item["type"] == "missing":
-            parts.append(f"{loc}: required field is missing")
+            parts.append(f"{where}required field is missing")
         else:
-            parts.append(f"{loc}: {message} (found {found!r})")
+            found = "" if "found" in message else _found(item.get("input"))
+            parts.append(f"{where}{message}{found}")
     return f"{source}: " + "; ".join(parts)
 
 
@@ -260,6 +286,10 @@ def load_scenario(path: str | Path) -> Scenario:
             data = tomllib.load(handle)
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(f"{path}: not valid TOML: {exc}") from None
+    if not data:
+        raise ScenarioError(
+            f"{path}: empty scenario file (expected at least one table, e.g. [plant] or [timing])"
+        )
     if "source" in data:
         raise ScenarioError(f"{path}: source: unknown field (not part of the scenario format)")
     data.setdefault("name", path.stem)

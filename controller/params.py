@@ -28,7 +28,7 @@ MatrixOrDiagonal = list[list[FiniteFloat]] | list[FiniteFloat]
 
 
 class _Params(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
 
 
 class BacksteppingGains(_Params):

@@ -41,6 +41,7 @@ def test_virtual_lockstep_equals_in_process_loop_bit_for_bit(tmp_path: Path) -> 
         "lost": 0,
         "corrupted": 0,
         "late": 0,
+        "stale": 0,
     }
     assert summary["watchdog_trips"] == 0
     assert summary["tracking"]["steps"] == 1500

@@ -78,8 +78,15 @@ def test_bus_log_holds_every_frame_the_drive_saw(tmp_path: Path) -> None:
 def test_realtime_run_reports_latency_and_deadlines(tmp_path: Path) -> None:
     result = fjr("run", str(SCENARIO_DIR / "paper.toml"), "--duration", "2.0", "--mode", "realtime",
                  "--out", str(tmp_path))  # fmt: skip
-    assert result.returncode == 0, result.stderr
     summary = json.loads((tmp_path / "summary.json").read_text())
+    # Wall-clock pacing on a shared machine may really lose the drives (late commands → watchdog):
+    # then the verdict must say so (7) and name them; otherwise the run is clean (0).
+    if summary["drive_problems"]:
+        assert result.returncode == 7, result.stderr
+        assert "drive fault" in result.stderr.strip().splitlines()[-1]
+    else:
+        assert result.returncode == 0, result.stderr
+        assert summary["watchdog_trips"] == 0
     assert summary["mode"] == "realtime"
     assert summary["cycles_completed"] == 2000
     commands = summary["frames"]["command"]

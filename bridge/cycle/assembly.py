@@ -34,7 +34,8 @@ def fmu_path_of(scenario: Scenario) -> Path:
         if candidate.exists():
             path = candidate
     if not path.is_file():
-        raise PlantError(f"plant.fmu: FMU file {str(path)!r} not found")
+        where = f"{scenario.source}: " if scenario.source else ""
+        raise PlantError(f"{where}plant.fmu: FMU file {str(path)!r} not found")
     return path
 
 
@@ -156,6 +157,7 @@ def make_drive_side(scenario: Scenario, plant: FmuPlant, setup: PlantSetup) -> D
         watchdog_ms=drive.watchdog_ms,
         status_divider=drive.status_divider,
         fd=drive.fd,
+        command_max_age_cycles=drive.command_max_age_cycles,
     )
     disturbance = None
     if scenario.disturbance.signal != "zero":

@@ -8,6 +8,7 @@ takes the torque commands that come back, and steps the FMU. Its parts each do o
 * :class:`CommandSlots`: which joint has its command for this cycle, and what was commanded;
 * :class:`DisturbanceTorques`: the scenario's disturbance as the FMU's torque inputs;
 * :class:`DriveRecorder`: one row per cycle (plant.csv);
+* :class:`DriveHealth`: when a drive was torque-off after it first came up (the run's verdict);
 * :class:`~bridge.cycle.stats.SideStats`: frame accounting; the plant adaptor steps the FMU.
 
 Hosts (bridge.hosts) move the frames over a transport, in lockstep or paced by the wall clock; the
@@ -33,6 +34,7 @@ from bridge.protocol import (
     COUNTER_MODULUS,
     DriveCodec,
     DriveCounters,
+    DriveState,
     DriveStatus,
     E2EReceiver,
     E2EStatus,
@@ -81,6 +83,9 @@ class DriveConfig:
     watchdog_ms: float
     status_divider: int
     fd: bool = False
+    #: Realtime: a command answering a cycle older than this many cycles is stale and never applied
+    #: (a replayed or long-delayed frame); 0 accepts only the current cycle's command.
+    command_max_age_cycles: int = 3
 
 
 class DisturbanceTorques:
@@ -187,6 +192,57 @@ class DriveRecorder(ColumnRecorder):
         )
 
 
+class DriveHealth:
+    """Per drive: whether it ever came up (ENABLED), and every cycle it was torque-off afterwards.
+
+    A drive that was enabled and then faulted (watchdog, FMU error, feedback range) or was disabled
+    applies no torque: the arm falls. A run with such cycles is not a clean run, whatever else it did.
+    """
+
+    def __init__(self, units: list[DriveUnit]) -> None:
+        self.units = units
+        n = len(units)
+        self.came_up = [False] * n
+        self.torque_off_cycles = [0] * n
+        self.first_torque_off_s: list[float | None] = [None] * n
+        self.first_torque_off_state: list[str | None] = [None] * n
+
+    def observe(self, time_s: float) -> None:
+        """After the drive rules of the step starting at ``time_s``."""
+        for i, unit in enumerate(self.units):
+            if unit.state is DriveState.ENABLED:
+                self.came_up[i] = True
+            elif self.came_up[i]:
+                self.torque_off_cycles[i] += 1
+                if self.first_torque_off_s[i] is None:
+                    self.first_torque_off_s[i] = time_s
+                    self.first_torque_off_state[i] = f"{unit.state.name} ({unit.fault_code.name})"
+
+    def problems(self) -> list[str]:
+        """One phrase per drive that was not up for the whole run after start-up (empty: clean)."""
+        found = []
+        for i, unit in enumerate(self.units):
+            if not self.came_up[i]:
+                found.append(f"node {unit.node_id} was never enabled")
+            elif self.torque_off_cycles[i]:
+                found.append(
+                    f"node {unit.node_id} was torque-off for {self.torque_off_cycles[i]} cycles from "
+                    f"t={self.first_torque_off_s[i]:.3f} s ({self.first_torque_off_state[i]})"
+                )
+        return found
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            str(unit.node_id): {
+                "came_up": self.came_up[i],
+                "torque_off_cycles": self.torque_off_cycles[i],
+                "first_torque_off_s": self.first_torque_off_s[i],
+                "first_torque_off_state": self.first_torque_off_state[i],
+            }
+            for i, unit in enumerate(self.units)
+        }
+
+
 class DriveSide:
     """Emulated drives around one FMU instance; steps only when told to."""
 
@@ -211,6 +267,7 @@ class DriveSide:
         self._sync_sent_at = [math.nan] * COUNTER_MODULUS
         self.disturbance = disturbance
         self.record = DriveRecorder(self.n)
+        self.health = DriveHealth(self.units)
         self.stats = SideStats()
         self.configured: set[int] = set()
         self.fault: str | None = None
@@ -323,8 +380,15 @@ class DriveSide:
         elif check.status is E2EStatus.REPEATED:
             self.units[index].reject_command()
             return
-        elif message.counter != expected:
-            stats.late += 1  # fresh but for an earlier cycle: applied (zero-order hold), counted late
+        else:
+            age = (expected - message.counter) % COUNTER_MODULUS  # cycles since the one it answers
+            if age > self.config.command_max_age_cycles:
+                # Older than the freshness window (a replayed or long-held frame): never applied.
+                stats.stale += 1
+                self.units[index].reject_command()
+                return
+            if age:
+                stats.late += 1  # fresh but for an earlier cycle: applied (zero-order hold), counted late
         sent_at = self._sync_sent_at[message.counter]
         if not math.isnan(sent_at) and now:
             self.stats.latency_us.append((now - sent_at) * 1e6)
@@ -367,6 +431,7 @@ class DriveSide:
             self.stats.streams["command"].lost += self.commands.missing()
         time_s = self.time
         torques = [unit.torque_for_step(time_s) for unit in self.units]
+        self.health.observe(time_s)
         d_link, d_motor = self.disturbance.at(time_s) if self.disturbance is not None else (None, None)
         plant_state = self._values[: 4 * self.n]
         self.record.add_cycle(
@@ -418,4 +483,6 @@ class DriveSide:
             "fault_code": [u.fault_code.name for u in self.units],
             "decode_errors": dict(self.stats.errors),
             "fault": self.fault,
+            "drive_health": self.health.as_dict(),
+            "drive_problems": self.health.problems(),
         }

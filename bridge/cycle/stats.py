@@ -37,6 +37,7 @@ class StreamStats:
     lost: int = 0
     corrupted: int = 0
     late: int = 0
+    stale: int = 0  # older than the receiver's freshness window: rejected
 
     def as_dict(self) -> dict[str, int]:
         return {
@@ -45,6 +46,7 @@ class StreamStats:
             "lost": self.lost,
             "corrupted": self.corrupted,
             "late": self.late,
+            "stale": self.stale,
         }
 
 

@@ -17,7 +17,6 @@ from bridge.hosts.options import HostOptions, realtime_section
 from bridge.hosts.report import (
     EXIT_CONFIG,
     EXIT_CONTROLLER,
-    EXIT_INTERRUPTED,
     EXIT_PEER_LOST,
     Ending,
     HostAbortError,
@@ -74,7 +73,7 @@ def _serve(side: ControllerSide, transport: Transport, scenario: Scenario, optio
     last_frame = monotonic()
     while side.last_cycle is None or side.last_cycle < n_steps - 1:
         if options.stopped:
-            raise HostAbortError(EXIT_INTERRUPTED, "interrupted")
+            raise HostAbortError(options.interrupt_code, options.interrupt_reason())
         now = monotonic()
         if not side.configured and now - last_config > CONFIG_RESEND_S:
             if now - started > timing.startup_timeout_s:

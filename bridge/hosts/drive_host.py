@@ -19,7 +19,7 @@ from bridge.cycle.plant import PlantError, PlantStepError
 from bridge.hosts.options import HostOptions, open_bus_recorder, realtime_section
 from bridge.hosts.report import (
     EXIT_CONFIG,
-    EXIT_INTERRUPTED,
+    EXIT_DRIVE_FAULT,
     EXIT_PEER_LOST,
     EXIT_PLANT,
     Ending,
@@ -68,6 +68,11 @@ def run_drive_host(scenario: Scenario, transport: Transport, options: HostOption
                     timing_stats.update(rt_info)
             except (PlantStepError, FrameError) as exc:  # the FMU failed, or left the wire's range
                 raise HostAbortError(EXIT_PLANT, str(exc)) from None
+            problems = drive.health.problems()
+            if problems:
+                raise HostAbortError(
+                    EXIT_DRIVE_FAULT, f"ran all {drive.cycle} cycles, but {'; '.join(problems)}"
+                )
             ending.complete()
     finally:
         if recorder is not None:
@@ -92,7 +97,9 @@ def _wait_for_configuration(
     wanted = set(drive.node_ids)
     while not wanted <= drive.configured:
         if options.stopped:
-            raise HostAbortError(EXIT_INTERRUPTED, "interrupted while waiting for the controller")
+            raise HostAbortError(
+                options.interrupt_code, options.interrupt_reason("while waiting for the controller")
+            )
         remaining = deadline - time.monotonic()
         if remaining <= 0:
             missing = sorted(wanted - drive.configured)
@@ -123,7 +130,7 @@ def _drive_lockstep(
     timeouts = 0
     for k in range(n_steps):
         if options.stopped:
-            raise HostAbortError(EXIT_INTERRUPTED, f"interrupted at cycle {k}")
+            raise HostAbortError(options.interrupt_code, options.interrupt_reason(f"at cycle {k}"))
         now = monotonic()
         for frame in drive.cycle_frames(now):
             transport.send(frame)
@@ -178,7 +185,7 @@ def _drive_realtime(
     last_progress = 0.0
     for k in range(n_steps):
         if options.stopped:
-            raise HostAbortError(EXIT_INTERRUPTED, f"interrupted at cycle {k}")
+            raise HostAbortError(options.interrupt_code, options.interrupt_reason(f"at cycle {k}"))
         release = t0 + k * dt
         # Wait for the release time, handling frames that arrive meanwhile.
         while True:

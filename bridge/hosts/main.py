@@ -27,6 +27,7 @@ from bridge.hosts.drive_host import run_drive_host
 from bridge.hosts.options import HostOptions, ProgressFn
 from bridge.hosts.report import EXIT_CONFIG
 from bridge.hosts.wiring import ROLE_DRIVE, open_for_role, zenoh_endpoints
+from bridge.results.folder import RunFolderError, check_run_folder, estimated_run_bytes
 from bridge.results.jsonio import read_json
 from bridge.scenario import Scenario, ScenarioError, load_scenario
 from bridge.transport import Transport, TransportError
@@ -92,8 +93,17 @@ def add_host_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _progress_printer() -> ProgressFn:
+    reader_gone = False
+
     def progress(k: int, n: int) -> None:
-        print(json.dumps({"progress": k, "of": n}), flush=True)
+        nonlocal reader_gone
+        if reader_gone:
+            return
+        try:
+            print(json.dumps({"progress": k, "of": n}), flush=True)
+        except (BrokenPipeError, ValueError):  # the orchestrator is gone: keep running, say nothing
+            reader_gone = True
+            sys.stdout = None  # type: ignore[assignment]  # no flush-at-exit traceback either
 
     return progress
 
@@ -103,10 +113,14 @@ def _say(role: str, text: str) -> None:
 
 
 def host_main(role: str, args: argparse.Namespace) -> int:
-    stop = threading.Event()
+    options = HostOptions(out_dir=Path(args.out), stop=threading.Event())
 
     def on_signal(signum: int, _frame: Any) -> None:
-        stop.set()
+        # SIGINT and SIGTERM both end the loop at the next cycle with the files written; the
+        # first signal names the exit code (130 / 143).
+        if options.stop_signal is None:
+            options.stop_signal = signum
+        options.stop.set()
 
     for signum in (signal.SIGINT, signal.SIGTERM):
         signal.signal(signum, on_signal)
@@ -119,15 +133,15 @@ def host_main(role: str, args: argparse.Namespace) -> int:
     except ScenarioError as exc:
         _say(role, f"error: {exc} (exit {EXIT_CONFIG})")
         return EXIT_CONFIG
-    out_dir = Path(args.out)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    options = HostOptions(
-        out_dir=out_dir,
-        stop=stop,
-        progress=_progress_printer() if args.progress else None,
-        bus_log=not args.no_bus_log and role == ROLE_DRIVE and scenario.outputs.bus_log,
-        fifo_priority=args.sched_fifo,
-    )
+    out_dir = options.out_dir
+    try:
+        check_run_folder(out_dir, estimated_run_bytes(scenario) // 2)  # this host's share
+    except RunFolderError as exc:
+        _say(role, f"error: {exc} (exit {EXIT_CONFIG})")
+        return EXIT_CONFIG
+    options.progress = _progress_printer() if args.progress else None
+    options.bus_log = not args.no_bus_log and role == ROLE_DRIVE and scenario.outputs.bus_log
+    options.fifo_priority = args.sched_fifo
     runner: Callable[[Scenario, Transport, HostOptions], int] = (
         run_drive_host if role == ROLE_DRIVE else run_controller_host
     )

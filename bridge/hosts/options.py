@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import gc
 import os
+import signal
 import threading
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -23,10 +24,25 @@ class HostOptions:
     progress: ProgressFn | None = None
     bus_log: bool = True
     fifo_priority: int | None = None
+    #: The signal that set ``stop`` (None: the orchestrator's stop event, or none yet).
+    stop_signal: int | None = None
 
     @property
     def stopped(self) -> bool:
         return self.stop is not None and self.stop.is_set()
+
+    @property
+    def interrupt_code(self) -> int:
+        """Exit code of a stopped host: 128 + the signal (SIGTERM 143), else 130 (as for SIGINT)."""
+        if self.stop_signal is not None and self.stop_signal != signal.SIGINT:
+            return 128 + int(self.stop_signal)
+        return 130
+
+    def interrupt_reason(self, where: str = "") -> str:
+        """The reason of a loop told to stop: what told it, and where the loop was."""
+        name = signal.Signals(self.stop_signal).name if self.stop_signal is not None else "stop request"
+        verb = "terminated" if self.stop_signal == signal.SIGTERM else "interrupted"
+        return f"{verb} ({name}) {where}".strip()
 
 
 @contextlib.contextmanager

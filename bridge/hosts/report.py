@@ -10,7 +10,10 @@ Exit codes of every host process and of ``fjr run`` (docs/results.md):
 4     plant FMU error during the run
 5     controller error during the run (e.g. non-finite torque)
 6     transport failed during the run (the bus or session raised while sending or receiving)
-130   interrupted (SIGINT/SIGTERM or the stop event)
+7     drive fault: the run ran to its end, but a drive tripped its watchdog, faulted, or was
+      torque-off for some cycle after it first came up (or never came up)
+130   interrupted (SIGINT or the orchestrator's stop event)
+143   terminated (SIGTERM); handled like SIGINT, files flushed
 ====  =====================================================================================
 """
 
@@ -32,7 +35,9 @@ EXIT_PEER_LOST = 3
 EXIT_PLANT = 4
 EXIT_CONTROLLER = 5
 EXIT_TRANSPORT = 6
+EXIT_DRIVE_FAULT = 7
 EXIT_INTERRUPTED = 130
+EXIT_TERMINATED = 143
 
 EXIT_MEANINGS = {
     EXIT_OK: "completed",
@@ -42,7 +47,9 @@ EXIT_MEANINGS = {
     EXIT_PLANT: "plant error",
     EXIT_CONTROLLER: "controller error",
     EXIT_TRANSPORT: "transport failed",
+    EXIT_DRIVE_FAULT: "drive fault",
     EXIT_INTERRUPTED: "interrupted",
+    EXIT_TERMINATED: "terminated",
 }
 
 
@@ -80,7 +87,7 @@ def recorded_ending(ending: Ending, cycle: Callable[[], int | None]) -> Iterator
         where = f" at cycle {k}" if k is not None else ""
         ending.code, ending.reason = EXIT_TRANSPORT, f"transport failed{where}: {exc}"
     except KeyboardInterrupt:
-        ending.code, ending.reason = EXIT_INTERRUPTED, "interrupted"
+        ending.code, ending.reason = EXIT_INTERRUPTED, "interrupted (KeyboardInterrupt)"
     except Exception as exc:
         ending.reason = f"internal error: {type(exc).__name__}: {exc}"
         raise

@@ -75,6 +75,7 @@ def merge_results(
             "lost": got.get("lost", 0),
             "corrupted": got.get("corrupted", 0),
             "late": got.get("late", 0),
+            "stale": got.get("stale", 0),
         }
     timing = drive.get("timing", {})
     processes = {name: dict(info) if isinstance(info, dict) else info for name, info in processes.items()}
@@ -102,6 +103,8 @@ def merge_results(
         "real_time_factor": timing.get("real_time_factor"),
         "bus_load_percent": None,
         "bus_load": None,
+        "drive_problems": drive.get("drive_problems", []),
+        "drive_health": drive.get("drive_health", {}),
         "watchdog_trips": drive.get("watchdog_trips", 0),
         "watchdog_trip_times_s": drive.get("watchdog_trip_times_s", []),
         "commands_rejected": drive.get("commands_rejected", 0),
