@@ -39,9 +39,11 @@ def test_virtual_lockstep_equals_in_process_loop_bit_for_bit(tmp_path: Path) -> 
         "sent": 3000,
         "received": 3000,
         "lost": 0,
+        "in_flight": 0,
         "corrupted": 0,
         "late": 0,
         "stale": 0,
+        "not_in_time": 0,
     }
     assert summary["watchdog_trips"] == 0
     assert summary["tracking"]["steps"] == 1500

@@ -89,10 +89,15 @@ def test_realtime_run_reports_latency_and_deadlines(tmp_path: Path) -> None:
         assert summary["watchdog_trips"] == 0
     assert summary["mode"] == "realtime"
     assert summary["cycles_completed"] == 2000
+    # Every frame sent was received, lost or still in flight at the stop, and the three add up.
+    for name, stream in summary["frames"].items():
+        assert (
+            stream["sent"] == stream["received"] + stream["corrupted"] + stream["lost"] + stream["in_flight"]
+        ), name
+        assert stream["lost"] >= 0 and stream["in_flight"] >= 0, name
     commands = summary["frames"]["command"]
-    assert commands["received"] <= commands["sent"]
-    # Reliable loopback: whatever the controller sent before the drives stopped arrived.
-    assert commands["sent"] - commands["received"] <= 2 * 2
+    # Reliable loopback: nothing is lost (answers to the drives' last cycles may be on their way).
+    assert commands["lost"] == 0
     assert isinstance(summary["deadline_misses"], int)
     assert summary["latency_us"]["count"] == commands["received"]
     assert summary["latency_us"]["p50"] <= summary["latency_us"]["p99"] <= summary["latency_us"]["max"]

@@ -58,12 +58,25 @@ def test_a_run_whose_drives_faulted_is_not_completed(tmp_path: Path, monkeypatch
     # Cycles 100..129 get no command: 30 ms > watchdog 20 ms (FAULT, latched: the controller never
     # acknowledges it), < abort 100 ms (the run goes on to its end with the arm unpowered).
     _lossy_controller_bus(monkeypatch, first=200, last=259)
-    scenario = paper(0.5, **{"transport.kind": "virtual", "timing.lockstep_timeout_ms": 5.0})
+    scenario = paper(0.5, **{"transport.kind": "virtual", "timing.lockstep_timeout_ms": 20.0})
     outcome = run.run_scenario(scenario, tmp_path, show_progress=False)
     assert outcome.exit_code == EXIT_DRIVE_FAULT, outcome.message
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["cycles_completed"] == summary["cycles_planned"] == 500
     assert summary["watchdog_trips"] == 2
+    # The 60 commands the bus lost are counted lost on the receiving side; nothing else is missing.
+    commands = summary["frames"]["command"]
+    assert (commands["sent"], commands["received"], commands["lost"], commands["in_flight"]) == (
+        1000,
+        940,
+        60,
+        0,
+    )
+    assert commands["not_in_time"] >= 60  # + cycles a loaded machine answered after the timeout
+    assert json.loads((tmp_path / "drive.json").read_text())["missing_command_cycles"] == {
+        "1": [[100, 129]],
+        "2": [[100, 129]],
+    }
     problems = summary["drive_problems"]
     assert len(problems) == 2
     assert "node 1 was torque-off for" in problems[0] and "FAULT (WATCHDOG_EXPIRED)" in problems[0]

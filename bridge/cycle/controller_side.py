@@ -9,6 +9,7 @@ it needs is each joint's gear ratio, for the wire's link-referred motor values.
 from __future__ import annotations
 
 import math
+from array import array
 from typing import Any
 
 import numpy as np
@@ -18,6 +19,7 @@ from bridge.cycle.stats import SideStats
 from bridge.protocol import (
     SYNC_MODULUS,
     DriveCodec,
+    DriveCounters,
     DriveState,
     DriveStatus,
     E2EReceiver,
@@ -69,6 +71,7 @@ class ControllerSide:
         self.acknowledged: dict[int, float] = {}
         self.drive_state: dict[int, DriveState] = {}
         self.drive_fault: dict[int, FaultCode] = {}
+        self.drive_counters: dict[int, DriveCounters] = {}  # the latest reception counts per drive
         n = self.n
         # Plain lists, not numpy: per-element writes and reads of a few joints are the hot path.
         self._q = [math.nan] * n
@@ -84,7 +87,7 @@ class ControllerSide:
         self._pending_cycle: int | None = None
         self.stale_cycles = 0
         self.clipped_commands = 0
-        self.feedback_age_us: list[float] = []
+        self.feedback_age_us = array("d")  # 8 bytes a cycle
         self.cycles_done = 0
         self.last_cycle: int | None = None
         self.record_theta = record_theta
@@ -133,6 +136,10 @@ class ControllerSide:
                 self.stats.streams["status"].received += 1
                 self.drive_state[message.node_id] = message.state
                 self.drive_fault[message.node_id] = message.fault_code
+        elif isinstance(message, DriveCounters):
+            if message.node_id in self._index:
+                self.stats.streams["status"].received += 1
+                self.drive_counters[message.node_id] = message
         elif isinstance(message, TorqueLimitAck):
             if message.node_id in self._index:
                 self.stats.streams["config"].received += 1
@@ -244,4 +251,8 @@ class ControllerSide:
             "decode_errors": dict(self.stats.errors),
             "drive_state": {str(k): v.name for k, v in self.drive_state.items()},
             "drive_fault": {str(k): v.name for k, v in self.drive_fault.items()},
+            "drive_counters": {
+                str(k): {"rx_ok": v.rx_ok_count, "rx_error": v.rx_error_count, "rx_lost": v.rx_lost_count}
+                for k, v in self.drive_counters.items()
+            },
         }

@@ -125,6 +125,38 @@ class CommandSlots:
         self.have = [False] * n
         self.torque_nm = [math.nan] * n
         self.last_valid_cycle = -1
+        # Per joint, one byte per cycle: how many commands answering that cycle arrived (applied,
+        # late or stale; saturating at 255). The run's accounting reconciles it with what the
+        # controller sent. The cycle comes from the 4-bit alive counter, so a command more than 14
+        # cycles late is put on the wrong cycle.
+        self.arrived = [bytearray(1024) for _ in range(n)]
+
+    def mark_arrival(self, index: int, cycle: int) -> None:
+        arrived = self.arrived[index]
+        if cycle >= len(arrived):
+            arrived.extend(bytes(max(len(arrived), cycle + 1 - len(arrived))))
+        if cycle >= 0 and arrived[cycle] < 255:
+            arrived[cycle] += 1
+
+    def last_arrival(self, index: int) -> int:
+        """The latest cycle a command of joint ``index`` arrived for (-1: none ever did)."""
+        arrived = self.arrived[index]
+        nonzero = np.flatnonzero(np.frombuffer(arrived, dtype=np.uint8))
+        return int(nonzero[-1]) if len(nonzero) else -1
+
+    def missing_ranges(self, index: int, cycles: int) -> list[list[int]]:
+        """Cycles 0..cycles-1 for which no command arrived, as [first, last] ranges."""
+        arrived = self.arrived[index]
+        flags = np.zeros(cycles, dtype=np.uint8)
+        known = min(cycles, len(arrived))
+        flags[:known] = np.frombuffer(arrived, dtype=np.uint8, count=known)
+        missing = np.flatnonzero(flags == 0)
+        if len(missing) == 0:
+            return []
+        breaks = np.flatnonzero(np.diff(missing) > 1)
+        starts = np.concatenate(([missing[0]], missing[breaks + 1]))
+        ends = np.concatenate((missing[breaks], [missing[-1]]))
+        return [[int(a), int(b)] for a, b in zip(starts, ends, strict=True)]
 
     def accept(self, index: int, torque_nm: float, enable: bool, cycle: int, time_s: float) -> None:
         self.units[index].accept_command(time_s, torque_nm, enable)
@@ -371,6 +403,8 @@ class DriveSide:
         stats.received += 1
         check = self._command_rx[index].check(message.counter)
         expected = counter_for_cycle(self.cycle)
+        # The cycle this command answers: the latest one with its alive counter (mod 15).
+        self.commands.mark_arrival(index, self.cycle - (expected - message.counter) % COUNTER_MODULUS)
         if lockstep:
             if message.counter != expected or self.commands.have[index]:
                 # An answer to an earlier cycle (arrived after its timeout) or a duplicate: never applied.
@@ -381,6 +415,8 @@ class DriveSide:
             self.units[index].reject_command()
             return
         else:
+            # Every answer's round trip counts, also one too old to apply (else p99 would flatter).
+            self._record_latency(message.counter, now)
             age = (expected - message.counter) % COUNTER_MODULUS  # cycles since the one it answers
             if age > self.config.command_max_age_cycles:
                 # Older than the freshness window (a replayed or long-held frame): never applied.
@@ -389,10 +425,16 @@ class DriveSide:
                 return
             if age:
                 stats.late += 1  # fresh but for an earlier cycle: applied (zero-order hold), counted late
-        sent_at = self._sync_sent_at[message.counter]
+            self.commands.accept(index, message.torque_nm, message.enable, self.cycle, self.time)
+            return
+        self._record_latency(message.counter, now)
+        self.commands.accept(index, message.torque_nm, message.enable, self.cycle, self.time)
+
+    def _record_latency(self, counter: int, now: float) -> None:
+        """Sync of the cycle this command answers → its arrival (µs), when a wall clock is given."""
+        sent_at = self._sync_sent_at[counter]
         if not math.isnan(sent_at) and now:
             self.stats.latency_us.append((now - sent_at) * 1e6)
-        self.commands.accept(index, message.torque_nm, message.enable, self.cycle, self.time)
 
     def _on_limit_config(self, message: TorqueLimitConfig) -> list[Frame]:
         index = self._index.get(message.node_id)
@@ -484,5 +526,12 @@ class DriveSide:
             "decode_errors": dict(self.stats.errors),
             "fault": self.fault,
             "drive_health": self.health.as_dict(),
+            "missing_command_cycles": {
+                str(node): self.commands.missing_ranges(i, self.cycle) for i, node in enumerate(self.node_ids)
+            },
+            # What the accounting needs to tell "still in flight at the stop" from "lost".
+            "last_command_cycle": {
+                str(node): self.commands.last_arrival(i) for i, node in enumerate(self.node_ids)
+            },
             "drive_problems": self.health.problems(),
         }

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from array import array
 from dataclasses import dataclass, field
 
 from bridge.protocol import layout
@@ -55,7 +56,8 @@ class SideStats:
     """Everything one side counts: its streams, command latencies and decode errors by type."""
 
     streams: dict[str, StreamStats] = field(default_factory=lambda: {s: StreamStats() for s in STREAMS})
-    latency_us: list[float] = field(default_factory=list)
+    # 8 bytes a sample (a list costs 32): the one per-frame series a host keeps in memory.
+    latency_us: array = field(default_factory=lambda: array("d"))
     errors: dict[str, int] = field(default_factory=dict)
 
     def count_corrupted(self, arbitration_id: int, exc: Exception) -> str:

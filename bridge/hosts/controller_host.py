@@ -47,6 +47,7 @@ def run_controller_host(scenario: Scenario, transport: Transport, options: HostO
                 side = make_controller_side(scenario)
             except (ScenarioError, ControllerError) as exc:
                 raise HostAbortError(EXIT_CONFIG, str(exc)) from None
+            side.record.stream_to(out_dir / "controller.csv")  # on disk as it runs, not in memory
             try:
                 with realtime_section(timing.mode == "realtime", options.fifo_priority):
                     _serve(side, transport, scenario, options)
@@ -55,7 +56,7 @@ def run_controller_host(scenario: Scenario, transport: Transport, options: HostO
             ending.complete()
     finally:
         if side is not None:
-            side.record.write_csv(out_dir / "controller.csv")
+            side.record.close()
             result.update(side.summary())
             result["streams"] = side.stats.streams_dict()
             result["feedback_age_us"] = percentiles(side.feedback_age_us)
@@ -87,6 +88,8 @@ def _serve(side: ControllerSide, transport: Transport, scenario: Scenario, optio
             last_config = now
         frame = transport.recv(POLL_S)
         if frame is None:
+            if options.stopped:  # told to stop: that, not what follows from the others stopping too
+                raise HostAbortError(options.interrupt_code, options.interrupt_reason())
             if side.configured and transport.peer_alive("drive") is False:
                 raise HostAbortError(
                     EXIT_PEER_LOST,

@@ -51,6 +51,7 @@ def run_drive_host(scenario: Scenario, transport: Transport, options: HostOption
                 drive = make_drive_side(scenario, plant, setup)
             except (PlantError, ScenarioError) as exc:
                 raise HostAbortError(EXIT_CONFIG, str(exc)) from None
+            drive.record.stream_to(out_dir / "plant.csv")  # on disk as it runs, not in memory
             if options.bus_log:
                 recorder = open_bus_recorder(transport, out_dir)
             _wait_for_configuration(drive, transport, timing.startup_timeout_s, options)
@@ -78,7 +79,7 @@ def run_drive_host(scenario: Scenario, transport: Transport, options: HostOption
         if recorder is not None:
             recorder.stop()
         if drive is not None:
-            drive.record.write_csv(out_dir / "plant.csv")
+            drive.record.close()
             result.update(drive.summary())
             result["streams"] = drive.stats.streams_dict()
             result["latency_us"] = percentiles(drive.stats.latency_us)
@@ -150,7 +151,7 @@ def _drive_lockstep(
             for reply in drive.on_frame(frame, frame.timestamp or monotonic(), True):
                 transport.send(reply)
         drive.finish_cycle(now, True)
-        if drive.cycles_without_command >= abort_cycles:
+        if drive.cycles_without_command >= abort_cycles and not options.stopped:
             raise HostAbortError(
                 EXIT_PEER_LOST,
                 f"no valid command for {drive.cycles_without_command} cycles "
@@ -199,7 +200,7 @@ def _drive_realtime(
         start = monotonic()
         if k > 0:
             drive.finish_cycle(start, False)  # apply the latest valid command over [t_{k-1}, t_k]
-            if drive.cycles_without_command >= abort_cycles:
+            if drive.cycles_without_command >= abort_cycles and not options.stopped:
                 raise HostAbortError(
                     EXIT_PEER_LOST,
                     f"no valid command for {drive.cycles_without_command} cycles: controller lost; "

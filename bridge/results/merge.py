@@ -9,6 +9,8 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from bridge.protocol.busload import bus_load
 from bridge.results.jsonio import read_json, write_json
 from bridge.results.metrics import join_on_cycle, merged_tracking, percentiles
@@ -48,6 +50,25 @@ def bus_load_summary(scenario: Scenario) -> dict[str, Any]:
     }
 
 
+def command_accounting(
+    scenario: Scenario, drive: dict[str, Any], ctrl_record: ColumnRecorder | None, sent: int, received: int
+) -> tuple[int, int]:
+    """(lost, in flight) commands, so that sent = received + lost + in flight.
+
+    The controller sent one command per joint for every cycle in its record. Those answering a
+    cycle after the last one a command of that joint arrived for were still on their way when the
+    drive stopped (or sent after it stopped); every other command that never arrived was lost.
+    """
+    if ctrl_record is None or not ctrl_record.rows:
+        return max(0, sent - received), 0
+    answered = np.unique(ctrl_record.column("k").astype(np.int64))
+    last = drive.get("last_command_cycle", {})
+    in_flight = sum(
+        int(np.count_nonzero(answered > int(last.get(str(node), -1)))) for node in scenario.drive.node_ids
+    )
+    return max(0, sent - received - in_flight), in_flight
+
+
 def merge_results(
     scenario: Scenario, out_dir: Path, processes: dict[str, Any], wall_s: float
 ) -> dict[str, Any]:
@@ -69,14 +90,25 @@ def merge_results(
     for name, (sender, receiver) in STREAM_DIRECTION.items():
         sent = reports[sender].get("streams", {}).get(name, {})
         got = reports[receiver].get("streams", {}).get(name, {})
-        streams[name] = {
+        stream = {
             "sent": sent.get("sent", 0),
             "received": got.get("received", 0),
             "lost": got.get("lost", 0),
+            "in_flight": 0,
             "corrupted": got.get("corrupted", 0),
             "late": got.get("late", 0),
             "stale": got.get("stale", 0),
         }
+        if name == "command":
+            # The drive's own count: cycles whose command was not there when it was needed.
+            stream["not_in_time"] = stream["lost"]
+            stream["lost"], stream["in_flight"] = command_accounting(
+                scenario, drive, ctrl_record, stream["sent"], stream["received"] + stream["corrupted"]
+            )
+        else:
+            # Receiver-detected losses (alive-counter and Sync gaps); the rest was on its way.
+            stream["in_flight"] = stream["sent"] - stream["received"] - stream["corrupted"] - stream["lost"]
+        streams[name] = stream
     timing = drive.get("timing", {})
     processes = {name: dict(info) if isinstance(info, dict) else info for name, info in processes.items()}
     for name, report in (("drive_emulator", drive), ("controller", ctrl)):

@@ -2,15 +2,77 @@
 
 Every row is keyed by the cycle number ``k`` and the simulation time ``t``; wall-clock stamps are
 extra columns, never the key (docs/results.md).
+
+In memory (the in-process loop, ``fjr compare``) a recorder keeps every row. Streamed
+(:meth:`ColumnRecorder.stream_to`, the hosts) it keeps only the block being filled: full blocks —
+and at least every second a partial one — go to a writer thread that appends them to the CSV and
+flushes, so memory stays flat over hours and a killed process loses at most the last second.
 """
 
 from __future__ import annotations
 
 import csv
+import os
+import queue
+import threading
+import time
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 
 import numpy as np
+
+#: A streamed recorder hands its rows to the writer at least this often (seconds of wall time).
+STREAM_FLUSH_S = 1.0
+#: How many appends pass between two looks at the clock (a clock read per row would be waste).
+_CLOCK_EVERY_ROWS = 64
+#: Rows the writer formats before it lets the hot path have the interpreter again.
+_ROWS_PER_SLICE = 32
+
+
+class _CsvStream:
+    """Appends blocks of rows to one CSV file from its own thread (formatting stays off the hot path).
+
+    Each block goes to the file in one ``write`` of whole lines on an unbuffered file, so a process
+    killed at any moment leaves a CSV whose every line is complete.
+    """
+
+    def __init__(self, path: Path, columns: Sequence[str]) -> None:
+        self.path = path
+        self._fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        self._write_all((",".join(columns) + "\r\n").encode())
+        self._blocks: queue.SimpleQueue[np.ndarray | None] = queue.SimpleQueue()
+        self.error: BaseException | None = None
+        self._thread = threading.Thread(target=self._write, name=f"csv-{path.name}", daemon=True)
+        self._thread.start()
+
+    def put(self, rows: np.ndarray) -> None:
+        self._blocks.put(rows)
+
+    def _write_all(self, data: bytes) -> None:
+        view = memoryview(data)
+        while view:
+            view = view[os.write(self._fd, view) :]
+
+    def _write(self) -> None:
+        try:
+            while (rows := self._blocks.get()) is not None:
+                values = rows.tolist()
+                chunks = []
+                for start in range(0, len(values), _ROWS_PER_SLICE):
+                    part = values[start : start + _ROWS_PER_SLICE]
+                    chunks.append("".join(",".join(map(repr, row)) + "\r\n" for row in part))
+                    time.sleep(0)  # yield the GIL: a 1 kHz loop must not wait for a whole block
+                self._write_all("".join(chunks).encode())
+        except BaseException as exc:  # reported by close(), never lost silently
+            self.error = exc
+        finally:
+            os.close(self._fd)
+
+    def close(self) -> None:
+        self._blocks.put(None)
+        self._thread.join()
+        if self.error is not None:
+            raise OSError(f"{self.path}: writing the record failed: {self.error}") from self.error
 
 
 class ColumnRecorder:
@@ -33,21 +95,66 @@ class ColumnRecorder:
         self._current = self._blocks[0]
         self._used = 0  # rows filled in the current (last) block
         self.rows = 0
+        self._stream: _CsvStream | None = None
+        self._handed_at = 0.0
+
+    def stream_to(self, path: Path) -> ColumnRecorder:
+        """Write rows to ``path`` as they come and keep none in memory (call before the first row)."""
+        if self.rows:
+            raise ValueError(f"stream_to({path}): the recorder already holds {self.rows} rows")
+        self._stream = _CsvStream(path, self.columns)
+        self._handed_at = time.monotonic()
+        return self
+
+    @property
+    def streaming(self) -> bool:
+        return self._stream is not None
+
+    def _hand_over(self) -> None:
+        """Streamed: give the filled rows to the writer and start a fresh block."""
+        if self._used:
+            self._stream.put(self._current[: self._used])
+        self._current = self._new_block()
+        self._blocks = [self._current]
+        self._used = 0
+        self._handed_at = time.monotonic()
+
+    def close(self) -> Path | None:
+        """Streamed: write what is left, wait for the writer, close the file; returns its path."""
+        if self._stream is None:
+            return None
+        stream, self._stream = self._stream, None
+        if self._used:
+            stream.put(self._current[: self._used])
+        self._used = 0
+        stream.close()
+        return stream.path
 
     def _new_block(self) -> np.ndarray:
         return np.full((self._block_rows, len(self.columns)), np.nan)
 
     def append(self, values: Iterable[float]) -> None:
-        if self._used == self._current.shape[0]:
-            self._current = self._new_block()
-            self._blocks.append(self._current)
-            self._used = 0
+        if self._used == self._block_rows:
+            if self._stream is not None:
+                self._hand_over()
+            else:
+                self._current = self._new_block()
+                self._blocks.append(self._current)
+                self._used = 0
         self._current[self._used] = values if type(values) is list else list(values)
         self._used += 1
         self.rows += 1
+        if (
+            self._stream is not None
+            and self.rows % _CLOCK_EVERY_ROWS == 0
+            and time.monotonic() - self._handed_at >= STREAM_FLUSH_S
+        ):
+            self._hand_over()
 
     def _joined(self) -> np.ndarray:
         """All blocks as one array (joined once; appending afterwards continues in it or new blocks)."""
+        if self._stream is not None:
+            raise RuntimeError(f"the rows are streamed to {self._stream.path}; read that file")
         if len(self._blocks) > 1:
             joined = np.concatenate(self._blocks)
             self._blocks = [joined]

@@ -1,0 +1,87 @@
+"""Records go to disk while the run runs, in bounded memory, and survive a kill -9 (issue 9).
+
+The end-to-end case kills every process of a real ``fjr run`` with SIGKILL mid-run and reads each
+file back with an independent reader: our CSV reader, python-can's ``LogReader`` (candump) and
+``BLFReader`` (Vector BLF).
+"""
+
+from __future__ import annotations
+
+import itertools
+import os
+import signal
+import time
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+from bridge_util import paper, start_long_run
+
+from bridge import run
+from bridge.results import records
+from bridge.results.records import ColumnRecorder, read_csv
+
+
+def test_a_streamed_recorder_writes_every_row_exactly(tmp_path: Path) -> None:
+    rng = np.random.default_rng(3)
+    rows = rng.normal(size=(5003, 4)) * 10.0 ** rng.integers(-300, 300, size=(5003, 4))
+    rows[7, 2] = np.nan
+    recorder = ColumnRecorder(["k", "a", "b", "c"], capacity=512).stream_to(tmp_path / "r.csv")
+    for row in rows:
+        recorder.append(row.tolist())
+    with pytest.raises(RuntimeError, match="streamed"):
+        recorder.column("a")
+    assert recorder.close() == tmp_path / "r.csv"
+    header, data = read_csv(tmp_path / "r.csv")
+    assert header == ["k", "a", "b", "c"]
+    np.testing.assert_array_equal(data, rows)  # repr round-trips every float bit for bit (NaN too)
+
+
+def test_a_streamed_recorder_reaches_the_disk_within_the_flush_period(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(records, "STREAM_FLUSH_S", 0.05)
+    path = tmp_path / "slow.csv"
+    recorder = ColumnRecorder(["k", "x"], capacity=4096).stream_to(path)
+    for k in range(256):  # far fewer rows than a block: only the clock hands them over
+        recorder.append([k, 0.5 * k])
+        time.sleep(0.001)
+    deadline = time.monotonic() + 5
+    while time.monotonic() < deadline and len(path.read_text().splitlines()) < 2:
+        time.sleep(0.01)
+    on_disk = len(path.read_text().splitlines()) - 1
+    assert on_disk >= 64, "rows stayed in memory beyond the flush period"
+    recorder.close()
+    assert len(read_csv(path)[1]) == 256
+
+
+def test_bus_log_is_in_time_order(tmp_path: Path) -> None:
+    outcome = run.run_scenario(paper(1.0, **{"transport.kind": "virtual"}), tmp_path, show_progress=False)
+    assert outcome.exit_code == 0, outcome.message
+    stamps = [message.timestamp for message in can.LogReader(str(tmp_path / "bus.log"))]
+    assert len(stamps) > 5000
+    assert all(a <= b for a, b in itertools.pairwise(stamps)), "bus.log is not in time order"
+    blf = [message.timestamp for message in can.BLFReader(str(tmp_path / "bus.blf"))]
+    assert len(blf) == len(stamps)
+
+
+def test_kill_9_mid_run_leaves_every_file_readable(tmp_path: Path) -> None:
+    run_dir = tmp_path / "run"
+    process, pids = start_long_run(run_dir, new_session=True)
+    time.sleep(3.0)  # well past the first flushes
+    os.killpg(process.pid, signal.SIGKILL)  # parent and both hosts, as a crash or an OOM kill would
+    process.wait(timeout=30)
+    for pid in pids.values():
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and Path(f"/proc/{pid}").exists():
+            time.sleep(0.05)
+    header, plant = read_csv(run_dir / "plant.csv")
+    assert header[0] == "k" and len(plant) > 2000
+    # Rows are whole and consecutive: the file holds cycles 0..n-1 and nothing torn.
+    np.testing.assert_array_equal(plant[:, 0], np.arange(len(plant)))
+    _header, controller = read_csv(run_dir / "controller.csv")
+    assert len(controller) > 2000
+    log = list(can.LogReader(str(run_dir / "bus.log")))
+    blf = list(can.BLFReader(str(run_dir / "bus.blf")))
+    assert len(log) > 5000 and len(blf) > 5000
