@@ -284,12 +284,23 @@ def verdict(processes: dict[str, Any]) -> tuple[int, str]:
     The drive's account comes first (it says what happened to the plant); a host stopped by the
     orchestrator after the other failed (130) is not the cause. No exit code is a failure.
     """
-    if processes.get("interrupted") == "SIGTERM":
-        return EXIT_TERMINATED, "terminated (SIGTERM); files flushed"
-    if processes.get("interrupted"):
-        return EXIT_INTERRUPTED, "interrupted; files flushed"
     hosts = {name: info for name, info in processes.items() if isinstance(info, dict)}
     codes = {name: info.get("exit_code") for name, info in hosts.items()}
+    stopped_by = processes.get("interrupted")
+    if stopped_by:
+        code = EXIT_TERMINATED if stopped_by == "SIGTERM" else EXIT_INTERRUPTED
+        killed = [name for name, c in codes.items() if c is not None and c < 0]
+        if killed:
+            names = ", ".join(f"{n.replace('_', ' ')} ({signal.Signals(-codes[n]).name})" for n in killed)
+            return (
+                code,
+                f"{stopped_by}: {names} did not stop within {GRACE_S:g} s and was killed; "
+                "its files may be incomplete",
+            )
+        return (
+            code,
+            f"{'terminated' if stopped_by == 'SIGTERM' else 'interrupted'} ({stopped_by}); files flushed",
+        )
     if all(code == 0 for code in codes.values()):
         return 0, "completed"
 

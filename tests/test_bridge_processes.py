@@ -99,7 +99,8 @@ def test_realtime_run_reports_latency_and_deadlines(tmp_path: Path) -> None:
     # Reliable loopback: nothing is lost (answers to the drives' last cycles may be on their way).
     assert commands["lost"] == 0
     assert isinstance(summary["deadline_misses"], int)
-    assert summary["latency_us"]["count"] == commands["received"]
+    # One round trip per command received, but for those aliased onto a newer Sync (> 14 cycles late).
+    assert 0 < summary["latency_us"]["count"] <= commands["received"]
     assert summary["latency_us"]["p50"] <= summary["latency_us"]["p99"] <= summary["latency_us"]["max"]
     assert summary["timing"]["gc_disabled"] is True
     assert np.isfinite(summary["tracking"]["max_error_0_5s_rad"]).all()

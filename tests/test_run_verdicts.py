@@ -148,3 +148,19 @@ def test_a_drive_load_error_prints_one_true_line(tmp_path: Path) -> None:
     summary = json.loads((out / "summary.json").read_text())
     assert summary["processes"]["drive_emulator"]["exit_code"] == EXIT_CONFIG
     assert summary["cycles_completed"] == 0
+
+
+def test_an_interrupted_run_with_a_killed_host_says_so() -> None:
+    code, line = run.verdict(
+        {
+            "drive_emulator": {"exit_code": -9, "reason": "no report written"},
+            "controller": {"exit_code": 130, "reason": "interrupted (SIGINT)"},
+            "interrupted": "SIGINT",
+        }
+    )
+    assert code == EXIT_INTERRUPTED
+    assert "drive emulator (SIGKILL) did not stop" in line and "files may be incomplete" in line
+    code, line = run.verdict(
+        {"drive_emulator": {"exit_code": 143}, "controller": {"exit_code": 143}, "interrupted": "SIGTERM"}
+    )
+    assert (code, line) == (143, "terminated (SIGTERM); files flushed")

@@ -330,3 +330,32 @@ def test_frozen_peer_is_noticed_after_its_lease() -> None:
             peer.kill()
             peer.communicate(timeout=5)
         assert 0.5 < noticed_after < 4.0, f"frozen peer noticed after {noticed_after:.2f} s (lease 1 s)"
+
+
+# ---- receive waits end on time (CPython 3.11/3.12 SimpleQueue.get(timeout) could block for ever) ----
+_RECV_STRESS = r"""
+import signal, sys, threading, time
+from bridge.transport import free_tcp_port, open_transport
+
+def slow_handler(signum, frame):  # runs past the receive's deadline, as a busy handler may
+    end = time.monotonic() + 0.003
+    while time.monotonic() < end:
+        pass
+
+signal.signal(signal.SIGUSR1, slow_handler)
+main = threading.main_thread().ident
+with open_transport("zenoh", "arm", role="drive", listen=[f"tcp/127.0.0.1:{free_tcp_port()}"]) as bus:
+    for _ in range(30000):  # sub-microsecond timeouts, as the realtime drive loop uses
+        assert bus.recv(1e-7) is None
+    for _ in range(30):  # a signal handled while recv waits
+        threading.Timer(0.0002, lambda: signal.pthread_kill(main, signal.SIGUSR1)).start()
+        assert bus.recv(0.001) is None
+print("done")
+"""
+
+
+def test_recv_with_tiny_timeouts_and_signals_never_blocks_for_ever() -> None:
+    # A child process, so a regression fails this test by its timeout instead of hanging the suite.
+    result = subprocess.run([sys.executable, "-c", _RECV_STRESS], capture_output=True, text=True, timeout=120,
+                            check=False)  # fmt: skip
+    assert result.returncode == 0 and result.stdout.strip() == "done", result.stderr[-2000:]

@@ -433,7 +433,9 @@ class DriveSide:
     def _record_latency(self, counter: int, now: float) -> None:
         """Sync of the cycle this command answers → its arrival (µs), when a wall clock is given."""
         sent_at = self._sync_sent_at[counter]
-        if not math.isnan(sent_at) and now:
+        # Negative: the command answers an older Sync with the same 4-bit counter (> 14 cycles
+        # late, aliased); it is no round trip of the Sync on record, so it is not one.
+        if not math.isnan(sent_at) and now and now >= sent_at:
             self.stats.latency_us.append((now - sent_at) * 1e6)
 
     def _on_limit_config(self, message: TorqueLimitConfig) -> list[Frame]:

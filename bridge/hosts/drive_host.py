@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 import os
 import time
+from array import array
 from typing import Any
 
 from bridge.cycle.assembly import make_drive_side, make_plant, plant_setup
@@ -33,6 +34,41 @@ from bridge.scenario import Scenario, ScenarioError
 from bridge.transport import Transport
 
 
+class LoopTiming:
+    """What the cycle loop measures of the wall clock, kept up to date so an aborted run keeps it."""
+
+    def __init__(self, mode: str, step_s: float) -> None:
+        self.mode = mode
+        self.step_s = step_s
+        self.started: float | None = None
+        self.ended: float | None = None
+        self.cycles = 0
+        self.lockstep_timeouts = 0
+        self.deadline_misses = 0
+        # 8 bytes a cycle each (realtime only): the figures below are percentiles of every cycle.
+        self.release_lateness_us = array("d")
+        self.cycle_work_us = array("d")
+        self.extra: dict[str, Any] = {}
+
+    def as_dict(self) -> dict[str, Any]:
+        if self.started is None:
+            return {}
+        wall = (self.ended if self.ended is not None else time.monotonic()) - self.started
+        result: dict[str, Any] = {
+            "wall_s": wall,
+            "real_time_factor": 1.0
+            if self.mode == "realtime"
+            else (self.cycles * self.step_s / wall if wall > 0 else math.inf),
+            "lockstep_timeouts": self.lockstep_timeouts,
+            "deadline_misses": self.deadline_misses,
+        }
+        if self.mode == "realtime":
+            result["release_lateness_us"] = percentiles(self.release_lateness_us)
+            result["cycle_work_us"] = percentiles(self.cycle_work_us)
+        result.update(self.extra)
+        return result
+
+
 def run_drive_host(scenario: Scenario, transport: Transport, options: HostOptions) -> int:
     """The drive emulator: FMU + drives on ``transport`` until the scenario's duration is done."""
     out_dir = options.out_dir
@@ -42,7 +78,7 @@ def run_drive_host(scenario: Scenario, transport: Transport, options: HostOption
     drive: DriveSide | None = None
     plant = None
     ending = Ending()
-    timing_stats: dict[str, Any] = {}
+    loop_timing = LoopTiming(timing.mode, timing.step_s)
     try:
         with recorded_ending(ending, lambda: drive.cycle if drive is not None else None):
             try:
@@ -58,15 +94,11 @@ def run_drive_host(scenario: Scenario, transport: Transport, options: HostOption
             abort_cycles = max(1, round(timing.abort_after_lost_ms / 1000.0 / timing.step_s))
             try:
                 if timing.mode == "lockstep":
-                    timing_stats = _drive_lockstep(
-                        drive, transport, timing.n_steps, abort_cycles, options, timing
-                    )
+                    _drive_lockstep(drive, transport, abort_cycles, options, timing, loop_timing)
                 else:
                     with realtime_section(True, options.fifo_priority) as rt_info:
-                        timing_stats = _drive_realtime(
-                            drive, transport, timing.n_steps, abort_cycles, options
-                        )
-                    timing_stats.update(rt_info)
+                        loop_timing.extra = rt_info
+                        _drive_realtime(drive, transport, abort_cycles, options, loop_timing, timing.n_steps)
             except (PlantStepError, FrameError) as exc:  # the FMU failed, or left the wire's range
                 raise HostAbortError(EXIT_PLANT, str(exc)) from None
             problems = drive.health.problems()
@@ -86,7 +118,7 @@ def run_drive_host(scenario: Scenario, transport: Transport, options: HostOption
         if plant is not None:
             result["fmu_messages"] = plant.messages[-20:]
             plant.close()
-        result["timing"] = timing_stats
+        result["timing"] = loop_timing.as_dict()
         finish_report(out_dir / "drive.json", result, transport, ending.code, ending.reason)
     return ending.code
 
@@ -122,13 +154,18 @@ def _first_trip(drive: DriveSide) -> str:
 
 
 def _drive_lockstep(
-    drive: DriveSide, transport: Transport, n_steps: int, abort_cycles: int, options: HostOptions, timing: Any
-) -> dict[str, Any]:
+    drive: DriveSide,
+    transport: Transport,
+    abort_cycles: int,
+    options: HostOptions,
+    timing: Any,
+    loop_timing: LoopTiming,
+) -> None:
     timeout_s = timing.lockstep_timeout_ms / 1000.0
+    n_steps = timing.n_steps
     monotonic = time.monotonic
-    wall_start = monotonic()
+    loop_timing.started = monotonic()
     last_progress = 0.0
-    timeouts = 0
     for k in range(n_steps):
         if options.stopped:
             raise HostAbortError(options.interrupt_code, options.interrupt_reason(f"at cycle {k}"))
@@ -142,15 +179,16 @@ def _drive_lockstep(
         while not drive.commands_complete:
             remaining = deadline - monotonic()
             if remaining <= 0:
-                timeouts += 1
+                loop_timing.lockstep_timeouts += 1
                 break
             frame = transport.recv(remaining)
             if frame is None:
-                timeouts += 1
+                loop_timing.lockstep_timeouts += 1
                 break
             for reply in drive.on_frame(frame, frame.timestamp or monotonic(), True):
                 transport.send(reply)
         drive.finish_cycle(now, True)
+        loop_timing.cycles = k + 1
         if drive.cycles_without_command >= abort_cycles and not options.stopped:
             raise HostAbortError(
                 EXIT_PEER_LOST,
@@ -164,25 +202,24 @@ def _drive_lockstep(
             last_progress = now
     if options.progress is not None:
         options.progress(n_steps, n_steps)
-    wall = monotonic() - wall_start
-    return {
-        "wall_s": wall,
-        "real_time_factor": (n_steps * drive.dt / wall) if wall > 0 else math.inf,
-        "lockstep_timeouts": timeouts,
-        "deadline_misses": 0,
-    }
+    loop_timing.ended = monotonic()
 
 
 def _drive_realtime(
-    drive: DriveSide, transport: Transport, n_steps: int, abort_cycles: int, options: HostOptions
-) -> dict[str, Any]:
+    drive: DriveSide,
+    transport: Transport,
+    abort_cycles: int,
+    options: HostOptions,
+    loop_timing: LoopTiming,
+    n_steps: int,
+) -> None:
     """Wall-clock paced: cycle k starts at t0 + k·dt (absolute schedule: no drift accumulates)."""
     monotonic = time.monotonic
     dt = drive.dt
-    lateness_us: list[float] = []
-    work_us: list[float] = []
-    misses = 0
+    lateness_us = loop_timing.release_lateness_us
+    work_us = loop_timing.cycle_work_us
     t0 = monotonic() + 0.01
+    loop_timing.started = t0
     last_progress = 0.0
     for k in range(n_steps):
         if options.stopped:
@@ -213,7 +250,8 @@ def _drive_realtime(
         lateness_us.append(late * 1e6)
         work_us.append((done - start) * 1e6)
         if late + (done - start) > dt:
-            misses += 1
+            loop_timing.deadline_misses += 1
+        loop_timing.cycles = k
         if options.progress is not None and start - last_progress > 0.1:
             options.progress(k + 1, n_steps)
             last_progress = start
@@ -226,10 +264,5 @@ def _drive_realtime(
     drive.finish_cycle(monotonic(), False)
     if options.progress is not None:
         options.progress(n_steps, n_steps)
-    return {
-        "wall_s": monotonic() - t0,
-        "real_time_factor": 1.0,
-        "deadline_misses": misses,
-        "release_lateness_us": percentiles(lateness_us),
-        "cycle_work_us": percentiles(work_us),
-    }
+    loop_timing.cycles = n_steps
+    loop_timing.ended = monotonic()

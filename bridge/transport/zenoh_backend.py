@@ -144,7 +144,12 @@ class ZenohTransport(Transport):
         self._priority = PRIORITIES[priority]
         self._express = express
         self._capacity = queue_capacity
-        self._queue: queue.SimpleQueue[Any] = queue.SimpleQueue()
+        # queue.Queue, not SimpleQueue: on CPython 3.11/3.12 SimpleQueue.get(timeout) can block for
+        # ever when its deadline passes inside the call (a signal handler that runs past it, or a
+        # preemption at the wrong moment: the remaining time goes negative, and negative means
+        # "wait for ever"). The drive's 1 kHz loop calls recv with sub-millisecond timeouts
+        # thousands of times a second, and hung in it (tests/test_transport_zenoh.py reproduces it).
+        self._queue: queue.Queue[Any] = queue.Queue()
         self._publishers: dict[int, zenoh.Publisher] = {}
         self._peers: dict[str, int] = {}
         self._peers_changed = threading.Condition()
