@@ -88,7 +88,7 @@ class DriveSpec(_Strict):
         "fd: one 16-byte CAN FD frame at split resolution (docs/protocol.md)",
     )
     command_max_age_cycles: Annotated[int, Field(ge=0, le=7)] = Field(
-        3,
+        7,
         description="realtime: a command answering a cycle older than this many cycles is stale and never "
         "applied (alive counter mod 15, so at most 7 is unambiguous)",
     )
@@ -222,10 +222,40 @@ def _found(value: Any) -> str:
     return f" (found {text if len(text) <= 60 else text[:57] + '...'})"
 
 
+#: pydantic names the members of a union in the error location (``K[1].float``); users read words.
+_UNION_MEMBER_WORDS = {
+    "float": "a number",
+    "int": "an integer",
+    "bool": "true or false",
+    "str": "a string",
+    "none": "nothing",
+}
+
+
+def _union_member(part: object) -> str | None:
+    if not isinstance(part, str):
+        return None
+    if part.startswith("list["):
+        return "a list"
+    if part.startswith("dict["):
+        return "a table"
+    return _UNION_MEMBER_WORDS.get(part)
+
+
 def _format_error(source: str, error: ValidationError) -> str:
-    parts = []
+    parts: list[str] = []
+    unions: dict[str, tuple[list[str], Any]] = {}  # one line per field, whatever union it has
     for item in error.errors():
-        loc = ".".join(str(p) for p in item["loc"])
+        path = list(item["loc"])
+        member = _union_member(path[-1]) if path else None
+        if member is not None and item["type"].endswith("_type"):
+            loc = ".".join(str(p) for p in path[:-1])
+            words, _found_value = unions.setdefault(loc, ([], item.get("input")))
+            if not words:
+                parts.append(loc)  # placeholder, filled in below, keeps the order
+            words.append(member)
+            continue
+        loc = ".".join(str(p) for p in path)
         where = f"{loc}: " if loc else ""
         message = item["msg"].removeprefix("Value error, ")
         if item["type"] == "extra_forbidden":
@@ -235,6 +265,11 @@ def _format_error(source: str, error: ValidationError) -> str:
         else:
             found = "" if "found" in message else _found(item.get("input"))
             parts.append(f"{where}{message}{found}")
+    for loc, (words, found_value) in unions.items():
+        if "a number" in words and "an integer" in words:
+            words.remove("an integer")  # an integer is a number
+        text = f"{loc}: expected {' or '.join(words)}{_found(found_value)}"
+        parts[parts.index(loc)] = text
     return f"{source}: " + "; ".join(parts)
 
 

@@ -112,3 +112,40 @@ def test_controller_needs_neither_the_fmu_nor_a_compiler(tmp_path: Path) -> None
     assert report["exit_code"] == 0 and report["cycles"] == 500
     assert not list(empty.iterdir()), "the controller wrote into the FMU cache"
     assert_equals_in_process(tmp_path / "drive", paper(float(DURATION_S)))
+
+
+@pytest.mark.parametrize(
+    ("role", "option", "words"),
+    [
+        (
+            "controller",
+            "--connect",
+            "start-up: no drive reachable within 1 s (Zenoh peer session fjr/controller connecting to",
+        ),
+        (
+            "drive",
+            "--listen",
+            "start-up: no controller reachable within 1 s (Zenoh peer session fjr/drive listening on",
+        ),
+    ],
+)
+def test_a_host_alone_says_nobody_was_reachable_and_where_it_looked(
+    tmp_path: Path, role: str, option: str, words: str
+) -> None:
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    scenario = tmp_path / "alone.toml"
+    scenario.write_text(
+        (SCENARIO_DIR / "paper.toml").read_text().replace("[timing]\n", "[timing]\nstartup_timeout_s = 1.0\n")
+    )
+    result = subprocess.run(
+        [*FJR, role, str(scenario), "--out", str(tmp_path / role), option, endpoint],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
+    assert result.returncode == 3, result.stderr
+    last = result.stderr.strip().splitlines()[-1]
+    assert words in last and endpoint in last and last.endswith("(exit 3)"), last
+    report = json.loads((tmp_path / role / f"{role}.json").read_text())
+    assert report["exit_code"] == 3 and report["reason"].startswith("start-up: ")

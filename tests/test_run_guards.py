@@ -115,7 +115,7 @@ def _command(drive, cycle: int, torque_nm: float):
 
 
 @pytest.mark.parametrize(
-    ("age", "applied"), [(0, True), (1, True), (3, True), (4, False), (5, False), (14, False)]
+    ("age", "applied"), [(0, True), (1, True), (7, True), (8, False), (10, False), (14, False)]
 )
 def test_realtime_applies_only_fresh_commands(realtime_pair: tuple, age: int, applied: bool) -> None:
     drive, ctrl = realtime_pair
@@ -182,6 +182,8 @@ PAPER = (SCENARIO_DIR / "paper.toml").read_text()
             "drive.watchdog_ms: Input should be greater than 0 (found -1)",
         ),
         ("", "empty scenario file"),
+        (PAPER + '\n[plant.parameters]\n"K[1]" = "stiff"\n',
+         "plant.parameters.K[1]: expected a number or true or false (found 'stiff')"),
         (
             PAPER.replace('approximator = "bss"', 'approximator = "bss"\nn_joint = 3'),
             "expected controller.n_joint == len(drive.node_ids), found 3 != 2",
@@ -195,7 +197,7 @@ def test_load_errors_are_one_short_line(tmp_path: Path, text: str, message: str)
         load_scenario(path)
     line = str(error.value)
     assert line.startswith(f"{path}: ") and message in line, line
-    assert "\n" not in line and len(line) < 300 and "{'" not in line, line
+    assert "\n" not in line and len(line) < 300 and "{'" not in line and "constrained" not in line, line
 
 
 def test_a_missing_fmu_names_the_scenario_file(tmp_path: Path) -> None:

@@ -85,7 +85,7 @@ class DriveConfig:
     fd: bool = False
     #: Realtime: a command answering a cycle older than this many cycles is stale and never applied
     #: (a replayed or long-delayed frame); 0 accepts only the current cycle's command.
-    command_max_age_cycles: int = 3
+    command_max_age_cycles: int = 7
 
 
 class DisturbanceTorques:

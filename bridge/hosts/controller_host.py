@@ -24,6 +24,7 @@ from bridge.hosts.report import (
     recorded_ending,
 )
 from bridge.results.metrics import percentiles
+from bridge.results.spool import Spool
 from bridge.scenario import Scenario, ScenarioError
 from bridge.transport import Transport
 from controller import ControllerError, ControllerInputError
@@ -40,6 +41,7 @@ def run_controller_host(scenario: Scenario, transport: Transport, options: HostO
     timing = scenario.timing
     result: dict[str, Any] = {"role": "controller", "pid": os.getpid(), "mode": timing.mode}
     side: ControllerSide | None = None
+    spool: Spool | None = None
     ending = Ending()
     try:
         with recorded_ending(ending, lambda: side.last_cycle if side is not None else None):
@@ -47,7 +49,9 @@ def run_controller_host(scenario: Scenario, transport: Transport, options: HostO
                 side = make_controller_side(scenario)
             except (ScenarioError, ControllerError) as exc:
                 raise HostAbortError(EXIT_CONFIG, str(exc)) from None
-            side.record.stream_to(out_dir / "controller.csv")  # on disk as it runs, not in memory
+            # On disk as it runs, written by a process of its own (bridge.results.spool).
+            spool = Spool(idle=timing.mode == "realtime")
+            side.record.stream_to(out_dir / "controller.csv", spool)
             try:
                 with realtime_section(timing.mode == "realtime", options.fifo_priority):
                     _serve(side, transport, scenario, options)
@@ -60,6 +64,8 @@ def run_controller_host(scenario: Scenario, transport: Transport, options: HostO
             result.update(side.summary())
             result["streams"] = side.stats.streams_dict()
             result["feedback_age_us"] = percentiles(side.feedback_age_us)
+        if spool is not None:
+            spool.close()
         finish_report(out_dir / "controller.json", result, transport, ending.code, ending.reason)
     return ending.code
 
@@ -78,10 +84,17 @@ def _serve(side: ControllerSide, transport: Transport, scenario: Scenario, optio
         now = monotonic()
         if not side.configured and now - last_config > CONFIG_RESEND_S:
             if now - started > timing.startup_timeout_s:
+                # Say which it is: nobody there at all, or drives there that did not answer.
+                reached = transport.peer_alive("drive")
+                what = (
+                    "no drive reachable"
+                    if reached is False
+                    else "no drive acknowledged the torque-limit configuration"
+                )
                 raise HostAbortError(
                     EXIT_PEER_LOST,
-                    f"no drive acknowledged the torque-limit configuration within "
-                    f"{timing.startup_timeout_s:g} s (are the drives on this transport/channel?)",
+                    f"start-up: {what} within {timing.startup_timeout_s:g} s ({transport.route}; "
+                    f"acknowledged: {sorted(side.acknowledged) or 'none'} of {side.node_ids})",
                 )
             for frame in side.startup_frames():
                 transport.send(frame)

@@ -17,7 +17,7 @@ from typing import Any
 from bridge.cycle.assembly import make_drive_side, make_plant, plant_setup
 from bridge.cycle.drive_side import DriveSide
 from bridge.cycle.plant import PlantError, PlantStepError
-from bridge.hosts.options import HostOptions, open_bus_recorder, realtime_section
+from bridge.hosts.options import HostOptions, open_bus_log, realtime_section
 from bridge.hosts.report import (
     EXIT_CONFIG,
     EXIT_DRIVE_FAULT,
@@ -30,6 +30,7 @@ from bridge.hosts.report import (
 )
 from bridge.protocol import FrameError
 from bridge.results.metrics import percentiles
+from bridge.results.spool import Spool
 from bridge.scenario import Scenario, ScenarioError
 from bridge.transport import Transport
 
@@ -75,6 +76,7 @@ def run_drive_host(scenario: Scenario, transport: Transport, options: HostOption
     timing = scenario.timing
     result: dict[str, Any] = {"role": "drive", "pid": os.getpid(), "mode": timing.mode}
     recorder = None
+    spool: Spool | None = None
     drive: DriveSide | None = None
     plant = None
     ending = Ending()
@@ -87,9 +89,11 @@ def run_drive_host(scenario: Scenario, transport: Transport, options: HostOption
                 drive = make_drive_side(scenario, plant, setup)
             except (PlantError, ScenarioError) as exc:
                 raise HostAbortError(EXIT_CONFIG, str(exc)) from None
-            drive.record.stream_to(out_dir / "plant.csv")  # on disk as it runs, not in memory
+            # On disk as it runs, written by a process of its own (bridge.results.spool).
+            spool = Spool(idle=timing.mode == "realtime")
+            drive.record.stream_to(out_dir / "plant.csv", spool)
             if options.bus_log:
-                recorder = open_bus_recorder(transport, out_dir)
+                recorder = open_bus_log(transport, out_dir, spool)
             _wait_for_configuration(drive, transport, timing.startup_timeout_s, options)
             abort_cycles = max(1, round(timing.abort_after_lost_ms / 1000.0 / timing.step_s))
             try:
@@ -118,6 +122,8 @@ def run_drive_host(scenario: Scenario, transport: Transport, options: HostOption
         if plant is not None:
             result["fmu_messages"] = plant.messages[-20:]
             plant.close()
+        if spool is not None:
+            spool.close()  # every record written before the report says the run ended
         result["timing"] = loop_timing.as_dict()
         finish_report(out_dir / "drive.json", result, transport, ending.code, ending.reason)
     return ending.code
@@ -136,10 +142,14 @@ def _wait_for_configuration(
         remaining = deadline - time.monotonic()
         if remaining <= 0:
             missing = sorted(wanted - drive.configured)
+            reached = transport.peer_alive("controller")
+            what = (
+                "no controller reachable"
+                if reached is False
+                else f"no controller configured drive(s) {missing}"
+            )
             raise HostAbortError(
-                EXIT_PEER_LOST,
-                f"no controller configured drive(s) {missing} within {timeout_s:g} s "
-                f"(is it running on the same transport and channel?)",
+                EXIT_PEER_LOST, f"start-up: {what} within {timeout_s:g} s ({transport.route})"
             )
         frame = transport.recv(min(remaining, 0.1))
         if frame is None:

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from bridge.results.spool import Spool, SpooledBusLog
 from bridge.transport import Transport
 
 ProgressFn = Callable[[int, int], None]
@@ -73,11 +74,8 @@ def realtime_section(enabled: bool, fifo_priority: int | None) -> Iterator[dict[
                     os.sched_setscheduler(0, old_policy[0], old_policy[1])
 
 
-def open_bus_recorder(transport: Transport, out_dir: Path) -> Any:
+def open_bus_log(transport: Transport, out_dir: Path, spool: Spool) -> SpooledBusLog:
     """bus.log (candump) and bus.blf of every frame the transport sends and receives."""
-    import can
-
-    from bridge.transport import BusRecorder
-
-    writers = [can.CanutilsLogWriter(str(out_dir / "bus.log")), can.BLFWriter(str(out_dir / "bus.blf"))]
-    return BusRecorder(writers, channel="fjr0", buffered=True).attach(transport)
+    return SpooledBusLog(spool, str(out_dir / "bus.log"), str(out_dir / "bus.blf"), channel="fjr0").attach(
+        transport
+    )

@@ -5,14 +5,14 @@ extra columns, never the key (docs/results.md).
 
 In memory (the in-process loop, ``fjr compare``) a recorder keeps every row. Streamed
 (:meth:`ColumnRecorder.stream_to`, the hosts) it keeps only the block being filled: full blocks —
-and at least every second a partial one — go to a writer thread that appends them to the CSV and
-flushes, so memory stays flat over hours and a killed process loses at most the last second.
+and at least every second a partial one — go to a record-writing process (bridge.results.spool)
+that appends them to the CSV as whole lines, so memory stays flat over hours and a killed process
+loses at most the last second.
 """
 
 from __future__ import annotations
 
 import csv
-import os
 import queue
 import threading
 import time
@@ -21,58 +21,56 @@ from pathlib import Path
 
 import numpy as np
 
+from bridge.results.spool import Spool
+
 #: A streamed recorder hands its rows to the writer at least this often (seconds of wall time).
 STREAM_FLUSH_S = 1.0
 #: How many appends pass between two looks at the clock (a clock read per row would be waste).
 _CLOCK_EVERY_ROWS = 64
-#: Rows the writer formats before it lets the hot path have the interpreter again.
-_ROWS_PER_SLICE = 32
 
 
 class _CsvStream:
-    """Appends blocks of rows to one CSV file from its own thread (formatting stays off the hot path).
+    """Hands blocks of rows to a :class:`~bridge.results.spool.Spool` from a thread of its own.
 
-    Each block goes to the file in one ``write`` of whole lines on an unbuffered file, so a process
-    killed at any moment leaves a CSV whose every line is complete.
+    The spool process formats them and appends whole lines to the CSV; the pipe write of the raw
+    floats is all this process pays (and it releases the interpreter lock while it waits).
     """
 
-    def __init__(self, path: Path, columns: Sequence[str]) -> None:
+    def __init__(self, path: Path, columns: Sequence[str], spool: Spool | None) -> None:
         self.path = path
-        self._fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
-        self._write_all((",".join(columns) + "\r\n").encode())
-        self._blocks: queue.SimpleQueue[np.ndarray | None] = queue.SimpleQueue()
+        self.own_spool = spool is None
+        self.spool = spool if spool is not None else Spool()
+        self.key = self.spool.new_key()
+        self.spool.send(("csv_open", self.key, str(path), list(columns)))
+        self._blocks: queue.Queue[np.ndarray | None] = queue.Queue()
+        # Blocks come back once sent: reused, a fresh 0.7 MB block (and its page faults) is not paid
+        # in the cycle loop every second. get_nowait only: no timed wait on a SimpleQueue.
+        self.free: queue.SimpleQueue[np.ndarray] = queue.SimpleQueue()
         self.error: BaseException | None = None
-        self._thread = threading.Thread(target=self._write, name=f"csv-{path.name}", daemon=True)
+        self._thread = threading.Thread(target=self._send, name=f"csv-{path.name}", daemon=True)
         self._thread.start()
 
     def put(self, rows: np.ndarray) -> None:
         self._blocks.put(rows)
 
-    def _write_all(self, data: bytes) -> None:
-        view = memoryview(data)
-        while view:
-            view = view[os.write(self._fd, view) :]
-
-    def _write(self) -> None:
+    def _send(self) -> None:
         try:
             while (rows := self._blocks.get()) is not None:
-                values = rows.tolist()
-                chunks = []
-                for start in range(0, len(values), _ROWS_PER_SLICE):
-                    part = values[start : start + _ROWS_PER_SLICE]
-                    chunks.append("".join(",".join(map(repr, row)) + "\r\n" for row in part))
-                    time.sleep(0)  # yield the GIL: a 1 kHz loop must not wait for a whole block
-                self._write_all("".join(chunks).encode())
+                block = np.ascontiguousarray(rows, dtype=np.float64)
+                self.spool.send(("csv_rows", self.key), memoryview(block).cast("B"))
+                if rows.base is not None and rows.base.shape[0] > 0:
+                    self.free.put(rows.base)
         except BaseException as exc:  # reported by close(), never lost silently
             self.error = exc
-        finally:
-            os.close(self._fd)
 
     def close(self) -> None:
         self._blocks.put(None)
         self._thread.join()
         if self.error is not None:
             raise OSError(f"{self.path}: writing the record failed: {self.error}") from self.error
+        self.spool.send(("csv_close", self.key))
+        if self.own_spool:
+            self.spool.close()
 
 
 class ColumnRecorder:
@@ -98,11 +96,14 @@ class ColumnRecorder:
         self._stream: _CsvStream | None = None
         self._handed_at = 0.0
 
-    def stream_to(self, path: Path) -> ColumnRecorder:
-        """Write rows to ``path`` as they come and keep none in memory (call before the first row)."""
+    def stream_to(self, path: Path, spool: Spool | None = None) -> ColumnRecorder:
+        """Write rows to ``path`` as they come and keep none in memory (call before the first row).
+
+        ``spool``: the record-writing process to use (a host's); default: one of its own.
+        """
         if self.rows:
             raise ValueError(f"stream_to({path}): the recorder already holds {self.rows} rows")
-        self._stream = _CsvStream(path, self.columns)
+        self._stream = _CsvStream(path, self.columns, spool)
         self._handed_at = time.monotonic()
         return self
 
@@ -111,10 +112,13 @@ class ColumnRecorder:
         return self._stream is not None
 
     def _hand_over(self) -> None:
-        """Streamed: give the filled rows to the writer and start a fresh block."""
+        """Streamed: give the filled rows to the writer and go on in a sent (or a fresh) block."""
         if self._used:
             self._stream.put(self._current[: self._used])
-        self._current = self._new_block()
+            try:
+                self._current = self._stream.free.get_nowait()
+            except queue.Empty:
+                self._current = self._new_block()
         self._blocks = [self._current]
         self._used = 0
         self._handed_at = time.monotonic()

@@ -120,6 +120,11 @@ class Transport(ABC):
         """Current frame counters (a snapshot)."""
         return TransportCounters(sent=self._sent, received=self._received, dropped=self._dropped)
 
+    @property
+    def route(self) -> str:
+        """Where this transport reaches its peers, for messages (e.g. "socketcan 'can0'")."""
+        return f"{self.kind} {self.description}"
+
     def add_observer(self, observer: FrameObserver) -> None:
         """Call ``observer(frame, is_rx)`` for every frame sent and received from now on.
 

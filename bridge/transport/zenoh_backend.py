@@ -140,6 +140,8 @@ class ZenohTransport(Transport):
         super().__init__("zenoh", f"{mode} {self.robot}/{self.role}")
         self.mode = mode
         self.config_inserts = inserts
+        self.listen_endpoints = list(inserts["listen/endpoints"])
+        self.connect_endpoints = list(inserts["connect/endpoints"])
         self._congestion_control = CONGESTION_CONTROLS[congestion_control]
         self._priority = PRIORITIES[priority]
         self._express = express
@@ -271,6 +273,15 @@ class ZenohTransport(Transport):
             self._queue.put(_CLOSED)
             return None
         return item
+
+    @property
+    def route(self) -> str:
+        parts = []
+        if self.listen_endpoints:
+            parts.append(f"listening on {', '.join(self.listen_endpoints)}")
+        if self.connect_endpoints:
+            parts.append(f"connecting to {', '.join(self.connect_endpoints)}")
+        return f"Zenoh {self.mode} session {self.robot}/{self.role} " + " and ".join(parts)
 
     # ---- liveliness --------------------------------------------------------------------
     def _on_liveliness(self, sample: zenoh.Sample) -> None:

@@ -6,7 +6,7 @@ second, sends SIGINT to the group after ``--minutes`` (as a terminal's Ctrl-C do
 every file is complete. Prints the growth of each process after the first minute (goal: flat
 within 50 MB) beside its RSS at one minute, the baseline measured in the same run.
 
-Run: ``.venv/bin/python bench/bench_soak.py [--minutes 10]``.
+Run: ``.venv/bin/python bench/long_soak.py [--minutes 10]``.
 """
 
 from __future__ import annotations

@@ -8,7 +8,7 @@ run printed. Printed beside the figures, measured in the same run: the machine's
 the wake-up floor of this machine (p50/p99 lateness of 1 ms sleeps of a lone Python process), the
 floor any 1 kHz loop here stands on.
 
-Run: ``.venv/bin/python bench/bench_realtime_repeat.py [--runs 20] [--duration 20]``.
+Run: ``.venv/bin/python bench/long_realtime_repeat.py [--runs 20] [--duration 20]``.
 """
 
 from __future__ import annotations

@@ -1,0 +1,327 @@
+"""A host's records written by a process of their own, so the 1 kHz loop never pays for the writing.
+
+Formatting CSV rows and candump/BLF records is Python work; done by a thread of the host it holds
+the interpreter lock the cycle loop needs (measured: a realtime drive's release lateness p99 went
+from ~0.4 ms to 2–8 ms with writer threads in the same process). A :class:`Spool` is a child process
+(``python -m bridge.results.spool``) fed through a pipe: the host's side only hands over raw float
+blocks (``ndarray.tobytes``) and lists of frame tuples, pickled, and the pipe write releases the lock.
+
+The spool writes every CSV block as whole lines in one write, and bus frames in time order (frames
+are held for :data:`REORDER_HORIZON_S` before they are written, since a received frame is stamped on
+arrival); it flushes what it got at least every :data:`FLUSH_S`. When its host dies, even by
+kill -9, the spool sees the pipe close and writes everything it has before it exits.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import heapq
+import itertools
+import os
+import pickle
+import struct
+import subprocess
+import sys
+import threading
+from collections import deque
+from typing import TYPE_CHECKING, Any, BinaryIO
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from bridge.transport import Frame, Transport
+
+#: Bus frames younger than this (relative to the newest seen) wait, so that late-observed frames
+#: still land in time order; older ones are written.
+REORDER_HORIZON_S = 0.25
+#: The spool writes and flushes what it holds at least this often.
+FLUSH_S = 0.25
+
+#: One frame as the host hands it over, packed (a struct per frame costs the cycle loop ~0.3 µs and
+#: hands over as one bytes object): timestamp s, arbitration id, flags, data length, data.
+FRAME_RECORD = struct.Struct("<dIBB64s")
+FLAG_RX, FLAG_FD, FLAG_EXTENDED = 1, 2, 4
+#: The bus log hands its frames to the spool this often (a short hand-over keeps the lock short).
+BUS_HAND_OVER_S = 0.1
+
+
+F_SETPIPE_SZ = 1031  # Linux fcntl: set a pipe's capacity
+
+
+class SpoolError(OSError):
+    """The spool process failed (it could not write a file, or it died)."""
+
+
+class Spool:
+    """The writing process of one host. Thread-safe: each message is one locked pickle write."""
+
+    def __init__(self, idle: bool = False) -> None:
+        """``idle``: run the writer under SCHED_IDLE (for a realtime host; see :func:`main`)."""
+        self._process = subprocess.Popen(
+            [sys.executable, "-m", "bridge.results.spool", *(["--idle"] if idle else [])],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.DEVNULL,  # never the host's stdout (fjr run reads progress from it)
+            stderr=subprocess.PIPE,
+            # The spool ignores SIGINT/SIGTERM itself: it ends when its host closes the pipe.
+            env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        )
+        self._pipe: BinaryIO = self._process.stdin  # type: ignore[assignment]
+        with contextlib.suppress(OSError):  # a 1 MiB pipe: a second of records never waits on it
+            fcntl.fcntl(self._pipe.fileno(), F_SETPIPE_SZ, 1 << 20)
+        self._lock = threading.Lock()
+        self._keys = itertools.count()
+        self._closed = False
+
+    def new_key(self) -> int:
+        return next(self._keys)
+
+    def send(self, message: tuple[Any, ...], payload: bytes | memoryview = b"") -> None:
+        """One message: a small pickled tuple, then ``payload`` raw (written without a copy)."""
+        data = pickle.dumps(message, protocol=pickle.HIGHEST_PROTOCOL)
+        with self._lock:
+            if self._closed:
+                raise SpoolError("the spool is closed")
+            try:
+                self._pipe.write(len(data).to_bytes(4, "little") + data + len(payload).to_bytes(4, "little"))
+                if len(payload):
+                    self._pipe.write(payload)
+                self._pipe.flush()
+            except (BrokenPipeError, ValueError) as exc:
+                raise SpoolError(f"the record writer process is gone: {self._error()}") from exc
+
+    def _error(self) -> str:
+        try:
+            self._process.wait(timeout=5)
+            return self._process.stderr.read().decode(errors="replace").strip().splitlines()[-1]
+        except Exception:  # the best account there is; the caller raises anyway
+            return f"exit {self._process.returncode}"
+
+    def close(self, timeout: float = 300.0) -> None:
+        """Let the spool write everything, and wait for it; raises if it failed."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            with contextlib.suppress(BrokenPipeError):
+                self._pipe.close()
+        try:
+            code = self._process.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            self._process.kill()
+            raise SpoolError(f"the record writer did not finish within {timeout:g} s") from None
+        if code != 0:
+            raise SpoolError(f"the record writer failed: {self._error()}")
+
+
+class SpooledBusLog:
+    """bus.log (candump) and bus.blf of every frame a transport sends and receives, via a spool.
+
+    The observing thread (the cycle loop) only appends a tuple to a deque; a thread of this object
+    hands the frames to the spool every :data:`FLUSH_S`.
+    """
+
+    def __init__(self, spool: Spool, log_path: str, blf_path: str | None, channel: str = "fjr0") -> None:
+        import time
+
+        self.spool = spool
+        self.key = spool.new_key()
+        spool.send(("bus_open", self.key, log_path, blf_path, channel))
+        # Monotonic stamps shifted onto the wall clock once: candump/BLF viewers expect epoch seconds.
+        self.offset = time.time() - time.monotonic()
+        self._pending: deque[bytes] = deque()
+        self._pack = FRAME_RECORD.pack
+        self._transports: list[Transport] = []
+        self._stop = threading.Event()
+        self.recorded = 0
+        self._thread = threading.Thread(target=self._hand_over_loop, name="bus-log", daemon=True)
+        self._thread.start()
+
+    def attach(self, transport: Transport) -> SpooledBusLog:
+        transport.add_observer(self._observe)
+        self._transports.append(transport)
+        return self
+
+    def _observe(self, frame: Frame, is_rx: bool) -> None:
+        flags = (
+            (FLAG_RX if is_rx else 0)
+            | (FLAG_FD if frame.is_fd else 0)
+            | (FLAG_EXTENDED if frame.is_extended_id else 0)
+        )
+        data = frame.data
+        self._pending.append(
+            self._pack(frame.timestamp + self.offset, frame.arbitration_id, flags, len(data), data)
+        )
+
+    def _hand_over(self) -> None:
+        pending = self._pending
+        count = len(pending)
+        if count:
+            records = b"".join([pending.popleft() for _ in range(count)])
+            self.spool.send(("bus_frames", self.key), records)
+            self.recorded += count
+
+    def _hand_over_loop(self) -> None:
+        while not self._stop.wait(BUS_HAND_OVER_S):
+            try:
+                self._hand_over()
+            except SpoolError:
+                return  # stop() reports it
+
+    def stop(self) -> None:
+        """Detach, hand over the rest and close both files (the spool itself is closed by its owner)."""
+        for transport in self._transports:
+            transport.remove_observer(self._observe)
+        self._transports.clear()
+        self._stop.set()
+        self._thread.join()
+        self._hand_over()
+        self.spool.send(("bus_close", self.key))
+
+
+# ---- the spool process ------------------------------------------------------------------------
+class _CsvFile:
+    def __init__(self, path: str, columns: list[str]) -> None:
+        self.fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        self.columns = len(columns)
+        _write_all(self.fd, (",".join(columns) + "\r\n").encode())
+
+    def rows(self, raw: bytes) -> None:
+        values = np.frombuffer(raw, dtype=np.float64).reshape(-1, self.columns).tolist()
+        # repr: the shortest text that reads back to the same float, so the CSV is bit-exact.
+        _write_all(self.fd, "".join(",".join(map(repr, row)) + "\r\n" for row in values).encode())
+
+    def close(self) -> None:
+        os.close(self.fd)
+
+
+class _BusLog:
+    def __init__(self, log_path: str, blf_path: str | None, channel: str) -> None:
+        import can
+
+        self._can = can
+        self.writers = [can.CanutilsLogWriter(log_path)]
+        if blf_path:
+            self.writers.append(can.BLFWriter(blf_path))
+        self.channel = channel
+        self.heap: list[tuple[float, int, int, int, int, bytes]] = []
+        self.sequence = itertools.count()
+        self.newest = -float("inf")
+
+    def frames(self, records: bytes) -> None:
+        for stamp, arbitration_id, flags, length, data in FRAME_RECORD.iter_unpack(records):
+            heapq.heappush(self.heap, (stamp, next(self.sequence), arbitration_id, flags, length, data))
+            self.newest = max(self.newest, stamp)
+
+    def write(self, final: bool) -> None:
+        horizon = self.newest - REORDER_HORIZON_S
+        message = self._can.Message
+        while self.heap and (final or self.heap[0][0] <= horizon):
+            stamp, _seq, arbitration_id, flags, length, data = heapq.heappop(self.heap)
+            record = message(
+                timestamp=stamp, arbitration_id=arbitration_id, is_extended_id=bool(flags & FLAG_EXTENDED),
+                is_fd=bool(flags & FLAG_FD), data=data[:length], is_rx=bool(flags & FLAG_RX),
+                channel=self.channel, check=False,
+            )  # fmt: skip
+            for writer in self.writers:
+                writer.on_message_received(record)
+        for writer in self.writers:
+            writer.file.flush()
+
+    def close(self) -> None:
+        self.write(final=True)
+        for writer in self.writers:
+            writer.stop()
+
+
+def _write_all(fd: int, data: bytes) -> None:
+    view = memoryview(data)
+    while view:
+        view = view[os.write(fd, view) :]
+
+
+def _read_exact(fd: int, size: int) -> bytes | None:
+    chunks = []
+    while size:
+        chunk = os.read(fd, size)
+        if not chunk:
+            return None  # the host closed the pipe (or died)
+        chunks.append(chunk)
+        size -= len(chunk)
+    return b"".join(chunks)
+
+
+def _read_message(fd: int) -> tuple[tuple[Any, ...], bytes] | None:
+    header = _read_exact(fd, 4)
+    if header is None:
+        return None
+    data = _read_exact(fd, int.from_bytes(header, "little"))
+    size = _read_exact(fd, 4)
+    if data is None or size is None:
+        return None
+    payload = _read_exact(fd, int.from_bytes(size, "little")) if int.from_bytes(size, "little") else b""
+    return None if payload is None else (pickle.loads(data), payload)
+
+
+def serve(fd: int) -> None:
+    """Write what the host sends until it closes the pipe (or dies), then close every file."""
+    import select
+    import time
+
+    csv_files: dict[int, _CsvFile] = {}
+    bus_logs: dict[int, _BusLog] = {}
+    last_flush = time.monotonic()
+    try:
+        while True:
+            # Wake at least every FLUSH_S, so held frames are written even when the host is quiet.
+            ready, _, _ = select.select([fd], [], [], FLUSH_S)
+            if ready:
+                message = _read_message(fd)
+                if message is None:
+                    break
+                (kind, key, *rest), payload = message
+                if kind == "csv_open":
+                    csv_files[key] = _CsvFile(*rest)
+                elif kind == "csv_rows":
+                    csv_files[key].rows(payload)
+                elif kind == "csv_close":
+                    csv_files.pop(key).close()
+                elif kind == "bus_open":
+                    bus_logs[key] = _BusLog(*rest)
+                elif kind == "bus_frames":
+                    bus_logs[key].frames(payload)
+                elif kind == "bus_close":
+                    bus_logs.pop(key).close()
+            if time.monotonic() - last_flush >= FLUSH_S:
+                for log in bus_logs.values():
+                    log.write(final=False)
+                last_flush = time.monotonic()
+    finally:
+        for log in bus_logs.values():
+            log.close()
+        for csv_file in csv_files.values():
+            csv_file.close()
+
+
+def main() -> int:
+    import signal
+
+    # Ctrl-C reaches the whole process group; the spool must outlive its host's last writes.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    # The writing must wait for the hosts, not they for it. For a realtime host (--idle) SCHED_IDLE
+    # runs the spool only on a CPU nothing else wants and lets a waking host preempt it at once
+    # (nice 19 alone still cost a realtime drive 1-2 ms of wake-up lateness at p99 on 2 cores);
+    # a lockstep host keeps the CPU busy, so there nice 19 alone keeps the spool from starving.
+    # The pipe holds seconds of records; the spool catches up in the gaps.
+    with contextlib.suppress(OSError):
+        os.nice(19)
+    if "--idle" in sys.argv[1:]:
+        with contextlib.suppress(OSError, AttributeError):
+            os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+    serve(sys.stdin.fileno())
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
