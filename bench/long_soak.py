@@ -56,17 +56,21 @@ def children(parent: int) -> dict[str, int]:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--minutes", type=float, default=10.0)
+    parser.add_argument("--step", type=float, default=0.001, help="control period (s); 0.001 = 1 kHz")
     args = parser.parse_args()
     seconds = args.minutes * 60.0
     from bridge.results.records import read_csv
 
     with tempfile.TemporaryDirectory(prefix="fjr-soak-") as out:
+        scenario = Path(out) / "soak.toml"
+        text = (ROOT / "scenarios" / "paper.toml").read_text()
+        scenario.write_text(text.replace("step_s = 0.001", f"step_s = {args.step!r}"))
         command = [
             sys.executable,
             "-m",
             "bridge.cli",
             "run",
-            str(ROOT / "scenarios" / "paper.toml"),
+            str(scenario),
             "--mode",
             "realtime",
             "--duration",
@@ -93,18 +97,24 @@ def main() -> int:
                 if value is not None:
                     samples[role].append((elapsed, value))
             time.sleep(1.0)
-        if process.poll() is not None:
-            print(f"the run ended early: exit {process.returncode}: {process.stderr.read()[-500:]}")
-            return 1
-        os.killpg(process.pid, signal.SIGINT)
+        ran_s = time.monotonic() - started
+        early = process.poll() is not None
+        if not early:
+            os.killpg(process.pid, signal.SIGINT)
         _stdout, stderr = process.communicate(timeout=120)
         summary = json.loads((Path(out) / "summary.json").read_text())
-        print(f"soak: {args.minutes:g} min realtime at 1 kHz, SIGINT to the group: exit {process.returncode}")
+        how = "ended by itself" if early else "then SIGINT to the group"
+        print(
+            f"soak: realtime at {1 / args.step:g} Hz for {ran_s:.0f} s of {seconds:.0f} s, {how}: "
+            f"exit {process.returncode}"
+        )
         print(f"  last line: {stderr.strip().splitlines()[-1] if stderr.strip() else ''}")
         for role, series in samples.items():
             at_minute = next((v for t, v in series if t >= 60.0), series[0][1] if series else float("nan"))
             after = [v for t, v in series if t >= 60.0] or [at_minute]
             end = series[-1][1] if series else float("nan")
+            if not series:
+                continue
             print(
                 f"  {role:<12} RSS at 1 min {at_minute:7.1f} MB, max after {max(after):7.1f} MB, "
                 f"end {end:7.1f} MB: growth {max(after) - at_minute:+.1f} MB (goal ≤ {GOAL_MB:g} MB)"

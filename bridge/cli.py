@@ -17,8 +17,8 @@ from fmu_plant import cli as fmu_cli
 RUN_EPILOG = """exit codes: 0 completed; 1 internal error (a bug: traceback printed); 2 bad input
 (scenario, FMU, transport cannot be opened); 3 peer lost (controller or drives never appeared or
 stopped answering, watchdog); 4 plant FMU error; 5 controller error; 6 transport failed during the
-run; 7 drive fault (a drive was torque-off after start-up); 130 interrupted (SIGINT); 143 terminated
-(SIGTERM). The run folder is written in every case (docs/results.md)."""
+run; 7 drive fault (a drive was torque-off after start-up); 8 records not written; 130
+interrupted (SIGINT); 143 terminated (SIGTERM). The run folder is written in every case (docs/results.md)."""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -79,8 +79,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
             p.name for p in outcome.out_dir.iterdir() if p.suffix in (".png", ".csv", ".log", ".blf")
         )
         print(f"  wrote: {', '.join(written)}")
-    # The last line of stdout is always the summary's path (scripts read it).
-    print(outcome.out_dir / "summary.json")
+    # The last line of stdout is the summary's path (scripts read it), when there is one.
+    if (outcome.out_dir / "summary.json").is_file():
+        print(outcome.out_dir / "summary.json")
     if outcome.exit_code != 0:
         print(f"fjr run: {outcome.message} (exit {outcome.exit_code})", file=sys.stderr)
     return outcome.exit_code

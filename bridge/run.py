@@ -31,7 +31,7 @@ from bridge.cycle.assembly import plant_setup
 from bridge.hosts.controller_host import run_controller_host
 from bridge.hosts.drive_host import run_drive_host
 from bridge.hosts.options import HostOptions
-from bridge.hosts.report import EXIT_INTERNAL, EXIT_INTERRUPTED, EXIT_MEANINGS, EXIT_TERMINATED
+from bridge.hosts.report import EXIT_INTERNAL, EXIT_INTERRUPTED, EXIT_MEANINGS, EXIT_RECORDS, EXIT_TERMINATED
 from bridge.hosts.wiring import ROLE_CONTROLLER, ROLE_DRIVE, open_for_role
 from bridge.results.folder import check_run_folder, estimated_run_bytes
 from bridge.results.merge import merge_results
@@ -346,10 +346,21 @@ def run_scenario(scenario: Scenario, out_dir: Path, show_progress: bool = True) 
             else:
                 processes = _run_processes(scenario, scenario_file, out_dir, progress)
         progress.close()
-        summary = merge_results(scenario, out_dir, processes, time.monotonic() - started)
+        try:
+            summary = merge_results(scenario, out_dir, processes, time.monotonic() - started)
+        except OSError as exc:  # the folder filled up or went away during the run
+            summary = {"processes": processes, "cycles_completed": 0}
+            message = f"the run folder could not be written: {exc}"
+            return RunOutcome(EXIT_RECORDS, out_dir, summary, message)
     finally:
         progress.close()
         if threading.current_thread() is threading.main_thread():
             signal.signal(signal.SIGTERM, previous_sigterm)
     code, message = verdict(summary["processes"])
+    problems = summary.get("drive_problems") or []
+    if problems and code not in (0, 7):
+        # The run ended for another reason, but the arm was unpowered before: the line says both.
+        message += f"; before that, {problems[0]}" + (
+            f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""
+        )
     return RunOutcome(code, out_dir, summary, message)

@@ -18,6 +18,11 @@ FJR = [sys.executable, "-m", "bridge.cli"]
 STATE_COLUMNS = tuple(f"{name}[{i}]" for name in ("q", "qd", "qm", "qmd", "tau_applied") for i in (1, 2))
 
 
+def run_fjr(*args: str, timeout: float = 240) -> subprocess.CompletedProcess[str]:
+    """``fjr ARGS`` as a new process, output captured."""
+    return subprocess.run([*FJR, *args], capture_output=True, text=True, timeout=timeout, check=False)
+
+
 def plant_columns(path: Path) -> dict[str, np.ndarray]:
     header, data = read_csv(path)
     return {name: data[:, header.index(name)] for name in header}

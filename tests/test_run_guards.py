@@ -20,7 +20,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from bridge_util import FJR, paper, start_long_run
+from bridge_util import FJR, paper, run_fjr, start_long_run
 
 from bridge import run
 from bridge.cycle.assembly import make_controller_side, make_drive_side, make_plant, plant_setup
@@ -182,8 +182,10 @@ PAPER = (SCENARIO_DIR / "paper.toml").read_text()
             "drive.watchdog_ms: Input should be greater than 0 (found -1)",
         ),
         ("", "empty scenario file"),
-        (PAPER + '\n[plant.parameters]\n"K[1]" = "stiff"\n',
-         "plant.parameters.K[1]: expected a number or true or false (found 'stiff')"),
+        (
+            PAPER + '\n[plant.parameters]\n"K[1]" = "stiff"\n',
+            "plant.parameters.K[1]: expected a number or true or false (found 'stiff')",
+        ),
         (
             PAPER.replace('approximator = "bss"', 'approximator = "bss"\nn_joint = 3'),
             "expected controller.n_joint == len(drive.node_ids), found 3 != 2",
@@ -203,13 +205,7 @@ def test_load_errors_are_one_short_line(tmp_path: Path, text: str, message: str)
 def test_a_missing_fmu_names_the_scenario_file(tmp_path: Path) -> None:
     path = tmp_path / "s.toml"
     path.write_text(PAPER.replace('fmu = "builtin"', 'fmu = "no-such.fmu"'))
-    result = subprocess.run(
-        [*FJR, "run", str(path), "--out", str(tmp_path / "r")],
-        capture_output=True,
-        text=True,
-        timeout=60,
-        check=False,
-    )
+    result = run_fjr("run", str(path), "--out", str(tmp_path / "r"), timeout=60)
     assert result.returncode == EXIT_CONFIG
     assert result.stderr.strip() == f"fjr run: error: {path}: plant.fmu: FMU file 'no-such.fmu' not found"
 
@@ -238,13 +234,7 @@ def small_mount(tmp_path: Path) -> Iterator[callable]:
 
 
 def _fjr_run(out: Path, *extra: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [*FJR, "run", "paper", "--out", str(out), "--no-progress", *extra],
-        capture_output=True,
-        text=True,
-        timeout=120,
-        check=False,
-    )
+    return run_fjr("run", "paper", "--out", str(out), "--no-progress", *extra, timeout=120)
 
 
 def test_a_read_only_run_folder_fails_before_the_run(small_mount) -> None:
@@ -270,3 +260,39 @@ def test_a_full_disk_fails_before_the_run(small_mount) -> None:
     # A run that fits goes ahead in the same folder.
     assert _fjr_run(tiny / "run", "--duration", "0.2", "--transport", "virtual").returncode == 0
     assert os.path.getsize(tiny / "run" / "summary.json") > 0
+
+
+def test_a_disk_that_fills_up_during_the_run_is_exit_8_not_success(small_mount) -> None:
+    tiny = small_mount("size=8m")
+    process = subprocess.Popen(
+        [
+            *FJR,
+            "run",
+            "paper",
+            "--duration",
+            "3",
+            "--transport",
+            "virtual",
+            "--out",
+            str(tiny / "run"),
+            "--no-progress",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    deadline = time.monotonic() + 60
+    while not (tiny / "run" / "plant.csv").exists() and time.monotonic() < deadline:
+        time.sleep(0.02)
+    with (tiny / "filler").open("wb") as filler:  # another writer takes the rest of the disk
+        try:
+            while True:
+                filler.write(b"\0" * (1 << 16))
+                filler.flush()
+        except OSError:
+            pass
+    _stdout, stderr = process.communicate(timeout=120)
+    assert process.returncode == 8, stderr
+    last = stderr.strip().splitlines()[-1]
+    assert last.startswith("fjr run: ") and "could not be written" in last and "(exit 8)" in last, stderr
+    assert "Traceback" not in stderr, stderr

@@ -8,13 +8,12 @@ mid-run (as when a USB adapter is pulled), so the backend's own send raises.
 from __future__ import annotations
 
 import json
-import subprocess
 import threading
 import time
 from pathlib import Path
 
 import pytest
-from bridge_util import FJR, paper
+from bridge_util import paper, run_fjr
 
 from bridge import cli, run
 from bridge.hosts.report import EXIT_CONFIG, EXIT_INTERNAL, EXIT_INTERRUPTED, EXIT_PEER_LOST, EXIT_TRANSPORT
@@ -115,13 +114,7 @@ def test_an_internal_error_keeps_its_traceback_and_code(
 def test_a_validation_error_is_one_line_and_exit_2(tmp_path: Path) -> None:
     bad = tmp_path / "bad.toml"
     bad.write_text('name = "bad"\n[drive]\ntorque_limit_nm = -1\n')
-    result = subprocess.run(
-        [*FJR, "run", str(bad), "--out", str(tmp_path / "r")],
-        capture_output=True,
-        text=True,
-        timeout=120,
-        check=False,
-    )
+    result = run_fjr("run", str(bad), "--out", str(tmp_path / "r"), timeout=120)
     assert result.returncode == EXIT_CONFIG
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and "drive.torque_limit_nm" in lines[0], result.stderr
@@ -131,12 +124,8 @@ def test_a_drive_load_error_prints_one_true_line(tmp_path: Path) -> None:
     scenario = tmp_path / "unknown-parameter.toml"
     scenario.write_text((SCENARIO_DIR / "paper.toml").read_text() + "\n[plant.parameters]\nstiffness = 3.0\n")
     out = tmp_path / "run"
-    result = subprocess.run(
-        [*FJR, "run", str(scenario), "--out", str(out), "--duration", "0.5", "--no-progress"],
-        capture_output=True,
-        text=True,
-        timeout=180,
-        check=False,
+    result = run_fjr(
+        "run", str(scenario), "--out", str(out), "--duration", "0.5", "--no-progress", timeout=180
     )
     assert result.returncode == EXIT_CONFIG, result.stderr
     # No figures of a run that never ran; stdout is just the summary's path.

@@ -60,13 +60,15 @@ def run_controller_host(scenario: Scenario, transport: Transport, options: HostO
             ending.complete()
     finally:
         if side is not None:
-            side.record.close()
+            with ending.closing("controller.csv"):
+                side.record.close()
             result.update(side.summary())
             result["streams"] = side.stats.streams_dict()
             result["feedback_age_us"] = percentiles(side.feedback_age_us)
         if spool is not None:
-            spool.close()
-        finish_report(out_dir / "controller.json", result, transport, ending.code, ending.reason)
+            with ending.closing("the records"):
+                spool.close()
+        finish_report(out_dir / "controller.json", result, transport, ending)
     return ending.code
 
 

@@ -113,9 +113,11 @@ def run_drive_host(scenario: Scenario, transport: Transport, options: HostOption
             ending.complete()
     finally:
         if recorder is not None:
-            recorder.stop()
+            with ending.closing("the bus log"):
+                recorder.stop()
         if drive is not None:
-            drive.record.close()
+            with ending.closing("plant.csv"):
+                drive.record.close()
             result.update(drive.summary())
             result["streams"] = drive.stats.streams_dict()
             result["latency_us"] = percentiles(drive.stats.latency_us)
@@ -123,9 +125,10 @@ def run_drive_host(scenario: Scenario, transport: Transport, options: HostOption
             result["fmu_messages"] = plant.messages[-20:]
             plant.close()
         if spool is not None:
-            spool.close()  # every record written before the report says the run ended
+            with ending.closing("the records"):
+                spool.close()  # every record written before the report says the run ended
         result["timing"] = loop_timing.as_dict()
-        finish_report(out_dir / "drive.json", result, transport, ending.code, ending.reason)
+        finish_report(out_dir / "drive.json", result, transport, ending)
     return ending.code
 
 

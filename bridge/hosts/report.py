@@ -12,6 +12,7 @@ Exit codes of every host process and of ``fjr run`` (docs/results.md):
 6     transport failed during the run (the bus or session raised while sending or receiving)
 7     drive fault: the run ran to its end, but a drive tripped its watchdog, faulted, or was
       torque-off for some cycle after it first came up (or never came up)
+8     records could not be written (the disk filled up, the record writer died)
 130   interrupted (SIGINT or the orchestrator's stop event)
 143   terminated (SIGTERM); handled like SIGINT, files flushed
 ====  =====================================================================================
@@ -20,6 +21,7 @@ Exit codes of every host process and of ``fjr run`` (docs/results.md):
 from __future__ import annotations
 
 import contextlib
+import sys
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,6 +38,7 @@ EXIT_PLANT = 4
 EXIT_CONTROLLER = 5
 EXIT_TRANSPORT = 6
 EXIT_DRIVE_FAULT = 7
+EXIT_RECORDS = 8
 EXIT_INTERRUPTED = 130
 EXIT_TERMINATED = 143
 
@@ -48,6 +51,7 @@ EXIT_MEANINGS = {
     EXIT_CONTROLLER: "controller error",
     EXIT_TRANSPORT: "transport failed",
     EXIT_DRIVE_FAULT: "drive fault",
+    EXIT_RECORDS: "records not written",
     EXIT_INTERRUPTED: "interrupted",
     EXIT_TERMINATED: "terminated",
 }
@@ -71,6 +75,17 @@ class Ending:
     def complete(self) -> None:
         self.code, self.reason = EXIT_OK, "completed"
 
+    @contextlib.contextmanager
+    def closing(self, what: str) -> Iterator[None]:
+        """Close ``what`` (a record, the spool); a failure is said and, after a success, exit 8."""
+        try:
+            yield
+        except OSError as exc:
+            if self.code == EXIT_OK:
+                self.code, self.reason = EXIT_RECORDS, f"{what} could not be written: {exc}"
+            else:
+                self.reason += f"; {what} could not be written: {exc}"
+
 
 @contextlib.contextmanager
 def recorded_ending(ending: Ending, cycle: Callable[[], int | None]) -> Iterator[None]:
@@ -93,14 +108,24 @@ def recorded_ending(ending: Ending, cycle: Callable[[], int | None]) -> Iterator
         raise
 
 
-def finish_report(path: Path, result: dict[str, Any], transport: Transport, code: int, reason: str) -> None:
-    """Write a host's report with its transport counters, exit code and reason."""
+def finish_report(path: Path, result: dict[str, Any], transport: Transport, ending: Ending) -> int:
+    """Write a host's report with its transport counters, exit code and reason; returns the code.
+
+    A report that cannot be written (a full disk) is said on stderr, and a run that had completed
+    then ends with exit 8: it never reports success for files it could not write.
+    """
     counters = transport.counters
     result["transport_counters"] = {
         "sent": counters.sent,
         "received": counters.received,
         "dropped": counters.dropped,
     }
-    result["exit_code"] = code
-    result["reason"] = reason
-    write_json(path, result)
+    result["exit_code"] = ending.code
+    result["reason"] = ending.reason
+    try:
+        write_json(path, result)
+    except OSError as exc:
+        print(f"{path.name} could not be written: {exc} (its reason was: {ending.reason})", file=sys.stderr)
+        if ending.code == EXIT_OK:
+            ending.code, ending.reason = EXIT_RECORDS, f"{path.name} could not be written: {exc}"
+    return ending.code

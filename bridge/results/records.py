@@ -192,11 +192,27 @@ def joint_columns(prefix: str, n_joint: int) -> list[str]:
 
 
 def read_csv(path: Path) -> tuple[list[str], np.ndarray]:
-    """Columns and a float array back from a CSV written by :meth:`ColumnRecorder.write_csv`."""
+    """Columns and a float array back from a CSV written by :meth:`ColumnRecorder.write_csv`.
+
+    A last line cut short (the disk filled up, or power went, in the middle of a write) is left out;
+    any other malformed line is an error naming the file and the line.
+    """
     with path.open(newline="") as handle:
-        reader = csv.reader(handle)
-        header = next(reader)
-        rows = [[float(v) for v in row] for row in reader]
+        lines = list(csv.reader(handle))
+    if not lines:
+        raise ValueError(f"{path}: empty record (no header)")
+    header, body = lines[0], lines[1:]
+    rows = []
+    for number, row in enumerate(body, start=2):
+        try:
+            values = [float(v) for v in row]
+        except ValueError:
+            values = []
+        if len(values) != len(header):
+            if number == len(lines):
+                break  # torn last line
+            raise ValueError(f"{path} line {number}: expected {len(header)} numbers, found {row[:4]}...")
+        rows.append(values)
     return header, np.asarray(rows, dtype=float).reshape(len(rows), len(header))
 
 
