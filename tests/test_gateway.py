@@ -178,8 +178,9 @@ def test_send_failure_is_counted_and_the_gateway_keeps_forwarding(
     bench: tuple[Transport, Transport, Transport, Transport],
 ) -> None:
     ctrl, gw_zenoh, gw_can, drives = bench
-    # No id filter CAN → Zenoh: an id the drive key map does not know fails in the Zenoh send.
-    gateway = Gateway(gw_zenoh, gw_can, to_can_ids=TO_CAN_IDS, to_zenoh_ids=None)
+    # No id filter CAN → Zenoh: an id the drive key map does not know fails in the Zenoh send
+    # (frame by frame: a bundle carries any id, so bundling is off here).
+    gateway = Gateway(gw_zenoh, gw_can, to_can_ids=TO_CAN_IDS, to_zenoh_ids=None, bundle_window_s=None)
     with gateway:
         drives.send(Frame(0x7FF, b"\x01"))
         drives.send(Frame(0x301, b"\x02"))
@@ -188,6 +189,30 @@ def test_send_failure_is_counted_and_the_gateway_keeps_forwarding(
     counts = (stats["forwarded"], stats["dropped_send_failed"], stats["dropped"], stats["errors"])
     assert counts == (1, 1, 1, 1)
     assert "0x7FF" in stats["last_error"]
+
+
+def test_a_cycle_on_can_travels_as_one_bundle_up_to_its_sync(
+    bench: tuple[Transport, Transport, Transport, Transport],
+) -> None:
+    ctrl, gw_zenoh, gw_can, drives = bench
+    # Count the samples on the wire with a zenoh session of its own (not our transport).
+    import zenoh  # noqa: PLC0415 (only this test looks at raw samples)
+
+    config = zenoh.Config()
+    config.insert_json5("scouting/multicast/enabled", "false")
+    config.insert_json5("connect/endpoints", json.dumps(gw_zenoh.listen_endpoints))  # type: ignore[attr-defined]
+    samples: list[str] = []
+    with zenoh.open(config) as spy:
+        spy.declare_subscriber(f"fjr/{ROBOT}/**", lambda sample: samples.append(str(sample.key_expr)))
+        time.sleep(0.5)
+        gateway = Gateway(gw_zenoh, gw_can, to_can_ids=TO_CAN_IDS, closing_ids=[SYNC_ID])
+        with gateway:
+            cycle = [Frame(0x301, b"\x01" * 8), Frame(0x302, b"\x02" * 8), Frame(SYNC_ID, b"\x07")]
+            drives.send_many(cycle)
+            received = _drain(ctrl, 3, 10.0)
+            time.sleep(0.2)
+    assert received == cycle  # in order, every frame
+    assert samples == [f"fjr/{ROBOT}/bundle/gateway"]  # one sample for the whole cycle
 
 
 def test_stop_is_bounded_and_a_closed_side_is_reported_as_failure(

@@ -98,8 +98,7 @@ def _serve(side: ControllerSide, transport: Transport, scenario: Scenario, optio
                     f"start-up: {what} within {timing.startup_timeout_s:g} s ({transport.route}; "
                     f"acknowledged: {sorted(side.acknowledged) or 'none'} of {side.node_ids})",
                 )
-            for frame in side.startup_frames():
-                transport.send(frame)
+            transport.send_many(side.startup_frames())
             last_config = now
         frame = transport.recv(POLL_S)
         if frame is None:
@@ -114,5 +113,6 @@ def _serve(side: ControllerSide, transport: Transport, scenario: Scenario, optio
                 raise HostAbortError(EXIT_PEER_LOST, f"no frame from the drives for {idle_s:g} s")
             continue
         last_frame = frame.timestamp or monotonic()
-        for reply in side.on_frame(frame, last_frame):
-            transport.send(reply)
+        replies = side.on_frame(frame, last_frame)
+        if replies:
+            transport.send_many(replies)  # one cycle's commands: one bundle on Zenoh

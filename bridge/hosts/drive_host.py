@@ -157,8 +157,9 @@ def _wait_for_configuration(
         frame = transport.recv(min(remaining, 0.1))
         if frame is None:
             continue
-        for reply in drive.on_frame(frame, frame.timestamp or time.monotonic()):
-            transport.send(reply)
+        replies = drive.on_frame(frame, frame.timestamp or time.monotonic())
+        if replies:
+            transport.send_many(replies)
 
 
 def _first_trip(drive: DriveSide) -> str:
@@ -183,8 +184,7 @@ def _drive_lockstep(
         if options.stopped:
             raise HostAbortError(options.interrupt_code, options.interrupt_reason(f"at cycle {k}"))
         now = monotonic()
-        for frame in drive.cycle_frames(now):
-            transport.send(frame)
+        transport.send_many(drive.cycle_frames(now))  # one bundle on Zenoh
         # Zenoh liveliness: once the controller's token is gone, do not wait for its commands; the
         # watchdog and the abort rule then end the run in simulated time without wall-clock waits.
         controller_vanished = transport.peer_alive("controller") is False
@@ -198,8 +198,9 @@ def _drive_lockstep(
             if frame is None:
                 loop_timing.lockstep_timeouts += 1
                 break
-            for reply in drive.on_frame(frame, frame.timestamp or monotonic(), True):
-                transport.send(reply)
+            replies = drive.on_frame(frame, frame.timestamp or monotonic(), True)
+            if replies:
+                transport.send_many(replies)
         drive.finish_cycle(now, True)
         loop_timing.cycles = k + 1
         if drive.cycles_without_command >= abort_cycles and not options.stopped:
@@ -245,8 +246,9 @@ def _drive_realtime(
                 break
             frame = transport.recv(remaining)
             if frame is not None:
-                for reply in drive.on_frame(frame, frame.timestamp or monotonic(), False):
-                    transport.send(reply)
+                replies = drive.on_frame(frame, frame.timestamp or monotonic(), False)
+                if replies:
+                    transport.send_many(replies)
         start = monotonic()
         if k > 0:
             drive.finish_cycle(start, False)  # apply the latest valid command over [t_{k-1}, t_k]
@@ -256,8 +258,7 @@ def _drive_realtime(
                     f"no valid command for {drive.cycles_without_command} cycles: controller lost; "
                     f"drives in safe torque off since t={_first_trip(drive)}",
                 )
-        for frame in drive.cycle_frames(start):
-            transport.send(frame)
+        transport.send_many(drive.cycle_frames(start))  # one bundle on Zenoh
         done = monotonic()
         late = start - release
         lateness_us.append(late * 1e6)

@@ -41,6 +41,7 @@ from typing import Any
 from bridge.hosts.main import load_any
 from bridge.hosts.report import EXIT_CONFIG, EXIT_INTERRUPTED, EXIT_OK, EXIT_PEER_LOST
 from bridge.hosts.wiring import ROLE_CONTROLLER, ROLE_DRIVE, DriveKeyMap, receive_ids
+from bridge.protocol import layout
 from bridge.results.jsonio import read_json, write_json
 from bridge.results.metrics import percentiles
 from bridge.scenario import Scenario, ScenarioError
@@ -54,6 +55,10 @@ CAN_TO_ZENOH = "can_to_zenoh"
 POLL_S = 0.05
 #: A forwarding thread gives up after this many receive failures in a row.
 MAX_CONSECUTIVE_ERRORS = 10
+#: CAN → Zenoh: a bundle ends at a Sync, at this many frames, or after this long with no next frame
+#: (a drive's frames of one cycle follow each other within tens of µs).
+MAX_BATCH = 64
+BUNDLE_WINDOW_S = 0.0003
 #: Residence-time samples kept per direction (about 20 s of a 2-joint 1 kHz run).
 MAX_RESIDENCE_SAMPLES = 200_000
 
@@ -150,6 +155,10 @@ class Gateway:
         CAN frame (once CAN traffic has been seen) and to declare again on the next frame.
     :param drive_silence_s: silence on CAN that withdraws ``stand_in``; None never withdraws.
     :param poll_s: receive timeout of the threads; stop() returns within about this long.
+    :param closing_ids: ids that end a cycle's frames on CAN (the Sync): CAN → Zenoh forwards
+        what came before and including one of them as one bundle (:meth:`Transport.send_many`).
+    :param bundle_window_s: CAN → Zenoh: a silence this long also ends a bundle (None: no bundles,
+        every frame forwarded on its own).
 
     Start with :meth:`start` (or ``with``); :meth:`stop` ends both threads. The transports are
     not closed by the gateway; their owner closes them after :meth:`stop`.
@@ -165,6 +174,8 @@ class Gateway:
         stand_in: LivelinessStandIn | None = None,
         drive_silence_s: float | None = None,
         poll_s: float = POLL_S,
+        closing_ids: Iterable[int] = (),
+        bundle_window_s: float | None = BUNDLE_WINDOW_S,
     ) -> None:
         for name, transport in (("zenoh_transport", zenoh_transport), ("can_transport", can_transport)):
             if not isinstance(transport, Transport):
@@ -187,6 +198,8 @@ class Gateway:
         self._stand_in = stand_in
         self._silence_s = drive_silence_s
         self._poll_s = poll_s
+        self._closing_ids = frozenset(closing_ids)
+        self._bundle_window_s = bundle_window_s
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         self._overflow_base = {ZENOH_TO_CAN: 0, CAN_TO_ZENOH: 0}
@@ -274,6 +287,10 @@ class Gateway:
         )
         residence = stats.residence_us
         monotonic = time.monotonic
+        # CAN → Zenoh: gather a cycle's frames into one bundle; Zenoh → CAN: frames go out one by
+        # one whatever they came in (CAN has no bundles), so no gathering.
+        bundle_window_s = self._bundle_window_s if direction == CAN_TO_ZENOH else None
+        closing_ids = self._closing_ids
         consecutive_errors = 0
         last_can_frame: float | None = None
         while not self._stop.is_set():
@@ -299,28 +316,44 @@ class Gateway:
                 ):
                     self._stand_in.withdraw()  # type: ignore[union-attr]
                 continue
-            arrival = frame.timestamp or monotonic()
-            self.last_activity = arrival
+            # One sender's cycle travels as one send_many (one bundle on Zenoh): take what follows
+            # the first frame until a cycle-closing frame (Sync) or a short silence.
+            batch = [frame]
+            if bundle_window_s is not None:
+                while batch[-1].arbitration_id not in closing_ids and len(batch) < MAX_BATCH:
+                    try:
+                        more = source.recv(bundle_window_s)
+                    except TransportError:
+                        break  # the next loop turn receives again and counts it
+                    if more is None:
+                        break
+                    batch.append(more)
+            arrival = batch[0].timestamp or monotonic()
+            self.last_activity = batch[-1].timestamp or monotonic()
             if watch_drives:
-                last_can_frame = arrival
+                last_can_frame = self.last_activity
                 if not self._stand_in.declared:  # type: ignore[union-attr]
                     self._stand_in.declare()  # type: ignore[union-attr]
-            if allowed is not None and frame.arbitration_id not in allowed:
-                stats.unmapped += 1
+            if allowed is not None:
+                kept = [f for f in batch if f.arbitration_id in allowed]
+                stats.unmapped += len(batch) - len(kept)
+                batch = kept
+            if not batch:
                 continue
             try:
-                target.send(frame)
+                target.send_many(batch)
             except TransportError as error:
-                stats.send_failed += 1
+                stats.send_failed += len(batch)
                 stats.errors += 1
                 stats.last_error = str(error)
                 if target.closed and not self._stop.is_set():
                     self.failure = f"{direction} send failed: {error}"
                     break
                 continue
-            stats.forwarded += 1
+            stats.forwarded += len(batch)
             if len(residence) < MAX_RESIDENCE_SAMPLES:
-                residence.append((monotonic() - arrival) * 1e6)
+                sent_at = monotonic()
+                residence.extend((sent_at - (f.timestamp or arrival)) * 1e6 for f in batch)
 
 
 # ---- run_gateway ---------------------------------------------------------------------------
@@ -422,6 +455,7 @@ def run_gateway(
             to_zenoh_ids=to_zenoh_ids,
             stand_in=stand_in,
             drive_silence_s=drive_silence_s,
+            closing_ids=[layout.SYNC.arbitration_id(0)],
         ).start()
         if ready is not None:
             ready({"zenoh_listen": listen, "zenoh_connect": connect, "can": report["can"]})

@@ -1,7 +1,7 @@
 """The transport interface shared by every backend.
 
 The drive emulator and the controller host only ever see :class:`Transport`:
-``send(frame)``, ``recv(timeout)``, ``close()``, ``counters``, and the optional
+``send(frame)``, ``send_many(frames)``, ``recv(timeout)``, ``close()``, ``counters``, and the optional
 liveliness queries. Backends implement the three private hooks ``_send``,
 ``_recv`` and ``_close`` (the template-method split python-can's ``BusABC`` uses),
 so counting and recording happen in exactly one place.
@@ -12,7 +12,7 @@ from __future__ import annotations
 import threading
 import time
 from abc import ABC, abstractmethod
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from types import TracebackType
 from typing import Self
@@ -81,6 +81,35 @@ class Transport(ABC):
             )
             for observer in self._observers:
                 observer(stamped, False)
+
+    def send_many(self, frames: Sequence[Frame]) -> None:
+        """Send ``frames`` in order: one cycle's frames from one sender.
+
+        Backends that can carry them in one message do (Zenoh: one bundle sample,
+        bridge.transport.bundle); the others send them one by one. Counters and observers
+        see every frame, as for :meth:`send`.
+
+        :raises TransportError: when the transport is closed or the backend fails.
+        """
+        for frame in frames:
+            if not isinstance(frame, Frame):
+                raise TransportError(
+                    f"{self.kind} send expects a bridge.transport.Frame, got {type(frame).__name__}"
+                )
+        if self._closed:
+            raise TransportError(f"{self.kind} transport {self.description} is closed")
+        if not frames:
+            return
+        self._send_many(frames)
+        self._sent += len(frames)
+        if self._observers:
+            now = time.monotonic()
+            for frame in frames:
+                stamped = trusted_frame(
+                    frame.arbitration_id, frame.data, frame.is_fd, frame.is_extended_id, now
+                )
+                for observer in self._observers:
+                    observer(stamped, False)
 
     def recv(self, timeout: float | None = None) -> Frame | None:
         """Return the next received frame, or None when ``timeout`` seconds pass without one.
@@ -169,6 +198,11 @@ class Transport(ABC):
     @abstractmethod
     def _send(self, frame: Frame) -> None:
         """Hand one frame to the backend; raise TransportError on failure."""
+
+    def _send_many(self, frames: Sequence[Frame]) -> None:
+        """Hand several frames to the backend, in order (default: one by one)."""
+        for frame in frames:
+            self._send(frame)
 
     @abstractmethod
     def _recv(self, timeout: float | None) -> Frame | None:

@@ -1,8 +1,9 @@
 """Mapping between CAN arbitration ids and Zenoh key expressions.
 
 Layout: ``fjr/<robot>/<node_or_joint>/<message>``. Liveliness tokens live beside the
-frames at ``fjr/<robot>/alive/<role>``, so a key map must never produce a key whose
-third segment is ``alive``.
+frames at ``fjr/<robot>/alive/<role>``, and frame bundles (bridge.transport.bundle) at
+``fjr/<robot>/bundle/<role>``, so a key map must never produce a key whose third segment is
+``alive`` or ``bundle``.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from bridge.transport.frame import EXTENDED_ID_MAX, STANDARD_ID_MAX
 _SEGMENT = re.compile(r"^[A-Za-z0-9_.\-]+$")
 KEY_PREFIX = "fjr"
 ALIVE_SEGMENT = "alive"
+BUNDLE_SEGMENT = "bundle"
 
 
 def check_segment(value: str, what: str) -> str:
@@ -86,3 +88,13 @@ def frames_key_expr(robot: str) -> str:
 def alive_key(robot: str, role: str) -> str:
     """Liveliness token key of ``role`` on ``robot``."""
     return f"{KEY_PREFIX}/{robot}/{ALIVE_SEGMENT}/{role}"
+
+
+def bundle_prefix(robot: str) -> str:
+    """Prefix of every frame-bundle key of ``robot``."""
+    return f"{KEY_PREFIX}/{robot}/{BUNDLE_SEGMENT}/"
+
+
+def bundle_key(robot: str, role: str) -> str:
+    """Key on which ``role`` publishes its frame bundles."""
+    return f"{bundle_prefix(robot)}{role}"

@@ -9,11 +9,16 @@
   losing a lockstep command), ``express=True`` (no batching delay), priority
   ``REAL_TIME``, reliable. Publications go to remote sessions only and subscriptions take
   remote samples only, so, as on CAN, a transport never receives what it sent.
-* Receive: a pump thread per subscription moves samples from zenoh's FIFO handler into
-  a bounded queue drained by ``recv(timeout)``;
-  on overflow the oldest frame is discarded and counted in ``counters.dropped``
-  (zenoh's own FifoChannel would block the network thread instead, RingChannel would
-  drop without telling).
+* Bundles: :meth:`ZenohTransport.send_many` (one cycle's frames) puts them as one sample on
+  ``fjr/<robot>/bundle/<role>`` (bridge.transport.bundle), so a cycle costs one put and one wake-up
+  per direction; ``bundle=False`` sends one sample per frame. Both are always received.
+* Receive: zenoh calls our callback on its own thread; it appends the frames to a deque and
+  writes one byte to a pipe; ``recv(timeout)`` takes from the deque and, when it is empty, waits
+  in ``select`` on the pipe (interruptible, bounded). Measured here (bench/bench_zenoh.py floors):
+  a callback + pipe costs ~130 µs a round trip, a pump thread + queue ~150 µs, zenoh's FIFO read in
+  the main thread ~105 µs but it cannot time out. On overflow (``queue_capacity``) the oldest frame
+  is discarded and counted in ``counters.dropped`` (zenoh's FifoChannel would block the network
+  thread instead, RingChannel would drop without telling).
 * Liveliness: each transport declares ``fjr/<robot>/alive/<role>`` and watches
   ``fjr/<robot>/alive/*``; :meth:`ZenohTransport.peer_alive` and
   :meth:`ZenohTransport.wait_for_peer` answer from that.
@@ -21,9 +26,11 @@
 
 from __future__ import annotations
 
+import collections
 import json
 import logging
-import queue
+import os
+import select
 import threading
 import time
 from collections.abc import Callable, Iterable, Sequence
@@ -32,9 +39,18 @@ from typing import Any
 import zenoh
 
 from bridge.transport.base import Transport
-from bridge.transport.errors import TransportError
-from bridge.transport.frame import Frame
-from bridge.transport.keymap import HexKeyMap, KeyMap, alive_key, check_segment, frames_key_expr
+from bridge.transport.bundle import pack_bundle, unpack_bundle
+from bridge.transport.errors import FrameError, TransportError
+from bridge.transport.frame import Frame, checked_frame
+from bridge.transport.keymap import (
+    HexKeyMap,
+    KeyMap,
+    alive_key,
+    bundle_key,
+    bundle_prefix,
+    check_segment,
+    frames_key_expr,
+)
 from bridge.transport.zenoh_config import zenoh_config_inserts
 
 FLAG_FD = 0x01
@@ -57,12 +73,6 @@ PeerCallback = Callable[[str, bool], None]
 
 log = logging.getLogger(__name__)
 
-_CLOSED = object()
-#: zenoh-side FIFO between the network thread and our pump; the pump empties it at once,
-#: so our own queue (queue_capacity) is the bound that matters.
-PUMP_FIFO_CAPACITY = 256  # sentinel that wakes a blocked recv() on close
-
-
 class ZenohTransport(Transport):
     """A Zenoh session as a :class:`Transport`.
 
@@ -75,6 +85,7 @@ class ZenohTransport(Transport):
         (50 ms doubling to 500 ms), so it may start before its listener.
     :param receive_ids: subscribe only to these ids' keys (default: all of ``fjr/<robot>/**``).
     :param queue_capacity: receive queue bound; overflow drops the oldest frame.
+    :param bundle: :meth:`send_many` puts one bundle sample (default True); False: one per frame.
     :param congestion_control: ``"block"`` (default) or ``"drop"``.
     :param express: send without batching (default True).
     :param priority: zenoh priority name (default ``"real_time"``).
@@ -98,6 +109,7 @@ class ZenohTransport(Transport):
         connect: Sequence[str] | str | None = None,
         receive_ids: Iterable[int] | None = None,
         queue_capacity: int = 4096,
+        bundle: bool = True,
         congestion_control: str = "block",
         express: bool = True,
         priority: str = "real_time",
@@ -146,12 +158,16 @@ class ZenohTransport(Transport):
         self._priority = PRIORITIES[priority]
         self._express = express
         self._capacity = queue_capacity
-        # queue.Queue, not SimpleQueue: on CPython 3.11/3.12 SimpleQueue.get(timeout) can block for
-        # ever when its deadline passes inside the call (a signal handler that runs past it, or a
-        # preemption at the wrong moment: the remaining time goes negative, and negative means
-        # "wait for ever"). The drive's 1 kHz loop calls recv with sub-millisecond timeouts
-        # thousands of times a second, and hung in it (tests/test_transport_zenoh.py reproduces it).
-        self._queue: queue.Queue[Any] = queue.Queue()
+        # Frames received, oldest first: appended by zenoh's callback thread, taken by recv().
+        # deque append/popleft are atomic; the pipe wakes a recv() waiting in select (no timed
+        # wait on a queue: SimpleQueue.get(timeout) on CPython 3.11/3.12 could block for ever).
+        self._frames: collections.deque[Frame] = collections.deque()
+        self._wake_r, self._wake_w = os.pipe()
+        os.set_blocking(self._wake_r, False)
+        os.set_blocking(self._wake_w, False)  # a full pipe already holds a wake-up: never block zenoh
+        self._bundle = bool(bundle)
+        self._bundle_publisher: zenoh.Publisher | None = None
+        self._bundle_prefix = bundle_prefix(self.robot)
         self._publishers: dict[int, zenoh.Publisher] = {}
         self._peers: dict[str, int] = {}
         self._peers_changed = threading.Condition()
@@ -172,23 +188,14 @@ class ZenohTransport(Transport):
                 f" connect={inserts['connect/endpoints']}) could not open: {error}"
             ) from error
         try:
-            # One wildcard subscription drained by one pump thread; the receive filter is applied
-            # here. Measured: one subscriber per key (one thread each) made every frame of a cycle
-            # cost a thread hand-off, ~4x the round trip of a lockstep cycle.
+            # One wildcard subscription with a callback (no pump thread): a frame's only thread
+            # hand-off is zenoh's thread → the thread in recv(). The receive filter is applied here.
             self._accepted = None if receive_ids is None else frozenset(receive_ids)
-            key = frames_key_expr(self.robot)
             self._subscribers = [
                 self.session.declare_subscriber(
-                    key, zenoh.handlers.FifoChannel(PUMP_FIFO_CAPACITY), allowed_origin=zenoh.Locality.REMOTE
+                    frames_key_expr(self.robot), self._on_sample, allowed_origin=zenoh.Locality.REMOTE
                 )
             ]
-            self._pumps = [
-                threading.Thread(
-                    target=self._pump, args=(self._subscribers[0],), name=f"fjr-zenoh-rx-{key}", daemon=True
-                )
-            ]
-            for pump in self._pumps:
-                pump.start()
             liveliness = self.session.liveliness()
             self._liveliness_subscriber = liveliness.declare_subscriber(
                 alive_key(self.robot, "*"), self._on_liveliness, history=True
@@ -196,6 +203,8 @@ class ZenohTransport(Transport):
             self._token = liveliness.declare_token(alive_key(self.robot, self.role))
         except Exception as error:
             self.session.close()
+            os.close(self._wake_r)
+            os.close(self._wake_w)
             raise TransportError(
                 f"zenoh declarations for {self.robot}/{self.role} failed: {error}"
             ) from error
@@ -227,52 +236,90 @@ class ZenohTransport(Transport):
         except Exception as error:
             raise TransportError(f"zenoh put for id 0x{frame.arbitration_id:X} failed: {error}") from error
 
-    def _pump(self, subscriber: zenoh.Subscriber) -> None:
-        """Move samples from zenoh's FIFO into our bounded queue until the subscriber is undeclared."""
+    def _send_many(self, frames: Sequence[Frame]) -> None:
+        if not self._bundle or len(frames) == 1:
+            for frame in frames:
+                self._send(frame)
+            return
         try:
-            for sample in subscriber:
-                self._on_sample(sample)
-        except Exception:  # the pump must end quietly when the session goes away
-            if not self._closed:
-                log.exception("zenoh receive pump stopped")
+            if self._bundle_publisher is None:
+                self._bundle_publisher = self.session.declare_publisher(
+                    bundle_key(self.robot, self.role),
+                    congestion_control=self._congestion_control,
+                    priority=self._priority,
+                    express=self._express,
+                    allowed_destination=zenoh.Locality.REMOTE,
+                )
+            self._bundle_publisher.put(pack_bundle(frames))
+        except Exception as error:
+            raise TransportError(f"zenoh put of a {len(frames)}-frame bundle failed: {error}") from error
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
+        """zenoh's callback (its thread): frames of the sample into the deque, then wake recv()."""
         arrival = time.monotonic()
         if sample.kind != zenoh.SampleKind.PUT:
             return
+        key = str(sample.key_expr)
         try:
-            arbitration_id = self.key_map.arbitration_id_for(str(sample.key_expr))
-            if self._accepted is not None and arbitration_id not in self._accepted:
-                return
-            attachment = sample.attachment
-            flags = attachment.to_bytes()[0] if attachment is not None else 0
-            frame = Frame(
-                arbitration_id=arbitration_id,
-                data=sample.payload.to_bytes(),
-                is_fd=bool(flags & FLAG_FD),
-                is_extended_id=bool(flags & FLAG_EXTENDED),
-                timestamp=arrival,
-            )
-        except (KeyError, ValueError, IndexError):
+            if key.startswith(self._bundle_prefix):
+                frames = unpack_bundle(sample.payload.to_bytes(), arrival)
+            else:
+                arbitration_id = self.key_map.arbitration_id_for(key)
+                attachment = sample.attachment
+                flags = attachment.to_bytes()[0] if attachment is not None else 0
+                frames = [
+                    checked_frame(
+                        arbitration_id,
+                        sample.payload.to_bytes(),
+                        bool(flags & FLAG_FD),
+                        bool(flags & FLAG_EXTENDED),
+                        arrival,
+                    )
+                ]
+        except (KeyError, ValueError, IndexError, FrameError):
             self.unmapped += 1
             return
-        if self._queue.qsize() >= self._capacity:
-            try:
-                self._queue.get_nowait()
-                self._dropped += 1
-            except queue.Empty:
-                pass
-        self._queue.put(frame)
+        accepted, queued = self._accepted, self._frames
+        for frame in frames:
+            if accepted is not None and frame.arbitration_id not in accepted:
+                continue
+            if len(queued) >= self._capacity:
+                try:
+                    queued.popleft()
+                    self._dropped += 1
+                except IndexError:
+                    pass
+            queued.append(frame)
+        try:  # noqa: SIM105 (hot path: try costs nothing, contextlib.suppress ~1 µs)
+            os.write(self._wake_w, b"\0")
+        except (BlockingIOError, OSError):  # full: a wake-up is pending; closed: nobody waits
+            pass
 
     def _recv(self, timeout: float | None) -> Frame | None:
-        try:
-            item = self._queue.get(timeout=timeout) if timeout != 0 else self._queue.get_nowait()
-        except queue.Empty:
+        queued = self._frames
+        if queued:
+            return queued.popleft()
+        if timeout == 0:
             return None
-        if item is _CLOSED:
-            self._queue.put(_CLOSED)
-            return None
-        return item
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            wait = None if deadline is None else deadline - time.monotonic()
+            if wait is not None and wait <= 0:
+                return queued.popleft() if queued else None
+            # select: bounded, and a signal interrupts it (its handler runs, then we come back).
+            try:
+                ready, _, _ = select.select([self._wake_r], [], [], wait)
+            except (OSError, ValueError):  # closed by another thread meanwhile
+                return None
+            if ready:
+                try:  # noqa: SIM105 (hot path)
+                    os.read(self._wake_r, 4096)
+                except (BlockingIOError, OSError):
+                    pass
+            if queued:
+                return queued.popleft()
+            if self._closed:
+                return None
 
     @property
     def route(self) -> str:
@@ -330,11 +377,12 @@ class ZenohTransport(Transport):
             self._token.undeclare()
             for publisher in self._publishers.values():
                 publisher.undeclare()
+            if self._bundle_publisher is not None:
+                self._bundle_publisher.undeclare()
             for subscriber in self._subscribers:
                 subscriber.undeclare()
             self._liveliness_subscriber.undeclare()
         finally:
             self.session.close()
-            self._queue.put(_CLOSED)
-            for pump in self._pumps:
-                pump.join(timeout=1.0)
+            os.close(self._wake_w)
+            os.close(self._wake_r)
