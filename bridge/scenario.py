@@ -145,6 +145,27 @@ class TimingSpec(_Strict):
     abort_after_lost_ms: PositiveFloat = Field(
         100.0, description="simulated time without any valid command after which the drive ends the run"
     )
+    wait: Literal["auto", "block", "spin", "hybrid"] = Field(
+        "auto",
+        description="how a host waits for frames and release times: block in the kernel, spin, or "
+        "hybrid (block until spin_margin_us before the expected event, then spin); auto: hybrid in "
+        "realtime over python-can, block otherwise (docs/performance.md)",
+    )
+    spin_margin_us: Annotated[float, Field(gt=0, le=5000)] | None = Field(
+        None, description="hybrid: how long before the expected event to start spinning; default: "
+        "measured at start (a 1 ms sleep's wake-up lateness, p99, plus 50 us)",
+    )
+    sched_fifo_priority: Annotated[int, Field(ge=0, le=99)] = Field(
+        50, description="realtime: SCHED_FIFO priority of each host's loop thread when the OS permits "
+        "it (never required; 0: off)"
+    )
+    cpu_affinity: bool = Field(
+        True, description="realtime: drive on the first CPU, controller on the last (when there are 2+)"
+    )
+    lock_memory: bool = Field(
+        False, description="realtime: mlockall(MCL_CURRENT|MCL_FUTURE) when the OS permits it; off by "
+        "default: measured here, it stalls the hosts for milliseconds and trips the watchdogs",
+    )
 
     @property
     def n_steps(self) -> int:

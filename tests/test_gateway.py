@@ -196,7 +196,7 @@ def test_a_cycle_on_can_travels_as_one_bundle_up_to_its_sync(
 ) -> None:
     ctrl, gw_zenoh, gw_can, drives = bench
     # Count the samples on the wire with a zenoh session of its own (not our transport).
-    import zenoh  # noqa: PLC0415 (only this test looks at raw samples)
+    import zenoh
 
     config = zenoh.Config()
     config.insert_json5("scouting/multicast/enabled", "false")

@@ -38,17 +38,24 @@ def _lossy_controller_bus(monkeypatch: pytest.MonkeyPatch, first: int, last: int
     def open_lossy(scenario, role, **extra):
         transport = open_for_role(scenario, role, **extra)
         if role == ROLE_CONTROLLER:
-            send = transport.send
+            send, send_many = transport.send, transport.send_many
             count = [0]
 
-            def lossy_send(frame):
+            def kept(frame):
                 if frame.arbitration_id in command_ids:
                     count[0] += 1
                     if first <= count[0] - 1 <= last:
-                        return None
-                return send(frame)
+                        return False
+                return True
+
+            def lossy_send(frame):
+                return send(frame) if kept(frame) else None
+
+            def lossy_send_many(frames):
+                return send_many([frame for frame in frames if kept(frame)])
 
             transport.send = lossy_send
+            transport.send_many = lossy_send_many
         return transport
 
     monkeypatch.setattr(run, "open_for_role", open_lossy)

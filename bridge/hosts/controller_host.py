@@ -13,7 +13,8 @@ from typing import Any
 
 from bridge.cycle.assembly import make_controller_side
 from bridge.cycle.controller_side import ControllerSide
-from bridge.hosts.options import HostOptions, realtime_section
+from bridge.hosts.options import HostOptions
+from bridge.hosts.pacing import Pacer, realtime_section, resolved_policy, spin_margin_s
 from bridge.hosts.report import (
     EXIT_CONFIG,
     EXIT_CONTROLLER,
@@ -23,6 +24,7 @@ from bridge.hosts.report import (
     finish_report,
     recorded_ending,
 )
+from bridge.protocol import layout
 from bridge.results.metrics import percentiles
 from bridge.results.spool import Spool
 from bridge.scenario import Scenario, ScenarioError
@@ -33,6 +35,7 @@ from controller import ControllerError, ControllerInputError
 CONFIG_RESEND_S = 0.5
 #: Receive poll while waiting: bounds how late a stop request or a vanished peer is noticed.
 POLL_S = 0.1
+SYNC_ID = layout.SYNC.arbitration_id(0)
 
 
 def run_controller_host(scenario: Scenario, transport: Transport, options: HostOptions) -> int:
@@ -53,8 +56,18 @@ def run_controller_host(scenario: Scenario, transport: Transport, options: HostO
             spool = Spool(idle=timing.mode == "realtime")
             side.record.stream_to(out_dir / "controller.csv", spool)
             try:
-                with realtime_section(timing.mode == "realtime", options.fifo_priority):
-                    _serve(side, transport, scenario, options)
+                policy = resolved_policy(timing, transport.kind)
+                margin, source = spin_margin_s(timing) if policy == "hybrid" else (0.0, "")
+                pacer = Pacer(transport, policy, margin)
+                result["timing"] = {"wait": policy}
+                if policy == "hybrid":
+                    result["timing"].update(spin_margin_us=margin * 1e6, spin_margin_source=source)
+                realtime = timing.mode == "realtime"
+                section = realtime_section(realtime, timing, "controller", options.fifo_priority, policy)
+                with section as rt_info:
+                    result["timing"].update(rt_info)
+                    _serve(side, pacer, scenario, options)
+                result["timing"]["spins"] = pacer.spins
             except (FloatingPointError, ControllerInputError) as exc:
                 raise HostAbortError(EXIT_CONTROLLER, str(exc)) from None
             ending.complete()
@@ -72,8 +85,11 @@ def run_controller_host(scenario: Scenario, transport: Transport, options: HostO
     return ending.code
 
 
-def _serve(side: ControllerSide, transport: Transport, scenario: Scenario, options: HostOptions) -> None:
+def _serve(side: ControllerSide, pacer: Pacer, scenario: Scenario, options: HostOptions) -> None:
+    transport = pacer.transport
     timing = scenario.timing
+    dt = timing.step_s
+    expected_sync: float | None = None  # when the next Sync should arrive (hybrid waits spin then)
     n_steps = timing.n_steps
     idle_s = max(5.0, 20 * timing.lockstep_timeout_ms / 1000.0)
     monotonic = time.monotonic
@@ -100,7 +116,7 @@ def _serve(side: ControllerSide, transport: Transport, scenario: Scenario, optio
                 )
             transport.send_many(side.startup_frames())
             last_config = now
-        frame = transport.recv(POLL_S)
+        frame = pacer.recv_around(expected_sync, POLL_S)
         if frame is None:
             if options.stopped:  # told to stop: that, not what follows from the others stopping too
                 raise HostAbortError(options.interrupt_code, options.interrupt_reason())
@@ -114,5 +130,7 @@ def _serve(side: ControllerSide, transport: Transport, scenario: Scenario, optio
             continue
         last_frame = frame.timestamp or monotonic()
         replies = side.on_frame(frame, last_frame)
+        if frame.arbitration_id == SYNC_ID:
+            expected_sync = last_frame + dt
         if replies:
             transport.send_many(replies)  # one cycle's commands: one bundle on Zenoh

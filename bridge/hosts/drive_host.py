@@ -17,7 +17,8 @@ from typing import Any
 from bridge.cycle.assembly import make_drive_side, make_plant, plant_setup
 from bridge.cycle.drive_side import DriveSide
 from bridge.cycle.plant import PlantError, PlantStepError
-from bridge.hosts.options import HostOptions, open_bus_log, realtime_section
+from bridge.hosts.options import HostOptions, open_bus_log
+from bridge.hosts.pacing import Pacer, realtime_section, resolved_policy, spin_margin_s
 from bridge.hosts.report import (
     EXIT_CONFIG,
     EXIT_DRIVE_FAULT,
@@ -96,13 +97,16 @@ def run_drive_host(scenario: Scenario, transport: Transport, options: HostOption
                 recorder = open_bus_log(transport, out_dir, spool)
             _wait_for_configuration(drive, transport, timing.startup_timeout_s, options)
             abort_cycles = max(1, round(timing.abort_after_lost_ms / 1000.0 / timing.step_s))
+            pacer = _pacer(transport, timing, loop_timing)
             try:
                 if timing.mode == "lockstep":
-                    _drive_lockstep(drive, transport, abort_cycles, options, timing, loop_timing)
+                    _drive_lockstep(drive, pacer, abort_cycles, options, timing, loop_timing)
                 else:
-                    with realtime_section(True, options.fifo_priority) as rt_info:
-                        loop_timing.extra = rt_info
-                        _drive_realtime(drive, transport, abort_cycles, options, loop_timing, timing.n_steps)
+                    section = realtime_section(True, timing, "drive", options.fifo_priority, pacer.policy)
+                    with section as rt_info:
+                        loop_timing.extra.update(rt_info)
+                        _drive_realtime(drive, pacer, abort_cycles, options, loop_timing, timing.n_steps)
+                loop_timing.extra["spins"] = pacer.spins
             except (PlantStepError, FrameError) as exc:  # the FMU failed, or left the wire's range
                 raise HostAbortError(EXIT_PLANT, str(exc)) from None
             problems = drive.health.problems()
@@ -130,6 +134,16 @@ def run_drive_host(scenario: Scenario, transport: Transport, options: HostOption
         result["timing"] = loop_timing.as_dict()
         finish_report(out_dir / "drive.json", result, transport, ending)
     return ending.code
+
+
+def _pacer(transport: Transport, timing: Any, loop_timing: LoopTiming) -> Pacer:
+    policy = resolved_policy(timing, transport.kind)
+    margin, source = spin_margin_s(timing) if policy == "hybrid" else (0.0, "")
+    loop_timing.extra["wait"] = policy
+    if policy == "hybrid":
+        loop_timing.extra["spin_margin_us"] = margin * 1e6
+        loop_timing.extra["spin_margin_source"] = source
+    return Pacer(transport, policy, margin)
 
 
 def _wait_for_configuration(
@@ -169,12 +183,13 @@ def _first_trip(drive: DriveSide) -> str:
 
 def _drive_lockstep(
     drive: DriveSide,
-    transport: Transport,
+    pacer: Pacer,
     abort_cycles: int,
     options: HostOptions,
     timing: Any,
     loop_timing: LoopTiming,
 ) -> None:
+    transport = pacer.transport
     timeout_s = timing.lockstep_timeout_ms / 1000.0
     n_steps = timing.n_steps
     monotonic = time.monotonic
@@ -190,11 +205,7 @@ def _drive_lockstep(
         controller_vanished = transport.peer_alive("controller") is False
         deadline = now + (0.0 if controller_vanished else timeout_s)
         while not drive.commands_complete:
-            remaining = deadline - monotonic()
-            if remaining <= 0:
-                loop_timing.lockstep_timeouts += 1
-                break
-            frame = transport.recv(remaining)
+            frame = pacer.recv_until(deadline)
             if frame is None:
                 loop_timing.lockstep_timeouts += 1
                 break
@@ -221,13 +232,14 @@ def _drive_lockstep(
 
 def _drive_realtime(
     drive: DriveSide,
-    transport: Transport,
+    pacer: Pacer,
     abort_cycles: int,
     options: HostOptions,
     loop_timing: LoopTiming,
     n_steps: int,
 ) -> None:
     """Wall-clock paced: cycle k starts at t0 + k·dt (absolute schedule: no drift accumulates)."""
+    transport = pacer.transport
     monotonic = time.monotonic
     dt = drive.dt
     lateness_us = loop_timing.release_lateness_us
@@ -240,15 +252,10 @@ def _drive_realtime(
             raise HostAbortError(options.interrupt_code, options.interrupt_reason(f"at cycle {k}"))
         release = t0 + k * dt
         # Wait for the release time, handling frames that arrive meanwhile.
-        while True:
-            remaining = release - monotonic()
-            if remaining <= 0:
-                break
-            frame = transport.recv(remaining)
-            if frame is not None:
-                replies = drive.on_frame(frame, frame.timestamp or monotonic(), False)
-                if replies:
-                    transport.send_many(replies)
+        while (frame := pacer.recv_until(release)) is not None:
+            replies = drive.on_frame(frame, frame.timestamp or monotonic(), False)
+            if replies:
+                transport.send_many(replies)
         start = monotonic()
         if k > 0:
             drive.finish_cycle(start, False)  # apply the latest valid command over [t_{k-1}, t_k]
@@ -271,10 +278,8 @@ def _drive_realtime(
             last_progress = start
     # The last cycle's commands: collect until its period ends, then step it.
     end = t0 + n_steps * dt
-    while (remaining := end - monotonic()) > 0:
-        frame = transport.recv(remaining)
-        if frame is not None:
-            drive.on_frame(frame, frame.timestamp or monotonic(), False)
+    while (frame := pacer.recv_until(end)) is not None:
+        drive.on_frame(frame, frame.timestamp or monotonic(), False)
     drive.finish_cycle(monotonic(), False)
     if options.progress is not None:
         options.progress(n_steps, n_steps)

@@ -132,6 +132,7 @@ def merge_results(
         "feedback_age_us": ctrl.get("feedback_age_us", percentiles([])),
         "deadline_misses": timing.get("deadline_misses", 0),
         "timing": timing,
+        "controller_timing": ctrl.get("timing", {}),
         "real_time_factor": timing.get("real_time_factor"),
         "bus_load_percent": None,
         "bus_load": None,

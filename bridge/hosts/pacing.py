@@ -1,0 +1,217 @@
+"""How a host waits (``timing.wait``) and what it asks of the OS for real time.
+
+These machines pay tens of µs to wake a blocked process (docs/performance.md): a frame or a release
+time waited for in the kernel is seen that much late. ``spin`` polls the transport instead (no
+wake-up, one core busy); ``hybrid`` blocks until ``spin_margin`` before the expected event, then
+spins — the wake-up is paid while there is still time. Each policy gives the same lockstep result:
+only *when* a frame is seen changes, never which.
+
+The realtime section: GC frozen and off; SCHED_FIFO, CPU affinity and mlockall when the OS permits
+(root here), never required — each one asked for in the scenario and reported in the host's JSON.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import ctypes.util
+import gc
+import os
+import sys
+import time
+from collections.abc import Iterator
+from typing import Any
+
+from bridge.scenario import TimingSpec
+from bridge.transport import Frame, Transport
+
+#: The margin never goes below this (the wake-up itself) nor above a third of the period.
+MIN_SPIN_MARGIN_S = 50e-6
+#: Added to the measured p99 wake-up lateness: the transport's own return path after the wake-up.
+MARGIN_SLACK_S = 50e-6
+#: While a host spins, another thread of it (zenoh's callback) that wants the GIL gets it within this
+#: long (CPython's default is 5 ms, which would hold a received frame back that long).
+SPIN_SWITCH_INTERVAL_S = 50e-6
+_MCL_CURRENT, _MCL_FUTURE = 1, 2
+
+
+def resolved_policy(timing: TimingSpec, transport_kind: str) -> str:
+    """``auto`` → ``hybrid`` in realtime over python-can, else ``block``.
+
+    Measured (docs/performance.md): over udp_multicast hybrid takes the drive's release lateness
+    from ~20 µs to ~2 µs and the command latency p99 from ~500 to ~460 µs. Over Zenoh it costs
+    ~90 µs of latency instead: frames arrive on zenoh's thread, which must take the GIL from the
+    spinning loop, and the spinning takes CPU from zenoh's threads on a 2-core machine.
+    """
+    if timing.wait != "auto":
+        return timing.wait
+    return "hybrid" if timing.mode == "realtime" and transport_kind != "zenoh" else "block"
+
+
+def wake_lateness_s(samples: int = 200, sleep_s: float = 0.0005) -> list[float]:
+    """How late a short sleep returns on this machine now, sorted (seconds; ~0.1 s to measure)."""
+    late = []
+    monotonic, sleep = time.monotonic, time.sleep
+    for _ in range(samples):
+        start = monotonic()
+        sleep(sleep_s)
+        late.append(monotonic() - start - sleep_s)
+    return sorted(late)
+
+
+def spin_margin_s(timing: TimingSpec) -> tuple[float, str]:
+    """The hybrid margin and where it came from (the scenario, or measured now)."""
+    if timing.spin_margin_us is not None:
+        return timing.spin_margin_us * 1e-6, "scenario"
+    late = wake_lateness_s()
+    p99 = late[min(len(late) - 1, int(0.99 * len(late)))]
+    margin = min(max(MIN_SPIN_MARGIN_S, p99 + MARGIN_SLACK_S), timing.step_s / 3)
+    return margin, f"measured (sleep wake-up p99 {p99 * 1e6:.0f} us + {MARGIN_SLACK_S * 1e6:.0f} us)"
+
+
+class Pacer:
+    """A transport's ``recv`` under a wait policy.
+
+    :param policy: ``block``, ``spin`` or ``hybrid``.
+    :param margin_s: hybrid: how long before the expected event spinning starts.
+    """
+
+    def __init__(self, transport: Transport, policy: str, margin_s: float = 0.0) -> None:
+        if policy not in ("block", "spin", "hybrid"):
+            raise ValueError(f"wait policy must be block, spin or hybrid, got {policy!r}")
+        self.transport = transport
+        self.policy = policy
+        self.margin_s = margin_s
+        self.spins = 0  # polls that found nothing (the CPU the policy costs, in turns)
+
+    def recv_until(self, deadline: float) -> Frame | None:
+        """The next frame that arrives before ``deadline`` (monotonic s), else None at the deadline."""
+        recv, monotonic = self.transport.recv, time.monotonic
+        policy, margin = self.policy, self.margin_s
+        while True:
+            remaining = deadline - monotonic()
+            if remaining <= 0:
+                return None
+            if policy == "block":
+                return recv(remaining)
+            if policy == "hybrid" and remaining > margin:
+                frame = recv(remaining - margin)
+            else:
+                frame = recv(0)
+                if frame is None:
+                    self.spins += 1
+                    continue
+            if frame is not None:
+                return frame
+
+    def recv_around(self, expected_at: float | None, timeout_s: float) -> Frame | None:
+        """The next frame within ``timeout_s``; one is expected at ``expected_at`` (None: unknown).
+
+        hybrid: blocks until ``margin`` before ``expected_at``, spins until ``margin`` after it, then
+        blocks again; block (or nothing expected) simply blocks.
+        """
+        recv, monotonic = self.transport.recv, time.monotonic
+        now = monotonic()
+        deadline = now + timeout_s
+        if self.policy == "block" or (expected_at is None and self.policy == "hybrid"):
+            return recv(timeout_s)
+        if self.policy == "spin":
+            spin_from, spin_to = now, deadline
+        else:
+            spin_from, spin_to = expected_at - self.margin_s, expected_at + self.margin_s  # type: ignore[operator]
+        while now < deadline:
+            if now < spin_from:
+                frame = recv(min(spin_from, deadline) - now)
+            elif now < spin_to:
+                frame = recv(0)
+                if frame is None:
+                    self.spins += 1
+            else:
+                return recv(deadline - now)
+            if frame is not None:
+                return frame
+            now = monotonic()
+        return None
+
+
+def _mlockall() -> str | None:
+    """mlockall(MCL_CURRENT | MCL_FUTURE) through libc (Python's os has no binding); None if done."""
+    name = ctypes.util.find_library("c")
+    if name is None:
+        return "libc not found"
+    libc = ctypes.CDLL(name, use_errno=True)
+    if libc.mlockall(_MCL_CURRENT | _MCL_FUTURE) != 0:
+        return os.strerror(ctypes.get_errno())
+    return None
+
+
+def _munlockall() -> None:
+    name = ctypes.util.find_library("c")
+    if name is not None:
+        ctypes.CDLL(name).munlockall()
+
+
+@contextlib.contextmanager
+def realtime_section(
+    enabled: bool,
+    timing: TimingSpec | None = None,
+    role: str = "drive",
+    fifo_priority: int | None = None,
+    policy: str = "block",
+) -> Iterator[dict[str, Any]]:
+    """For the paced loop: GC off, and as the scenario asks and the OS permits, SCHED_FIFO, one CPU
+    per host and locked memory. What was done (or why not) is returned for the host's report.
+
+    ``fifo_priority`` (the hosts' ``--sched-fifo``) overrides ``timing.sched_fifo_priority``;
+    ``policy`` is the host's wait policy (spinning ones get a short GIL switch interval).
+    """
+    info: dict[str, Any] = {"gc_disabled": enabled, "sched_fifo": False}
+    restore: list[Any] = []
+    if enabled:
+        gc.collect()
+        gc.freeze()  # objects from start-up are never scanned again
+        gc.disable()
+        priority = fifo_priority
+        if priority is None:
+            priority = timing.sched_fifo_priority if timing is not None else 0
+        if priority and hasattr(os, "sched_setscheduler"):
+            try:
+                old = (os.sched_getscheduler(0), os.sched_getparam(0))
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+                info["sched_fifo"] = True
+                info["sched_fifo_priority"] = priority
+                restore.append(lambda: os.sched_setscheduler(0, old[0], old[1]))
+            except OSError as exc:
+                info["sched_fifo_error"] = str(exc)
+        if timing is not None and timing.cpu_affinity and hasattr(os, "sched_setaffinity"):
+            cpus = sorted(os.sched_getaffinity(0))
+            if len(cpus) >= 2:
+                # This thread only (Linux affinity is per thread): zenoh's threads stay free to run
+                # on either CPU, so a spinning loop never sits on the CPU its frames come through.
+                cpu = cpus[0] if role == "drive" else cpus[-1]
+                try:
+                    os.sched_setaffinity(0, {cpu})
+                    info["cpu"] = cpu
+                    restore.append(lambda: os.sched_setaffinity(0, cpus))
+                except OSError as exc:
+                    info["cpu_affinity_error"] = str(exc)
+        if timing is not None and timing.lock_memory:
+            error = _mlockall()
+            info["memory_locked"] = error is None
+            if error is not None:
+                info["memory_lock_error"] = error
+            else:
+                restore.append(_munlockall)
+        if timing is not None and policy != "block":
+            old_interval = sys.getswitchinterval()
+            sys.setswitchinterval(SPIN_SWITCH_INTERVAL_S)
+            restore.append(lambda: sys.setswitchinterval(old_interval))
+    try:
+        yield info
+    finally:
+        if enabled:
+            for undo in reversed(restore):
+                with contextlib.suppress(OSError):
+                    undo()
+            gc.enable()
+            gc.unfreeze()

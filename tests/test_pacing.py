@@ -1,0 +1,96 @@
+"""Wait policies (bridge.hosts.pacing): every policy gives the same lockstep result as the in-process
+loop (only when a frame is seen changes, never which), the pacer's waits end on time with a real
+transport, and the realtime section reports what it was and was not allowed to do."""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+
+import pytest
+from bridge_util import assert_equals_in_process, paper
+
+from bridge.hosts.pacing import Pacer, realtime_section, resolved_policy, spin_margin_s
+from bridge.run import run_scenario
+from bridge.transport import Frame, open_transport
+
+
+@pytest.mark.parametrize("wait", ["block", "spin", "hybrid"])
+def test_each_wait_policy_gives_the_in_process_result_over_zenoh_processes(wait: str, tmp_path: Path) -> None:
+    scenario = paper(0.5, **{"timing.wait": wait, "timing.spin_margin_us": 200.0})
+    outcome = run_scenario(scenario, tmp_path, show_progress=False)
+    assert outcome.exit_code == 0, outcome.message
+    assert_equals_in_process(tmp_path, scenario)
+    assert outcome.summary["timing"]["wait"] == wait
+    assert outcome.summary["controller_timing"]["wait"] == wait
+
+
+def test_hybrid_over_a_virtual_bus_in_threads_equals_the_in_process_loop(tmp_path: Path) -> None:
+    overrides = {"transport.kind": "virtual", "timing.wait": "hybrid", "timing.spin_margin_us": 100.0}
+    scenario = paper(0.3, **overrides)
+    outcome = run_scenario(scenario, tmp_path, show_progress=False)
+    assert outcome.exit_code == 0, outcome.message
+    assert_equals_in_process(tmp_path, scenario)
+
+
+def test_auto_is_block_in_lockstep_and_over_zenoh_and_hybrid_in_realtime_over_can() -> None:
+    lockstep = paper(1.0).timing
+    realtime = paper(1.0, **{"timing.mode": "realtime"}).timing
+    assert resolved_policy(lockstep, "udp_multicast") == "block"
+    assert resolved_policy(realtime, "zenoh") == "block"
+    assert resolved_policy(realtime, "udp_multicast") == "hybrid"
+    assert resolved_policy(paper(1.0, **{"timing.wait": "spin"}).timing, "zenoh") == "spin"
+
+
+def test_the_margin_is_measured_and_bounded_by_a_third_of_the_period() -> None:
+    margin, source = spin_margin_s(paper(1.0).timing)
+    assert 50e-6 <= margin <= 0.001 / 3
+    assert source.startswith("measured")
+    given = paper(1.0, **{"timing.spin_margin_us": 120.0}).timing
+    assert spin_margin_s(given) == (pytest.approx(120e-6), "scenario")
+
+
+@pytest.mark.parametrize("policy", ["block", "spin", "hybrid"])
+def test_recv_until_returns_the_frame_or_none_at_the_deadline(policy: str) -> None:
+    with open_transport("virtual", f"pace-{policy}") as a, open_transport("virtual", f"pace-{policy}") as b:
+        pacer = Pacer(b, policy, margin_s=0.002)
+        start = time.monotonic()
+        assert pacer.recv_until(start + 0.02) is None
+        waited = time.monotonic() - start
+        assert 0.02 <= waited < 0.5  # bounded; never early
+        a.send(Frame(0x101, b"\x01"))
+        assert pacer.recv_until(time.monotonic() + 1.0) == Frame(0x101, b"\x01")
+        assert pacer.recv_around(time.monotonic() + 0.005, 0.03) is None
+        a.send(Frame(0x102, b"\x02"))
+        assert pacer.recv_around(time.monotonic(), 1.0) == Frame(0x102, b"\x02")
+    if policy == "block":
+        assert pacer.spins == 0
+    else:
+        assert pacer.spins > 0
+
+
+def test_pacer_refuses_an_unknown_policy() -> None:
+    bus = open_transport("virtual", "pace-bad")
+    try:
+        with pytest.raises(ValueError, match="block, spin or hybrid"):
+            Pacer(bus, "busy")
+    finally:
+        bus.close()
+
+
+def test_realtime_section_reports_what_it_did_and_restores_the_thread() -> None:
+    timing = paper(1.0, **{"timing.mode": "realtime", "timing.sched_fifo_priority": 10}).timing
+    before_affinity = os.sched_getaffinity(0)
+    before_policy = os.sched_getscheduler(0)
+    with realtime_section(True, timing, "controller") as info:
+        assert info["gc_disabled"] is True
+        if os.geteuid() == 0:
+            assert info["sched_fifo"] is True and info["sched_fifo_priority"] == 10
+            assert os.sched_getscheduler(0) == os.SCHED_FIFO
+        else:  # not permitted: said, never required
+            assert info["sched_fifo"] is False and "sched_fifo_error" in info
+        if len(before_affinity) >= 2:
+            assert os.sched_getaffinity(0) == {max(before_affinity)} == {info["cpu"]}
+    assert os.sched_getaffinity(0) == before_affinity
+    assert os.sched_getscheduler(0) == before_policy
