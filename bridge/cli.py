@@ -49,7 +49,8 @@ def _register_run(subparsers: argparse._SubParsersAction) -> None:
     )
     run.add_argument(
         "--transport",
-        help="'zenoh' or a python-can interface (socketcan, virtual, udp_multicast, …); overrides scenario",
+        help="'zenoh', a python-can interface (socketcan, virtual, udp_multicast, …), or 'inprocess' "
+        "(both sides in one loop of one process, lockstep, no bus: the fastest); overrides scenario",
     )
     run.add_argument("--channel", help="python-can channel, e.g. vcan0 (overrides the scenario)")
     run.add_argument("--mode", choices=("lockstep", "realtime"), help="timing mode (overrides the scenario)")

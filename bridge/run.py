@@ -30,6 +30,7 @@ from typing import Any
 from bridge.cycle.assembly import plant_setup
 from bridge.hosts.controller_host import run_controller_host
 from bridge.hosts.drive_host import run_drive_host
+from bridge.hosts.inprocess_host import run_inprocess
 from bridge.hosts.options import HostOptions
 from bridge.hosts.report import EXIT_INTERNAL, EXIT_INTERRUPTED, EXIT_MEANINGS, EXIT_RECORDS, EXIT_TERMINATED
 from bridge.hosts.wiring import ROLE_CONTROLLER, ROLE_DRIVE, open_for_role
@@ -39,6 +40,8 @@ from bridge.scenario import Scenario
 from bridge.transport import free_tcp_port
 
 GRACE_S = 10.0
+#: ``transport.kind`` of the one-process run (no transport at all).
+INPROCESS = "inprocess"
 #: The host processes, by their name in summary.json's ``processes``.
 CHILD_MODULES = {
     "drive_emulator": "bridge.hosts.drive_process",
@@ -181,6 +184,30 @@ def _run_threads(scenario: Scenario, out_dir: Path, progress: _Progress) -> dict
     if interrupted:
         result["interrupted"] = interrupted
     return result
+
+
+def _run_inprocess(scenario: Scenario, out_dir: Path, progress: _Progress) -> dict[str, Any]:
+    """Both sides in one loop of this process (``--transport inprocess``)."""
+    options = HostOptions(out_dir, threading.Event(), lambda k, n: progress.update(k), False)
+    previous: dict[int, Any] = {}
+
+    def on_signal(signum: int, _frame: Any) -> None:
+        # The loop ends at the next cycle with the files written (as a host does).
+        if options.stop_signal is None:
+            options.stop_signal = signum
+        options.stop.set()  # type: ignore[union-attr]
+
+    if threading.current_thread() is threading.main_thread():
+        for signum in (signal.SIGINT, signal.SIGTERM):
+            previous[signum] = signal.signal(signum, on_signal)
+    try:
+        processes = run_inprocess(scenario, options)
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+    if options.stop_signal is not None:
+        processes["interrupted"] = signal.Signals(options.stop_signal).name
+    return processes
 
 
 def _reader(stream: Any, lines: queue.Queue) -> None:
@@ -341,7 +368,9 @@ def run_scenario(scenario: Scenario, out_dir: Path, show_progress: bool = True) 
     previous_sigterm = signal.getsignal(signal.SIGTERM)
     try:
         with _sigterm_as_interrupt():
-            if scenario.transport.kind == "virtual":
+            if scenario.transport.kind == INPROCESS:
+                processes = _run_inprocess(scenario, out_dir, progress)
+            elif scenario.transport.kind == "virtual":
                 processes = _run_threads(scenario, out_dir, progress)
             else:
                 processes = _run_processes(scenario, scenario_file, out_dir, progress)

@@ -126,7 +126,9 @@ class ZenohSpec(_Strict):
 
 
 class TransportSpec(_Strict):
-    kind: str = Field("zenoh", description="'zenoh' or a python-can interface name")
+    kind: str = Field(
+        "zenoh", description="'zenoh', a python-can interface name, or 'inprocess' (one process, no bus)"
+    )
     channel: str | None = None
     bitrate: Annotated[int, Field(gt=0)] = 1_000_000
     data_bitrate: Annotated[int, Field(gt=0)] | None = None
@@ -213,6 +215,15 @@ class Scenario(_Strict):
     @property
     def n_joint(self) -> int:
         return len(self.drive.node_ids)
+
+    @model_validator(mode="after")
+    def _inprocess_is_lockstep(self) -> Scenario:
+        if self.transport.kind == "inprocess" and self.timing.mode != "lockstep":
+            raise ValueError(
+                "expected timing.mode = 'lockstep' with transport 'inprocess' (one process has no "
+                f"second side to pace against the clock), found {self.timing.mode!r}"
+            )
+        return self
 
     @model_validator(mode="after")
     def _joint_counts_agree(self) -> Scenario:

@@ -4,6 +4,7 @@ transport, and the realtime section reports what it was and was not allowed to d
 
 from __future__ import annotations
 
+import math
 import os
 import time
 from pathlib import Path
@@ -94,3 +95,28 @@ def test_realtime_section_reports_what_it_did_and_restores_the_thread() -> None:
             assert os.sched_getaffinity(0) == {max(before_affinity)} == {info["cpu"]}
     assert os.sched_getaffinity(0) == before_affinity
     assert os.sched_getscheduler(0) == before_policy
+
+
+@pytest.mark.parametrize("kind", ["zenoh", "inprocess"])
+def test_the_cycle_budget_is_in_summary_json_and_its_parts_add_up(kind: str, tmp_path: Path) -> None:
+    outcome = run_scenario(paper(0.5, **{"transport.kind": kind}), tmp_path, show_progress=False)
+    assert outcome.exit_code == 0, outcome.message
+    hosts = ["drive", "controller"] if kind == "zenoh" else ["drive"]
+    for host in hosts:
+        budget = outcome.summary["cycle_budget"][host]
+        assert budget["stride"] == 10
+        assert 40 <= budget["cycles_sampled"] <= 50  # every 10th of 500 cycles
+        parts = budget["parts_us"]
+        assert set(parts) == {"physics", "codec", "transport", "bookkeeping", "recording", "wait"}
+        # Parts are slices of each cycle's own wall time: they never exceed it.
+        assert budget["unattributed_us"]["min"] >= -1e-6
+        total = math.fsum(part["mean"] for part in parts.values()) + budget["unattributed_us"]["mean"]
+        assert total == pytest.approx(budget["wall_us"]["mean"], rel=1e-9)
+        cpu = budget["cpu_us"]["mean"]
+        assert cpu == pytest.approx(math.fsum(p["mean"] for n, p in parts.items() if n != "wait"), rel=1e-9)
+        assert parts["physics"]["p50"] > 0 and parts["codec"]["p50"] > 0
+    if kind == "zenoh":  # two processes wait for each other; one process never waits
+        assert outcome.summary["cycle_budget"]["drive"]["parts_us"]["wait"]["p50"] > 0
+    else:
+        assert outcome.summary["cycle_budget"]["drive"]["parts_us"]["wait"]["p50"] == 0
+        assert outcome.summary["cycle_budget"]["controller"] is None

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from bridge.cycle.drive_side import to_frames
-from bridge.cycle.stats import SideStats
+from bridge.cycle.stats import BOOKKEEPING, CODEC, PHYSICS, RECORDING, CycleBudget, SideStats
 from bridge.protocol import (
     SYNC_MODULUS,
     DriveCodec,
@@ -68,6 +68,7 @@ class ControllerSide:
         self.torque_limit_nm = torque_limit_nm
         self._index = {node: i for i, node in enumerate(node_ids)}
         self.stats = SideStats()
+        self.budget = CycleBudget()  # where the cycle time goes (measurement only)
         self.acknowledged: dict[int, float] = {}
         self.drive_state: dict[int, DriveState] = {}
         self.drive_fault: dict[int, FaultCode] = {}
@@ -120,17 +121,23 @@ class ControllerSide:
         return len(self.acknowledged) == self.n
 
     def on_frame(self, frame: Frame, now: float = 0.0) -> list[Frame]:
+        budget = self.budget
         try:
             message = self.codec.decode(frame.arbitration_id, frame.data)
         except FrameError as exc:
             self.stats.count_corrupted(frame.arbitration_id, exc)
+            budget.lap(CODEC)
             return []
+        budget.lap(CODEC)
         if isinstance(message, _FEEDBACK_TYPES):
             self._on_feedback(message, now)
+            budget.lap(BOOKKEEPING)
             if self._pending_cycle is not None:
                 return self._serve_pending(now)
         elif isinstance(message, Sync):
-            return self._on_sync(message, now)
+            commands = self._on_sync(message, now)
+            budget.lap(BOOKKEEPING)
+            return commands
         elif isinstance(message, DriveStatus):
             if message.node_id in self._index:
                 self.stats.streams["status"].received += 1
@@ -213,6 +220,7 @@ class ControllerSide:
             [encode(TorqueCommand(node, torques[i], True, counter)) for i, node in enumerate(self.node_ids)]
         )
         self.stats.streams["command"].sent += self.n
+        self.budget.lap(CODEC)
         return frames
 
     def compute(
@@ -225,8 +233,11 @@ class ControllerSide:
         self, k: int, measurement: Measurement, now: float = 0.0, feedback_age_us: float = 0.0
     ) -> list[float]:
         """:meth:`compute` as a list of floats (the per-cycle path: no numpy for a few joints)."""
+        budget = self.budget
+        budget.lap(BOOKKEEPING)
         t = k * self.dt
         u = self.controller.step(t, measurement, self.dt)
+        budget.lap(PHYSICS)
         u = u.tolist() if isinstance(u, np.ndarray) else [float(value) for value in u]
         if not all(map(math.isfinite, u)):
             raise FloatingPointError(f"controller produced a non-finite torque {u} at t={t:.6f} s")
@@ -234,7 +245,9 @@ class ControllerSide:
         clipped = [high if value > high else (low if value < low else value) for value in u]
         if clipped != u:
             self.clipped_commands += sum(1 for a, b in zip(clipped, u, strict=True) if a != b)
+        budget.lap(BOOKKEEPING)
         self.record.append([k, t, now, feedback_age_us, *self.controller.log_values(), *clipped])
+        budget.lap(RECORDING)
         if self.record_theta:
             diag = self.controller.diagnostics
             self.theta1.append(diag.theta1.copy())

@@ -29,7 +29,7 @@ import numpy as np
 
 from bridge.cycle.drive_unit import DriveUnit
 from bridge.cycle.plant import FmuPlant, PlantStepError
-from bridge.cycle.stats import SideStats
+from bridge.cycle.stats import BOOKKEEPING, CODEC, PHYSICS, RECORDING, CycleBudget, SideStats
 from bridge.protocol import (
     COUNTER_MODULUS,
     DriveCodec,
@@ -301,6 +301,7 @@ class DriveSide:
         self.record = DriveRecorder(self.n)
         self.health = DriveHealth(self.units)
         self.stats = SideStats()
+        self.budget = CycleBudget()  # where the cycle time goes (measurement only)
         self.configured: set[int] = set()
         self.fault: str | None = None
         self.cycle = 0
@@ -342,6 +343,7 @@ class DriveSide:
         frames += to_frames([self.codec.encode_sync(Sync(self.cycle))])
         self.stats.streams["sync"].sent += 1
         self._sync_sent_at[counter] = now
+        self.budget.lap(CODEC)
         return frames
 
     def status_frames(self, counter: int) -> list[Frame]:
@@ -379,6 +381,7 @@ class DriveSide:
     # ---- what comes back -----------------------------------------------------------------------
     def on_frame(self, frame: Frame, now: float = 0.0, lockstep: bool = True) -> list[Frame]:
         """Handle one received frame; returns frames to send back (acknowledgements)."""
+        budget = self.budget
         try:
             message = self.codec.decode(frame.arbitration_id, frame.data)
         except FrameError as exc:
@@ -386,9 +389,12 @@ class DriveSide:
             node = frame.arbitration_id & 0x7F
             if stream == "command" and node in self._index:
                 self.units[self._index[node]].reject_command()
+            budget.lap(CODEC)
             return []
+        budget.lap(CODEC)
         if isinstance(message, TorqueCommand):
             self._on_command(message, now, lockstep)
+            budget.lap(BOOKKEEPING)
             return []
         if isinstance(message, TorqueLimitConfig):
             return self._on_limit_config(message)
@@ -473,11 +479,13 @@ class DriveSide:
         if lockstep:
             # In lockstep every cycle expects exactly one command per joint.
             self.stats.streams["command"].lost += self.commands.missing()
+        budget = self.budget
         time_s = self.time
         torques = [unit.torque_for_step(time_s) for unit in self.units]
         self.health.observe(time_s)
         d_link, d_motor = self.disturbance.at(time_s) if self.disturbance is not None else (None, None)
         plant_state = self._values[: 4 * self.n]
+        budget.lap(BOOKKEEPING)
         self.record.add_cycle(
             self.cycle,
             time_s,
@@ -489,9 +497,12 @@ class DriveSide:
             d_link,
             d_motor,
         )
+        budget.lap(RECORDING)
         self._step_plant(torques, d_link, d_motor)
+        budget.lap(PHYSICS)
         # Zero-order hold in realtime: the last valid command stays in force, so is logged again.
         self.commands.next_cycle(hold=not lockstep)
+        budget.lap(BOOKKEEPING)
 
     def _step_plant(
         self, torques: list[float], d_link: list[float] | None, d_motor: list[float] | None

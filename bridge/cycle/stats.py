@@ -1,9 +1,13 @@
-"""Frame accounting of one side of the cycle: per stream sent / received / lost / corrupted / late."""
+"""Frame accounting of one side of the cycle (per stream sent / received / lost / corrupted / late),
+and the cycle budget (where a host's cycle time goes)."""
 
 from __future__ import annotations
 
+import math
+import time
 from array import array
 from dataclasses import dataclass, field
+from typing import Any
 
 from bridge.protocol import layout
 
@@ -71,3 +75,71 @@ class SideStats:
 
     def streams_dict(self) -> dict[str, dict[str, int]]:
         return {name: stream.as_dict() for name, stream in self.streams.items()}
+
+
+#: The parts of a cycle's CPU time (indices into CycleBudget's accumulators), then the wait.
+BUDGET_PARTS = ("physics", "codec", "transport", "bookkeeping", "recording", "wait")
+PHYSICS, CODEC, TRANSPORT, BOOKKEEPING, RECORDING, WAIT = range(len(BUDGET_PARTS))
+
+
+class CycleBudget:
+    """Where one host's cycles go: wall time per part, every ``stride``-th cycle kept for percentiles.
+
+    The host and the two sides call :meth:`lap` at each boundary of their work ("the time since the
+    last lap went to this part"); :meth:`end_cycle` closes a cycle. A cycle's ``wall`` is measured on
+    its own (cycle start to cycle start), so ``unattributed`` = wall − Σ parts is what no lap covered
+    (the loop itself) and can be checked to be ≥ 0. It reads :func:`time.perf_counter` for this
+    measurement only; the simulation never sees it. ~10 laps a cycle cost ≈ 1 µs.
+    """
+
+    def __init__(self, stride: int = 10) -> None:
+        self.stride = stride
+        self._clock = time.perf_counter
+        self._acc = [0.0] * len(BUDGET_PARTS)
+        self._mark = self._clock()
+        self._cycle_start: float | None = None
+        self.cycles = 0
+        # 8 bytes per part per kept cycle: ~5 bytes a cycle at stride 10.
+        self.samples = [array("d") for _ in BUDGET_PARTS]
+        self.wall_us = array("d")
+
+    def lap(self, part: int) -> None:
+        now = self._clock()
+        self._acc[part] += now - self._mark
+        self._mark = now
+
+    def end_cycle(self) -> None:
+        now = self._clock()
+        if self._cycle_start is not None and self.cycles % self.stride == 0:
+            for samples, seconds in zip(self.samples, self._acc, strict=True):
+                samples.append(seconds * 1e6)
+            self.wall_us.append((now - self._cycle_start) * 1e6)
+        if self._cycle_start is not None:
+            self.cycles += 1
+        self._acc = [0.0] * len(BUDGET_PARTS)
+        self._cycle_start = now
+        self._mark = now
+
+    def as_dict(self) -> dict[str, Any]:
+        """Per part p50 / p99 / mean / min (µs), the CPU total (all parts but the wait), the wall time."""
+
+        def figures(values: Any) -> dict[str, float | None]:
+            if not len(values):
+                return {"p50": None, "p99": None, "mean": None, "min": None}
+            ordered = sorted(values)
+            pick = lambda q: ordered[min(len(ordered) - 1, max(0, math.ceil(q * len(ordered)) - 1))]  # noqa: E731
+            mean = math.fsum(ordered) / len(ordered)
+            return {"p50": pick(0.50), "p99": pick(0.99), "mean": mean, "min": ordered[0]}
+
+        n = len(self.wall_us)
+        cpu = [sum(self.samples[p][i] for p in range(len(BUDGET_PARTS)) if p != WAIT) for i in range(n)]
+        attributed = [cpu[i] + self.samples[WAIT][i] for i in range(n)]
+        return {
+            "stride": self.stride,
+            "cycles_sampled": n,
+            "parts_us": {name: figures(self.samples[i]) for i, name in enumerate(BUDGET_PARTS)},
+            "cpu_us": figures(cpu),
+            "cpu_beyond_physics_us": figures([cpu[i] - self.samples[PHYSICS][i] for i in range(n)]),
+            "wall_us": figures(self.wall_us),
+            "unattributed_us": figures([self.wall_us[i] - attributed[i] for i in range(n)]),
+        }

@@ -13,6 +13,7 @@ from typing import Any
 
 from bridge.cycle.assembly import make_controller_side
 from bridge.cycle.controller_side import ControllerSide
+from bridge.cycle.stats import TRANSPORT
 from bridge.hosts.options import HostOptions
 from bridge.hosts.pacing import Pacer, realtime_section, resolved_policy, spin_margin_s
 from bridge.hosts.report import (
@@ -78,6 +79,7 @@ def run_controller_host(scenario: Scenario, transport: Transport, options: HostO
             result.update(side.summary())
             result["streams"] = side.stats.streams_dict()
             result["feedback_age_us"] = percentiles(side.feedback_age_us)
+            result["cycle_budget"] = side.budget.as_dict()
         if spool is not None:
             with ending.closing("the records"):
                 spool.close()
@@ -87,6 +89,7 @@ def run_controller_host(scenario: Scenario, transport: Transport, options: HostO
 
 def _serve(side: ControllerSide, pacer: Pacer, scenario: Scenario, options: HostOptions) -> None:
     transport = pacer.transport
+    budget = pacer.budget = side.budget
     timing = scenario.timing
     dt = timing.step_s
     expected_sync: float | None = None  # when the next Sync should arrive (hybrid waits spin then)
@@ -134,3 +137,6 @@ def _serve(side: ControllerSide, pacer: Pacer, scenario: Scenario, options: Host
             expected_sync = last_frame + dt
         if replies:
             transport.send_many(replies)  # one cycle's commands: one bundle on Zenoh
+            budget.lap(TRANSPORT)
+            if side.configured:
+                budget.end_cycle()  # a controller cycle ends with its commands sent

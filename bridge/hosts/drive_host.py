@@ -17,6 +17,7 @@ from typing import Any
 from bridge.cycle.assembly import make_drive_side, make_plant, plant_setup
 from bridge.cycle.drive_side import DriveSide
 from bridge.cycle.plant import PlantError, PlantStepError
+from bridge.cycle.stats import TRANSPORT
 from bridge.hosts.options import HostOptions, open_bus_log
 from bridge.hosts.pacing import Pacer, realtime_section, resolved_policy, spin_margin_s
 from bridge.hosts.report import (
@@ -125,6 +126,7 @@ def run_drive_host(scenario: Scenario, transport: Transport, options: HostOption
             result.update(drive.summary())
             result["streams"] = drive.stats.streams_dict()
             result["latency_us"] = percentiles(drive.stats.latency_us)
+            result["cycle_budget"] = drive.budget.as_dict()
         if plant is not None:
             result["fmu_messages"] = plant.messages[-20:]
             plant.close()
@@ -190,6 +192,7 @@ def _drive_lockstep(
     loop_timing: LoopTiming,
 ) -> None:
     transport = pacer.transport
+    budget = pacer.budget = drive.budget
     timeout_s = timing.lockstep_timeout_ms / 1000.0
     n_steps = timing.n_steps
     monotonic = time.monotonic
@@ -199,7 +202,9 @@ def _drive_lockstep(
         if options.stopped:
             raise HostAbortError(options.interrupt_code, options.interrupt_reason(f"at cycle {k}"))
         now = monotonic()
+        budget.end_cycle()
         transport.send_many(drive.cycle_frames(now))  # one bundle on Zenoh
+        budget.lap(TRANSPORT)
         # Zenoh liveliness: once the controller's token is gone, do not wait for its commands; the
         # watchdog and the abort rule then end the run in simulated time without wall-clock waits.
         controller_vanished = transport.peer_alive("controller") is False
@@ -212,6 +217,7 @@ def _drive_lockstep(
             replies = drive.on_frame(frame, frame.timestamp or monotonic(), True)
             if replies:
                 transport.send_many(replies)
+                budget.lap(TRANSPORT)
         drive.finish_cycle(now, True)
         loop_timing.cycles = k + 1
         if drive.cycles_without_command >= abort_cycles and not options.stopped:
@@ -240,6 +246,7 @@ def _drive_realtime(
 ) -> None:
     """Wall-clock paced: cycle k starts at t0 + k·dt (absolute schedule: no drift accumulates)."""
     transport = pacer.transport
+    budget = pacer.budget = drive.budget
     monotonic = time.monotonic
     dt = drive.dt
     lateness_us = loop_timing.release_lateness_us
@@ -256,7 +263,9 @@ def _drive_realtime(
             replies = drive.on_frame(frame, frame.timestamp or monotonic(), False)
             if replies:
                 transport.send_many(replies)
+                budget.lap(TRANSPORT)
         start = monotonic()
+        budget.end_cycle()
         if k > 0:
             drive.finish_cycle(start, False)  # apply the latest valid command over [t_{k-1}, t_k]
             if drive.cycles_without_command >= abort_cycles and not options.stopped:
@@ -266,6 +275,7 @@ def _drive_realtime(
                     f"drives in safe torque off since t={_first_trip(drive)}",
                 )
         transport.send_many(drive.cycle_frames(start))  # one bundle on Zenoh
+        budget.lap(TRANSPORT)
         done = monotonic()
         late = start - release
         lateness_us.append(late * 1e6)

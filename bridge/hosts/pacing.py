@@ -22,6 +22,7 @@ import time
 from collections.abc import Iterator
 from typing import Any
 
+from bridge.cycle.stats import WAIT, CycleBudget
 from bridge.scenario import TimingSpec
 from bridge.transport import Frame, Transport
 
@@ -83,9 +84,28 @@ class Pacer:
         self.policy = policy
         self.margin_s = margin_s
         self.spins = 0  # polls that found nothing (the CPU the policy costs, in turns)
+        #: Time in the transport's receive (waiting, polling, taking the frame) is laid to WAIT.
+        self.budget: CycleBudget | None = None
 
     def recv_until(self, deadline: float) -> Frame | None:
         """The next frame that arrives before ``deadline`` (monotonic s), else None at the deadline."""
+        frame = self._recv_until(deadline)
+        if self.budget is not None:
+            self.budget.lap(WAIT)
+        return frame
+
+    def recv_around(self, expected_at: float | None, timeout_s: float) -> Frame | None:
+        """The next frame within ``timeout_s``; one is expected at ``expected_at`` (None: unknown).
+
+        hybrid: blocks until ``margin`` before ``expected_at``, spins until ``margin`` after it, then
+        blocks again; block (or nothing expected) simply blocks.
+        """
+        frame = self._recv_around(expected_at, timeout_s)
+        if self.budget is not None:
+            self.budget.lap(WAIT)
+        return frame
+
+    def _recv_until(self, deadline: float) -> Frame | None:
         recv, monotonic = self.transport.recv, time.monotonic
         policy, margin = self.policy, self.margin_s
         while True:
@@ -104,12 +124,7 @@ class Pacer:
             if frame is not None:
                 return frame
 
-    def recv_around(self, expected_at: float | None, timeout_s: float) -> Frame | None:
-        """The next frame within ``timeout_s``; one is expected at ``expected_at`` (None: unknown).
-
-        hybrid: blocks until ``margin`` before ``expected_at``, spins until ``margin`` after it, then
-        blocks again; block (or nothing expected) simply blocks.
-        """
+    def _recv_around(self, expected_at: float | None, timeout_s: float) -> Frame | None:
         recv, monotonic = self.transport.recv, time.monotonic
         now = monotonic()
         deadline = now + timeout_s

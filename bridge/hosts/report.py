@@ -108,18 +108,19 @@ def recorded_ending(ending: Ending, cycle: Callable[[], int | None]) -> Iterator
         raise
 
 
-def finish_report(path: Path, result: dict[str, Any], transport: Transport, ending: Ending) -> int:
+def finish_report(path: Path, result: dict[str, Any], transport: Transport | None, ending: Ending) -> int:
     """Write a host's report with its transport counters, exit code and reason; returns the code.
 
     A report that cannot be written (a full disk) is said on stderr, and a run that had completed
     then ends with exit 8: it never reports success for files it could not write.
     """
-    counters = transport.counters
-    result["transport_counters"] = {
-        "sent": counters.sent,
-        "received": counters.received,
-        "dropped": counters.dropped,
-    }
+    if transport is not None:  # None: the in-process run has no transport
+        counters = transport.counters
+        result["transport_counters"] = {
+            "sent": counters.sent,
+            "received": counters.received,
+            "dropped": counters.dropped,
+        }
     result["exit_code"] = ending.code
     result["reason"] = ending.reason
     try:

@@ -133,6 +133,8 @@ def merge_results(
         "deadline_misses": timing.get("deadline_misses", 0),
         "timing": timing,
         "controller_timing": ctrl.get("timing", {}),
+        # Where each host's cycle goes (bridge.cycle.stats.CycleBudget; docs/performance.md).
+        "cycle_budget": {"drive": drive.get("cycle_budget"), "controller": ctrl.get("cycle_budget")},
         "real_time_factor": timing.get("real_time_factor"),
         "bus_load_percent": None,
         "bus_load": None,

@@ -1,0 +1,151 @@
+"""``--transport inprocess``: drives and controller in one loop of one process, frames handed over
+directly (the wire's encoder and decoder still run, so the result is the lockstep result of any
+transport, bit for bit), writing the same run folder — the fastest way to run a scenario.
+
+No bus, so no bus.log; lockstep only (there is no second process to pace against a clock).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from typing import Any
+
+from bridge.cycle.assembly import make_controller_side, make_drive_side, make_plant, plant_setup
+from bridge.cycle.controller_side import ControllerSide
+from bridge.cycle.drive_side import DriveSide
+from bridge.cycle.plant import PlantError, PlantStepError
+from bridge.hosts.options import HostOptions
+from bridge.hosts.report import (
+    EXIT_CONFIG,
+    EXIT_CONTROLLER,
+    EXIT_DRIVE_FAULT,
+    EXIT_INTERRUPTED,
+    EXIT_PLANT,
+    Ending,
+    HostAbortError,
+    finish_report,
+    recorded_ending,
+)
+from bridge.protocol import FrameError
+from bridge.results.metrics import percentiles
+from bridge.results.spool import Spool
+from bridge.scenario import Scenario, ScenarioError
+from controller import ControllerError, ControllerInputError
+
+
+def run_inprocess(scenario: Scenario, options: HostOptions) -> dict[str, Any]:
+    """Run ``scenario`` in this process into ``options.out_dir``; returns the hosts' exit codes.
+
+    Writes drive.json and controller.json as the two hosts would (same fields, same exit codes),
+    plant.csv and controller.csv through a record-writer process.
+    """
+    out_dir = options.out_dir
+    timing = scenario.timing
+    drive_result: dict[str, Any] = {"role": "drive", "pid": os.getpid(), "mode": timing.mode}
+    ctrl_result: dict[str, Any] = {"role": "controller", "pid": os.getpid(), "mode": timing.mode}
+    drive_ending, ctrl_ending = Ending(), Ending()
+    drive: DriveSide | None = None
+    ctrl: ControllerSide | None = None
+    plant = None
+    spool: Spool | None = None
+    loop_timing: dict[str, Any] = {}
+    try:
+        with recorded_ending(drive_ending, lambda: drive.cycle if drive is not None else None):
+            try:
+                setup = plant_setup(scenario)
+                plant = make_plant(scenario, setup)
+                drive = make_drive_side(scenario, plant, setup)
+                ctrl = make_controller_side(scenario, setup.gear_ratio)
+            except (PlantError, ScenarioError, ControllerError) as exc:
+                raise HostAbortError(EXIT_CONFIG, str(exc)) from None
+            spool = Spool()
+            drive.record.stream_to(out_dir / "plant.csv", spool)
+            ctrl.record.stream_to(out_dir / "controller.csv", spool)
+            try:
+                _loop(drive, ctrl, options, timing.n_steps, loop_timing)
+            except (PlantStepError, FrameError) as exc:
+                raise HostAbortError(EXIT_PLANT, str(exc)) from None
+            except (FloatingPointError, ControllerInputError) as exc:
+                # The controller failed: its account is the cause; the drives were stopped by it.
+                ctrl_ending.code, ctrl_ending.reason = EXIT_CONTROLLER, str(exc)
+                raise HostAbortError(
+                    EXIT_INTERRUPTED, f"stopped at cycle {drive.cycle}: the controller failed"
+                ) from None
+            problems = drive.health.problems()
+            if problems:
+                raise HostAbortError(
+                    EXIT_DRIVE_FAULT, f"ran all {drive.cycle} cycles, but {'; '.join(problems)}"
+                )
+            drive_ending.complete()
+            ctrl_ending.complete()
+    finally:
+        if drive_ending.code != 0 and ctrl_ending.code not in (0, EXIT_CONTROLLER):
+            # One loop: whatever ended the drives ended the controller too.
+            ctrl_ending.code = EXIT_INTERRUPTED
+            ctrl_ending.reason = f"stopped with the drives: {drive_ending.reason}"
+        if drive is not None:
+            with drive_ending.closing("plant.csv"):
+                drive.record.close()
+            drive_result.update(drive.summary())
+            drive_result["streams"] = drive.stats.streams_dict()
+            drive_result["latency_us"] = percentiles([])
+            drive_result["cycle_budget"] = drive.budget.as_dict()
+        if ctrl is not None:
+            with ctrl_ending.closing("controller.csv"):
+                ctrl.record.close()
+            ctrl_result.update(ctrl.summary())
+            ctrl_result["streams"] = ctrl.stats.streams_dict()
+            ctrl_result["feedback_age_us"] = percentiles([])
+        if plant is not None:
+            drive_result["fmu_messages"] = plant.messages[-20:]
+            plant.close()
+        if spool is not None:
+            with drive_ending.closing("the records"):
+                spool.close()
+        drive_result["timing"] = loop_timing
+        ctrl_result["timing"] = {"wait": "none (in process)"}
+        finish_report(out_dir / "drive.json", drive_result, None, drive_ending)
+        finish_report(out_dir / "controller.json", ctrl_result, None, ctrl_ending)
+    return {
+        "drive_emulator": {"pid": os.getpid(), "exit_code": drive_ending.code, "inprocess": True},
+        "controller": {"pid": os.getpid(), "exit_code": ctrl_ending.code, "inprocess": True},
+    }
+
+
+def _loop(
+    drive: DriveSide, ctrl: ControllerSide, options: HostOptions, n_steps: int, timing: dict[str, Any]
+) -> None:
+    """The in-process loop of bridge.cycle.loop (quantize=True), with the hosts' stop and progress."""
+    monotonic = time.monotonic
+    for frame in ctrl.startup_frames():
+        for reply in drive.on_frame(frame):
+            ctrl.on_frame(reply)
+    started = monotonic()
+    timing.update(wall_s=0.0, real_time_factor=None, lockstep_timeouts=0, deadline_misses=0, wait="none")
+    last_progress = 0.0
+    drive_on_frame, ctrl_on_frame = drive.on_frame, ctrl.on_frame
+    budget = ctrl.budget = drive.budget  # one loop, one budget
+    budget.end_cycle()
+    try:
+        for k in range(n_steps):
+            if options.stopped:
+                raise HostAbortError(options.interrupt_code, options.interrupt_reason(f"at cycle {k}"))
+            commands = []
+            for frame in drive.cycle_frames():
+                commands += ctrl_on_frame(frame)
+            for frame in commands:
+                drive_on_frame(frame)
+            drive.finish_cycle()
+            budget.end_cycle()
+            if options.progress is not None and (k & 0x3FF) == 0:
+                now = monotonic()
+                if now - last_progress > 0.1:
+                    options.progress(k + 1, n_steps)
+                    last_progress = now
+    finally:
+        wall = monotonic() - started
+        timing["wall_s"] = wall
+        timing["real_time_factor"] = drive.cycle * drive.dt / wall if wall > 0 else None
+    if options.progress is not None:
+        options.progress(n_steps, n_steps)
