@@ -113,6 +113,10 @@ class BssApproximator:
     def theta_arrays(self) -> tuple[np.ndarray, np.ndarray]:
         return np.array(self.theta1), np.array(self.theta2)
 
+    def theta_norms(self) -> tuple[list[float], list[float]]:
+        """‖Θ̂₁ᵢ‖, ‖Θ̂₂ᵢ‖ per joint (the per-cycle log): math.hypot on the lists, no arrays built."""
+        return [math.hypot(*row) for row in self.theta1], [math.hypot(*row) for row in self.theta2]
+
     def regressors(self) -> tuple[np.ndarray, np.ndarray]:
         phi = np.array(self._phi)
         return phi, phi.copy()
@@ -186,6 +190,11 @@ class FuzzyApproximator:
 
     def theta_arrays(self) -> tuple[np.ndarray, np.ndarray]:
         return self.theta[:, 0, :].copy(), self.theta[:, 1, :].copy()
+
+    def theta_norms(self) -> tuple[list[float], list[float]]:
+        """‖Θ̂₁ᵢ‖, ‖Θ̂₂ᵢ‖ per joint (the per-cycle log), both in one pass over the weights."""
+        norms = np.sqrt(np.einsum("ijk,ijk->ji", self.theta, self.theta)).tolist()
+        return norms[0], norms[1]
 
     def regressors(self) -> tuple[np.ndarray, np.ndarray]:
         return self._xi[:, 0, :].copy(), self._xi[:, 1, :].copy()

@@ -492,14 +492,14 @@ class Controller:
             raise ControllerError("log values are available only after the first step()")
         _t, q_ref, _q_ref_dot, q, _f1, _f2, _u, s, (_w, _x_c, v) = self._last
         n = self.n_joint
-        theta1, theta2 = self._approx.theta_arrays()
+        norm1, norm2 = self._approx.theta_norms()
         return [
             *q_ref,
             *(q[i] - q_ref[i] for i in range(n)),
             *s[_L1 * n : (_L1 + 1) * n],
             *v[:n],
-            *np.sqrt(np.einsum("ij,ij->i", theta1, theta1)).tolist(),
-            *np.sqrt(np.einsum("ij,ij->i", theta2, theta2)).tolist(),
+            *norm1,
+            *norm2,
         ]
 
     @property

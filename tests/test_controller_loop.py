@@ -372,3 +372,18 @@ def _measured_at_last_step(diag):
     qm = diag.omega[:, 2] + diag.x_c[:, 1] + diag.lambda_aux[:, 2]
     qmd = diag.omega[:, 3] + diag.x_c[:, 2] + diag.lambda_aux[:, 3]
     return q, qd, qm, qmd
+
+
+@pytest.mark.parametrize("approximator", ["bss", "fuzzy"])
+def test_logged_weight_norms_equal_numpy_norms_of_the_weights(approximator: str) -> None:
+    # log_values takes the norms without building arrays; numpy's norm of the weights is the judge.
+    controller = make_controller(ControllerParams(approximator=approximator))
+    x = initial_state()
+    for k in range(300):
+        u = controller.step(k * 1e-3, measurement(x), 1e-3)
+        x = rk4(plant_rhs, k * 1e-3, x, np.clip(u, -TORQUE_LIMIT, TORQUE_LIMIT).tolist(), 1e-3)
+    theta1, theta2 = controller._approx.theta_arrays()
+    logged = controller.log_values()
+    np.testing.assert_allclose(logged[8:10], np.linalg.norm(theta1, axis=1), rtol=1e-14, atol=0)
+    np.testing.assert_allclose(logged[10:12], np.linalg.norm(theta2, axis=1), rtol=1e-14, atol=0)
+    assert np.linalg.norm(theta1) > 0 and not np.allclose(theta1, theta1[0, 0])  # the weights moved

@@ -46,7 +46,14 @@ class E2ECheck:
     @property
     def usable(self) -> bool:
         """True if the frame carries fresh data (INITIAL, OK, OK_SOME_LOST)."""
-        return self.status in (E2EStatus.INITIAL, E2EStatus.OK, E2EStatus.OK_SOME_LOST)
+        return self.status in _USABLE
+
+
+_USABLE = frozenset((E2EStatus.INITIAL, E2EStatus.OK, E2EStatus.OK_SOME_LOST))
+# The results without a loss count are values: built once, not per frame (the hot path).
+_INITIAL = E2ECheck(E2EStatus.INITIAL)
+_OK = E2ECheck(E2EStatus.OK)
+_REPEATED = E2ECheck(E2EStatus.REPEATED)
 
 
 def next_counter(counter: int) -> int:
@@ -86,7 +93,7 @@ class E2EReceiver:
 
     def check(self, counter: int) -> E2ECheck:
         """Classify ``counter`` against the previous one and update state and counts."""
-        if isinstance(counter, bool) or not isinstance(counter, int) or not 0 <= counter < COUNTER_MODULUS:
+        if type(counter) is not int or not 0 <= counter < COUNTER_MODULUS:  # bool is not int here
             raise OutOfRangeError(
                 f"{self.name}.Counter: expected 0..{COUNTER_MODULUS - 1}, found {counter!r}"
             )
@@ -94,17 +101,20 @@ class E2EReceiver:
         last, self.last_counter = self.last_counter, counter
         if last is None:
             self.ok += 1
-            return E2ECheck(E2EStatus.INITIAL)
+            return _INITIAL
         delta = (counter - last) % COUNTER_MODULUS
         if delta == 0:
             self.last_counter = last
             self.repeated += 1
-            return E2ECheck(E2EStatus.REPEATED)
+            return _REPEATED
+        if delta == 1:
+            self.ok += 1
+            return _OK
         lost = delta - 1
         self.lost += lost
         if delta <= self.max_delta_counter:
             self.ok += 1
-            return E2ECheck(E2EStatus.OK_SOME_LOST if lost else E2EStatus.OK, lost)
+            return E2ECheck(E2EStatus.OK_SOME_LOST, lost)
         self.wrong_sequence += 1
         return E2ECheck(E2EStatus.WRONG_SEQUENCE, lost)
 
