@@ -120,3 +120,20 @@ def test_the_cycle_budget_is_in_summary_json_and_its_parts_add_up(kind: str, tmp
     else:
         assert outcome.summary["cycle_budget"]["drive"]["parts_us"]["wait"]["p50"] == 0
         assert outcome.summary["cycle_budget"]["controller"] is None
+
+
+def test_lock_memory_is_done_when_asked_and_permitted_and_reported() -> None:
+    timing = paper(1.0, **{"timing.mode": "realtime", "timing.lock_memory": True}).timing
+    with realtime_section(True, timing, "drive") as info:
+        if os.geteuid() == 0:
+            assert info["memory_locked"] is True
+            with open("/proc/self/status") as status:
+                locked_kb = next(int(line.split()[1]) for line in status if line.startswith("VmLck:"))
+            assert locked_kb > 0  # the kernel says pages are locked
+        else:
+            assert info["memory_locked"] is False and info["memory_lock_error"]
+    with open("/proc/self/status") as status:
+        assert next(int(line.split()[1]) for line in status if line.startswith("VmLck:")) == 0
+    default = paper(1.0, **{"timing.mode": "realtime"}).timing
+    with realtime_section(True, default, "drive") as info:
+        assert "memory_locked" not in info  # off unless asked (it trips the watchdogs here)
