@@ -4,6 +4,8 @@ transport, and the realtime section reports what it was and was not allowed to d
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import math
 import os
 import time
@@ -84,8 +86,11 @@ def test_realtime_section_reports_what_it_did_and_restores_the_thread() -> None:
     timing = paper(1.0, **{"timing.mode": "realtime", "timing.sched_fifo_priority": 10}).timing
     before_affinity = os.sched_getaffinity(0)
     before_policy = os.sched_getscheduler(0)
+    slack_before = _timer_slack_ns()
     with realtime_section(True, timing, "controller") as info:
         assert info["gc_disabled"] is True
+        assert info["timer_slack_ns"] == 1  # no privilege needed
+        assert _timer_slack_ns() <= 1  # the kernel reports 0 for a SCHED_FIFO thread
         if os.geteuid() == 0:
             assert info["sched_fifo"] is True and info["sched_fifo_priority"] == 10
             assert os.sched_getscheduler(0) == os.SCHED_FIFO
@@ -95,6 +100,13 @@ def test_realtime_section_reports_what_it_did_and_restores_the_thread() -> None:
             assert os.sched_getaffinity(0) == {max(before_affinity)} == {info["cpu"]}
     assert os.sched_getaffinity(0) == before_affinity
     assert os.sched_getscheduler(0) == before_policy
+    assert _timer_slack_ns() == slack_before
+
+
+def _timer_slack_ns() -> int:
+    """PR_GET_TIMERSLACK of this thread, asked of the kernel through libc (the judge here)."""
+    libc = ctypes.CDLL(ctypes.util.find_library("c"))
+    return libc.prctl(30, 0, 0, 0, 0)
 
 
 @pytest.mark.parametrize("kind", ["zenoh", "inprocess"])
@@ -137,3 +149,12 @@ def test_lock_memory_is_done_when_asked_and_permitted_and_reported() -> None:
     default = paper(1.0, **{"timing.mode": "realtime"}).timing
     with realtime_section(True, default, "drive") as info:
         assert "memory_locked" not in info  # off unless asked (it trips the watchdogs here)
+
+
+def test_without_sched_fifo_the_loop_thread_still_gets_a_1_ns_timer_slack() -> None:
+    timing = paper(1.0, **{"timing.mode": "realtime", "timing.sched_fifo_priority": 0}).timing
+    before = _timer_slack_ns()
+    with realtime_section(True, timing, "drive") as info:
+        assert info["sched_fifo"] is False
+        assert _timer_slack_ns() == 1  # Linux's default 50 µs would make every timed wait that late
+    assert _timer_slack_ns() == before

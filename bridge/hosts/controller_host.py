@@ -58,17 +58,20 @@ def run_controller_host(scenario: Scenario, transport: Transport, options: HostO
             side.record.stream_to(out_dir / "controller.csv", spool)
             try:
                 policy = resolved_policy(timing, transport.kind)
-                margin, source = spin_margin_s(timing) if policy == "hybrid" else (0.0, "")
-                pacer = Pacer(transport, policy, margin)
                 result["timing"] = {"wait": policy}
-                if policy == "hybrid":
-                    result["timing"].update(spin_margin_us=margin * 1e6, spin_margin_source=source)
                 realtime = timing.mode == "realtime"
                 section = realtime_section(realtime, timing, "controller", options.fifo_priority, policy)
                 with section as rt_info:
                     result["timing"].update(rt_info)
-                    _serve(side, pacer, scenario, options)
-                result["timing"]["spins"] = pacer.spins
+                    # The margin is measured as the loop will wake: FIFO, timer slack and all.
+                    margin, source = spin_margin_s(timing) if policy == "hybrid" else (0.0, "")
+                    if policy == "hybrid":
+                        result["timing"].update(spin_margin_us=margin * 1e6, spin_margin_source=source)
+                    pacer = Pacer(transport, policy, margin)
+                    try:
+                        _serve(side, pacer, scenario, options)
+                    finally:
+                        result["timing"]["spins"] = pacer.spins
             except (FloatingPointError, ControllerInputError) as exc:
                 raise HostAbortError(EXIT_CONTROLLER, str(exc)) from None
             ending.complete()

@@ -98,18 +98,24 @@ def run_drive_host(scenario: Scenario, transport: Transport, options: HostOption
                 recorder = open_bus_log(transport, out_dir, spool)
             _wait_for_configuration(drive, transport, timing.startup_timeout_s, options)
             abort_cycles = max(1, round(timing.abort_after_lost_ms / 1000.0 / timing.step_s))
-            pacer = _pacer(transport, timing, loop_timing)
+            policy = resolved_policy(timing, transport.kind)
+            pacer: Pacer | None = None
             try:
                 if timing.mode == "lockstep":
+                    pacer = _pacer(transport, timing, loop_timing, policy)
                     _drive_lockstep(drive, pacer, abort_cycles, options, timing, loop_timing)
                 else:
-                    section = realtime_section(True, timing, "drive", options.fifo_priority, pacer.policy)
+                    section = realtime_section(True, timing, "drive", options.fifo_priority, policy)
                     with section as rt_info:
                         loop_timing.extra.update(rt_info)
+                        # The margin is measured as the loop will wake: FIFO, timer slack and all.
+                        pacer = _pacer(transport, timing, loop_timing, policy)
                         _drive_realtime(drive, pacer, abort_cycles, options, loop_timing, timing.n_steps)
-                loop_timing.extra["spins"] = pacer.spins
             except (PlantStepError, FrameError) as exc:  # the FMU failed, or left the wire's range
                 raise HostAbortError(EXIT_PLANT, str(exc)) from None
+            finally:
+                if pacer is not None:
+                    loop_timing.extra["spins"] = pacer.spins
             problems = drive.health.problems()
             if problems:
                 raise HostAbortError(
@@ -138,8 +144,7 @@ def run_drive_host(scenario: Scenario, transport: Transport, options: HostOption
     return ending.code
 
 
-def _pacer(transport: Transport, timing: Any, loop_timing: LoopTiming) -> Pacer:
-    policy = resolved_policy(timing, transport.kind)
+def _pacer(transport: Transport, timing: Any, loop_timing: LoopTiming, policy: str) -> Pacer:
     margin, source = spin_margin_s(timing) if policy == "hybrid" else (0.0, "")
     loop_timing.extra["wait"] = policy
     if policy == "hybrid":

@@ -6,8 +6,9 @@ wake-up, one core busy); ``hybrid`` blocks until ``spin_margin`` before the expe
 spins — the wake-up is paid while there is still time. Each policy gives the same lockstep result:
 only *when* a frame is seen changes, never which.
 
-The realtime section: GC frozen and off; SCHED_FIFO, CPU affinity and mlockall when the OS permits
-(root here), never required — each one asked for in the scenario and reported in the host's JSON.
+The realtime section: GC frozen and off, the loop thread's timer slack 1 ns (no privilege needed);
+SCHED_FIFO, CPU affinity and mlockall when the OS permits (root here), never required — each one
+asked for in the scenario and reported in the host's JSON.
 """
 
 from __future__ import annotations
@@ -34,6 +35,10 @@ MARGIN_SLACK_S = 50e-6
 #: long (CPython's default is 5 ms, which would hold a received frame back that long).
 SPIN_SWITCH_INTERVAL_S = 50e-6
 _MCL_CURRENT, _MCL_FUTURE = 1, 2
+_PR_SET_TIMERSLACK, _PR_GET_TIMERSLACK = 29, 30
+#: Linux adds up to 50 µs of "timer slack" to every timed wait of a normal thread (measured here: a
+#: 1 ms sleep loop wakes p50 55 µs late with it, 5 µs with 1 ns). SCHED_FIFO threads have none.
+LOOP_TIMER_SLACK_NS = 1
 
 
 def resolved_policy(timing: TimingSpec, transport_kind: str) -> str:
@@ -149,6 +154,23 @@ class Pacer:
         return None
 
 
+def _libc() -> ctypes.CDLL | None:
+    name = ctypes.util.find_library("c")
+    return ctypes.CDLL(name, use_errno=True) if name is not None else None
+
+
+def _set_timer_slack(nanoseconds: int) -> int | None:
+    """prctl(PR_SET_TIMERSLACK) for this thread (no binding in os); returns the old slack, None if
+    not possible."""
+    libc = _libc()
+    if libc is None or not sys.platform.startswith("linux"):
+        return None
+    old = libc.prctl(_PR_GET_TIMERSLACK, 0, 0, 0, 0)
+    if old < 0 or libc.prctl(_PR_SET_TIMERSLACK, nanoseconds, 0, 0, 0) != 0:
+        return None
+    return old
+
+
 def _mlockall() -> str | None:
     """mlockall(MCL_CURRENT | MCL_FUTURE) through libc (Python's os has no binding); None if done."""
     name = ctypes.util.find_library("c")
@@ -198,6 +220,10 @@ def realtime_section(
                 restore.append(lambda: os.sched_setscheduler(0, old[0], old[1]))
             except OSError as exc:
                 info["sched_fifo_error"] = str(exc)
+        old_slack = _set_timer_slack(LOOP_TIMER_SLACK_NS)
+        if old_slack is not None:
+            info["timer_slack_ns"] = LOOP_TIMER_SLACK_NS
+            restore.append(lambda: _set_timer_slack(old_slack))
         if timing is not None and timing.cpu_affinity and hasattr(os, "sched_setaffinity"):
             cpus = sorted(os.sched_getaffinity(0))
             if len(cpus) >= 2:
