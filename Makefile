@@ -6,7 +6,8 @@ STAMP := $(VENV)/.installed
 .PHONY: run test lint bench setup
 setup: $(STAMP)
 
-$(STAMP): pyproject.toml tools/setup.sh
+# C sources too: the editable install compiles them (setup.py), so a change needs a rebuild
+$(STAMP): pyproject.toml setup.py tools/setup.sh $(wildcard controller/*.c bridge/protocol/*.c)
 	VENV=$(VENV) tools/setup.sh
 
 run: $(STAMP)

@@ -5,7 +5,8 @@ Usage: python bench/bench_controller.py [--steps N]
 Both controllers get the same measurement sequence: the paper's reference with a small offset and
 matching motor states of the normalised plant (the cost of step() does not depend on the plant). Each
 call is timed on its own with perf_counter_ns; the two controllers are interleaved in blocks so drift of
-the shared machine affects both alike. Goal (issue 3): BSS median <= 20 us, BSS/fuzzy <= 0.3.
+the shared machine affects both alike. Goals: BSS median <= 10 us, BSS/fuzzy <= 0.3 (issue 10;
+issue 3 asked <= 20 us).
 """
 
 from __future__ import annotations
@@ -49,8 +50,9 @@ def main() -> None:
     dt = 1e-3
     sequence = measurements(args.steps, dt)
     controllers = {
-        "bss": make_controller(ControllerParams(approximator="bss")),
-        "fuzzy": make_controller(ControllerParams(approximator="fuzzy")),
+        "bss": make_controller(ControllerParams(approximator="bss")),  # compiled where built
+        "bss-python": make_controller(ControllerParams(approximator="bss"), native=False),
+        "fuzzy": make_controller(ControllerParams(approximator="fuzzy")),  # Python (numpy)
     }
     timings: dict[str, list[int]] = {name: [] for name in controllers}
     # warm-up (first call initialises the filters and computes the transition matrix)
@@ -71,15 +73,18 @@ def main() -> None:
         us = np.array(timings[name]) / 1000.0
         stats[name] = (np.median(us), np.percentile(us, 99))
         print(
-            f"  {name:5s}: median {stats[name][0]:6.2f} us   p99 {stats[name][1]:6.2f} us   "
-            f"adaptive weights {c.adaptive_parameter_count}"
+            f"  {name:10s} ({c.implementation:6s}): median {stats[name][0]:6.2f} us   p99 "
+            f"{stats[name][1]:6.2f} us   adaptive weights {c.adaptive_parameter_count}"
         )
     ratio_median = stats["bss"][0] / stats["fuzzy"][0]
     ratio_p99 = stats["bss"][1] / stats["fuzzy"][1]
-    print(f"  BSS/fuzzy: median {ratio_median:.2f}   p99 {ratio_p99:.2f}")
+    like_for_like = stats["bss-python"][0] / stats["fuzzy"][0]
+    print(f"  BSS/fuzzy as run: median {ratio_median:.2f}   p99 {ratio_p99:.2f}")
+    print(f"  BSS/fuzzy both in Python (like for like): median {like_for_like:.2f}")
     print(
-        f"  goal: BSS median <= 20 us -> {'met' if stats['bss'][0] <= 20.0 else 'NOT met'}; "
-        f"BSS/fuzzy <= 0.3 -> {'met' if ratio_median <= 0.3 else 'NOT met'}"
+        f"  goal: BSS median <= 10 us -> {'met' if stats['bss'][0] <= 10.0 else 'NOT met'}; "
+        f"BSS/fuzzy <= 0.3 -> {'met' if ratio_median <= 0.3 else 'NOT met'} as run, "
+        f"{'met' if like_for_like <= 0.3 else 'NOT met'} like for like"
     )
 
 

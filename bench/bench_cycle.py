@@ -137,19 +137,20 @@ def cpu_beyond_physics(summary: dict[str, Any]) -> str:
     return ", ".join(parts) or "n/a"
 
 
-def controller_steps() -> tuple[float, float]:
-    """Median step (µs) of BSS and fuzzy, measured back to back here (bench_controller's method)."""
+def controller_steps() -> tuple[float, float, float]:
+    """Median step (µs) of BSS as run (compiled where built), BSS in Python, and fuzzy, measured back
+    to back here (bench_controller's method)."""
     from controller import ControllerParams, make_controller
 
     dt = 1e-3
     sequence = bench_controller.measurements(20000, dt)
     medians = []
-    for kind in ("bss", "fuzzy"):
-        controller = make_controller(ControllerParams(approximator=kind))
+    for kind, native in (("bss", None), ("bss", False), ("fuzzy", None)):
+        controller = make_controller(ControllerParams(approximator=kind), native=native)
         out: list[int] = []
         bench_controller.time_steps(controller, sequence, dt, 0, out)
         medians.append(statistics.median(out[1000:]) / 1e3)
-    return medians[0], medians[1]
+    return medians[0], medians[1], medians[2]
 
 
 def main() -> None:
@@ -232,8 +233,11 @@ def main() -> None:
                 measured,
             )
         )
-    bss, fuzzy = controller_steps()
+    bss, bss_python, fuzzy = controller_steps()
     rows.append(("BSS step median; BSS / fuzzy", "<= 10 us; <= 0.3", f"{bss:.1f} us; {bss / fuzzy:.2f}"))
+    rows.append(
+        ("  same, both in Python", "(like for like)", f"{bss_python:.1f} us; {bss_python / fuzzy:.2f}")
+    )
     print("figures (goal | measured):")
     width = max(len(r[0]) for r in rows)
     for name, goal, measured in rows:

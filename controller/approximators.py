@@ -13,6 +13,7 @@ numpy arrays (49 weights; numpy is its fastest form). Both were timed, see bench
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 
@@ -112,6 +113,29 @@ class BssApproximator:
 
     def theta_arrays(self) -> tuple[np.ndarray, np.ndarray]:
         return np.array(self.theta1), np.array(self.theta2)
+
+    def zoh_coefficients(self, h: float) -> tuple[list, list, list, list]:
+        """(a1, c1, a2, c2) per joint of the exact weight update over an interval h."""
+        return self._schedule.for_interval(h)
+
+    def native_kernel(self, kernel_type: Any, joint_constants: list[tuple], fix_a: bool) -> Any:
+        """The compiled step (controller/_native.c) set up with this approximator's constants."""
+        regressor = self.regressor
+        return kernel_type(
+            self._n,
+            regressor._coeffs,
+            regressor._q_powers,
+            joint_constants,
+            regressor.offset,
+            regressor.scale,
+            regressor.clip,
+            regressor._phillips,
+            self._use_reference,
+            fix_a,
+            self._schedule.enabled,
+            float(self._theta_init[0]),
+            float(self._theta_init[1]),
+        )
 
     def theta_norms(self) -> tuple[list[float], list[float]]:
         """‖Θ̂₁ᵢ‖, ‖Θ̂₂ᵢ‖ per joint (the per-cycle log): math.hypot on the lists, no arrays built."""

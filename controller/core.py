@@ -21,6 +21,12 @@ v Phi) are held over the interval; all controller ODEs are linear in their own s
 each is advanced EXACTLY over the interval: the 11*n_joint linear states (lambda, z, x_c together) by
 one precomputed matrix exponential, the weights by ``a Theta + c v Phi``. The advance of interval k is
 done at the start of step k+1, when the torque the drive actually applied over it is known.
+
+Implementations: for the BSS approximator with unit input gains (the paper's configuration) the
+step runs compiled (controller/_native.c) when the installation has it; that path and the Python
+path are the same operations in the same order (the state advance as a left-to-right sum over the
+transition's nonzeros, in Python a written-out sum), so they agree bit for bit. Other
+configurations run in Python.
 """
 
 from __future__ import annotations
@@ -34,6 +40,7 @@ import scipy.linalg
 
 from controller.approximators import BssApproximator, FuzzyApproximator
 from controller.errors import ControllerError, ControllerInputError
+from controller.native import kernel_type
 from controller.params import ControllerParams, as_matrix
 from controller.signals import get_reference
 
@@ -106,7 +113,7 @@ def _floats(values: Any, name: str, n_joint: int) -> list[float]:
         out = values.tolist() if isinstance(values, np.ndarray) else [float(v) for v in values]
         # One sum catches NaN and +-inf (and absurd magnitudes that overflow, which are rejected too).
         total = sum(out)
-    except TypeError:
+    except (TypeError, ValueError):  # not numbers ("a" reaches float() as a ValueError)
         raise ControllerInputError(
             f"measurement.{name} must be a sequence of {n_joint} numbers, found {values!r}"
         ) from None
@@ -117,6 +124,24 @@ def _floats(values: Any, name: str, n_joint: int) -> list[float]:
     if not math.isfinite(total):
         raise ControllerInputError(f"measurement.{name} must be finite numbers, found {out}")
     return out
+
+
+def _unrolled_matvec(rows: list[tuple[list[int], list[float]]]) -> Any:
+    """A function ``x -> [row · x for each row]`` written out term by term, each row summed left to
+    right from 0.0 with its nonzeros as literals.
+
+    Why generated code: a loop over ~120 nonzeros costs ~13 µs in CPython, the written-out sum ~3 µs
+    (numpy's matvec ~3 µs, but BLAS sums in its own order, which the compiled step cannot match).
+    ``repr`` of a float reads back exactly, so the literals are the matrix's values bit for bit.
+    """
+    lines = ["def advance(x):", "    return ["]
+    for cols, vals in rows:
+        terms = "".join(f" + {v!r} * x[{j}]" for j, v in zip(cols, vals, strict=True))
+        lines.append(f"        0.0{terms},")
+    lines.append("    ]")
+    namespace: dict[str, Any] = {}
+    exec("\n".join(lines), namespace)  # our own numbers, formatted above
+    return namespace["advance"]
 
 
 def _matvec(matrix: list[list[float]], vector: list[float]) -> list[float]:
@@ -130,7 +155,7 @@ class Controller:
     bit-identical outputs.
     """
 
-    def __init__(self, params: ControllerParams):
+    def __init__(self, params: ControllerParams, native: bool | None = None):
         self.params = params
         n = params.n_joint
         self.n_joint = n
@@ -197,7 +222,37 @@ class Controller:
             self._a_matrix, self._b_matrix = self._continuous_system(g0, np.linalg.inv(j0))
         self._transition_h: float | None = None
         self._transition = np.zeros((_N_STATE_BLOCKS * n, (_N_STATE_BLOCKS + _N_INPUT_BLOCKS) * n))
+        self._rows_h: float | None = None
+        self._rows: list[tuple[list[int], list[float]]] = []
+        self._advance_rows: Any = None
+        self._kernel, self._kernel_h = self._make_kernel(native), None
         self.reset()
+
+    def _kernel_eligible(self) -> str:
+        """Empty if the compiled step covers this configuration, else why not."""
+        if self.params.approximator != "bss":
+            return "the compiled step covers the BSS approximator only"
+        if self._scaled or self._model:
+            return "the compiled step covers input_gain_scaling = 'none' only"
+        if self._approx.size > 64:
+            return "the compiled step takes at most 64 weights per approximator"
+        return ""
+
+    def _make_kernel(self, native: bool | None) -> Any:
+        if native is False:
+            return None
+        why = self._kernel_eligible()
+        kernel_class, missing = kernel_type()
+        if kernel_class is None or why:
+            if native:
+                raise ControllerError(f"native controller step requested, but {why or missing}")
+            return None
+        return self._approx.native_kernel(kernel_class, self._joint_constants, self._fix_a)
+
+    @property
+    def implementation(self) -> str:
+        """``"native"`` (the compiled step runs) or ``"python"``."""
+        return "native" if self._kernel is not None else "python"
 
     # ----------------------------------------------------------------------------------------- setup
     def _setup_nominal_model(self, params: ControllerParams, g0: np.ndarray, j0: np.ndarray) -> None:
@@ -283,6 +338,35 @@ class Controller:
             self._transition_h = h
         return self._transition
 
+    def _rows_for(self, h: float) -> list[tuple[list[int], list[float]]]:
+        """The nonzeros of ``[Ad | Bd]`` row by row (columns ascending), cached for the last h."""
+        if h != self._rows_h:
+            transition = self._transition_for(h)
+            self._rows = [
+                (np.flatnonzero(row).tolist(), row[row != 0.0].tolist()) for row in transition
+            ]
+            self._rows_h = h
+            self._advance_rows = _unrolled_matvec(self._rows)
+        return self._rows
+
+    def _advance_sequential(self, h: float, x: list[float]) -> list[float]:
+        """``[Ad | Bd] x`` with each row summed left to right from 0.0 (the compiled step's order)."""
+        self._rows_for(h)
+        return self._advance_rows(x)
+
+    def _load_interval(self, h: float) -> None:
+        """Hand the kernel the transition and the weights' coefficients for interval h."""
+        rows = self._rows_for(h)
+        row_start = [0]
+        cols: list[int] = []
+        vals: list[float] = []
+        for row_cols, row_vals in rows:
+            cols += row_cols
+            vals += row_vals
+            row_start.append(len(cols))
+        self._kernel.set_interval(row_start, cols, vals, *self._approx.zoh_coefficients(h))
+        self._kernel_h = h
+
     # --------------------------------------------------------------------------------------- public
     @property
     def approximator_kind(self) -> str:
@@ -310,10 +394,19 @@ class Controller:
         self._held_v2 = [0.0] * n
         self._held_v4 = [0.0] * n
         self._last: tuple | None = None
+        self._last_reference: tuple | None = None  # (t, q_ref, q_ref_dot) of the compiled step
         self._approx.reset()
+        if self._kernel is not None:
+            self._kernel.reset()
 
     def step(self, t: float, measurement: Measurement, dt: float) -> np.ndarray:
         """Torque command [N m] at time t, shape (n_joint,), NOT clamped (the drive clamps).
+
+        See :meth:`step_values` (the same, as a list of floats)."""
+        return np.array(self.step_values(t, measurement, dt))
+
+    def step_values(self, t: float, measurement: Measurement, dt: float) -> list[float]:
+        """Torque command [N m] at time t as n_joint floats, NOT clamped (the drive clamps).
 
         ``dt`` is the interval the command will be held for; the controller's states are advanced over
         it at the next call. The first call initialises the command filters at their inputs
@@ -327,6 +420,8 @@ class Controller:
             raise ControllerInputError(f"dt must be a finite number > 0, found {dt!r}")
         if not (isinstance(t, float | int) and math.isfinite(t)):
             raise ControllerInputError(f"t must be a finite number, found {t!r}")
+        if self._kernel is not None:
+            return self._step_native(t, measurement, float(dt))
         n = self.n_joint
         q = _floats(measurement.q, "q", n)
         qd = _floats(measurement.qd, "qd", n)
@@ -342,8 +437,7 @@ class Controller:
                 du = _DU * n
                 for i in range(n):
                     held[du + i] = tau_applied[i] - u_prev[i]
-            transition = self._transition_for(self._held_dt)
-            self._state = (transition @ np.array(self._state + held)).tolist()
+            self._state = self._advance_sequential(self._held_dt, self._state + held)
             self._approx.advance(self._held_dt, self._held_v2, self._held_v4)
         first = not self._initialised
         s = self._state
@@ -372,7 +466,51 @@ class Controller:
         self._held_v2 = v2
         self._held_v4 = v4
         self._last = (t, q_ref, q_ref_dot, q, f1_hat, f2_hat, u, s, record)
-        return np.array(u)
+        return u
+
+    def _step_native(self, t: float, measurement: Measurement, dt: float) -> list[float]:
+        """:meth:`step_values` by the compiled kernel (same operations, same order)."""
+        kernel = self._kernel
+        if self._initialised and self._kernel_h != self._held_dt:
+            self._load_interval(self._held_dt)
+        q_ref, q_ref_dot = self._reference.value_and_first(t)
+        u = kernel.step(
+            not self._initialised,
+            measurement.q,
+            measurement.qd,
+            measurement.qm,
+            measurement.qmd,
+            measurement.tau_applied,
+            q_ref,
+            q_ref_dot,
+        )
+        if u is None:  # an entry the kernel cannot take: the Python checks name it
+            n = self.n_joint
+            for name in ("q", "qd", "qm", "qmd"):
+                _floats(getattr(measurement, name), name, n)
+            if self._initialised and measurement.tau_applied is not None:
+                _floats(measurement.tau_applied, "tau_applied", n)
+            raise ControllerInputError(f"measurement must hold {n} finite numbers per entry")
+        self._initialised = True
+        self._held_dt = dt
+        self._last_reference = (t, q_ref, q_ref_dot)
+        return u
+
+    def _last_signals(self) -> tuple:
+        """(t, q_ref, q_ref_dot, q, f1_hat, f2_hat, u, s, (w, x_c, v), held, theta1, theta2)."""
+        if self._kernel is not None:
+            if self._last_reference is None:
+                raise ControllerError("diagnostics are available only after the first step()")
+            t, q_ref, q_ref_dot = self._last_reference
+            snap = self._kernel.snapshot()
+            q = snap["q"]
+            theta1, theta2 = (np.array(rows) for rows in self._kernel.theta())
+            return (t, q_ref, q_ref_dot, q, snap["f1_hat"], snap["f2_hat"], snap["u"], snap["state"],
+                    (snap["w"], snap["x_c"], snap["v"]), snap["held"], theta1, theta2)
+        if self._last is None:
+            raise ControllerError("diagnostics are available only after the first step()")
+        theta1, theta2 = self._approx.theta_arrays()
+        return (*self._last, self._held_inputs, theta1, theta2)
 
     def _chain_unit_gain(self, s, first, q, qd, qm, qmd, q_ref, q_ref_dot, f1_hat, f2_hat):
         """Steps 1-4 for G0 = J0 = I: one pass per joint (the hot path)."""
@@ -488,6 +626,15 @@ class Controller:
 
         Per joint, in this order: q_d, e = q − q_d, λ₁, v₁, ‖Θ̂₁‖, ‖Θ̂₂‖ (6·n_joint values).
         """
+        if self._kernel is not None:
+            if self._last_reference is None:
+                raise ControllerError("log values are available only after the first step()")
+            theta1, theta2 = self._kernel.theta()
+            return [
+                *self._kernel.log_head(),
+                *(math.hypot(*row) for row in theta1),
+                *(math.hypot(*row) for row in theta2),
+            ]
         if self._last is None:
             raise ControllerError("log values are available only after the first step()")
         _t, q_ref, _q_ref_dot, q, _f1, _f2, _u, s, (_w, _x_c, v) = self._last
@@ -505,17 +652,16 @@ class Controller:
     @property
     def diagnostics(self) -> Diagnostics:
         """Signals at the last sample (built on access, so logging costs nothing when not used)."""
-        if self._last is None:
-            raise ControllerError("diagnostics are available only after the first step()")
-        t, q_ref, q_ref_dot, q, f1_hat, f2_hat, u, s, (w, x_c, v) = self._last
+        t, q_ref, q_ref_dot, q, f1_hat, f2_hat, u, s, (w, x_c, v), held, theta1, theta2 = (
+            self._last_signals()
+        )
         n = self.n_joint
 
         def by_joint(flat: list[float], blocks: int) -> np.ndarray:
             return _read_only(np.array(flat, dtype=float).reshape(blocks, n).T.copy())
 
-        x_d = self._held_inputs[: 3 * n]
-        sat_u = [self._held_inputs[3 * n + i] + u[i] for i in range(n)]
-        theta1, theta2 = self._approx.theta_arrays()
+        x_d = held[: 3 * n]
+        sat_u = [held[3 * n + i] + u[i] for i in range(n)]
         return Diagnostics(
             t=float(t),
             q_d=_read_only(np.array(q_ref)),
@@ -538,6 +684,10 @@ class Controller:
         )
 
 
-def make_controller(params: ControllerParams | None = None) -> Controller:
-    """Build a :class:`Controller` from validated parameters (defaults: the paper's values)."""
-    return Controller(params if params is not None else ControllerParams())
+def make_controller(params: ControllerParams | None = None, native: bool | None = None) -> Controller:
+    """Build a :class:`Controller` from validated parameters (defaults: the paper's values).
+
+    ``native``: None uses the compiled step where it covers the configuration and is installed;
+    True requires it (ControllerError if it cannot run); False runs Python.
+    """
+    return Controller(params if params is not None else ControllerParams(), native=native)

@@ -8,6 +8,7 @@ is the reference; a lockstep run whose frames cross a python-can bus must reprod
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from pathlib import Path
@@ -193,7 +194,7 @@ def test_non_finite_controller_output_stops_with_a_clear_error(monkeypatch: pyte
     scenario = paper(0.1)
     plant, drive, ctrl = _in_process_pieces(scenario)
     try:
-        monkeypatch.setattr(ctrl.controller, "step", lambda t, m, dt: np.array([np.nan, 0.0]))
+        monkeypatch.setattr(ctrl.controller, "step_values", lambda t, m, dt: [math.nan, 0.0])
         with pytest.raises(FloatingPointError, match="non-finite torque"):
             _cycle(drive, ctrl)
     finally:

@@ -382,7 +382,8 @@ def test_logged_weight_norms_equal_numpy_norms_of_the_weights(approximator: str)
     for k in range(300):
         u = controller.step(k * 1e-3, measurement(x), 1e-3)
         x = rk4(plant_rhs, k * 1e-3, x, np.clip(u, -TORQUE_LIMIT, TORQUE_LIMIT).tolist(), 1e-3)
-    theta1, theta2 = controller._approx.theta_arrays()
+    diag = controller.diagnostics
+    theta1, theta2 = diag.theta1, diag.theta2
     logged = controller.log_values()
     np.testing.assert_allclose(logged[8:10], np.linalg.norm(theta1, axis=1), rtol=1e-14, atol=0)
     np.testing.assert_allclose(logged[10:12], np.linalg.norm(theta2, axis=1), rtol=1e-14, atol=0)

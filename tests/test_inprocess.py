@@ -46,14 +46,14 @@ def test_realtime_inprocess_is_refused_at_load_with_exit_2(tmp_path: Path) -> No
 def test_a_controller_failure_is_exit_5_with_the_files_written(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    step = Controller.step
+    step = Controller.step_values
 
     def failing(self, t, measurement, dt):  # type: ignore[no-untyped-def]
         if t >= 0.2:
             raise FloatingPointError("injected by the test at t=0.2")
         return step(self, t, measurement, dt)
 
-    monkeypatch.setattr(Controller, "step", failing)
+    monkeypatch.setattr(Controller, "step_values", failing)
     outcome = run_scenario(paper(1.0, **{"transport.kind": "inprocess"}), tmp_path, show_progress=False)
     assert outcome.exit_code == EXIT_CONTROLLER, outcome.message
     assert "injected by the test" in outcome.message

@@ -236,9 +236,8 @@ class ControllerSide:
         budget = self.budget
         budget.lap(BOOKKEEPING)
         t = k * self.dt
-        u = self.controller.step(t, measurement, self.dt)
+        u = self.controller.step_values(t, measurement, self.dt)
         budget.lap(PHYSICS)
-        u = u.tolist() if isinstance(u, np.ndarray) else [float(value) for value in u]
         if not all(map(math.isfinite, u)):
             raise FloatingPointError(f"controller produced a non-finite torque {u} at t={t:.6f} s")
         high, low = WIRE_TORQUE_MAX_NM, -WIRE_TORQUE_MAX_NM
@@ -259,6 +258,9 @@ class ControllerSide:
     def summary(self) -> dict[str, Any]:
         return {
             "cycles": self.cycles_done,
+            # "native" (the compiled step, controller/_native.c) or "python": equal bit for bit
+            "controller_implementation": self.controller.implementation,
+            "codec_implementation": self.codec.implementation,
             "stale_feedback_cycles": self.stale_cycles,
             "clipped_commands": self.clipped_commands,
             "decode_errors": dict(self.stats.errors),

@@ -529,6 +529,8 @@ class DriveSide:
     def summary(self) -> dict[str, Any]:
         return {
             "cycles": self.cycle,
+            # "native" (compiled bit packing, bridge/protocol/_native.c) or "python": byte-identical
+            "codec_implementation": self.codec.implementation,
             "sim_time_s": self.time,
             "watchdog_trips": self.watchdog_trips,
             "watchdog_trip_times_s": [t for u in self.units for t in u.watchdog_trip_times_s],

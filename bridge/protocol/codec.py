@@ -47,6 +47,7 @@ from .messages import (
     TorqueLimitAck,
     TorqueLimitConfig,
 )
+from .native import frame_plan_type
 
 Frame = tuple[int, bytes]
 BACKENDS = ("fast", "cantools")
@@ -84,9 +85,14 @@ def _range_error(spec: MessageSpec, node_id: int, field: FieldSpec, value: Any) 
 
 
 class _FastPacker:
-    """Bit packing with Python integers; range rule identical to cantools' strict encode."""
+    """Bit packing with Python integers; range rule identical to cantools' strict encode.
 
-    def __init__(self) -> None:
+    Where the compiled FramePlan is installed (bridge/protocol/_native.c) it packs and unpacks the
+    common cases the same way, byte for byte; whatever it declines (a value out of range, an int
+    where a float is expected) takes the Python lines below, which raise the exact message.
+    """
+
+    def __init__(self, native: bool = True) -> None:
         # function code -> (counter start, has CRC, DLC, (field, start, mask, is integer, scale, low, high))
         self._encode_plan: dict[int, tuple[int | None, bool, int, tuple[tuple[Any, ...], ...]]] = {}
         self._decode_fields: dict[int, tuple[tuple[int, int, int, float | None], ...]] = {}
@@ -101,10 +107,28 @@ class _FastPacker:
                 decode.append((field.start, mask, sign_bit, None if field.is_integer else field.scale))
             self._encode_plan[spec.function_code] = (spec.counter_start, spec.crc, spec.dlc, tuple(encode))
             self._decode_fields[spec.function_code] = tuple(decode)
+        plan_type, _why = frame_plan_type() if native else (None, "")
+        #: function code -> compiled FramePlan (empty: the pure-Python path only)
+        self.plans: dict[int, Any] = {}
+        if plan_type is not None:
+            table = bytes(CRC8_TABLE)
+            for spec in layout.MESSAGE_SPECS:
+                encode_fields = self._encode_plan[spec.function_code][3]
+                fields = tuple(
+                    (f.start, f.length, f.signed, f.is_integer, float(f.scale), float(low), float(high))
+                    for (f, _start, _mask, _integer, _scale, low, high) in encode_fields
+                )
+                code = spec.function_code
+                self.plans[code] = plan_type(spec.counter_start, spec.crc, spec.dlc, fields, table)
 
     def pack(
         self, spec: MessageSpec, node_id: int, arbitration_id: int, counter: int | None, values: Sequence[Any]
     ) -> bytes:
+        plan = self.plans.get(spec.function_code)
+        if plan is not None:
+            data = plan.pack(counter or 0, _CRC_SEEDS.get(arbitration_id, 0), values)
+            if data is not None:
+                return data
         counter_start, crc, dlc, fields = self._encode_plan[spec.function_code]
         word = 0 if counter_start is None else counter << counter_start
         for (field, start, mask, integer, scale, low, high), value in zip(fields, values, strict=False):
@@ -236,6 +260,7 @@ class DriveCodec:
         gear_ratio: float | Mapping[int, float] = 1.0,
         feedback_layout: FeedbackLayout | None = None,
         fd: bool | None = None,
+        native: bool = True,
     ) -> None:
         if backend not in BACKENDS:
             raise ValueError(f"backend: expected one of {BACKENDS}, found {backend!r}")
@@ -245,7 +270,10 @@ class DriveCodec:
         layout.verify_layout(database)
         self.database = database
         self.backend = backend
-        self._packer = _FastPacker() if backend == "fast" else _CantoolsPacker(database)
+        self._packer = _FastPacker(native) if backend == "fast" else _CantoolsPacker(database)
+        plans = self._packer.plans if backend == "fast" else {}
+        #: "native" when the compiled FramePlan packs (fast backend, built, FJR_NATIVE not 0)
+        self.implementation = "native" if plans else "python"
         ratios = (
             dict(gear_ratio)
             if isinstance(gear_ratio, Mapping)
@@ -262,9 +290,10 @@ class DriveCodec:
         }[self.feedback_layout]
         self._unpack = self._packer.unpack
         # arbitration id -> (spec, node, DLC, CRC seed or None, integer fields to range-check, builder,
-        # r: the node's gear ratio for motor messages (None: not configured), 1.0 for the others)
+        # r: the node's gear ratio for motor messages (None: not configured), 1.0 for the others,
+        # the compiled FramePlan or None)
         self._rx: dict[int, tuple[MessageSpec, int, int, int | None, tuple[tuple[int, FieldSpec], ...],
-                                  Callable[..., Message], float | None]] = {}
+                                  Callable[..., Message], float | None, Any]] = {}
         for spec in layout.MESSAGE_SPECS:
             checks = tuple(
                 (index, field)
@@ -280,6 +309,7 @@ class DriveCodec:
                     checks,
                     _BUILDERS[spec.function_code],
                     ratios.get(node_id) if spec.name in _MOTOR_MESSAGES else 1.0,
+                    plans.get(spec.function_code),
                 )
 
     @property
@@ -468,7 +498,7 @@ class DriveCodec:
     def decode(self, arbitration_id: int, data: bytes | bytearray | memoryview) -> Message:
         """Check and decode one frame; raises a FrameError subclass for anything malformed."""
         try:
-            spec, node, dlc, seed, checks, build, ratio = self._rx[arbitration_id]
+            spec, node, dlc, seed, checks, build, ratio, plan = self._rx[arbitration_id]
         except (KeyError, TypeError):
             raise UnknownFrameError(
                 f"frame id: expected a drive-protocol id, found {arbitration_id!r}"
@@ -477,15 +507,19 @@ class DriveCodec:
             raise WrongDlcError(
                 f"{spec.dbc_name(node)} (0x{arbitration_id:03X}): expected DLC {dlc}, found {len(data)}"
             )
-        if seed is not None:
-            register, table = seed, CRC8_TABLE
-            for byte in data[1:]:
-                register = table[register ^ byte]
-            if register != data[0]:
-                raise CrcMismatchError(
-                    f"{spec.dbc_name(node)}.CRC: expected 0x{register:02X}, found 0x{data[0]:02X}"
-                )
-        counter, values = self._unpack(spec, arbitration_id, data)
+        checked = plan.unpack(data, -1 if seed is None else seed) if plan is not None else None
+        if checked is not None:
+            counter, values = checked
+        else:  # the Python path (also when the compiled one found a CRC mismatch: it says which)
+            if seed is not None:
+                register, table = seed, CRC8_TABLE
+                for byte in data[1:]:
+                    register = table[register ^ byte]
+                if register != data[0]:
+                    raise CrcMismatchError(
+                        f"{spec.dbc_name(node)}.CRC: expected 0x{register:02X}, found 0x{data[0]:02X}"
+                    )
+            counter, values = self._unpack(spec, arbitration_id, data)
         if counter is not None and counter >= COUNTER_MODULUS:
             raise OutOfRangeError(
                 f"{spec.dbc_name(node)}.Counter: expected 0 <= counter <= {COUNTER_MODULUS - 1}, "

@@ -1,0 +1,112 @@
+"""The compiled bit packing (bridge/protocol/_native.c) against the pure-Python packer, byte for byte.
+
+The Python packer is the judge: test_protocol_codec proves it byte-identical to cantools' strict
+encode/decode of the DBC. Here every message of the protocol is packed and unpacked by both, for
+values anywhere in (and at the edges of, and just outside) each field's range, with and without
+the E2E CRC, and corrupted frames must give the same errors.
+"""
+
+from __future__ import annotations
+
+import math
+import shutil
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from bridge.protocol import DriveCodec, FrameError, layout
+from bridge.protocol.codec import _CRC_SEEDS, _IDS, _FastPacker
+
+pytest.importorskip("bridge.protocol._native", reason="compiled bit packing not built")
+
+COMPILED, PYTHON = _FastPacker(native=True), _FastPacker(native=False)
+
+
+def test_the_packing_is_built_where_a_compiler_is() -> None:
+    if shutil.which("cc") is None:
+        pytest.skip("no C compiler here")
+    assert COMPILED.plans and DriveCodec().implementation == "native"
+    assert not PYTHON.plans and DriveCodec(native=False).implementation == "python"
+
+
+def _value(field: layout.FieldSpec, draw: st.DrawFn) -> float | int:
+    if field.is_integer:
+        return draw(st.integers(int(field.minimum), int(field.maximum)))
+    candidates = [field.minimum, field.maximum, 0.0, -0.0, field.scale / 2, -field.scale / 2, 1.5 * field.scale]
+    edge = st.sampled_from([v for v in candidates if field.minimum <= v <= field.maximum])
+    inside = st.floats(field.minimum, field.maximum, allow_nan=False)
+    return draw(st.one_of(edge, inside))
+
+
+@st.composite
+def messages(draw: st.DrawFn) -> tuple[layout.MessageSpec, int, int, int | None, list]:
+    spec = draw(st.sampled_from(layout.MESSAGE_SPECS))
+    node = draw(st.sampled_from(layout.node_ids_of(spec)))
+    counter = None if spec.counter_start is None else draw(st.integers(0, 14))
+    return spec, node, _IDS[spec.function_code][node], counter, [_value(f, draw) for f in spec.fields]
+
+
+@settings(max_examples=3000, deadline=None)
+@given(messages())
+def test_pack_and_unpack_are_byte_identical(message: tuple) -> None:
+    spec, node, arbitration_id, counter, values = message
+    data = COMPILED.pack(spec, node, arbitration_id, counter, values)
+    assert data == PYTHON.pack(spec, node, arbitration_id, counter, values)
+    assert len(data) == spec.dlc
+    plan = COMPILED.plans[spec.function_code]
+    seed = _CRC_SEEDS[arbitration_id] if spec.crc else -1
+    compiled_counter, compiled_values = plan.unpack(data, seed)
+    python_counter, python_values = PYTHON.unpack(spec, arbitration_id, data)
+    assert compiled_counter == python_counter
+    assert compiled_values == python_values
+    assert [type(v) for v in compiled_values] == [type(v) for v in python_values]
+
+
+@pytest.mark.parametrize("spec", [s for s in layout.MESSAGE_SPECS if s.fields], ids=lambda s: s.name)
+def test_out_of_range_values_raise_the_python_message(spec: layout.MessageSpec) -> None:
+    node = layout.node_ids_of(spec)[0]
+    arbitration_id = _IDS[spec.function_code][node]
+    counter = None if spec.counter_start is None else 3
+    good = [f.minimum if f.is_integer else 0.0 for f in spec.fields]
+    for index, field in enumerate(spec.fields):
+        step = 1 if field.is_integer else field.scale * 2
+        for bad in (field.maximum + step, field.minimum - step):
+            values = list(good)
+            values[index] = int(bad) if field.is_integer else float(bad)
+            errors = []
+            for packer in (COMPILED, PYTHON):
+                with pytest.raises(FrameError) as caught:
+                    packer.pack(spec, node, arbitration_id, counter, values)
+                errors.append(str(caught.value))
+            assert errors[0] == errors[1]
+
+
+def test_every_decode_error_is_the_same_through_either_path() -> None:
+    codecs = (DriveCodec(gear_ratio=100.0), DriveCodec(gear_ratio=100.0, native=False))
+    for spec in layout.MESSAGE_SPECS:
+        node = layout.node_ids_of(spec)[0]
+        arbitration_id = _IDS[spec.function_code][node]
+        values = [f.minimum if f.is_integer else 0.0 for f in spec.fields]
+        data = PYTHON.pack(spec, node, arbitration_id, None if spec.counter_start is None else 7, values)
+        for position in range(len(data)):
+            for bit in range(8):
+                flipped = bytearray(data)
+                flipped[position] ^= 1 << bit
+                outcomes = []
+                for codec in codecs:
+                    try:
+                        outcomes.append(repr(codec.decode(arbitration_id, bytes(flipped))))
+                    except FrameError as exc:
+                        outcomes.append(f"{type(exc).__name__}: {exc}")
+                assert outcomes[0] == outcomes[1], (spec.name, position, bit)
+
+
+def test_ints_where_floats_are_expected_take_the_python_path() -> None:
+    spec = layout.TORQUE_LIMIT_CONFIG
+    node = layout.node_ids_of(spec)[0]
+    arbitration_id = _IDS[spec.function_code][node]
+    for value in (5, 5.0, math.nextafter(5.0, 6.0)):
+        assert COMPILED.pack(spec, node, arbitration_id, 2, [value]) == PYTHON.pack(
+            spec, node, arbitration_id, 2, [value]
+        )
