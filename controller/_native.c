@@ -477,18 +477,27 @@ static PyObject *kernel_step(Kernel *self, PyObject *const *args, Py_ssize_t nar
     return list_of(u, n);
 }
 
-/* log_head() -> [q_d..., e = q - q_d..., lambda1..., v1...] of the last step (4 n values). */
-static PyObject *kernel_log_head(Kernel *self, PyObject *Py_UNUSED(ignored)) {
-    int n = self->n;
-    PyObject *list = PyList_New(4 * n);
+/* sqrt of the sum of squares, left to right from 0.0 (core.py: _norm) */
+static double norm(const double *row, int size) {
+    double acc = 0.0;
+    for (int k = 0; k < size; k++) acc += row[k] * row[k];
+    return sqrt(acc);
+}
+
+/* log_values() -> [q_d, e = q - q_d, lambda1, v1, |theta1|, |theta2|] of the last step (6 n values). */
+static PyObject *kernel_log_values(Kernel *self, PyObject *Py_UNUSED(ignored)) {
+    int n = self->n, size = self->size;
+    PyObject *list = PyList_New(6 * n);
     if (list == NULL) return NULL;
     for (int i = 0; i < n; i++) {
         PyList_SET_ITEM(list, i, PyFloat_FromDouble(self->q_ref[i]));
         PyList_SET_ITEM(list, n + i, PyFloat_FromDouble(self->q[i] - self->q_ref[i]));
         PyList_SET_ITEM(list, 2 * n + i, PyFloat_FromDouble(self->state[L1 * n + i]));
         PyList_SET_ITEM(list, 3 * n + i, PyFloat_FromDouble(self->v[i]));
+        PyList_SET_ITEM(list, 4 * n + i, PyFloat_FromDouble(norm(self->theta1 + (Py_ssize_t)i * size, size)));
+        PyList_SET_ITEM(list, 5 * n + i, PyFloat_FromDouble(norm(self->theta2 + (Py_ssize_t)i * size, size)));
     }
-    for (int i = 0; i < 4 * n; i++)
+    for (int i = 0; i < 6 * n; i++)
         if (PyList_GET_ITEM(list, i) == NULL) {
             Py_DECREF(list);
             return NULL;
@@ -523,7 +532,8 @@ static PyMethodDef kernel_methods[] = {
     {"set_interval", (PyCFunction)kernel_set_interval, METH_VARARGS,
      "set_interval(row_start, cols, vals, a1, c1, a2, c2)"},
     {"reset", (PyCFunction)kernel_reset, METH_NOARGS, "back to the state before the first step"},
-    {"log_head", (PyCFunction)kernel_log_head, METH_NOARGS, "[q_d, e, lambda1, v1] of the last step"},
+    {"log_values", (PyCFunction)kernel_log_values, METH_NOARGS,
+     "[q_d, e, lambda1, v1, |theta1|, |theta2|] of the last step"},
     {"theta", (PyCFunction)kernel_theta, METH_NOARGS, "(theta1 rows, theta2 rows)"},
     {"snapshot", (PyCFunction)kernel_snapshot, METH_NOARGS, "the last step's signals"},
     {"__deepcopy__", (PyCFunction)(void (*)(void))kernel_clone, METH_FASTCALL, "an independent copy"},

@@ -23,6 +23,19 @@ from controller.fuzzy import FuzzyBasis
 from controller.params import ControllerParams
 
 
+def _norm(row: list[float]) -> float:
+    """sqrt of the sum of squares, summed left to right from 0.0 (controller/_native.c: norm).
+
+    Not math.hypot: its extended-precision algorithm is CPython's own, and the compiled step must
+    log the same float. For these few weights the plain sum agrees with numpy's norm to 1e-14
+    (tests/test_controller_loop.py).
+    """
+    acc = 0.0
+    for value in row:
+        acc += value * value
+    return math.sqrt(acc)
+
+
 def _zoh_weight_coefficients(gamma: list[float], delta: list[float], h: float) -> tuple[list, list]:
     decay, gain = [], []
     for g, d in zip(gamma, delta, strict=True):
@@ -138,8 +151,8 @@ class BssApproximator:
         )
 
     def theta_norms(self) -> tuple[list[float], list[float]]:
-        """‖Θ̂₁ᵢ‖, ‖Θ̂₂ᵢ‖ per joint (the per-cycle log): math.hypot on the lists, no arrays built."""
-        return [math.hypot(*row) for row in self.theta1], [math.hypot(*row) for row in self.theta2]
+        """‖Θ̂₁ᵢ‖, ‖Θ̂₂ᵢ‖ per joint (the per-cycle log), as the compiled step computes them."""
+        return [_norm(row) for row in self.theta1], [_norm(row) for row in self.theta2]
 
     def regressors(self) -> tuple[np.ndarray, np.ndarray]:
         phi = np.array(self._phi)

@@ -629,12 +629,7 @@ class Controller:
         if self._kernel is not None:
             if self._last_reference is None:
                 raise ControllerError("log values are available only after the first step()")
-            theta1, theta2 = self._kernel.theta()
-            return [
-                *self._kernel.log_head(),
-                *(math.hypot(*row) for row in theta1),
-                *(math.hypot(*row) for row in theta2),
-            ]
+            return self._kernel.log_values()
         if self._last is None:
             raise ControllerError("log values are available only after the first step()")
         _t, q_ref, _q_ref_dot, q, _f1, _f2, _u, s, (_w, _x_c, v) = self._last

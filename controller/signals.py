@@ -47,13 +47,29 @@ class HarmonicSignal:
         self.name = name
         self.terms = tuple(tuple(joint) for joint in terms)
         self.n_joint = len(self.terms)
+        # Per derivative order and joint: (amplitude * omega**order, omega, phase, order * pi / 2) per
+        # term, the same factors _eval multiplies (so the same floats), without attribute lookups.
+        self._plans = {
+            order: tuple(
+                tuple((h.amplitude * h.omega**order, h.omega, h.phase, order * math.pi / 2) for h in joint)
+                for joint in self.terms
+            )
+            for order in (0, 1, 2)
+        }
 
     def _eval(self, t: float, order: int) -> list[float]:
+        plan = self._plans.get(order)
+        if plan is None:
+            plan = tuple(
+                tuple((h.amplitude * h.omega**order, h.omega, h.phase, order * math.pi / 2) for h in joint)
+                for joint in self.terms
+            )
+        sin = math.sin
         out = []
-        for joint in self.terms:
+        for joint in plan:
             acc = 0.0
-            for h in joint:
-                acc += h.amplitude * h.omega**order * math.sin(h.omega * t + h.phase + order * math.pi / 2)
+            for gain, omega, phase, shift in joint:
+                acc += gain * sin(omega * t + phase + shift)
             out.append(acc)
         return out
 

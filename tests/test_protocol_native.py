@@ -33,7 +33,8 @@ def test_the_packing_is_built_where_a_compiler_is() -> None:
 def _value(field: layout.FieldSpec, draw: st.DrawFn) -> float | int:
     if field.is_integer:
         return draw(st.integers(int(field.minimum), int(field.maximum)))
-    candidates = [field.minimum, field.maximum, 0.0, -0.0, field.scale / 2, -field.scale / 2, 1.5 * field.scale]
+    half = field.scale / 2
+    candidates = [field.minimum, field.maximum, 0.0, -0.0, half, -half, 3 * half]
     edge = st.sampled_from([v for v in candidates if field.minimum <= v <= field.maximum])
     inside = st.floats(field.minimum, field.maximum, allow_nan=False)
     return draw(st.one_of(edge, inside))

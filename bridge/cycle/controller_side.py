@@ -29,7 +29,6 @@ from bridge.protocol import (
     FeedbackMotor,
     FrameError,
     Sync,
-    TorqueCommand,
     TorqueLimitAck,
     TorqueLimitConfig,
     counter_for_cycle,
@@ -215,10 +214,8 @@ class ControllerSide:
         measurement = Measurement(q=self._q[:], qd=self._qd[:], qm=self._qm[:], qmd=self._qmd[:])
         torques = self._compute_values(k, measurement, now, age)
         counter = counter_for_cycle(k)
-        encode = self.codec.encode_torque_command
-        frames = to_frames(
-            [encode(TorqueCommand(node, torques[i], True, counter)) for i, node in enumerate(self.node_ids)]
-        )
+        encode = self.codec.encode_torque_command_values
+        frames = to_frames([encode(node, torques[i], True, counter) for i, node in enumerate(self.node_ids)])
         self.stats.streams["command"].sent += self.n
         self.budget.lap(CODEC)
         return frames

@@ -39,7 +39,6 @@ from bridge.protocol import (
     E2EReceiver,
     E2EStatus,
     FaultCode,
-    Feedback,
     FrameError,
     LimitResult,
     Sync,
@@ -325,10 +324,12 @@ class DriveSide:
         values, n = self._values, self.n
         counter = counter_for_cycle(self.cycle)
         frames: list[Frame] = []
+        encode = self.codec.encode_feedback_values
         for i, node in enumerate(self.node_ids):
-            feedback = Feedback(node, values[i], values[n + i], values[2 * n + i], values[3 * n + i], counter)
             try:
-                encoded = self.codec.encode_feedback(feedback)
+                encoded = encode(
+                    node, values[i], values[n + i], values[2 * n + i], values[3 * n + i], counter
+                )
             except FrameError as exc:
                 # The plant left the encodable range: the drive faults rather than lie about it.
                 self.units[i].trip(self.time, FaultCode.FEEDBACK_RANGE)

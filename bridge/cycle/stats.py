@@ -89,7 +89,8 @@ class CycleBudget:
     last lap went to this part"); :meth:`end_cycle` closes a cycle. A cycle's ``wall`` is measured on
     its own (cycle start to cycle start), so ``unattributed`` = wall − Σ parts is what no lap covered
     (the loop itself) and can be checked to be ≥ 0. It reads :func:`time.perf_counter` for this
-    measurement only; the simulation never sees it. ~10 laps a cycle cost ≈ 1 µs.
+    measurement only; the simulation never sees it. Only every ``stride``-th cycle is measured: on
+    the others :meth:`lap` is a no-op function (the ~10 laps of a measured cycle cost ≈ 1-3 µs).
     """
 
     def __init__(self, stride: int = 10) -> None:
@@ -98,27 +99,36 @@ class CycleBudget:
         self._acc = [0.0] * len(BUDGET_PARTS)
         self._mark = self._clock()
         self._cycle_start: float | None = None
+        self._measuring = True
         self.cycles = 0
         # 8 bytes per part per kept cycle: ~5 bytes a cycle at stride 10.
         self.samples = [array("d") for _ in BUDGET_PARTS]
         self.wall_us = array("d")
+        self.lap = self._lap
 
-    def lap(self, part: int) -> None:
+    def _lap(self, part: int) -> None:
+        """The time since the last lap went to ``part`` (one of the BUDGET_PARTS indices)."""
         now = self._clock()
         self._acc[part] += now - self._mark
         self._mark = now
 
     def end_cycle(self) -> None:
         now = self._clock()
-        if self._cycle_start is not None and self.cycles % self.stride == 0:
-            for samples, seconds in zip(self.samples, self._acc, strict=True):
-                samples.append(seconds * 1e6)
-            self.wall_us.append((now - self._cycle_start) * 1e6)
         if self._cycle_start is not None:
+            if self._measuring:
+                for samples, seconds in zip(self.samples, self._acc, strict=True):
+                    samples.append(seconds * 1e6)
+                self.wall_us.append((now - self._cycle_start) * 1e6)
             self.cycles += 1
-        self._acc = [0.0] * len(BUDGET_PARTS)
+        self._measuring = self.cycles % self.stride == 0
+        if self._measuring:
+            self._acc = [0.0] * len(BUDGET_PARTS)
+            self.lap = self._lap
+        else:
+            self.lap = _skip_lap
         self._cycle_start = now
         self._mark = now
+
 
     def as_dict(self) -> dict[str, Any]:
         """Per part p50 / p99 / mean / min (µs), the CPU total (all parts but the wait), the wall time."""
@@ -143,3 +153,7 @@ class CycleBudget:
             "wall_us": figures(self.wall_us),
             "unattributed_us": figures([self.wall_us[i] - attributed[i] for i in range(n)]),
         }
+
+
+def _skip_lap(part: int) -> None:
+    """:meth:`CycleBudget.lap` on a cycle that is not measured."""

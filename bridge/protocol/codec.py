@@ -289,6 +289,9 @@ class DriveCodec:
             "split": self._split_feedback,
         }[self.feedback_layout]
         self._unpack = self._packer.unpack
+        self._single_feedback_spec = {"compact": layout.FEEDBACK_COMPACT, "fd": layout.FEEDBACK_FD}.get(
+            self.feedback_layout
+        )
         # arbitration id -> (spec, node, DLC, CRC seed or None, integer fields to range-check, builder,
         # r: the node's gear ratio for motor messages (None: not configured), 1.0 for the others,
         # the compiled FramePlan or None)
@@ -336,29 +339,37 @@ class DriveCodec:
     # ---- encoders ------------------------------------------------------------------------------------
     def encode_torque_command(self, msg: TorqueCommand) -> Frame:
         """Encode a TorqueCommand (DLC 4)."""
-        spec, node = layout.TORQUE_COMMAND, msg.node_id
-        enable, torque = msg.enable, msg.torque_nm
+        return self.encode_torque_command_values(msg.node_id, msg.torque_nm, msg.enable, msg.counter)
+
+    def encode_torque_command_values(self, node: int, torque: float, enable: bool, counter: int) -> Frame:
+        """:meth:`encode_torque_command` from the fields (the per-cycle path: no message object)."""
+        spec = layout.TORQUE_COMMAND
         if type(enable) is not bool:
             enable = _check_int(spec, node, "Enable", enable)
         if not (type(torque) is float and torque - torque == 0.0):
             torque = _check_finite(spec, node, "Torque", torque)
-        return self._frame(spec, node, msg.counter, (int(enable), torque))
+        return self._frame(spec, node, counter, (int(enable), torque))
 
     def _feedback_frame(self, spec: MessageSpec, msg: Feedback) -> Frame:
         """One frame carrying all four quantities (FeedbackCompact or FeedbackFD)."""
-        node = msg.node_id
+        return self._feedback_values_frame(
+            spec, msg.node_id, msg.q_rad, msg.qd_rad_s, msg.qm_rad, msg.qmd_rad_s, msg.counter
+        )
+
+    def _feedback_values_frame(
+        self, spec: MessageSpec, node: int, q: float, qd: float, qm: float, qmd: float, counter: int
+    ) -> Frame:
         ratio = self._gear_ratio.get(node) if type(node) is int else None
         if ratio is None:
             _checked_id(spec, node)  # a bad node id is reported as such, before a missing ratio
             ratio = self.gear_ratio(node)
-        q, qd, qm, qmd = msg.q_rad, msg.qd_rad_s, msg.qm_rad, msg.qmd_rad_s
         total = q + qd + qm + qmd if type(q) is type(qd) is type(qm) is type(qmd) is float else math.nan
         if total - total != 0.0:  # not all finite floats (or an overflowing sum): check one by one
             q = _check_finite(spec, node, "LinkPosition", q)
             qd = _check_finite(spec, node, "LinkVelocity", qd)
             qm = _check_finite(spec, node, "MotorPositionLink", qm)
             qmd = _check_finite(spec, node, "MotorVelocityLink", qmd)
-        return self._frame(spec, node, msg.counter, (q, qd, qm * ratio, qmd * ratio))
+        return self._frame(spec, node, counter, (q, qd, qm * ratio, qmd * ratio))
 
     def encode_feedback_compact(self, msg: Feedback) -> Frame:
         """Encode a Feedback as one FeedbackCompact (classic, DLC 8, no CRC), whatever the layout."""
@@ -424,6 +435,15 @@ class DriveCodec:
     def encode_feedback(self, msg: Feedback) -> list[Frame]:
         """Encode a Feedback per ``feedback_layout``: one frame (compact, fd) or two (split)."""
         return self._encode_feedback(msg)
+
+    def encode_feedback_values(
+        self, node: int, q: float, qd: float, qm: float, qmd: float, counter: int
+    ) -> list[Frame]:
+        """:meth:`encode_feedback` from the fields (the per-cycle path: no message object)."""
+        spec = self._single_feedback_spec
+        if spec is None:
+            return self._split_feedback(Feedback(node, q, qd, qm, qmd, counter))
+        return [self._feedback_values_frame(spec, node, q, qd, qm, qmd, counter)]
 
     def encode_drive_status(self, msg: DriveStatus) -> Frame:
         """Encode a DriveStatus (DLC 8)."""
