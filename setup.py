@@ -12,6 +12,7 @@ _FLAGS = ["-O2", "-ffp-contract=off", "-fno-fast-math", "-std=c11"]
 setup(
     ext_modules=[
         Extension("controller._native", ["controller/_native.c"], extra_compile_args=_FLAGS, optional=True),
+        Extension("fmu_plant._native", ["fmu_plant/_native.c"], extra_compile_args=_FLAGS, optional=True),
         Extension(
             "bridge.protocol._native", ["bridge/protocol/_native.c"], extra_compile_args=_FLAGS, optional=True
         ),

@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from fmu_plant.errors import FmuParameterError, FmuRuntimeError
+from fmu_plant.native import stepper_type
 
 _STATUS_NAMES = {0: "OK", 1: "Warning", 2: "Discard", 3: "Error", 4: "Fatal", 5: "Pending"}
 DEFAULT_OUTPUTS = ("q[1]", "q[2]", "qd[1]", "qd[2]", "qm[1]", "qm[2]", "qmd[1]", "qmd[2]",
@@ -51,6 +52,17 @@ class FastStepper:
         self.inputs = (ctypes.c_double * self._n_in)()
         self.outputs = (ctypes.c_double * self._n_out)()
         self._messages = messages
+        # The same three calls as one (fmu_plant/_native.c), when built: see step_values.
+        native = stepper_type()
+        self.implementation = "native" if native is not None else "python"
+        self._native_step = None
+        if native is not None:
+            addresses = [
+                ctypes.cast(function, ctypes.c_void_p).value
+                for function in (self._set_real, self._do_step, self._get_real)
+            ]
+            stepper = native(*addresses, self._component.value, list(input_vrs), list(output_vrs))
+            self._native_step = stepper.step
 
     def _fail(self, function: str, status: int) -> FmuRuntimeError:
         last = self._messages[-1] if self._messages else "no log message"
@@ -75,6 +87,15 @@ class FastStepper:
         if status > 1:
             raise self._fail("fmi2GetReal", status)
         return self.outputs
+
+    def step_values(self, time: float, step_size: float, inputs: Sequence[float]) -> list[float]:
+        """:meth:`step` with the outputs as a new list of floats (one call into C when built)."""
+        if self._native_step is not None:
+            result = self._native_step(time, step_size, inputs)
+            if type(result) is not list:
+                raise self._fail(*result)
+            return result
+        return self.step(time, step_size, inputs)[:]
 
     def step(self, time: float, step_size: float, inputs: Sequence[float]) -> ctypes.Array:
         """One cycle: set inputs, ``doStep(time, step_size)``, get outputs."""

@@ -81,6 +81,7 @@ class ControllerSide:
         self._link_counter = [-1] * n
         self._motor_counter = [-1] * n
         self._feedback_at = [0.0] * n
+        self._frames_per_feedback = 2 if codec.feedback_layout == "split" else 1
         self._link_rx = [E2EReceiver(f"FeedbackLink_N{node}") for node in node_ids]
         self._motor_rx = [E2EReceiver(f"FeedbackMotor_N{node}") for node in node_ids]
         self.last_sync_cycle: int | None = None
@@ -219,6 +220,24 @@ class ControllerSide:
         self.stats.streams["command"].sent += self.n
         self.budget.lap(CODEC)
         return frames
+
+    def answer_hand_over(self, k: int, feedback: list[float]) -> list[float]:
+        """In-process hand-over, no frames: Sync k with the decoded feedback of every joint (q, qd,
+        qm, qmd, n each); returns the commanded torques (clipped to the wire's range, as encoded).
+
+        The accounting is that of the frames a wire would carry; the counters and E2E checks of a
+        wire have nothing to check (nothing can be lost or repeated in one loop).
+        """
+        n = self.n
+        self.stats.streams["feedback"].received += len(self._link_rx) * self._frames_per_feedback
+        self.stats.streams["sync"].received += 1
+        self.last_sync_cycle = k
+        self._q, self._qd = feedback[0:n], feedback[n : 2 * n]
+        self._qm, self._qmd = feedback[2 * n : 3 * n], feedback[3 * n : 4 * n]
+        measurement = Measurement(q=self._q[:], qd=self._qd[:], qm=self._qm[:], qmd=self._qmd[:])
+        torques = self._compute_values(k, measurement, 0.0, 0.0)
+        self.stats.streams["command"].sent += n
+        return torques
 
     def compute(
         self, k: int, measurement: Measurement, now: float = 0.0, feedback_age_us: float = 0.0

@@ -45,6 +45,7 @@ from bridge.protocol import (
     TorqueCommand,
     TorqueLimitAck,
     TorqueLimitConfig,
+    WireValues,
     counter_for_cycle,
 )
 from bridge.results.records import ColumnRecorder, joint_columns
@@ -337,15 +338,47 @@ class DriveSide:
                 raise
             frames += to_frames(encoded, self.config.fd)
             self.stats.streams["feedback"].sent += len(encoded)
-        if self.cycle % self.config.status_divider == 0:
-            frames += self.status_frames(counter_for_cycle(self.cycle // self.config.status_divider))
-        if self.cycle % COUNTERS_DIVIDER == 0:
-            frames += self.counter_frames(counter_for_cycle(self.cycle // COUNTERS_DIVIDER))
+        frames += self.occasional_frames()
         frames += to_frames([self.codec.encode_sync(Sync(self.cycle))])
         self.stats.streams["sync"].sent += 1
         self._sync_sent_at[counter] = now
         self.budget.lap(CODEC)
         return frames
+
+    def occasional_frames(self) -> list[Frame]:
+        """The status of every drive every ``status_divider`` cycles, the counters every 100."""
+        frames: list[Frame] = []
+        if self.cycle % self.config.status_divider == 0:
+            frames += self.status_frames(counter_for_cycle(self.cycle // self.config.status_divider))
+        if self.cycle % COUNTERS_DIVIDER == 0:
+            frames += self.counter_frames(counter_for_cycle(self.cycle // COUNTERS_DIVIDER))
+        return frames
+
+    def hand_over_feedback(self, wire: WireValues) -> list[float]:
+        """In-process hand-over, no frames: this cycle's feedback as the controller decodes it
+        (q, qd, qm, qmd, n each) and the accounting of the feedback and Sync the wire would carry.
+
+        The values are the codec's own rounding (WireValues), so the loop equals the framed one bit
+        for bit; a value the encoder refuses is encoded for real, which faults as cycle_frames does.
+        """
+        values = wire.feedback(self._values)
+        if values is None:
+            self.cycle_frames()  # raises the encoder's error and trips the drive, as on a wire
+            raise AssertionError("WireValues refused a feedback the encoder accepts")
+        self.stats.streams["feedback"].sent += wire.frames_per_feedback * self.n
+        self.stats.streams["sync"].sent += 1
+        self.budget.lap(CODEC)
+        return values
+
+    def take_commands(self, torques_nm: list[float]) -> None:
+        """In-process hand-over: this cycle's command per joint (as decoded: WireValues.torques),
+        with the accounting of the commands the wire would carry (cf. _on_command in lockstep)."""
+        self.stats.streams["command"].received += self.n
+        commands, cycle = self.commands, self.cycle
+        for i in range(self.n):
+            commands.mark_arrival(i, cycle)
+            commands.accept(i, torques_nm[i], True, cycle, self.time)
+        self.budget.lap(BOOKKEEPING)
 
     def status_frames(self, counter: int) -> list[Frame]:
         frames = []

@@ -150,6 +150,7 @@ class FmuPlant:
             raise PlantError(f"{self.fmu_path.name}: cannot instantiate: {exc}") from None
         self._fmu = self._plant.fmu
         self._stepper = FastStepper(self._fmu, self._vr_inputs, self._vr_outputs, self._plant.messages)
+        self._outputs: list[float] | None = None  # the outputs after the last step (None: read them)
         self.time = start_time
 
     def output_values(self) -> list[float]:
@@ -157,6 +158,8 @@ class FmuPlant:
 
         A list, not numpy arrays: for a few joints a list slice is the cheaper per-cycle path.
         """
+        if self._outputs is not None:
+            return self._outputs[:]
         return self._stepper.get_outputs()[:]
 
     def step(
@@ -174,8 +177,7 @@ class FmuPlant:
         if self._vr_d_motor:
             values += [0.0] * n if d_motor_nm is None else list(map(float, d_motor_nm))
         try:
-            self._stepper.set_inputs(values)
-            self._stepper.do_step(self.time, dt)
+            self._outputs = self._stepper.step_values(self.time, dt, values)
         except FmuPlantError as exc:
             raise PlantStepError(f"{self.fmu_path.name}: step at t={self.time:.6f} s failed: {exc}") from None
         # Keep time as k * dt drift-free: the caller passes the same dt every cycle.

@@ -27,18 +27,20 @@ from bridge.hosts.report import (
     finish_report,
     recorded_ending,
 )
-from bridge.protocol import FrameError
+from bridge.protocol import FrameError, WireValues
 from bridge.results.metrics import percentiles
 from bridge.results.spool import Spool
 from bridge.scenario import Scenario, ScenarioError
 from controller import ControllerError, ControllerInputError
 
 
-def run_inprocess(scenario: Scenario, options: HostOptions) -> dict[str, Any]:
+def run_inprocess(scenario: Scenario, options: HostOptions, frames: bool = False) -> dict[str, Any]:
     """Run ``scenario`` in this process into ``options.out_dir``; returns the hosts' exit codes.
 
     Writes drive.json and controller.json as the two hosts would (same fields, same exit codes),
-    plant.csv and controller.csv through a record-writer process.
+    plant.csv and controller.csv through a record-writer process. The per-cycle values are handed
+    over quantized exactly as the codec would (WireValues), without building frames; ``frames``
+    runs every value through the codec as frames instead (the reference: same results, slower).
     """
     out_dir = options.out_dir
     timing = scenario.timing
@@ -63,7 +65,7 @@ def run_inprocess(scenario: Scenario, options: HostOptions) -> dict[str, Any]:
             drive.record.stream_to(out_dir / "plant.csv", spool)
             ctrl.record.stream_to(out_dir / "controller.csv", spool)
             try:
-                _loop(drive, ctrl, options, timing.n_steps, loop_timing)
+                _loop(drive, ctrl, options, timing.n_steps, loop_timing, frames)
             except (PlantStepError, FrameError) as exc:
                 raise HostAbortError(EXIT_PLANT, str(exc)) from None
             except (FloatingPointError, ControllerInputError) as exc:
@@ -113,10 +115,28 @@ def run_inprocess(scenario: Scenario, options: HostOptions) -> dict[str, Any]:
     }
 
 
+def _hand_over(drive: DriveSide, ctrl: ControllerSide) -> WireValues | None:
+    """The hand-over of values without frames, or None when the two ends' gear ratios differ."""
+    ratios = [drive.codec.gear_ratio(node) for node in drive.node_ids]
+    if ratios != [ctrl.codec.gear_ratio(node) for node in ctrl.node_ids] or drive.node_ids != ctrl.node_ids:
+        return None
+    return WireValues(drive.codec.feedback_layout, ratios)
+
+
 def _loop(
-    drive: DriveSide, ctrl: ControllerSide, options: HostOptions, n_steps: int, timing: dict[str, Any]
+    drive: DriveSide,
+    ctrl: ControllerSide,
+    options: HostOptions,
+    n_steps: int,
+    timing: dict[str, Any],
+    frames: bool = False,
 ) -> None:
-    """The in-process loop of bridge.cycle.loop (quantize=True), with the hosts' stop and progress."""
+    """The in-process loop of bridge.cycle.loop (quantize=True), with the hosts' stop and progress.
+
+    Per cycle, without frames: the drive hands over its feedback as decoded, the controller answers
+    with torques, the drive takes them as decoded; the occasional status and counter frames still
+    go through the codec. With ``frames`` (or differing gear ratios) every value is a frame.
+    """
     monotonic = time.monotonic
     for frame in ctrl.startup_frames():
         for reply in drive.on_frame(frame):
@@ -126,16 +146,24 @@ def _loop(
     last_progress = 0.0
     drive_on_frame, ctrl_on_frame = drive.on_frame, ctrl.on_frame
     budget = ctrl.budget = drive.budget  # one loop, one budget
+    wire = None if frames else _hand_over(drive, ctrl)
+    timing["hand_over"] = "frames" if wire is None else "values (quantized as the codec does)"
     budget.end_cycle()
     try:
         for k in range(n_steps):
             if options.stopped:
                 raise HostAbortError(options.interrupt_code, options.interrupt_reason(f"at cycle {k}"))
-            commands = []
-            for frame in drive.cycle_frames():
-                commands += ctrl_on_frame(frame)
-            for frame in commands:
-                drive_on_frame(frame)
+            if wire is not None:
+                feedback = drive.hand_over_feedback(wire)
+                for frame in drive.occasional_frames():
+                    ctrl_on_frame(frame)
+                drive.take_commands(wire.torques(ctrl.answer_hand_over(k, feedback)))
+            else:
+                commands = []
+                for frame in drive.cycle_frames():
+                    commands += ctrl_on_frame(frame)
+                for frame in commands:
+                    drive_on_frame(frame)
             drive.finish_cycle()
             budget.end_cycle()
             if options.progress is not None and (k & 0x3FF) == 0:

@@ -49,7 +49,7 @@ from .messages import (
     TorqueLimitAck,
     TorqueLimitConfig,
 )
-from .quantize import quantize_feedback, quantize_torque, quantize_torque_limit
+from .quantize import WireValues, quantize_feedback, quantize_torque, quantize_torque_limit
 
 __all__ = [
     "BACKENDS",
@@ -85,6 +85,7 @@ __all__ = [
     "TorqueLimitAck",
     "TorqueLimitConfig",
     "UnknownFrameError",
+    "WireValues",
     "WrongDlcError",
     "counter_for_cycle",
     "dbc_path",

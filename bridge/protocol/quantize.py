@@ -73,3 +73,56 @@ def quantize_feedback(
         _quantize(qm_link, fields["MotorPositionLink"], "MotorPositionLink") / ratio,
         _quantize(qmd_link, fields["MotorVelocityLink"], "MotorVelocityLink") / ratio,
     )
+
+
+class WireValues:
+    """The per-cycle, scalar form of quantize_feedback / quantize_torque: what a value looks like after
+    the codec's encode and decode, without building a frame (the in-process loop's hand-over).
+
+    The same operations as the codec, so the same floats: ``round(v / scale) * scale`` (Python's
+    round is half to even, as the encoder's), motor values times r before and divided by r after.
+    A value the encoder would refuse (non-finite, out of range) returns None from
+    :meth:`feedback`; the caller then encodes for real, which raises the encoder's own message.
+    """
+
+    def __init__(self, layout: str, gear_ratios: list[float]) -> None:
+        try:
+            fields = _FIELDS[layout]
+        except KeyError:
+            raise ValueError(f"layout: expected one of {tuple(_FIELDS)}, found {layout!r}") from None
+        self.frames_per_feedback = len(wire_layout.FEEDBACK_SPECS[layout])
+        self.gear_ratios = list(gear_ratios)
+        # (scale, low, high) with the encoder's tolerance, for q, qd, r*qm, r*qmd
+        self._limits = [
+            (field.scale, field.minimum - field.scale * 1e-6, field.maximum + field.scale * 1e-6)
+            for field in (
+                fields["LinkPosition"],
+                fields["LinkVelocity"],
+                fields["MotorPositionLink"],
+                fields["MotorVelocityLink"],
+            )
+        ]
+        self._torque_scale = _TORQUE.scale
+
+    def feedback(self, values: list[float]) -> list[float] | None:
+        """``values`` = (q, qd, qm, qmd) with n joints each, flat, as the controller decodes them."""
+        n = len(self.gear_ratios)
+        (s_q, lo_q, hi_q), (s_qd, lo_qd, hi_qd), (s_m, lo_m, hi_m), (s_md, lo_md, hi_md) = self._limits
+        out = [0.0] * (4 * n)
+        for i, ratio in enumerate(self.gear_ratios):
+            q, qd = values[i], values[n + i]
+            qm, qmd = values[2 * n + i] * ratio, values[3 * n + i] * ratio
+            # NaN fails every comparison, inf the range: both go to the encoder
+            inside = lo_q <= q <= hi_q and lo_qd <= qd <= hi_qd
+            if not (inside and lo_m <= qm <= hi_m and lo_md <= qmd <= hi_md):
+                return None
+            out[i] = round(q / s_q) * s_q
+            out[n + i] = round(qd / s_qd) * s_qd
+            out[2 * n + i] = round(qm / s_m) * s_m / ratio
+            out[3 * n + i] = round(qmd / s_md) * s_md / ratio
+        return out
+
+    def torques(self, torques_nm: list[float]) -> list[float]:
+        """Torque commands (already clipped to the wire's range) as the drive decodes them."""
+        scale = self._torque_scale
+        return [round(value / scale) * scale for value in torques_nm]
