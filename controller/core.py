@@ -44,6 +44,8 @@ from controller.native import kernel_type
 from controller.params import ControllerParams, as_matrix
 from controller.signals import get_reference
 
+#: isinstance tuple built once (``float | int`` in a hot isinstance call builds a union per call).
+_NUMBER = (float, int)
 # Block indices of the linear state vector (each block has n_joint entries).
 _L1, _L2, _L3, _L4, _Z1, _Z2, _Z3, _Z4, _C2, _C3, _C4 = range(11)
 _N_STATE_BLOCKS = 11
@@ -67,6 +69,18 @@ class Measurement:
     qm: np.ndarray
     qmd: np.ndarray
     tau_applied: np.ndarray | None = None
+
+    @classmethod
+    def of(cls, q: Any, qd: Any, qm: Any, qmd: Any) -> Measurement:
+        """``Measurement(q, qd, qm, qmd)`` without the frozen ``__init__``'s five object.__setattr__
+        calls (the per-cycle path): it fills the instance dict as that ``__init__`` does; the
+        instance is equal to, and as frozen as, one built the usual way."""
+        measurement = _new_object(cls)
+        measurement.__dict__.update(q=q, qd=qd, qm=qm, qmd=qmd, tau_applied=None)
+        return measurement
+
+
+_new_object = object.__new__
 
 
 @dataclass(frozen=True)
@@ -416,9 +430,9 @@ class Controller:
             ControllerInputError: non-finite t, dt <= 0 or non-finite, or a measurement entry that is
                 non-finite or not of shape (n_joint,).
         """
-        if not (isinstance(dt, float | int) and math.isfinite(dt) and dt > 0.0):
+        if not (isinstance(dt, _NUMBER) and math.isfinite(dt) and dt > 0.0):
             raise ControllerInputError(f"dt must be a finite number > 0, found {dt!r}")
-        if not (isinstance(t, float | int) and math.isfinite(t)):
+        if not (isinstance(t, _NUMBER) and math.isfinite(t)):
             raise ControllerInputError(f"t must be a finite number, found {t!r}")
         if self._kernel is not None:
             return self._step_native(t, measurement, float(dt))

@@ -73,6 +73,17 @@ class HarmonicSignal:
             out.append(acc)
         return out
 
+    def scaled_values(self, t: float, factors: Sequence[float], scale: float) -> list[float]:
+        """``factors[i] * value_i(t) * scale`` per joint, in one pass (the drive's per-cycle path)."""
+        sin = math.sin
+        out = []
+        for i, joint in enumerate(self._plans[0]):
+            acc = 0.0
+            for gain, omega, phase, shift in joint:
+                acc += gain * sin(omega * t + phase + shift)
+            out.append(factors[i] * acc * scale)
+        return out
+
     def value(self, t: float) -> np.ndarray:
         """Signal value per joint."""
         return np.array(self._eval(t, 0))
@@ -161,17 +172,13 @@ class Disturbance:
         The same products as the array version (elementwise, so bit-identical), without numpy; the
         per-cycle path of the drive emulator. Inertia matrices need :meth:`torques`.
         """
-        link = self.link.value_list(t)
-        motor = self.motor.value_list(t)
-        if len(link_inertia) != len(link) or len(motor_inertia) != len(motor):
+        if len(link_inertia) != self.link.n_joint or len(motor_inertia) != self.motor.n_joint:
             raise ControllerError(
-                f"per-joint inertia must have {len(link)} entries, "
+                f"per-joint inertia must have {self.link.n_joint} entries, "
                 f"found {len(link_inertia)} (link) and {len(motor_inertia)} (motor)"
             )
-        return (
-            [inertia * value * scale for inertia, value in zip(link_inertia, link, strict=True)],
-            [inertia * value * scale for inertia, value in zip(motor_inertia, motor, strict=True)],
-        )
+        link = self.link.scaled_values(t, link_inertia, scale)
+        return link, self.motor.scaled_values(t, motor_inertia, scale)
 
 
 def _apply_inertia(inertia: np.ndarray, acceleration: np.ndarray) -> np.ndarray:

@@ -151,3 +151,13 @@ def test_fjr_native_0_turns_it_off(monkeypatch: pytest.MonkeyPatch) -> None:
     assert make_controller().implementation == "python"
     with pytest.raises(ControllerError, match="FJR_NATIVE=0"):
         make_controller(native=True)
+
+
+def test_the_quick_measurement_is_an_ordinary_frozen_measurement() -> None:
+    import dataclasses
+
+    quick = Measurement.of([0.1, 0.2], [0.0, 0.1], [1.0, 2.0], [0.0, 0.0])
+    assert quick == Measurement([0.1, 0.2], [0.0, 0.1], [1.0, 2.0], [0.0, 0.0])
+    assert quick.tau_applied is None
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        quick.q = [0.0, 0.0]  # type: ignore[misc]

@@ -9,6 +9,7 @@ import pytest
 from pydantic import ValidationError
 
 from controller import (
+    ControllerError,
     ControllerParams,
     FuzzyBasis,
     OperatorParameterError,
@@ -110,6 +111,20 @@ def test_paper_disturbance_and_torque_conversion():
     np.testing.assert_allclose(tau_motor, [0.1 * dist.d_motor(t)[0], 0.2 * dist.d_motor(t)[1]])
     zero = get_disturbance("zero", n_joint=3)
     np.testing.assert_array_equal(zero.d_link(2.0), np.zeros(3))
+
+
+def test_per_joint_disturbance_torques_equal_the_array_form_exactly():
+    # The drive's per-cycle path (lists, one pass) against the numpy form, float for float.
+    dist = get_disturbance("paper_disturbance")
+    link_inertia, motor_inertia, scale = [0.7, 1.3], [0.1, 0.2], 0.5
+    for k in range(2000):
+        t = k * 1e-3 + 0.1 * (k % 7)
+        link, motor = dist.torque_lists(t, link_inertia, motor_inertia, scale)
+        a_link, a_motor = dist.torques(t, np.array(link_inertia), np.array(motor_inertia))
+        assert link == (a_link * scale).tolist() and motor == (a_motor * scale).tolist()
+    assert link == [0.7 * 0.5 * math.sin(2 * t) * 0.5, 1.3 * 0.5 * math.sin(2 * t) * 0.5]
+    with pytest.raises(ControllerError, match="per-joint inertia must have 2 entries"):
+        dist.torque_lists(0.0, [1.0], [1.0, 2.0])
 
 
 def test_unknown_signal_names_rejected():

@@ -111,3 +111,71 @@ def test_ints_where_floats_are_expected_take_the_python_path() -> None:
         assert COMPILED.pack(spec, node, arbitration_id, 2, [value]) == PYTHON.pack(
             spec, node, arbitration_id, 2, [value]
         )
+
+
+def _decoded_by_the_codec(codec: DriveCodec, values: list, nodes: tuple[int, ...]) -> list[float] | None:
+    """What the controller decodes from the frames the drive encodes (the judge of WireValues)."""
+    n = len(nodes)
+    out = [0.0] * (4 * n)
+    for i, node in enumerate(nodes):
+        try:
+            frames = codec.encode_feedback_values(node, values[i], values[n + i], values[2 * n + i],
+                                                  values[3 * n + i], 5)
+        except FrameError:
+            return None
+        for arbitration_id, data in frames:
+            message = codec.decode(arbitration_id, data)
+            if hasattr(message, "q_rad"):
+                out[i], out[n + i] = message.q_rad, message.qd_rad_s
+            if hasattr(message, "qm_rad"):
+                out[2 * n + i], out[3 * n + i] = message.qm_rad, message.qmd_rad_s
+    return out
+
+
+_CODECS: dict[tuple[str, float], DriveCodec] = {}
+_FEEDBACK_VALUE = st.one_of(
+    st.floats(-4.0, 4.0),
+    st.floats(-0.05, 0.05),
+    st.sampled_from([0.0, -0.0, math.inf, -math.inf, math.nan, 1e-7, -2.5e-6, 1e300]),
+)
+
+
+@settings(max_examples=1500, deadline=None)
+@given(
+    st.sampled_from(["compact", "split", "fd"]),
+    st.lists(_FEEDBACK_VALUE, min_size=8, max_size=8),
+    st.sampled_from([1.0, 100.0, 37.5]),
+)
+def test_handed_over_feedback_equals_encode_then_decode(layout: str, values: list, ratio: float) -> None:
+    from bridge.protocol import WireValues
+
+    nodes = (1, 2)
+    codec = _CODECS.get((layout, ratio))
+    if codec is None:  # building a codec reads the DBC: once per layout and ratio
+        codec = _CODECS[layout, ratio] = DriveCodec(gear_ratio=ratio, feedback_layout=layout)
+    expected = _decoded_by_the_codec(codec, values, nodes)
+    for native in (True, False):
+        got = WireValues(layout, [ratio, ratio], native=native).feedback(values)
+        if expected is None:
+            assert got is None
+        else:
+            assert got == expected and [math.copysign(1, v) for v in got] == [
+                math.copysign(1, v) for v in expected
+            ]
+
+
+@settings(max_examples=600, deadline=None)
+@given(st.lists(st.one_of(st.floats(-524.286, 524.286), st.sampled_from([0.0, -0.0, 0.001, -0.001, 0.003])),
+                min_size=1, max_size=4))
+def test_handed_over_torques_equal_encode_then_decode(torques: list) -> None:
+    from bridge.protocol import TorqueCommand, WireValues
+
+    codec = _CODECS.get(("compact", 1.0)) or _CODECS.setdefault(("compact", 1.0), DriveCodec())
+    expected = []
+    for value in torques:
+        arbitration_id, data = codec.encode_torque_command(TorqueCommand(1, value, True, 0))
+        expected.append(codec.decode(arbitration_id, data).torque_nm)
+    for native in (True, False):
+        got = WireValues("compact", [1.0], native=native).torques(torques)
+        assert got == expected
+        assert [math.copysign(1, v) for v in got] == [math.copysign(1, v) for v in expected]

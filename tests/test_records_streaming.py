@@ -85,3 +85,17 @@ def test_kill_9_mid_run_leaves_every_file_readable(tmp_path: Path) -> None:
     log = list(can.LogReader(str(run_dir / "bus.log")))
     blf = list(can.BLFReader(str(run_dir / "bus.blf")))
     assert len(log) > 5000 and len(blf) > 5000
+
+
+def test_rows_appended_after_a_read_go_on_after_the_last_row() -> None:
+    # Reading joins the blocks into one array; appending must continue after the last row and grow.
+    record = ColumnRecorder(["k", "x"], capacity=3)
+    for k in range(7):
+        record.append([k, 0.5 * k])
+    assert record.column("k").tolist() == list(range(7))
+    for k in range(7, 12):
+        record.append([k, 0.5 * k])
+    assert record.column("k").tolist() == list(range(12))
+    assert record.column("x").tolist() == [0.5 * k for k in range(12)]
+    with pytest.raises(ValueError, match="a row of 2 numbers was expected"):
+        record.append([1.0, 2.0, 3.0])

@@ -212,7 +212,7 @@ class ControllerSide:
             self.feedback_age_us.append(age)
         else:
             age = 0.0
-        measurement = Measurement(q=self._q[:], qd=self._qd[:], qm=self._qm[:], qmd=self._qmd[:])
+        measurement = Measurement.of(self._q[:], self._qd[:], self._qm[:], self._qmd[:])
         torques = self._compute_values(k, measurement, now, age)
         counter = counter_for_cycle(k)
         encode = self.codec.encode_torque_command_values
@@ -232,10 +232,10 @@ class ControllerSide:
         self.stats.streams["feedback"].received += len(self._link_rx) * self._frames_per_feedback
         self.stats.streams["sync"].received += 1
         self.last_sync_cycle = k
-        self._q, self._qd = feedback[0:n], feedback[n : 2 * n]
-        self._qm, self._qmd = feedback[2 * n : 3 * n], feedback[3 * n : 4 * n]
-        measurement = Measurement(q=self._q[:], qd=self._qd[:], qm=self._qm[:], qmd=self._qmd[:])
-        torques = self._compute_values(k, measurement, 0.0, 0.0)
+        # Fresh slices, never written to afterwards: the latest feedback and the measurement at once.
+        q, qd, qm, qmd = feedback[0:n], feedback[n : 2 * n], feedback[2 * n : 3 * n], feedback[3 * n :]
+        self._q, self._qd, self._qm, self._qmd = q, qd, qm, qmd
+        torques = self._compute_values(k, Measurement.of(q, qd, qm, qmd), 0.0, 0.0)
         self.stats.streams["command"].sent += n
         return torques
 

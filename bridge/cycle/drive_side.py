@@ -212,16 +212,12 @@ class DriveRecorder(ColumnRecorder):
         d_link: list[float] | None,
         d_motor: list[float] | None,
     ) -> None:
-        self.append(
-            [cycle, time_s, wall_s]
-            + plant_state
-            + commanded
-            + applied
-            + [float(u.saturated) for u in units]
-            + [float(u.state) for u in units]
-            + (d_link if d_link is not None else self._zeros)
-            + (d_motor if d_motor is not None else self._zeros)
-        )
+        row = [cycle, time_s, wall_s, *plant_state, *commanded, *applied]
+        row += [u.saturated for u in units]  # bools and IntEnums: stored as 0.0 / 1.0 / 2.0
+        row += [u.state for u in units]
+        row += d_link if d_link is not None else self._zeros
+        row += d_motor if d_motor is not None else self._zeros
+        self.append(row)
 
 
 class DriveHealth:
@@ -241,10 +237,11 @@ class DriveHealth:
 
     def observe(self, time_s: float) -> None:
         """After the drive rules of the step starting at ``time_s``."""
+        enabled, came_up = DriveState.ENABLED, self.came_up
         for i, unit in enumerate(self.units):
-            if unit.state is DriveState.ENABLED:
-                self.came_up[i] = True
-            elif self.came_up[i]:
+            if unit.state is enabled:
+                came_up[i] = True
+            elif came_up[i]:
                 self.torque_off_cycles[i] += 1
                 if self.first_torque_off_s[i] is None:
                     self.first_torque_off_s[i] = time_s

@@ -20,7 +20,7 @@ from bridge.protocol.messages import DriveState, FaultCode
 _TIME_EPS_S = 5e-7
 
 
-@dataclass
+@dataclass(slots=True)
 class DriveUnit:
     node_id: int
     torque_limit_nm: float
@@ -88,9 +88,11 @@ class DriveUnit:
             return 0.0
         limit = self.torque_limit_nm
         value = self.setpoint_nm
-        self.saturated = abs(value) > limit
-        self.applied_nm = min(max(value, -limit), limit)
-        return self.applied_nm
+        # = min(max(value, -limit), limit), written out (the per-cycle path)
+        applied = limit if value > limit else (-limit if value < -limit else value)
+        self.saturated = value > limit or value < -limit  # = abs(value) > limit
+        self.applied_nm = applied
+        return applied
 
     @property
     def watchdog_tripped(self) -> bool:

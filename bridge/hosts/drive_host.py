@@ -102,8 +102,9 @@ def run_drive_host(scenario: Scenario, transport: Transport, options: HostOption
             pacer: Pacer | None = None
             try:
                 if timing.mode == "lockstep":
-                    pacer = _pacer(transport, timing, loop_timing, policy)
-                    _drive_lockstep(drive, pacer, abort_cycles, options, timing, loop_timing)
+                    with realtime_section(False, timing, "drive", options.fifo_priority, policy):
+                        pacer = _pacer(transport, timing, loop_timing, policy)
+                        _drive_lockstep(drive, pacer, abort_cycles, options, timing, loop_timing)
                 else:
                     section = realtime_section(True, timing, "drive", options.fifo_priority, policy)
                     with section as rt_info:

@@ -7,6 +7,7 @@ No bus, so no bus.log; lockstep only (there is no second process to pace against
 
 from __future__ import annotations
 
+import gc
 import os
 import time
 from typing import Any
@@ -148,6 +149,10 @@ def _loop(
     budget = ctrl.budget = drive.budget  # one loop, one budget
     wire = None if frames else _hand_over(drive, ctrl)
     timing["hand_over"] = "frames" if wire is None else "values (quantized as the codec does)"
+    # Start-up's objects (numpy, fmpy, the DBC, pydantic models) never die: out of the collector's
+    # sight, its full collections during the loop cost microseconds, not milliseconds.
+    gc.collect()
+    gc.freeze()
     budget.end_cycle()
     try:
         for k in range(n_steps):
@@ -172,6 +177,7 @@ def _loop(
                     options.progress(k + 1, n_steps)
                     last_progress = now
     finally:
+        gc.unfreeze()
         wall = monotonic() - started
         timing["wall_s"] = wall
         timing["real_time_factor"] = drive.cycle * drive.dt / wall if wall > 0 else None

@@ -197,16 +197,19 @@ def realtime_section(
     policy: str = "block",
 ) -> Iterator[dict[str, Any]]:
     """For the paced loop: GC off, and as the scenario asks and the OS permits, SCHED_FIFO, one CPU
-    per host and locked memory. What was done (or why not) is returned for the host's report.
+    per host and locked memory; for any loop (lockstep too) start-up's objects frozen out of the
+    collector's sight. What was done (or why not) is returned for the host's report.
 
     ``fifo_priority`` (the hosts' ``--sched-fifo``) overrides ``timing.sched_fifo_priority``;
     ``policy`` is the host's wait policy (spinning ones get a short GIL switch interval).
     """
-    info: dict[str, Any] = {"gc_disabled": enabled, "sched_fifo": False}
+    info: dict[str, Any] = {"gc_disabled": enabled, "gc_frozen": True, "sched_fifo": False}
     restore: list[Any] = []
+    # Also in lockstep: start-up's objects (numpy, fmpy, the DBC, zenoh) never die; frozen, the
+    # collector's full collections during the loop cost microseconds instead of milliseconds.
+    gc.collect()
+    gc.freeze()
     if enabled:
-        gc.collect()
-        gc.freeze()  # objects from start-up are never scanned again
         gc.disable()
         priority = fifo_priority
         if priority is None:
@@ -255,4 +258,4 @@ def realtime_section(
                 with contextlib.suppress(OSError):
                     undo()
             gc.enable()
-            gc.unfreeze()
+        gc.unfreeze()

@@ -200,6 +200,103 @@ static PyObject *plan_unpack(FramePlan *self, PyObject *const *args, Py_ssize_t 
     return Py_BuildValue("(NN)", counter, values);
 }
 
+/* wire_feedback(values, ratios, limits) -> list | None: quantize.WireValues.feedback, the same
+   operations: per joint q, qd, r*qm, r*qmd range-checked against (scale, low, high), then
+   round-half-even(v / scale) * scale, motor values divided by r after. None: a value the encoder
+   refuses (NaN fails every comparison); Python then encodes for real and raises its message. */
+static PyObject *wire_feedback(PyObject *Py_UNUSED(module), PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 3) {
+        PyErr_SetString(PyExc_TypeError, "wire_feedback: expected (values, ratios, limits)");
+        return NULL;
+    }
+    double limit[4][3];
+    if (!PyArg_ParseTuple(args[2], "(ddd)(ddd)(ddd)(ddd)", &limit[0][0], &limit[0][1], &limit[0][2],
+                          &limit[1][0], &limit[1][1], &limit[1][2], &limit[2][0], &limit[2][1],
+                          &limit[2][2], &limit[3][0], &limit[3][1], &limit[3][2]))
+        return NULL;
+    PyObject *values = PySequence_Fast(args[0], "values"), *ratios = NULL, *out = NULL;
+    if (values == NULL) return NULL;
+    ratios = PySequence_Fast(args[1], "ratios");
+    if (ratios == NULL) goto done;
+    Py_ssize_t n = PySequence_Fast_GET_SIZE(ratios);
+    if (PySequence_Fast_GET_SIZE(values) < 4 * n) {
+        PyErr_SetString(PyExc_ValueError, "wire_feedback: expected 4 values per joint");
+        goto done;
+    }
+    out = PyList_New(4 * n);
+    if (out == NULL) goto done;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        double ratio = PyFloat_AsDouble(PySequence_Fast_GET_ITEM(ratios, i));
+        double v[4];
+        for (int j = 0; j < 4; j++) v[j] = PyFloat_AsDouble(PySequence_Fast_GET_ITEM(values, j * n + i));
+        if (PyErr_Occurred()) {
+            Py_CLEAR(out);
+            goto done;
+        }
+        v[2] = v[2] * ratio;
+        v[3] = v[3] * ratio;
+        for (int j = 0; j < 4; j++) {
+            if (!(limit[j][1] <= v[j] && v[j] <= limit[j][2])) {
+                Py_CLEAR(out);
+                Py_INCREF(Py_None);
+                out = Py_None;
+                goto done;
+            }
+        }
+        for (int j = 0; j < 4; j++) {
+            /* through an integer, as Python's round() returns one: -0.3 -> 0 -> +0.0, never -0.0 */
+            double quantized = (double)(int64_t)nearbyint(v[j] / limit[j][0]) * limit[j][0];
+            if (j >= 2) quantized = quantized / ratio;
+            PyObject *item = PyFloat_FromDouble(quantized);
+            if (item == NULL) {
+                Py_CLEAR(out);
+                goto done;
+            }
+            PyList_SET_ITEM(out, j * n + i, item);
+        }
+    }
+done:
+    Py_DECREF(values);
+    Py_XDECREF(ratios);
+    return out;
+}
+
+/* wire_torques(values, scale) -> list: quantize.WireValues.torques (round half to even of
+   v / scale through an integer, times scale), for values already inside the wire's range. */
+static PyObject *wire_torques(PyObject *Py_UNUSED(module), PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 2) {
+        PyErr_SetString(PyExc_TypeError, "wire_torques: expected (values, scale)");
+        return NULL;
+    }
+    double scale = PyFloat_AsDouble(args[1]);
+    if (scale == -1.0 && PyErr_Occurred()) return NULL;
+    PyObject *values = PySequence_Fast(args[0], "values");
+    if (values == NULL) return NULL;
+    Py_ssize_t n = PySequence_Fast_GET_SIZE(values);
+    PyObject *out = PyList_New(n);
+    for (Py_ssize_t i = 0; out != NULL && i < n; i++) {
+        double v = PyFloat_AsDouble(PySequence_Fast_GET_ITEM(values, i));
+        PyObject *item = (v == -1.0 && PyErr_Occurred())
+                             ? NULL
+                             : PyFloat_FromDouble((double)(int64_t)nearbyint(v / scale) * scale);
+        if (item == NULL) {
+            Py_CLEAR(out);
+            break;
+        }
+        PyList_SET_ITEM(out, i, item);
+    }
+    Py_DECREF(values);
+    return out;
+}
+
+static PyMethodDef module_methods[] = {
+    {"wire_torques", (PyCFunction)(void (*)(void))wire_torques, METH_FASTCALL,
+     "wire_torques(values, scale) -> the torques as the drive decodes them"},
+    {"wire_feedback", (PyCFunction)(void (*)(void))wire_feedback, METH_FASTCALL,
+     "wire_feedback(values, ratios, limits) -> decoded feedback list, or None (encoder decides)"},
+    {NULL, NULL, 0, NULL},
+};
+
 static PyMethodDef plan_methods[] = {
     {"pack", (PyCFunction)(void (*)(void))plan_pack, METH_FASTCALL,
      "pack(counter, seed, values) -> bytes, or None when Python's path must decide"},
@@ -221,7 +318,7 @@ static PyTypeObject FramePlanType = {
 static struct PyModuleDef native_module = {
     PyModuleDef_HEAD_INIT, .m_name = "bridge.protocol._native",
     .m_doc = "Compiled bit packing of the drive protocol (byte-identical to the Python path).",
-    .m_size = -1,
+    .m_size = -1, .m_methods = module_methods,
 };
 
 PyMODINIT_FUNC PyInit__native(void) {

@@ -20,3 +20,13 @@ def frame_plan_type() -> tuple[Any | None, str]:
     except ImportError as exc:  # not built (no compiler or headers at install time)
         return None, f"not built in this installation ({exc})"
     return FramePlan, ""
+
+
+def wire_functions() -> tuple[Any, Any] | None:
+    """The compiled WireValues.feedback and .torques (bridge/protocol/_native.c), or None."""
+    plan_type, _why = frame_plan_type()
+    if plan_type is None:
+        return None
+    from bridge.protocol._native import wire_feedback, wire_torques
+
+    return wire_feedback, wire_torques

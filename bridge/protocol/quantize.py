@@ -14,6 +14,7 @@ from numpy.typing import ArrayLike
 from . import layout as wire_layout
 from .errors import NonFiniteError, OutOfRangeError
 from .layout import FieldSpec
+from .native import wire_functions
 
 
 def _quantize(values: ArrayLike, field: FieldSpec, what: str) -> np.ndarray:
@@ -85,7 +86,7 @@ class WireValues:
     :meth:`feedback`; the caller then encodes for real, which raises the encoder's own message.
     """
 
-    def __init__(self, layout: str, gear_ratios: list[float]) -> None:
+    def __init__(self, layout: str, gear_ratios: list[float], native: bool = True) -> None:
         try:
             fields = _FIELDS[layout]
         except KeyError:
@@ -103,9 +104,19 @@ class WireValues:
             )
         ]
         self._torque_scale = _TORQUE.scale
+        self._limits_tuple = tuple(self._limits)
+        compiled = wire_functions() if native else None
+        self._compiled, self._compiled_torques = compiled if compiled is not None else (None, None)
+        self.implementation = "native" if compiled is not None else "python"
 
     def feedback(self, values: list[float]) -> list[float] | None:
         """``values`` = (q, qd, qm, qmd) with n joints each, flat, as the controller decodes them."""
+        if self._compiled is not None:
+            return self._compiled(values, self.gear_ratios, self._limits_tuple)
+        return self.feedback_python(values)
+
+    def feedback_python(self, values: list[float]) -> list[float] | None:
+        """:meth:`feedback` in Python (the compiled one does the same operations)."""
         n = len(self.gear_ratios)
         (s_q, lo_q, hi_q), (s_qd, lo_qd, hi_qd), (s_m, lo_m, hi_m), (s_md, lo_md, hi_md) = self._limits
         out = [0.0] * (4 * n)
@@ -124,5 +135,7 @@ class WireValues:
 
     def torques(self, torques_nm: list[float]) -> list[float]:
         """Torque commands (already clipped to the wire's range) as the drive decodes them."""
+        if self._compiled_torques is not None:
+            return self._compiled_torques(torques_nm, self._torque_scale)
         scale = self._torque_scale
         return [round(value / scale) * scale for value in torques_nm]

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import csv
 import queue
+import struct
 import threading
 import time
 from collections.abc import Iterable, Sequence
@@ -89,8 +90,11 @@ class ColumnRecorder:
         self.columns = list(columns)
         self._index = {name: i for i, name in enumerate(self.columns)}
         self._block_rows = max(capacity, 1)
+        # A row goes into the block as raw doubles (struct.pack_into: ~2x cheaper than assigning a
+        # list to a numpy row, which converts it element by element through numpy's machinery).
+        self._row = struct.Struct(f"={len(self.columns)}d")
         self._blocks = [self._new_block()]
-        self._current = self._blocks[0]
+        self._use(self._blocks[0])
         self._used = 0  # rows filled in the current (last) block
         self.rows = 0
         self._stream: _CsvStream | None = None
@@ -116,9 +120,9 @@ class ColumnRecorder:
         if self._used:
             self._stream.put(self._current[: self._used])
             try:
-                self._current = self._stream.free.get_nowait()
+                self._use(self._stream.free.get_nowait())
             except queue.Empty:
-                self._current = self._new_block()
+                self._use(self._new_block())
         self._blocks = [self._current]
         self._used = 0
         self._handed_at = time.monotonic()
@@ -137,15 +141,23 @@ class ColumnRecorder:
     def _new_block(self) -> np.ndarray:
         return np.full((self._block_rows, len(self.columns)), np.nan)
 
+    def _use(self, block: np.ndarray) -> None:
+        """Append into ``block`` from now on (C-contiguous float64, ``columns`` wide)."""
+        self._current = block
+        self._current_bytes = memoryview(block).cast("B")
+
     def append(self, values: Iterable[float]) -> None:
-        if self._used == self._block_rows:
+        if self._used == len(self._current):  # full (a joined block may be longer than capacity)
             if self._stream is not None:
                 self._hand_over()
             else:
-                self._current = self._new_block()
+                self._use(self._new_block())
                 self._blocks.append(self._current)
                 self._used = 0
-        self._current[self._used] = values if type(values) is list else list(values)
+        try:
+            self._row.pack_into(self._current_bytes, self._used * self._row.size, *values)
+        except struct.error as exc:
+            raise ValueError(f"a row of {len(self.columns)} numbers was expected: {exc}") from None
         self._used += 1
         self.rows += 1
         if (
@@ -162,7 +174,7 @@ class ColumnRecorder:
         if len(self._blocks) > 1:
             joined = np.concatenate(self._blocks)
             self._blocks = [joined]
-            self._current = joined
+            self._use(joined)
             self._used = self.rows
         return self._blocks[0]
 
