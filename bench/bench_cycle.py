@@ -53,6 +53,46 @@ def _udp_echo(port: int, count: int, spin: bool) -> None:
         sock.sendto(data, peer)
 
 
+def can_frame_costs(count: int = 3000) -> None:
+    """(child, in a netns) python-can udp_multicast: the library's own CPU per frame sent and per
+    frame received when it is already there; prints one JSON line."""
+    import json
+
+    import can
+
+    bus_a = can.Bus(interface="udp_multicast", channel="239.74.163.2", port=43113, receive_own_messages=False)
+    bus_b = can.Bus(interface="udp_multicast", channel="239.74.163.2", port=43113, receive_own_messages=False)
+    message = can.Message(arbitration_id=0x101, data=PAYLOAD, is_extended_id=False)
+    sends, receives = [], []
+    try:
+        for _ in range(count):
+            start = time.perf_counter()
+            bus_a.send(message)
+            sends.append(time.perf_counter() - start)
+            # Loopback delivers inside send(): the frame is there, recv(0) measures the library alone
+            # (no sleep between: a sleeping vCPU wakes cold and would be measured too).
+            start = time.perf_counter()
+            received = bus_b.recv(0.0)
+            receives.append(time.perf_counter() - start)
+            if received is None and bus_b.recv(1.0) is None:
+                raise RuntimeError("udp_multicast frame did not arrive")
+    finally:
+        bus_a.shutdown()
+        bus_b.shutdown()
+    costs = {"send_us": statistics.median(sends) * 1e6, "recv_us": statistics.median(receives) * 1e6}
+    print(json.dumps(costs))
+
+
+def can_costs_in(netns: str) -> dict[str, float]:
+    import json
+
+    result = subprocess.run(
+        ["ip", "netns", "exec", netns, sys.executable, __file__, "--can-costs"],
+        capture_output=True, text=True, timeout=120, check=True,
+    )
+    return json.loads(result.stdout.strip().splitlines()[-1])
+
+
 def udp_ping(spin: bool, count: int = 3000, warmup: int = 300) -> dict[str, float]:
     """Round trip of 8 bytes between this process and an echo child on 127.0.0.1."""
     probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -63,7 +103,7 @@ def udp_ping(spin: bool, count: int = 3000, warmup: int = 300) -> dict[str, floa
         [sys.executable, __file__, "--udp-echo", str(port), str(count + warmup), "spin" if spin else "block"]
     )
     try:
-        time.sleep(0.5)
+        time.sleep(2.0)  # the child imports this module first (~1 s)
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         sock.connect(("127.0.0.1", port))
         sock.setblocking(not spin)
@@ -160,6 +200,9 @@ def main() -> None:
     if len(sys.argv) > 1 and sys.argv[1] == "--child-run":
         bench_bridge.child_run(sys.argv[2], sys.argv[3])
         return
+    if len(sys.argv) > 1 and sys.argv[1] == "--can-costs":
+        can_frame_costs()
+        return
     if len(sys.argv) > 1 and sys.argv[1] == "--echo-child":
         bench_zenoh.echo_child(int(sys.argv[2]), int(sys.argv[3]))
         return
@@ -177,7 +220,19 @@ def main() -> None:
         print(f"  UDP ping-pong 127.0.0.1, 2 processes, {label}: {figures}")
     zenoh_rtt = bench_zenoh.zenoh_ping(3000)
     print(f"  Zenoh ping-pong (ZenohTransport, 2 processes) : RTT p50 {zenoh_rtt['p50']:.0f} us, p99 "
-          f"{zenoh_rtt['p99']:.0f} -> lockstep bound RTF {1e3 / zenoh_rtt['p50']:.2f}")
+          f"{zenoh_rtt['p99']:.0f} -> lockstep bound RTF {1e3 / zenoh_rtt['p50']:.2f}; per side: send "
+          f"{zenoh_rtt['send_p50']:.1f} us, recv CPU {zenoh_rtt['recv_cpu_p50']:.1f} us")
+    try:
+        with bench_bridge.network_namespace() as netns:
+            can_costs = can_costs_in(netns)
+        # per cycle: the drive sends 2 feedback + Sync and receives 2 commands; the controller the reverse
+        drive_can = 3 * can_costs["send_us"] + 2 * can_costs["recv_us"]
+        ctrl_can = 2 * can_costs["send_us"] + 3 * can_costs["recv_us"]
+        print(f"  python-can udp_multicast per frame: send {can_costs['send_us']:.1f} us, recv (frame there) "
+              f"{can_costs['recv_us']:.1f} us -> per cycle drive {drive_can:.0f}, controller "
+              f"{ctrl_can:.0f} us; lockstep RTF bound (python-can alone) {1e3 / (drive_can + ctrl_can):.1f}")
+    except bench_bridge.SkippedError as exc:
+        print(f"  python-can udp_multicast per frame: skipped ({exc})")
     physics = physics_only(args.duration)
     print(f"  physics only (FMU step + BSS step)           : {physics['us_per_cycle']:.1f} us/cycle, "
           f"RTF bound {physics['real_time_factor']:.1f}")
@@ -185,10 +240,16 @@ def main() -> None:
     print(f"  Python 1 kHz sleep loop wake-up lateness: p50 {wake['p50']:.0f} us, p99 {wake['p99']:.0f} us")
 
     rows: list[tuple[str, str, str]] = []
-    inprocess = bench_bridge.run_transported(
-        {"transport.kind": "inprocess", "timing.duration_s": args.duration * 3}
+    inprocess_rtf = sorted(  # the paper scenario as it is (20 s): the figure the goal names
+        bench_bridge.run_transported({"transport.kind": "inprocess"})["real_time_factor"] for _ in range(3)
     )
-    rows.append(("--transport inprocess, RTF", ">= 30", f"{inprocess['real_time_factor']:.2f}"))
+    rows.append(
+        (
+            "--transport inprocess, RTF (median of 3)",
+            ">= 30",
+            f"{inprocess_rtf[1]:.2f} (runs {inprocess_rtf[0]:.1f}-{inprocess_rtf[2]:.1f})",
+        )
+    )
     zenoh = bench_bridge.run_transported({"transport.kind": "zenoh", "timing.duration_s": args.duration})
     rows.append(("lockstep Zenoh, RTF", ">= 4", f"{zenoh['real_time_factor']:.2f}"))
     rows.append(("  CPU beyond physics p50 (us)", "<= 25 each", cpu_beyond_physics(zenoh)))

@@ -70,17 +70,27 @@ def zenoh_ping(count: int, warmup: int = 300) -> dict[str, float]:
             if not transport.wait_for_peer("echo", 10.0):
                 raise RuntimeError("zenoh echo peer did not come up")
             time.sleep(0.2)  # subscriptions propagate after liveliness
-            samples = []
+            samples, sends, receives = [], [], []
+            cpu = time.thread_time
             for index in range(count + warmup):
                 started = time.perf_counter()
                 transport.send(Frame(PING_ID, PAYLOAD))
+                sent = time.perf_counter()
+                cpu_before = cpu()
                 reply = transport.recv(timeout=2.0)
+                received_cpu = cpu() - cpu_before  # this thread's CPU in recv (not its wait)
                 elapsed = time.perf_counter() - started
                 if reply is None:
                     raise RuntimeError(f"no pong for ping {index}")
                 if index >= warmup:
                     samples.append(elapsed)
-        return percentiles_us(samples)
+                    sends.append(sent - started)
+                    receives.append(received_cpu)
+        figures = percentiles_us(samples)
+        # The library's own cost on this side of one round trip: what no bridge code can go below.
+        figures["send_p50"] = percentiles_us(sends)["p50"]
+        figures["recv_cpu_p50"] = percentiles_us(receives)["p50"]
+        return figures
     finally:
         child.wait(timeout=30)
 

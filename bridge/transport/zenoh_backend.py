@@ -353,8 +353,9 @@ class ZenohTransport(Transport):
 
     def peer_alive(self, role: str) -> bool:
         """True while a session on this robot holds the liveliness token of ``role``."""
-        with self._peers_changed:
-            return role in self._peers
+        # No lock: one set lookup is atomic under the GIL, and a value one callback old is as good
+        # as a locked one (the drive asks every lockstep cycle; the Condition cost ~1 µs of it).
+        return role in self._peers
 
     def alive_roles(self) -> frozenset[str]:
         """Roles currently alive on this robot (this side's own role included)."""
