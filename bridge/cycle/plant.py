@@ -151,15 +151,17 @@ class FmuPlant:
         self._fmu = self._plant.fmu
         self._stepper = FastStepper(self._fmu, self._vr_inputs, self._vr_outputs, self._plant.messages)
         self._outputs: list[float] | None = None  # the outputs after the last step (None: read them)
+        self._zeros = [0.0] * n_joint
         self.time = start_time
 
     def output_values(self) -> list[float]:
         """The outputs as one flat list: q, qd, qm, qmd (n_joint each), then tau_applied if mapped.
 
-        A list, not numpy arrays: for a few joints a list slice is the cheaper per-cycle path.
+        A list, not numpy arrays: for a few joints a list slice is the cheaper per-cycle path. The
+        list is the step's own (not a copy): read it, do not write to it.
         """
         if self._outputs is not None:
-            return self._outputs[:]
+            return self._outputs  # a new list from every step, never written to afterwards
         return self._stepper.get_outputs()[:]
 
     def step(
@@ -170,12 +172,12 @@ class FmuPlant:
         d_motor_nm: Sequence[float] | None = None,
     ) -> None:
         """Hold the inputs over [time, time + dt] and advance the FMU by one communication step."""
-        n = self.n_joint
-        values = list(map(float, torque_nm))
+        # Any real numbers (floats, ints, numpy scalars): both stepping paths convert each to a double.
+        values = list(torque_nm)
         if self._vr_d_link:
-            values += [0.0] * n if d_link_nm is None else list(map(float, d_link_nm))
+            values += self._zeros if d_link_nm is None else d_link_nm
         if self._vr_d_motor:
-            values += [0.0] * n if d_motor_nm is None else list(map(float, d_motor_nm))
+            values += self._zeros if d_motor_nm is None else d_motor_nm
         try:
             self._outputs = self._stepper.step_values(self.time, dt, values)
         except FmuPlantError as exc:
