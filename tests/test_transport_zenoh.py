@@ -192,6 +192,25 @@ def test_queue_overflow_drops_oldest_and_counts() -> None:
         assert rx.recv(timeout=0.1) is None
 
 
+def test_queue_overflow_of_bundles_counts_every_frame_of_a_dropped_bundle() -> None:
+    # The queue holds samples (a bundle is one); a dropped bundle loses all its frames, counted each.
+    port = free_tcp_port()
+    with (
+        open_transport("zenoh", ROBOT, role="drive", listen=[_endpoint(port)], queue_capacity=2) as rx,
+        open_transport("zenoh", ROBOT, role="controller", connect=[_endpoint(port)]) as tx,
+    ):
+        assert tx.wait_for_peer("drive", 10.0)
+        bundles = [[Frame(0x10 + j, bytes([i, j])) for j in range(3)] for i in range(10)]
+        for bundle in bundles:
+            tx.send_many(bundle)
+        deadline = time.monotonic() + 5.0
+        while rx.counters.dropped < 24 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert rx.counters.dropped == 8 * 3
+        assert [rx.recv(timeout=1.0) for _ in range(6)] == bundles[8] + bundles[9]
+        assert rx.recv(timeout=0.1) is None
+
+
 def test_recv_timeout_returns_none_within_bounds(pair: tuple[Transport, Transport]) -> None:
     drive, _ = pair
     started = time.monotonic()

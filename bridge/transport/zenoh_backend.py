@@ -12,13 +12,15 @@
 * Bundles: :meth:`ZenohTransport.send_many` (one cycle's frames) puts them as one sample on
   ``fjr/<robot>/bundle/<role>`` (bridge.transport.bundle), so a cycle costs one put and one wake-up
   per direction; ``bundle=False`` sends one sample per frame. Both are always received.
-* Receive: zenoh calls our callback on its own thread; it appends the frames to a deque and
-  writes one byte to a pipe; ``recv(timeout)`` takes from the deque and, when it is empty, waits
-  in ``select`` on the pipe (interruptible, bounded). Measured here (bench/bench_zenoh.py floors):
-  a callback + pipe costs ~130 µs a round trip, a pump thread + queue ~150 µs, zenoh's FIFO read in
-  the main thread ~105 µs but it cannot time out. On overflow (``queue_capacity``) the oldest frame
-  is discarded and counted in ``counters.dropped`` (zenoh's FifoChannel would block the network
-  thread instead, RingChannel would drop without telling).
+* Receive: zenoh calls our callback on its own thread; it appends the sample to a deque and,
+  when ``recv`` is waiting, writes one byte to a pipe; ``recv(timeout)`` takes the samples apart
+  into frames in its own thread and, when none is there, waits in ``select`` on the pipe
+  (interruptible, bounded). The callback parses nothing: zenoh's thread holds the GIL ~1 µs, not
+  the ~30 µs that parsing there took. Measured here (bench/bench_zenoh.py floors): a callback +
+  pipe costs ~130 µs a round trip, a pump thread + queue ~150 µs, zenoh's FIFO read in the main
+  thread ~105 µs but it cannot time out. On overflow (``queue_capacity`` samples) the oldest sample
+  is discarded and its frames counted in ``counters.dropped`` (zenoh's FifoChannel would block
+  the network thread instead, RingChannel would drop without telling).
 * Liveliness: each transport declares ``fjr/<robot>/alive/<role>`` and watches
   ``fjr/<robot>/alive/*``; :meth:`ZenohTransport.peer_alive` and
   :meth:`ZenohTransport.wait_for_peer` answer from that.
@@ -57,6 +59,7 @@ FLAG_FD = 0x01
 FLAG_EXTENDED = 0x02
 _ATTACHMENTS = {flags: bytes([flags]) for flags in range(4)}
 
+_PUT = zenoh.SampleKind.PUT
 CONGESTION_CONTROLS = {"block": zenoh.CongestionControl.BLOCK, "drop": zenoh.CongestionControl.DROP}
 PRIORITIES = {
     "real_time": zenoh.Priority.REAL_TIME,
@@ -73,6 +76,7 @@ PeerCallback = Callable[[str, bool], None]
 
 log = logging.getLogger(__name__)
 
+
 class ZenohTransport(Transport):
     """A Zenoh session as a :class:`Transport`.
 
@@ -84,7 +88,8 @@ class ZenohTransport(Transport):
     :param connect: endpoints to connect to; a peer keeps retrying in the background
         (50 ms doubling to 500 ms), so it may start before its listener.
     :param receive_ids: subscribe only to these ids' keys (default: all of ``fjr/<robot>/**``).
-    :param queue_capacity: receive queue bound; overflow drops the oldest frame.
+    :param queue_capacity: receive queue bound in samples; overflow drops the oldest sample (its
+        frames are counted as dropped).
     :param bundle: :meth:`send_many` puts one bundle sample (default True); False: one per frame.
     :param congestion_control: ``"block"`` (default) or ``"drop"``.
     :param express: send without batching (default True).
@@ -158,10 +163,14 @@ class ZenohTransport(Transport):
         self._priority = PRIORITIES[priority]
         self._express = express
         self._capacity = queue_capacity
-        # Frames received, oldest first: appended by zenoh's callback thread, taken by recv().
-        # deque append/popleft are atomic; the pipe wakes a recv() waiting in select (no timed
-        # wait on a queue: SimpleQueue.get(timeout) on CPython 3.11/3.12 could block for ever).
-        self._frames: collections.deque[Frame] = collections.deque()
+        # Samples received, oldest first: appended by zenoh's callback thread, taken apart into
+        # frames by the thread in recv(). deque append/popleft are atomic; the pipe wakes a recv()
+        # waiting in select (no timed wait on a queue: SimpleQueue.get(timeout) on CPython 3.11/3.12
+        # could block for ever), and is written only while one waits.
+        self._samples: collections.deque[tuple[zenoh.Sample, float]] = collections.deque()
+        self._ready: collections.deque[Frame] = collections.deque()  # parsed, not yet returned
+        self._waiting = False
+        self._key_ids: dict[str, int] = {}  # frame key -> arbitration id, as the key map said
         self._wake_r, self._wake_w = os.pipe()
         os.set_blocking(self._wake_r, False)
         os.set_blocking(self._wake_w, False)  # a full pipe already holds a wake-up: never block zenoh
@@ -255,16 +264,42 @@ class ZenohTransport(Transport):
             raise TransportError(f"zenoh put of a {len(frames)}-frame bundle failed: {error}") from error
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
-        """zenoh's callback (its thread): frames of the sample into the deque, then wake recv()."""
-        arrival = time.monotonic()
-        if sample.kind != zenoh.SampleKind.PUT:
+        """zenoh's callback (its thread, holding the GIL): keep the sample, wake recv() if it waits.
+
+        Nothing is parsed here: a sample's frames are taken apart in the thread that receives them
+        (:meth:`_frames_of`), so zenoh's thread holds the GIL for ~1 µs instead of ~30 µs of Python
+        that the waiting loop would otherwise wait for (measured: bench/bench_zenoh.py).
+        """
+        samples = self._samples
+        if len(samples) >= self._capacity:
+            self._drop_oldest()
+        samples.append((sample, time.monotonic()))
+        if self._waiting:  # set by recv() before it looks at the samples for the last time
+            try:  # noqa: SIM105 (hot path: try costs nothing, contextlib.suppress ~1 µs)
+                os.write(self._wake_w, b"\0")
+            except (BlockingIOError, OSError):  # full: a wake-up is pending; closed: nobody waits
+                pass
+
+    def _drop_oldest(self) -> None:
+        """The receive queue is full: the oldest sample goes; its frames are counted as dropped."""
+        try:
+            sample, arrival = self._samples.popleft()
+        except IndexError:
             return
+        self._dropped += len(self._frames_of(sample, arrival))
+
+    def _frames_of(self, sample: zenoh.Sample, arrival: float) -> list[Frame]:
+        """The frames of one sample that this side accepts (none for a sample that is not ours)."""
+        if sample.kind != _PUT:
+            return []
         key = str(sample.key_expr)
         try:
             if key.startswith(self._bundle_prefix):
                 frames = unpack_bundle(sample.payload.to_bytes(), arrival)
             else:
-                arbitration_id = self.key_map.arbitration_id_for(key)
+                arbitration_id = self._key_ids.get(key)
+                if arbitration_id is None:
+                    arbitration_id = self._key_ids[key] = self.key_map.arbitration_id_for(key)
                 attachment = sample.attachment
                 flags = attachment.to_bytes()[0] if attachment is not None else 0
                 frames = [
@@ -278,46 +313,52 @@ class ZenohTransport(Transport):
                 ]
         except (KeyError, ValueError, IndexError, FrameError):
             self.unmapped += 1
-            return
-        accepted, queued = self._accepted, self._frames
-        for frame in frames:
-            if accepted is not None and frame.arbitration_id not in accepted:
-                continue
-            if len(queued) >= self._capacity:
-                try:
-                    queued.popleft()
-                    self._dropped += 1
-                except IndexError:
-                    pass
-            queued.append(frame)
-        try:  # noqa: SIM105 (hot path: try costs nothing, contextlib.suppress ~1 µs)
-            os.write(self._wake_w, b"\0")
-        except (BlockingIOError, OSError):  # full: a wake-up is pending; closed: nobody waits
-            pass
+            return []
+        accepted = self._accepted
+        if accepted is None:
+            return frames
+        return [frame for frame in frames if frame.arbitration_id in accepted]
+
+    def _next_frame(self) -> Frame | None:
+        """The oldest frame received and not yet returned, parsing samples as needed."""
+        ready, samples = self._ready, self._samples
+        while not ready:
+            if not samples:
+                return None
+            ready.extend(self._frames_of(*samples.popleft()))
+        return ready.popleft()
 
     def _recv(self, timeout: float | None) -> Frame | None:
-        queued = self._frames
-        if queued:
-            return queued.popleft()
-        if timeout == 0:
-            return None
+        frame = self._next_frame()
+        if frame is not None or timeout == 0:
+            return frame
         deadline = None if timeout is None else time.monotonic() + timeout
+        samples = self._samples
         while True:
             wait = None if deadline is None else deadline - time.monotonic()
             if wait is not None and wait <= 0:
-                return queued.popleft() if queued else None
-            # select: bounded, and a signal interrupts it (its handler runs, then we come back).
-            try:
-                ready, _, _ = select.select([self._wake_r], [], [], wait)
-            except (OSError, ValueError):  # closed by another thread meanwhile
-                return None
-            if ready:
-                try:  # noqa: SIM105 (hot path)
-                    os.read(self._wake_r, 4096)
-                except (BlockingIOError, OSError):
-                    pass
-            if queued:
-                return queued.popleft()
+                return self._next_frame()
+            # Say we wait, then look once more: a sample appended before the flag was seen is
+            # found here, one appended after it writes to the pipe (both under the GIL).
+            self._waiting = True
+            if samples:
+                self._waiting = False
+            else:
+                # select: bounded, and a signal interrupts it (its handler runs, then we come back).
+                try:
+                    ready, _, _ = select.select([self._wake_r], [], [], wait)
+                except (OSError, ValueError):  # closed by another thread meanwhile
+                    self._waiting = False
+                    return None
+                self._waiting = False
+                if ready:
+                    try:  # noqa: SIM105 (hot path)
+                        os.read(self._wake_r, 4096)
+                    except (BlockingIOError, OSError):
+                        pass
+            frame = self._next_frame()
+            if frame is not None:
+                return frame
             if self._closed:
                 return None
 
