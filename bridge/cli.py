@@ -27,12 +27,52 @@ def build_parser() -> argparse.ArgumentParser:
         description="fjr-hil: flexible-joint robot co-simulation and HIL bridge",
     )
     subparsers = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    fmu_cli.register(subparsers)
+    _register_fmu_check(fmu_cli.register(subparsers))
     _register_run(subparsers)
     _register_hosts(subparsers)
     _register_compare(subparsers)
     _register_gateway(subparsers)
     return parser
+
+
+def _register_fmu_check(commands: argparse._SubParsersAction) -> None:
+    check = commands.add_parser(
+        "check",
+        help="check a plant FMU against the plant contract (and a scenario); print the table",
+        description="Resolve every role of the plant contract (docs/plant-contract.md) in FMU: role, FMU "
+        "variable, declared unit, causality, status. With --scenario, for that scenario's joints, "
+        "[plant.variables] and options (what `fjr run` checks first); without, for the FMU's own joint "
+        "count under the contract's names.",
+        epilog="exit codes: 0 every needed role resolved (warnings allowed); 2 a mismatch (each on its own "
+        "line) or an FMU that cannot be read.",
+    )
+    check.add_argument("fmu", help="the FMU file, or 'builtin'")
+    check.add_argument("--scenario", help="scenario TOML file or bundled name")
+    check.add_argument("--json", action="store_true", help="print the check as JSON instead of a table")
+    check.set_defaults(handler=_cmd_fmu_check)
+
+
+def _cmd_fmu_check(args: argparse.Namespace) -> int:
+    import json
+    from pathlib import Path
+
+    from bridge.cycle.plant_check import check_fmu, check_plant, fmu_path_of
+    from bridge.scenario import Scenario, load_scenario
+
+    if args.scenario:
+        scenario = load_scenario(args.scenario)
+        if args.fmu != "builtin":
+            scenario = scenario.with_overrides(**{"plant.fmu": str(Path(args.fmu).resolve())})
+        elif scenario.plant.fmu != "builtin":
+            scenario = scenario.with_overrides(**{"plant.fmu": "builtin"})
+        check = check_plant(scenario)
+    else:
+        path = fmu_path_of(Scenario(name="fmu-check")) if args.fmu == "builtin" else Path(args.fmu)
+        if not path.is_file():
+            raise FileNotFoundError(f"FMU file {str(path)!r} not found")
+        check = check_fmu(path)
+    print(json.dumps(check.as_dict(), indent=2) if args.json else check.table())
+    return 0 if check.ok else 2
 
 
 def _register_run(subparsers: argparse._SubParsersAction) -> None:
@@ -74,6 +114,11 @@ def _cmd_run(args: argparse.Namespace) -> int:
     out_dir = Path(args.out) if args.out else Path("runs") / scenario.name
     show = not args.no_progress and sys.stderr.isatty()
     outcome = run_scenario(scenario, out_dir, show_progress=show)
+    check = outcome.summary.get("plant_check") or {}
+    for line in check.get("conversions", []):
+        print(f"plant check: {line}", file=sys.stderr)  # what ran converted, said where it is seen
+    for line in check.get("warnings", []):
+        print(f"plant check: warning: {line}", file=sys.stderr)
     if outcome.summary.get("cycles_completed"):
         _print_summary(outcome.summary)  # figures only for a run that ran (none after a load error)
         written = sorted(

@@ -28,13 +28,22 @@ from pathlib import Path
 from typing import Any
 
 from bridge.cycle.assembly import plant_setup
+from bridge.cycle.plant_check import check_plant
 from bridge.hosts.controller_host import run_controller_host
 from bridge.hosts.drive_host import run_drive_host
 from bridge.hosts.inprocess_host import run_inprocess
 from bridge.hosts.options import HostOptions
-from bridge.hosts.report import EXIT_INTERNAL, EXIT_INTERRUPTED, EXIT_MEANINGS, EXIT_RECORDS, EXIT_TERMINATED
+from bridge.hosts.report import (
+    EXIT_CONFIG,
+    EXIT_INTERNAL,
+    EXIT_INTERRUPTED,
+    EXIT_MEANINGS,
+    EXIT_RECORDS,
+    EXIT_TERMINATED,
+)
 from bridge.hosts.wiring import ROLE_CONTROLLER, ROLE_DRIVE, open_for_role
 from bridge.results.folder import check_run_folder, estimated_run_bytes
+from bridge.results.jsonio import write_json
 from bridge.results.merge import merge_results
 from bridge.scenario import Scenario
 from bridge.transport import free_tcp_port
@@ -48,7 +57,15 @@ CHILD_MODULES = {
     "controller": "bridge.hosts.controller_process",
 }
 #: Files of an earlier run in the same folder that must not be mistaken for this run's.
-RUN_FILES = ("summary.json", "drive.json", "controller.json", "plant.csv", "controller.csv", "timeseries.csv")
+RUN_FILES = (
+    "summary.json",
+    "drive.json",
+    "controller.json",
+    "plant.csv",
+    "controller.csv",
+    "timeseries.csv",
+    "plant_check.json",
+)
 
 
 class _Terminated(KeyboardInterrupt):
@@ -356,6 +373,18 @@ def run_scenario(scenario: Scenario, out_dir: Path, show_progress: bool = True) 
     check_run_folder(out_dir, estimated_run_bytes(scenario))
     for stale in RUN_FILES:
         (out_dir / stale).unlink(missing_ok=True)
+    # The plant check before any process starts: the table goes into the run folder either way.
+    check = check_plant(scenario)
+    write_json(out_dir / "plant_check.json", check.as_dict())
+    if not check.ok:
+        # Nothing started: the run folder says why (summary.json), the message names every mismatch.
+        summary = {"exit_code": EXIT_CONFIG, "plant_check": check.as_dict(), "cycles_completed": 0}
+        write_json(out_dir / "summary.json", summary)
+        if len(check.errors) == 1:
+            message = f"plant check: {check.errors[0]}"
+        else:
+            message = f"plant check: {len(check.errors)} mismatches:\n  " + "\n  ".join(check.errors)
+        return RunOutcome(EXIT_CONFIG, out_dir, summary, message)
     scenario = resolve(scenario)
     scenario_file = out_dir / "scenario.json"
     data = scenario.model_dump(mode="json")

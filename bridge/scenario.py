@@ -13,14 +13,24 @@ Errors name the file, the field and what was expected, on one line::
 from __future__ import annotations
 
 import tomllib
+from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    create_model,
+    field_validator,
+    model_validator,
+)
 
+from bridge.plant_contract import ALWAYS, ROLES, Role
 from bridge.protocol.layout import NODE_IDS
 from controller import ControllerParams
-from fmu_plant.variables import BUILTIN_SIGNAL_NAMES
 
 #: The scenarios and plant presets shipped with the package (the repository's scenarios/ links here),
 #: so an installed wheel has them too.
@@ -43,27 +53,31 @@ class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
 
 
-class VariableMap(_Strict):
-    """Names of the FMU variables behind each drive signal; ``{i}`` is the 1-based joint index.
-
-    The defaults are the built-in plant's names; a third-party FMU maps its own here.
-    """
-
-    torque: str = BUILTIN_SIGNAL_NAMES["torque"]
-    q: str = BUILTIN_SIGNAL_NAMES["q"]
-    qd: str = BUILTIN_SIGNAL_NAMES["qd"]
-    qm: str = BUILTIN_SIGNAL_NAMES["qm"]
-    qmd: str = BUILTIN_SIGNAL_NAMES["qmd"]
-    d_link: str | None = BUILTIN_SIGNAL_NAMES["d_link"]
-    d_motor: str | None = BUILTIN_SIGNAL_NAMES["d_motor"]
-    tau_applied: str | None = BUILTIN_SIGNAL_NAMES["tau_applied"]
-
-    @field_validator("torque", "q", "qd", "qm", "qmd", "d_link", "d_motor", "tau_applied")
-    @classmethod
-    def _has_index(cls, value: str | None) -> str | None:
-        if value is not None and "{i}" not in value:
+def _check_pattern(role: Role) -> Callable[[str | None], str | None]:
+    def check(value: str | None) -> str | None:
+        if value is not None and role.per_joint and "{i}" not in value:
             raise ValueError(f"expected a name pattern containing '{{i}}' (the joint index), found {value!r}")
         return value
+
+    return check
+
+
+#: The FMU variable behind each role of the plant contract (bridge.plant_contract.ROLES, written
+#: once there); ``{i}`` is the 1-based joint index. The defaults are the built-in plant's names.
+VariableMap = create_model(
+    "VariableMap",
+    __base__=_Strict,
+    __doc__="FMU variable names per role of the plant contract (docs/plant-contract.md).",
+    **{
+        role.name: (
+            Annotated[str | None, AfterValidator(_check_pattern(role))]
+            if role.needed_by != ALWAYS
+            else Annotated[str, AfterValidator(_check_pattern(role))],
+            role.builtin,
+        )
+        for role in ROLES
+    },
+)
 
 
 class PlantSpec(_Strict):
@@ -154,18 +168,21 @@ class TimingSpec(_Strict):
         "realtime over python-can, block otherwise (docs/performance.md)",
     )
     spin_margin_us: Annotated[float, Field(gt=0, le=5000)] | None = Field(
-        None, description="hybrid: how long before the expected event to start spinning; default: "
+        None,
+        description="hybrid: how long before the expected event to start spinning; default: "
         "measured at start (a 1 ms sleep's wake-up lateness, p99, plus 50 us)",
     )
     sched_fifo_priority: Annotated[int, Field(ge=0, le=99)] = Field(
-        50, description="realtime: SCHED_FIFO priority of each host's loop thread when the OS permits "
-        "it (never required; 0: off)"
+        50,
+        description="realtime: SCHED_FIFO priority of each host's loop thread when the OS permits "
+        "it (never required; 0: off)",
     )
     cpu_affinity: bool = Field(
         True, description="realtime: drive on the first CPU, controller on the last (when there are 2+)"
     )
     lock_memory: bool = Field(
-        False, description="realtime: mlockall(MCL_CURRENT|MCL_FUTURE) when the OS permits it; off by "
+        False,
+        description="realtime: mlockall(MCL_CURRENT|MCL_FUTURE) when the OS permits it; off by "
         "default: measured here, it stalls the hosts for milliseconds and trips the watchdogs",
     )
 
@@ -214,7 +231,20 @@ class Scenario(_Strict):
 
     @property
     def n_joint(self) -> int:
+        """The joint count, from one place: one drive node per joint (``drive.node_ids``)."""
         return len(self.drive.node_ids)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _joint_count_from_the_drives(cls, data: Any) -> Any:
+        # controller.n_joint follows drive.node_ids unless the file states it (then they must agree).
+        if isinstance(data, dict):
+            drive = data.get("drive") if isinstance(data.get("drive"), dict) else {}
+            node_ids = drive.get("node_ids", [1, 2])
+            controller = data.get("controller", {})
+            if isinstance(controller, dict) and "n_joint" not in controller and isinstance(node_ids, list):
+                data = {**data, "controller": {**controller, "n_joint": len(node_ids)}}
+        return data
 
     @model_validator(mode="after")
     def _inprocess_is_lockstep(self) -> Scenario:
@@ -230,13 +260,16 @@ class Scenario(_Strict):
         if self.controller.n_joint != self.n_joint:
             raise ValueError(
                 f"expected controller.n_joint == len(drive.node_ids), found "
-                f"{self.controller.n_joint} != {self.n_joint}"
+                f"{self.controller.n_joint} != {self.n_joint} (the joint count comes from drive.node_ids: "
+                "leave controller.n_joint out)"
             )
         return self
 
     def with_overrides(self, **overrides: Any) -> Scenario:
         """A copy with dotted-path overrides (``{"transport.kind": "virtual"}``), re-validated."""
         data = self.model_dump(mode="json")
+        if "controller.n_joint" not in overrides:
+            data["controller"].pop("n_joint", None)  # follows drive.node_ids (which may be overridden)
         for dotted, value in overrides.items():
             node = data
             *parents, leaf = dotted.split(".")

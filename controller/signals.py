@@ -5,9 +5,13 @@ All signals are vectorised over joints: ``value(t)``, ``first(t)``, ``second(t)`
 
 * ``"paper_q_d"``: the paper's reference (Section IV), 2 joints,
   ``q1d = 0.8 sin(0.8 t) + 0.3 cos(0.4 t)``, ``q2d = 0.6 cos(0.6 t) + 0.2 sin(0.3 t)`` [rad].
+* ``"paper_q_d_per_joint"``: any joint count; joint i follows ``q1d`` when i is odd, ``q2d`` when even
+  (for 2 joints: ``"paper_q_d"``).
 * ``"paper_d_link"``: ``d1(t) = 0.5 sin(2 t)`` on every joint, added to the LINK acceleration (rad/s^2).
 * ``"paper_d_motor"``: ``d2(t) = 0.4 cos(1.5 t)`` on every joint, added to the MOTOR acceleration (rad/s^2).
 * ``"zero"``: zero on every joint.
+
+Every signal but ``"paper_q_d"`` is defined for any joint count.
 
 ``get_disturbance("paper_disturbance")`` (also ``"zero"``) bundles link and motor parts; the paper adds
 d1, d2 literally to the state equations (4), i.e. at acceleration level, on both joints
@@ -206,12 +210,26 @@ def _zero(n_joint: int) -> HarmonicSignal:
 
 def _paper_reference(n_joint: int) -> HarmonicSignal:
     if n_joint != 2:
-        raise ControllerError(f"signal 'paper_q_d' is defined for n_joint = 2, found n_joint = {n_joint}")
+        raise ControllerError(
+            f"signal 'paper_q_d' is defined for n_joint = 2, found n_joint = {n_joint} "
+            "(for any joint count: 'paper_q_d_per_joint')"
+        )
     return PaperReference()
+
+
+def _paper_reference_per_joint(n_joint: int) -> HarmonicSignal:
+    """Any joint count: joint i follows the paper's q1d when i is odd, its q2d when i is even."""
+    if n_joint == 2:
+        return PaperReference()  # the same terms, the written-out evaluation
+    half_pi = math.pi / 2
+    odd = [Harmonic(0.8, 0.8), Harmonic(0.3, 0.4, half_pi)]
+    even = [Harmonic(0.6, 0.6, half_pi), Harmonic(0.2, 0.3)]
+    return HarmonicSignal([odd if i % 2 == 0 else even for i in range(n_joint)], name="paper_q_d_per_joint")
 
 
 _SIGNALS: dict[str, Callable[[int], HarmonicSignal]] = {
     "paper_q_d": _paper_reference,
+    "paper_q_d_per_joint": _paper_reference_per_joint,
     "paper_d_link": lambda n: _same_on_all(Harmonic(0.5, 2.0), n, "paper_d_link"),
     "paper_d_motor": lambda n: _same_on_all(Harmonic(0.4, 1.5, math.pi / 2), n, "paper_d_motor"),
     "zero": _zero,

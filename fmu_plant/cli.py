@@ -21,8 +21,9 @@ def _name_value(text: str) -> tuple[str, str]:
     return name.strip(), value.strip()
 
 
-def register(subparsers: Any) -> None:
-    """Add the ``fmu`` command group (build, info, simulate) to an argparse subparsers object."""
+def register(subparsers: Any) -> Any:
+    """Add the ``fmu`` command group (build, info, simulate) to an argparse subparsers object; returns
+    the group's own subparsers (``fjr fmu check`` is added by the bridge, which knows scenarios)."""
     fmu = subparsers.add_parser("fmu", help="build, inspect and run the plant FMU",
                                 description="The flexible-joint robot plant FMU (FJRPlant).")
     commands = fmu.add_subparsers(dest="fmu_command", required=True, metavar="SUBCOMMAND")
@@ -47,6 +48,7 @@ def register(subparsers: Any) -> None:
     simulate.add_argument("--torque", action="append", type=_name_value, default=[], metavar="NAME=VALUE",
                           help="constant input, e.g. --torque 'tau[1]=10.9' (repeatable)")
     simulate.set_defaults(handler=cmd_simulate)
+    return commands
 
 
 def cmd_build(args: argparse.Namespace) -> int:

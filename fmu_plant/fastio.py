@@ -21,9 +21,35 @@ from fmu_plant.errors import FmuParameterError, FmuRuntimeError
 from fmu_plant.native import stepper_type
 
 _STATUS_NAMES = {0: "OK", 1: "Warning", 2: "Discard", 3: "Error", 4: "Fatal", 5: "Pending"}
-DEFAULT_OUTPUTS = ("q[1]", "q[2]", "qd[1]", "qd[2]", "qm[1]", "qm[2]", "qmd[1]", "qmd[2]",
-                   "tau_applied[1]", "tau_applied[2]", "tau_spring[1]", "tau_spring[2]")
+DEFAULT_OUTPUTS = (
+    "q[1]",
+    "q[2]",
+    "qd[1]",
+    "qd[2]",
+    "qm[1]",
+    "qm[2]",
+    "qmd[1]",
+    "qmd[2]",
+    "tau_applied[1]",
+    "tau_applied[2]",
+    "tau_spring[1]",
+    "tau_spring[2]",
+)
 DEFAULT_INPUTS = ("tau[1]", "tau[2]", "d_link[1]", "d_link[2]", "d_motor[1]", "d_motor[2]")
+
+
+#: fmi2Status values (FMI 2.0 §2.1.3): messages below warning are not kept.
+FMI2_WARNING = 1
+#: How many of the FMU's latest warning/error messages are kept (drive.json shows them).
+MAX_MESSAGES = 50
+
+
+def last_messages(messages: Sequence[str] | None, count: int = 3) -> str:
+    """The FMU's latest messages on one line (its own words: what failed and why), oldest first."""
+    if not messages:
+        return "no log message"
+    lines = [" ".join(message.split()) for message in messages[-count:]]
+    return " | ".join(dict.fromkeys(lines))  # repeated messages once
 
 
 class FastStepper:
@@ -39,8 +65,9 @@ class FastStepper:
     it is overwritten by the next call.
     """
 
-    def __init__(self, fmu: Any, input_vrs: Sequence[int], output_vrs: Sequence[int],
-                 messages: list[str] | None = None) -> None:
+    def __init__(
+        self, fmu: Any, input_vrs: Sequence[int], output_vrs: Sequence[int], messages: list[str] | None = None
+    ) -> None:
         self._component = ctypes.c_void_p(fmu.component)
         self._set_real = fmu.dll.fmi2SetReal
         self._do_step = fmu.dll.fmi2DoStep
@@ -65,8 +92,9 @@ class FastStepper:
             self._native_step = stepper.step
 
     def _fail(self, function: str, status: int) -> FmuRuntimeError:
-        last = self._messages[-1] if self._messages else "no log message"
-        return FmuRuntimeError(f"{function} returned {_STATUS_NAMES.get(status, status)}: {last}")
+        return FmuRuntimeError(
+            f"{function} returned {_STATUS_NAMES.get(status, status)}: {last_messages(self._messages)}"
+        )
 
     def set_inputs(self, values: Sequence[float]) -> None:
         """Set the Real inputs (``len(values)`` must equal the number of input references)."""
@@ -124,22 +152,27 @@ class Plant:
     messages: list[str] = field(default_factory=list)
     _callbacks: Any = None
 
-    def stepper(self, inputs: Sequence[str] = DEFAULT_INPUTS,
-                outputs: Sequence[str] = DEFAULT_OUTPUTS) -> FastStepper:
+    def stepper(
+        self, inputs: Sequence[str] = DEFAULT_INPUTS, outputs: Sequence[str] = DEFAULT_OUTPUTS
+    ) -> FastStepper:
         """A ``FastStepper`` for the named Real inputs/outputs of this instance."""
-        return FastStepper(self.fmu, self.references(inputs, "Real"), self.references(outputs, "Real"),
-                           self.messages)
+        return FastStepper(
+            self.fmu, self.references(inputs, "Real"), self.references(outputs, "Real"), self.messages
+        )
 
     def references(self, names: Sequence[str], expected_type: str | None = None) -> list[int]:
         """Value references for ``names``; ``FmuParameterError`` for unknown names or wrong types."""
         refs = []
         for name in names:
             if name not in self.value_references:
-                raise FmuParameterError(f"unknown FMU variable {name!r}; expected one of: "
-                                        + ", ".join(self.value_references))
+                raise FmuParameterError(
+                    f"unknown FMU variable {name!r}; expected one of: " + ", ".join(self.value_references)
+                )
             if expected_type and self.variable_types[name] != expected_type:
-                raise FmuParameterError(f"expected {name!r} to be a {expected_type} variable "
-                                        f"but it is {self.variable_types[name]}")
+                raise FmuParameterError(
+                    f"expected {name!r} to be a {expected_type} variable "
+                    f"but it is {self.variable_types[name]}"
+                )
             refs.append(self.value_references[name])
         return refs
 
@@ -149,7 +182,13 @@ class Plant:
 
         with contextlib.suppress(Exception):
             self.fmu.terminate()
-        self.fmu.freeInstance()
+        if "pythonfmu" in (self.model_description.generationTool or "").lower():
+            # A PythonFMU binary leaves objects of its own in this interpreter; unloading the library
+            # (fmpy's freeInstance does) makes the next garbage collection crash on them. The
+            # instance is freed, the library stays loaded until the process ends.
+            self.fmu.fmi2FreeInstance(self.fmu.component)
+        else:
+            self.fmu.freeInstance()
 
 
 def set_parameters(plant: Plant, parameters: Mapping[str, float | int | bool]) -> None:
@@ -167,12 +206,17 @@ def set_parameters(plant: Plant, parameters: Mapping[str, float | int | bool]) -
             else:
                 plant.fmu.setBoolean([vr], [bool(value)])
         except FMICallException as exc:
-            last = plant.messages[-1] if plant.messages else str(exc)
+            last = last_messages(plant.messages) if plant.messages else str(exc)
             raise FmuParameterError(f"setting {name} = {value!r} failed: {last}") from exc
 
 
-def open_plant(fmu_path: str | Path | None = None, parameters: Mapping[str, float | int | bool] | None = None,
-               start_time: float = 0.0, instance_name: str = "plant", initialize: bool = True) -> Plant:
+def open_plant(
+    fmu_path: str | Path | None = None,
+    parameters: Mapping[str, float | int | bool] | None = None,
+    start_time: float = 0.0,
+    instance_name: str = "plant",
+    initialize: bool = True,
+) -> Plant:
     """Instantiate the plant FMU with fmpy, set ``parameters`` by name, and initialise it.
 
     With ``initialize=False`` the instance is left in initialization mode (so inputs can still be
@@ -197,23 +241,35 @@ def open_plant(fmu_path: str | Path | None = None, parameters: Mapping[str, floa
     messages: list[str] = []
 
     def logger(_env: Any, _name: bytes, status: int, category: bytes, message: bytes) -> None:
+        # Logging is on (so FMUs that only log when asked, e.g. PythonFMU's exceptions, say why
+        # they failed); what is kept is warnings and worse, the latest MAX_MESSAGES of them.
+        if status < FMI2_WARNING:
+            return
         text = message.decode("utf-8", "replace").replace("%%", "%")
         messages.append(text)
+        if len(messages) > 2 * MAX_MESSAGES:
+            del messages[:-MAX_MESSAGES]
 
     callbacks = fmi2CallbackFunctions()
     callbacks.logger = fmi2CallbackLoggerTYPE(logger)
     callbacks.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
     callbacks.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
 
-    fmu = FMU2Slave(guid=model_description.guid, unzipDirectory=unzip_dir,
-                    modelIdentifier=model_description.coSimulation.modelIdentifier,
-                    instanceName=instance_name)
-    fmu.instantiate(callbacks=callbacks)
+    fmu = FMU2Slave(
+        guid=model_description.guid,
+        unzipDirectory=unzip_dir,
+        modelIdentifier=model_description.coSimulation.modelIdentifier,
+        instanceName=instance_name,
+    )
+    fmu.instantiate(callbacks=callbacks, loggingOn=True)
     plant = Plant(
-        fmu=fmu, model_description=model_description, unzip_dir=unzip_dir,
+        fmu=fmu,
+        model_description=model_description,
+        unzip_dir=unzip_dir,
         value_references={v.name: v.valueReference for v in model_description.modelVariables},
         variable_types={v.name: v.type for v in model_description.modelVariables},
-        messages=messages, _callbacks=callbacks,
+        messages=messages,
+        _callbacks=callbacks,
     )
     try:
         fmu.setupExperiment(startTime=start_time)
@@ -223,7 +279,7 @@ def open_plant(fmu_path: str | Path | None = None, parameters: Mapping[str, floa
             try:
                 fmu.exitInitializationMode()
             except FMICallException as exc:
-                reason = messages[-1] if messages else str(exc)
+                reason = last_messages(messages) if messages else str(exc)
                 raise FmuParameterError(f"initialising the plant failed: {reason}") from exc
     except BaseException:
         fmu.freeInstance()

@@ -47,7 +47,10 @@ def write(tmp_path: Path, text: str, name: str = "bad.toml") -> Path:
         ('name = "x"\n[timing]\nmode = "fast"\n', "timing.mode: Input should be 'lockstep' or 'realtime'"),
         ('name = "x"\n[timing]\nstep_s = 2.0\nduration_s = 1.0\n', "expected step_s <= duration_s"),
         ('name = "x"\n[drive]\nnode_ids = [1, 1]\n', "expected distinct node ids"),
-        ('name = "x"\n[drive]\nnode_ids = [1]\n', "expected controller.n_joint == len(drive.node_ids)"),
+        (
+            'name = "x"\n[drive]\nnode_ids = [1]\n[controller]\nn_joint = 2\n',
+            "expected controller.n_joint == len(drive.node_ids), found 2 != 1",
+        ),
         ('name = "x"\n[controller]\napproximator = "rbf"\n', "controller.approximator"),
         ('name = "x"\n[controller.gains]\nk9 = 1.0\n', "controller.gains.k9: unknown field"),
         ('name = "x"\n[plant.variables]\ntorque = "tau"\n', "containing '{i}'"),

@@ -132,10 +132,11 @@ def test_a_drive_load_error_prints_one_true_line(tmp_path: Path) -> None:
     assert result.stdout.strip().splitlines() == [str(out / "summary.json")]
     lines = [line for line in result.stderr.strip().splitlines() if line]
     assert len(lines) == 1, result.stderr
-    assert lines[0].startswith("fjr run: drive emulator exited with 2 (bad input): ")
+    # Caught by the plant check before any process started (bridge.cycle.plant_check).
+    assert lines[0].startswith("fjr run: plant check: FJRPlant.fmu: plant.parameters names no variable")
     assert "stiffness" in lines[0] and lines[0].endswith("(exit 2)")
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["processes"]["drive_emulator"]["exit_code"] == EXIT_CONFIG
+    assert summary["exit_code"] == EXIT_CONFIG and summary["plant_check"]["ok"] is False
     assert summary["cycles_completed"] == 0
 
 

@@ -16,40 +16,11 @@ import numpy as np
 
 from bridge.cycle.controller_side import ControllerSide
 from bridge.cycle.drive_side import DisturbanceTorques, DriveConfig, DriveSide, make_codec
-from bridge.cycle.plant import FmuPlant, PlantError, read_description
+from bridge.cycle.plant import FmuPlant, PlantError
+from bridge.cycle.plant_check import PlantCheck, check_plant
 from bridge.scenario import Scenario, ScenarioError, plant_parameters
 from controller import get_disturbance, get_reference, make_controller
 from fmu_plant.nominal import default_parameters, inertia_matrix
-
-
-def fmu_path_of(scenario: Scenario) -> Path:
-    """The scenario's FMU: the built-in one (built on first use) or the given file."""
-    if scenario.plant.fmu == "builtin":
-        from fmu_plant import default_fmu_path
-
-        return default_fmu_path()
-    path = Path(scenario.plant.fmu).expanduser()
-    if not path.is_absolute() and scenario.source:
-        candidate = Path(scenario.source).parent / path
-        if candidate.exists():
-            path = candidate
-    if not path.is_file():
-        where = f"{scenario.source}: " if scenario.source else ""
-        raise PlantError(f"{where}plant.fmu: FMU file {str(path)!r} not found")
-    return path
-
-
-def _start_values(fmu_path: Path) -> dict[str, Any]:
-    description = read_description(fmu_path)
-    values: dict[str, Any] = {}
-    for var in description.modelVariables:
-        if var.start is None:
-            continue
-        try:
-            values[var.name] = float(var.start) if var.type == "Real" else var.start
-        except (TypeError, ValueError):
-            values[var.name] = var.start
-    return values
 
 
 def _joint_names(name: str, n_joint: int) -> list[str]:
@@ -89,54 +60,73 @@ class PlantSetup:
     gear_ratio: list[float]
     link_inertia: np.ndarray
     motor_inertia: np.ndarray
+    check: PlantCheck | None = None
+
+
+def _number(value: Any) -> float:
+    return float(value) if not isinstance(value, str) else float(value.strip())
 
 
 def plant_setup(scenario: Scenario) -> PlantSetup:
-    """FMU path, the parameters to set, and the per-joint constants the drives need."""
-    fmu_path = fmu_path_of(scenario)
+    """FMU path, the parameters to set, and the per-joint constants the drives need.
+
+    Runs the plant check first (bridge.cycle.plant_check): a mismatch or an option the FMU cannot
+    honour raises :class:`PlantError` with every mismatch, one line each.
+    """
+    check = check_plant(scenario)
+    check.raise_for_errors()
+    binding = check.binding
     n = scenario.n_joint
-    start = _start_values(fmu_path)
     params = dict(plant_parameters(scenario))
-    merged = {**start, **params}
+    merged = {**check.start_values, **params}
 
     def per_joint(name: str, default: float) -> list[float]:
-        return [float(merged.get(key, default)) for key in _joint_names(name, n)]
+        return [_number(merged.get(key, default)) for key in _joint_names(name, n)]
 
-    gear = list(scenario.drive.gear_ratio) if scenario.drive.gear_ratio else per_joint("r", 1.0)
-    if len(gear) != n:
-        raise PlantError(f"drive.gear_ratio: expected {n} values, found {len(gear)}")
+    if scenario.drive.gear_ratio:
+        gear = [float(r) for r in scenario.drive.gear_ratio]
+    else:
+        # The check made sure the FMU has a gear ratio per joint (else drive.gear_ratio is needed).
+        gear = [_number(merged[v.name]) for v in binding.variables["gear_ratio"] or ()]
+        if len(gear) != n or not all(r > 0 for r in gear):
+            raise PlantError(
+                f"drive.gear_ratio: the FMU's gear ratios {gear} are not {n} positive numbers; "
+                "state drive.gear_ratio"
+            )
 
-    if scenario.plant.initial_on_reference and all(key in start for key in _joint_names("q0", n)):
+    if scenario.plant.initial_on_reference:
         reference = get_reference(scenario.controller.reference, n)
         q0 = reference.value(0.0)
         qd0 = reference.first(0.0)
-        for i in range(n):
-            params.setdefault(f"q0[{i + 1}]", float(q0[i]))
-            params.setdefault(f"qd0[{i + 1}]", float(qd0[i]))
-            if f"qmd0[{i + 1}]" in start:
-                params.setdefault(f"qmd0[{i + 1}]", float(qd0[i]) / gear[i])
-        if "start_at_equilibrium" in start:
-            params.setdefault("start_at_equilibrium", True)
-        merged = {**start, **params}
+        # Start values in the FMU's own units (the check resolved them); scenario parameters win.
+        for i, variable in enumerate(binding.variables["q0"] or ()):
+            params.setdefault(variable.name, variable.from_si(float(q0[i])))
+        for i, variable in enumerate(binding.variables["qd0"] or ()):
+            params.setdefault(variable.name, variable.from_si(float(qd0[i])))
+        for i, variable in enumerate(binding.variables.get("qmd0") or ()):
+            params.setdefault(variable.name, variable.from_si(float(qd0[i]) / gear[i]))
+        for variable in binding.variables["start_at_equilibrium"] or ():
+            params.setdefault(variable.name, True)
+        merged = {**check.start_values, **params}
 
     spec = scenario.disturbance
     if spec.link_inertia is not None:
         link_inertia = np.asarray(spec.link_inertia, dtype=float)
+    elif scenario.plant.fmu == "builtin" and int(merged.get("coupling", 0)) == 1 and n == 2:
+        # Diagonal of D(q0) of the planar arm; exact only near that configuration (docs/results.md).
+        link_inertia = np.diag(inertia_matrix(merged, _number(merged.get("q0[2]", 0.0)))).copy()
     else:
-        if int(merged.get("coupling", 0)) == 1 and n == 2:
-            # Diagonal of D(q0) of the planar arm; exact only near that configuration (docs/results.md).
-            inertia = np.diag(inertia_matrix(merged, float(merged.get("q0[2]", 0.0)))).copy()
-        else:
-            inertia = (
-                np.array(per_joint("I", 0.0))
-                + np.array(per_joint("m", 0.0)) * np.array(per_joint("lc", 0.0)) ** 2
-            )
+        # The built-in plant's I + m·lc² per joint (the check required these names when needed).
+        inertia = (
+            np.array(per_joint("I", 0.0))
+            + np.array(per_joint("m", 0.0)) * np.array(per_joint("lc", 0.0)) ** 2
+        )
         link_inertia = np.where(inertia > 0, inertia, 1.0)
     if spec.motor_inertia is not None:
         motor_inertia = np.asarray(spec.motor_inertia, dtype=float)
     else:
         motor_inertia = np.array(per_joint("J", 1.0))
-    return PlantSetup(fmu_path, params, gear, link_inertia, motor_inertia)
+    return PlantSetup(check.fmu_path, params, gear, link_inertia, motor_inertia, check)
 
 
 def make_plant(scenario: Scenario, setup: PlantSetup) -> FmuPlant:
@@ -145,6 +135,7 @@ def make_plant(scenario: Scenario, setup: PlantSetup) -> FmuPlant:
         scenario.n_joint,
         parameters=setup.parameters,
         variables=scenario.plant.variables,
+        binding=setup.check.binding if setup.check is not None else None,
     )
 
 

@@ -9,14 +9,14 @@ one :class:`PlantError` line naming the FMU and the variable; an FMU that fails 
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
-from types import SimpleNamespace
 from typing import Any, Protocol
 
+from bridge.plant_contract import ALWAYS, BASE_UNITS, ROLES, UnitDefinition, UnitResolution, resolve_unit
 from fmu_plant.errors import FmuPlantError
 from fmu_plant.fastio import FastStepper, open_plant
-from fmu_plant.variables import BUILTIN_SIGNAL_NAMES
 
 
 class PlantError(ValueError):
@@ -28,16 +28,193 @@ class PlantStepError(RuntimeError):
 
 
 class SignalNames(Protocol):
-    """FMU variable name patterns per drive signal (the scenario's ``[plant.variables]``)."""
+    """FMU variable name patterns per role (the scenario's ``[plant.variables]``; bridge.plant_contract)."""
 
     torque: str
     q: str
     qd: str
     qm: str
     qmd: str
-    d_link: str | None
-    d_motor: str | None
-    tau_applied: str | None
+
+
+@dataclass(frozen=True)
+class BoundVariable:
+    """One FMU variable bound to a role of the contract for one joint (``joint`` None: not per joint)."""
+
+    role: str
+    joint: int | None
+    name: str
+    value_reference: int
+    type: str
+    unit: str  # as declared ("" when none)
+    causality: str
+    variability: str
+    start: Any
+    unit_resolution: UnitResolution
+
+    def to_si(self, value: float) -> float:
+        resolution = self.unit_resolution
+        return resolution.factor * value + resolution.offset
+
+    def from_si(self, value: float) -> float:
+        resolution = self.unit_resolution
+        return (value - resolution.offset) / resolution.factor
+
+
+@dataclass(frozen=True)
+class CheckRow:
+    """One line of the check table: a role of one joint, the variable behind it, and its verdict."""
+
+    role: str
+    joint: int | None
+    variable: str
+    unit: str
+    causality: str
+    level: str  # ok | converted | warning | absent | error
+    status: str
+
+
+@dataclass
+class RoleBinding:
+    """Every role of the contract resolved against one FMU for ``n_joint`` joints."""
+
+    fmu_name: str
+    n_joint: int
+    variables: dict[str, list[BoundVariable] | None] = field(default_factory=dict)  # None: absent
+    rows: list[CheckRow] = field(default_factory=list)
+    errors: list[str] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
+
+    def bound(self, role: str) -> list[BoundVariable] | None:
+        return self.variables.get(role)
+
+    def conversions(self) -> list[str]:
+        return [
+            f"{v.name} ({v.role}): {v.unit_resolution.note}"
+            for variables in self.variables.values()
+            for v in variables or ()
+            if v.unit_resolution.converts
+        ]
+
+
+def _declared_unit(variable: Any) -> str:
+    if variable.unit:
+        return str(variable.unit)
+    declared = getattr(variable, "declaredType", None)
+    return str(declared.unit) if declared is not None and declared.unit else ""
+
+
+def unit_definitions(description: Any) -> dict[str, UnitDefinition]:
+    """The FMU's ``UnitDefinitions`` (fmpy's model description) as plain data."""
+    definitions = {}
+    for unit in description.unitDefinitions or ():
+        base = unit.baseUnit
+        if base is None:
+            definitions[unit.name] = UnitDefinition((0,) * len(BASE_UNITS))
+            continue
+        definitions[unit.name] = UnitDefinition(
+            tuple(int(getattr(base, name)) for name in BASE_UNITS), float(base.factor), float(base.offset)
+        )
+    return definitions
+
+
+def bind_roles(
+    description: Any,
+    fmu_name: str,
+    n_joint: int,
+    names: Mapping[str, str | None],
+    needed: Mapping[str, str],
+) -> RoleBinding:
+    """Resolve every role of the contract (bridge.plant_contract.ROLES) for joints 1..n_joint.
+
+    ``names``: the name pattern per role (missing: the built-in name; None: not mapped). ``needed``:
+    role → why it is needed ("always", "by plant.initial_on_reference = true" ...); a needed role
+    that cannot be bound is an error line naming the FMU, the variable and the fix, an optional one
+    is marked absent. Units are resolved against the FMU's UnitDefinitions (converted or rejected).
+    """
+    binding = RoleBinding(fmu_name, n_joint)
+    by_name = {v.name: v for v in description.modelVariables}
+    definitions = unit_definitions(description)
+    for role in ROLES:
+        pattern = names.get(role.name, role.builtin)
+        reason = needed.get(role.name)
+        joints: list[int | None] = list(range(1, n_joint + 1)) if role.per_joint else [None]
+        if pattern is None:
+            binding.variables[role.name] = None
+            if reason is not None:
+                binding.errors.append(
+                    f"{fmu_name}: role {role.name!r} ({role.description}) is needed {reason}, but "
+                    f"[plant.variables].{role.name} maps no variable"
+                )
+            binding.rows.append(CheckRow(role.name, None, "-", "", "", "absent", "not mapped"))
+            continue
+        found: list[BoundVariable] = []
+        failed = False
+        for joint in joints:
+            name = role.variable(pattern, joint)
+            var = by_name.get(name)
+            if var is None:
+                if reason is not None:
+                    binding.errors.append(
+                        f"{fmu_name}: expected a variable {name!r} (role {role.name}, needed {reason}), "
+                        f"found none; map it in [plant.variables].{role.name}"
+                    )
+                    binding.rows.append(
+                        CheckRow(role.name, joint, name, "", "", "error", f"missing (needed {reason})")
+                    )
+                else:
+                    binding.rows.append(
+                        CheckRow(role.name, joint, name, "", "", "absent", "absent (optional)")
+                    )
+                failed = True
+                continue
+            unit = _declared_unit(var)
+            problem = None
+            if var.type != role.type:
+                problem = f"expected {name!r} of type {role.type}, found {var.type}"
+            elif var.causality not in role.causalities:
+                problem = (
+                    f"expected {name!r} with causality {'/'.join(role.causalities)}, found {var.causality}"
+                )
+            elif var.variability not in role.variabilities:
+                problem = (
+                    f"expected {name!r} with variability {'/'.join(role.variabilities)}, "
+                    f"found {var.variability}"
+                )
+            resolution = resolve_unit(role.quantity, unit, definitions)
+            if problem is None and resolution.level == "error":
+                problem = f"{name!r} (role {role.name}) {resolution.note}"
+            if problem is not None:
+                # A variable that is there but wrong is an error even for an optional role: it
+                # would be bound by its name, so it must not silently be ignored either.
+                binding.errors.append(f"{fmu_name}: {problem}")
+                binding.rows.append(CheckRow(role.name, joint, name, unit, var.causality, "error", problem))
+                failed = True
+                continue
+            if resolution.level == "warning":
+                binding.warnings.append(f"{fmu_name}: {name!r} (role {role.name}) {resolution.note}")
+            status = (
+                f"warning: {resolution.note}" if resolution.level == "warning" else resolution.note or "ok"
+            )
+            binding.rows.append(
+                CheckRow(role.name, joint, name, unit, var.causality, resolution.level, status)
+            )
+            found.append(
+                BoundVariable(
+                    role.name,
+                    joint,
+                    name,
+                    var.valueReference,
+                    var.type,
+                    unit,
+                    var.causality,
+                    var.variability,
+                    var.start,
+                    resolution,
+                )
+            )
+        binding.variables[role.name] = None if failed else found
+    return binding
 
 
 def _fmi_version(fmu_path: Path) -> str:
@@ -85,60 +262,48 @@ class FmuPlant:
         variables: SignalNames | None = None,
         start_time: float = 0.0,
         instance_name: str = "plant",
+        binding: RoleBinding | None = None,
     ) -> None:
         self.fmu_path = Path(fmu_path)
-        variables = variables or SimpleNamespace(**BUILTIN_SIGNAL_NAMES)
         description = read_description(self.fmu_path)
         self.description = description
         self.n_joint = n_joint
-        by_name = {v.name: v for v in description.modelVariables}
-
-        def resolve(pattern: str | None, causality: tuple[str, ...], required: bool) -> list[int] | None:
-            if pattern is None:
-                return None
-            refs = []
-            for i in range(1, n_joint + 1):
-                name = pattern.format(i=i)
-                var = by_name.get(name)
-                if var is None:
-                    if not required:
-                        return None
-                    raise PlantError(
-                        f"{self.fmu_path.name}: expected a variable {name!r} "
-                        f"(map it in [plant.variables]), found none"
-                    )
-                if var.type != "Real":
-                    raise PlantError(
-                        f"{self.fmu_path.name}: expected {name!r} of type Real, found {var.type}"
-                    )
-                if var.causality not in causality:
-                    raise PlantError(
-                        f"{self.fmu_path.name}: expected {name!r} with causality {'/'.join(causality)}, "
-                        f"found {var.causality}"
-                    )
-                refs.append(var.valueReference)
-            return refs
-
-        inputs = ("input",)
-        outputs = ("output", "local")
-        self._vr_torque = resolve(variables.torque, inputs, True)
-        self._vr_d_link = resolve(variables.d_link, inputs, False)
-        self._vr_d_motor = resolve(variables.d_motor, inputs, False)
-        self._vr_outputs = (
-            resolve(variables.q, outputs, True)
-            + resolve(variables.qd, outputs, True)
-            + resolve(variables.qm, outputs, True)
-            + resolve(variables.qmd, outputs, True)
-        )
-        tau_applied = resolve(variables.tau_applied, outputs, False)
+        if binding is None:
+            names = {
+                role.name: getattr(variables, role.name) for role in ROLES if hasattr(variables, role.name)
+            }
+            binding = bind_roles(
+                description,
+                self.fmu_path.name,
+                n_joint,
+                names,
+                {role.name: "by every run" for role in ROLES if role.needed_by == ALWAYS},
+            )
+            if binding.errors:
+                raise PlantError(binding.errors[0])
+        self.binding = binding
+        inputs = [*binding.variables["torque"]]
+        d_link, d_motor = binding.bound("d_link"), binding.bound("d_motor")
+        self.has_d_link, self.has_d_motor = d_link is not None, d_motor is not None
+        inputs += d_link or []
+        inputs += d_motor or []
+        outputs = [v for role in ("q", "qd", "qm", "qmd") for v in binding.variables[role]]
+        tau_applied = binding.bound("tau_applied")
         self.has_tau_applied = tau_applied is not None
-        if tau_applied:
-            self._vr_outputs += tau_applied
-        self._vr_inputs = list(self._vr_torque)
-        if self._vr_d_link:
-            self._vr_inputs += self._vr_d_link
-        if self._vr_d_motor:
-            self._vr_inputs += self._vr_d_motor
+        outputs += tau_applied or []
+        self._vr_inputs = [v.value_reference for v in inputs]
+        self._vr_outputs = [v.value_reference for v in outputs]
+        # Units other than SI are converted at this boundary only (identity: no arithmetic at all).
+        self._input_units = (
+            [(v.unit_resolution.offset, v.unit_resolution.factor) for v in inputs]
+            if any(v.unit_resolution.converts for v in inputs)
+            else None
+        )
+        self._output_units = (
+            [(v.unit_resolution.factor, v.unit_resolution.offset) for v in outputs]
+            if any(v.unit_resolution.converts for v in outputs)
+            else None
+        )
 
         try:
             self._plant = open_plant(
@@ -162,7 +327,13 @@ class FmuPlant:
         """
         if self._outputs is not None:
             return self._outputs  # a new list from every step, never written to afterwards
-        return self._stepper.get_outputs()[:]
+        return self._to_si(self._stepper.get_outputs()[:])
+
+    def _to_si(self, values: list[float]) -> list[float]:
+        units = self._output_units
+        if units is None:
+            return values
+        return [factor * value + offset for value, (factor, offset) in zip(values, units, strict=True)]
 
     def step(
         self,
@@ -174,12 +345,17 @@ class FmuPlant:
         """Hold the inputs over [time, time + dt] and advance the FMU by one communication step."""
         # Any real numbers (floats, ints, numpy scalars): both stepping paths convert each to a double.
         values = list(torque_nm)
-        if self._vr_d_link:
+        if self.has_d_link:
             values += self._zeros if d_link_nm is None else d_link_nm
-        if self._vr_d_motor:
+        if self.has_d_motor:
             values += self._zeros if d_motor_nm is None else d_motor_nm
+        if self._input_units is not None:
+            values = [
+                (value - offset) / factor
+                for value, (offset, factor) in zip(values, self._input_units, strict=True)
+            ]
         try:
-            self._outputs = self._stepper.step_values(self.time, dt, values)
+            self._outputs = self._to_si(self._stepper.step_values(self.time, dt, values))
         except FmuPlantError as exc:
             raise PlantStepError(f"{self.fmu_path.name}: step at t={self.time:.6f} s failed: {exc}") from None
         # Keep time as k * dt drift-free: the caller passes the same dt every cycle.

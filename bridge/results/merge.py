@@ -148,6 +148,10 @@ def merge_results(
         "drive_final_state": drive.get("final_state"),
         "processes": processes,
         "wall_s": wall_s,
+        # The plant check the run started with (bridge.cycle.plant_check): roles, conversions, warnings.
+        "plant_check": (
+            read_json(out_dir / "plant_check.json") if (out_dir / "plant_check.json").is_file() else None
+        ),
     }
     try:
         load = bus_load_summary(scenario)
