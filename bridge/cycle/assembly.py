@@ -87,7 +87,14 @@ def plant_setup(scenario: Scenario) -> PlantSetup:
         gear = [float(r) for r in scenario.drive.gear_ratio]
     else:
         # The check made sure the FMU has a gear ratio per joint (else drive.gear_ratio is needed).
-        gear = [_number(merged[v.name]) for v in binding.variables["gear_ratio"] or ()]
+        variables = binding.variables["gear_ratio"] or []
+        unknown = [v.name for v in variables if v.name not in merged]
+        if unknown:
+            raise PlantError(
+                f"drive.gear_ratio: {check.fmu_path.name} declares no start value for {unknown[0]!r}; "
+                "state drive.gear_ratio or set it in plant.parameters"
+            )
+        gear = [_number(merged[v.name]) for v in variables]
         if len(gear) != n or not all(r > 0 for r in gear):
             raise PlantError(
                 f"drive.gear_ratio: the FMU's gear ratios {gear} are not {n} positive numbers; "
