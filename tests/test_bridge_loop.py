@@ -199,3 +199,20 @@ def test_non_finite_controller_output_stops_with_a_clear_error(monkeypatch: pyte
             _cycle(drive, ctrl)
     finally:
         plant.close()
+
+
+def test_command_latency_runs_from_the_sync_sent_and_from_the_release() -> None:
+    # Clock values given by hand: release at 10.0 s, Sync handed to the transport 150 µs later,
+    # the commands back 400 µs after the release; the drive records 250 µs and 400 µs for each.
+    plant, drive, ctrl = _in_process_pieces(paper(0.01))
+    try:
+        commands = []
+        for frame in drive.cycle_frames(10.0):
+            commands += ctrl.on_frame(frame, 10.0001)
+        drive.sync_sent(10.00015)
+        for frame in commands:
+            drive.on_frame(frame, 10.0004, True)
+        assert list(drive.stats.latency_us) == pytest.approx([250.0, 250.0], abs=1e-6)
+        assert list(drive.stats.release_to_command_us) == pytest.approx([400.0, 400.0], abs=1e-6)
+    finally:
+        plant.close()

@@ -102,6 +102,10 @@ def test_realtime_run_reports_latency_and_deadlines(tmp_path: Path) -> None:
     # One round trip per command received, but for those aliased onto a newer Sync (> 14 cycles late).
     assert 0 < summary["latency_us"]["count"] <= commands["received"]
     assert summary["latency_us"]["p50"] <= summary["latency_us"]["p99"] <= summary["latency_us"]["max"]
+    # From the release (before the drive's own work of the cycle) is longer, command by command.
+    release = summary["release_to_command_us"]
+    assert release["count"] == summary["latency_us"]["count"]
+    assert release["p50"] > summary["latency_us"]["p50"] and release["max"] >= summary["latency_us"]["max"]
     assert summary["timing"]["gc_disabled"] is True
     assert np.isfinite(summary["tracking"]["max_error_0_5s_rad"]).all()
 

@@ -116,8 +116,8 @@ def test_the_cycle_budget_is_in_summary_json_and_its_parts_add_up(kind: str, tmp
     hosts = ["drive", "controller"] if kind == "zenoh" else ["drive"]
     for host in hosts:
         budget = outcome.summary["cycle_budget"][host]
-        assert budget["stride"] == 10
-        assert 40 <= budget["cycles_sampled"] <= 50  # every 10th of 500 cycles
+        assert budget["stride"] == 7
+        assert 66 <= budget["cycles_sampled"] <= 72  # every 7th of 500 cycles
         parts = budget["parts_us"]
         assert set(parts) == {"physics", "codec", "transport", "bookkeeping", "recording", "wait"}
         # Parts are slices of each cycle's own wall time: they never exceed it.

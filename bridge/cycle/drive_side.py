@@ -164,6 +164,21 @@ class CommandSlots:
         self.torque_nm[index] = torque_nm
         self.last_valid_cycle = cycle
 
+    def accept_all(self, torques_nm: Sequence[float], cycle: int, time_s: float) -> None:
+        """:meth:`mark_arrival` and :meth:`accept` (enable = 1) of every joint's command for ``cycle``
+        at once: the in-process hand-over's per-cycle path, one loop instead of two calls a joint."""
+        have, torque = self.have, self.torque_nm
+        for i, (unit, arrived) in enumerate(zip(self.units, self.arrived, strict=True)):
+            if cycle >= len(arrived) or arrived[cycle] == 255:
+                self.mark_arrival(i, cycle)  # grows the record (or stays saturated)
+            else:
+                arrived[cycle] += 1
+            value = torques_nm[i]
+            unit.accept_command(time_s, value, True)
+            have[i] = True
+            torque[i] = value
+        self.last_valid_cycle = cycle
+
     @property
     def complete(self) -> bool:
         return all(self.have)
@@ -293,7 +308,10 @@ class DriveSide:
         self._index = {node: i for i, node in enumerate(self.node_ids)}
         self.commands = CommandSlots(self.units)
         self._command_rx = [E2EReceiver(f"TorqueCommand_N{node}") for node in self.node_ids]
+        # Per alive counter: when cycle k's Sync left (the round trip's start) and when the cycle
+        # was released (its feedback sampled: the sensor-to-actuator latency's start).
         self._sync_sent_at = [math.nan] * COUNTER_MODULUS
+        self._released_at = [math.nan] * COUNTER_MODULUS
         self.disturbance = disturbance
         self.record = DriveRecorder(self.n)
         self.health = DriveHealth(self.units)
@@ -338,7 +356,8 @@ class DriveSide:
         frames += self.occasional_frames()
         frames += to_frames([self.codec.encode_sync(Sync(self.cycle))])
         self.stats.streams["sync"].sent += 1
-        self._sync_sent_at[counter] = now
+        self._sync_sent_at[counter] = now  # until sync_sent() says when it really left
+        self._released_at[counter] = now
         self.budget.lap(CODEC)
         return frames
 
@@ -371,10 +390,7 @@ class DriveSide:
         """In-process hand-over: this cycle's command per joint (as decoded: WireValues.torques),
         with the accounting of the commands the wire would carry (cf. _on_command in lockstep)."""
         self.stats.streams["command"].received += self.n
-        commands, cycle = self.commands, self.cycle
-        for i in range(self.n):
-            commands.mark_arrival(i, cycle)
-            commands.accept(i, torques_nm[i], True, cycle, self.time)
+        self.commands.accept_all(torques_nm, self.cycle, self.time)
         self.budget.lap(BOOKKEEPING)
 
     def status_frames(self, counter: int) -> list[Frame]:
@@ -467,13 +483,19 @@ class DriveSide:
         self._record_latency(message.counter, now)
         self.commands.accept(index, message.torque_nm, message.enable, self.cycle, self.time)
 
+    def sync_sent(self, at: float) -> None:
+        """The current cycle's frames (its Sync last) were handed to the transport at ``at``."""
+        self._sync_sent_at[counter_for_cycle(self.cycle)] = at
+
     def _record_latency(self, counter: int, now: float) -> None:
-        """Sync of the cycle this command answers → its arrival (µs), when a wall clock is given."""
+        """Sync of the cycle this command answers → its arrival (µs), when a wall clock is given;
+        and the cycle's release → its arrival (the sensor-to-actuator latency)."""
         sent_at = self._sync_sent_at[counter]
         # Negative: the command answers an older Sync with the same 4-bit counter (> 14 cycles
         # late, aliased); it is no round trip of the Sync on record, so it is not one.
         if not math.isnan(sent_at) and now and now >= sent_at:
             self.stats.latency_us.append((now - sent_at) * 1e6)
+            self.stats.release_to_command_us.append((now - self._released_at[counter]) * 1e6)
 
     def _on_limit_config(self, message: TorqueLimitConfig) -> list[Frame]:
         index = self._index.get(message.node_id)

@@ -62,6 +62,7 @@ class SideStats:
     streams: dict[str, StreamStats] = field(default_factory=lambda: {s: StreamStats() for s in STREAMS})
     # 8 bytes a sample (a list costs 32): the one per-frame series a host keeps in memory.
     latency_us: array = field(default_factory=lambda: array("d"))
+    release_to_command_us: array = field(default_factory=lambda: array("d"))
     errors: dict[str, int] = field(default_factory=dict)
 
     def count_corrupted(self, arbitration_id: int, exc: Exception) -> str:
@@ -90,10 +91,12 @@ class CycleBudget:
     its own (cycle start to cycle start), so ``unattributed`` = wall − Σ parts is what no lap covered
     (the loop itself) and can be checked to be ≥ 0. It reads :func:`time.perf_counter` for this
     measurement only; the simulation never sees it. Only every ``stride``-th cycle is measured: on
-    the others :meth:`lap` is a no-op function (the ~10 laps of a measured cycle cost ≈ 1-3 µs).
+    the others :meth:`lap` is a no-op function (the ~10 laps of a measured cycle cost ≈ 1-3 µs). The
+    stride is 7, prime to the status divider (20) and the counters' 100: a stride of 10 measured the
+    status frames' cycles in every other sample and put them into the p50.
     """
 
-    def __init__(self, stride: int = 10) -> None:
+    def __init__(self, stride: int = 7) -> None:
         self.stride = stride
         self._clock = time.perf_counter
         self._acc = [0.0] * len(BUDGET_PARTS)

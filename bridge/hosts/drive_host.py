@@ -133,6 +133,7 @@ def run_drive_host(scenario: Scenario, transport: Transport, options: HostOption
             result.update(drive.summary())
             result["streams"] = drive.stats.streams_dict()
             result["latency_us"] = percentiles(drive.stats.latency_us)
+            result["release_to_command_us"] = percentiles(drive.stats.release_to_command_us)
             result["cycle_budget"] = drive.budget.as_dict()
         if plant is not None:
             result["fmu_messages"] = plant.messages[-20:]
@@ -210,6 +211,7 @@ def _drive_lockstep(
         now = monotonic()
         budget.end_cycle()
         transport.send_many(drive.cycle_frames(now))  # one bundle on Zenoh
+        drive.sync_sent(monotonic())
         budget.lap(TRANSPORT)
         # Zenoh liveliness: once the controller's token is gone, do not wait for its commands; the
         # watchdog and the abort rule then end the run in simulated time without wall-clock waits.
@@ -260,16 +262,31 @@ def _drive_realtime(
     t0 = monotonic() + 0.01
     loop_timing.started = t0
     last_progress = 0.0
+    # When the cycle's commands come back, after its Sync (a running average of the round trip):
+    # hybrid waiting spins around that moment too, so the command is not seen a wake-up late.
+    round_trip_s: float | None = None
+    start = t0
     for k in range(n_steps):
         if options.stopped:
             raise HostAbortError(options.interrupt_code, options.interrupt_reason(f"at cycle {k}"))
         release = t0 + k * dt
         # Wait for the release time, handling frames that arrive meanwhile.
-        while (frame := pacer.recv_until(release)) is not None:
-            replies = drive.on_frame(frame, frame.timestamp or monotonic(), False)
+        while True:
+            expected = None
+            if round_trip_s is not None and k > 0 and not drive.commands_complete:
+                expected = start + round_trip_s
+            frame = pacer.recv_until(release, expected)
+            if frame is None:
+                break
+            arrival = frame.timestamp or monotonic()
+            was_complete = drive.commands_complete
+            replies = drive.on_frame(frame, arrival, False)
             if replies:
                 transport.send_many(replies)
                 budget.lap(TRANSPORT)
+            if k > 0 and not was_complete and drive.commands_complete and arrival - start < dt:
+                seen = arrival - start
+                round_trip_s = seen if round_trip_s is None else 0.9 * round_trip_s + 0.1 * seen
         start = monotonic()
         budget.end_cycle()
         if k > 0:
@@ -281,8 +298,9 @@ def _drive_realtime(
                     f"drives in safe torque off since t={_first_trip(drive)}",
                 )
         transport.send_many(drive.cycle_frames(start))  # one bundle on Zenoh
-        budget.lap(TRANSPORT)
         done = monotonic()
+        drive.sync_sent(done)
+        budget.lap(TRANSPORT)
         late = start - release
         lateness_us.append(late * 1e6)
         work_us.append((done - start) * 1e6)

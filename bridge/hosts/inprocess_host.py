@@ -93,6 +93,7 @@ def run_inprocess(scenario: Scenario, options: HostOptions, frames: bool = False
             drive_result.update(drive.summary())
             drive_result["streams"] = drive.stats.streams_dict()
             drive_result["latency_us"] = percentiles([])
+            drive_result["release_to_command_us"] = percentiles([])
             drive_result["cycle_budget"] = drive.budget.as_dict()
         if ctrl is not None:
             with ctrl_ending.closing("controller.csv"):

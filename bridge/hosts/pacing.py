@@ -92,9 +92,16 @@ class Pacer:
         #: Time in the transport's receive (waiting, polling, taking the frame) is laid to WAIT.
         self.budget: CycleBudget | None = None
 
-    def recv_until(self, deadline: float) -> Frame | None:
-        """The next frame that arrives before ``deadline`` (monotonic s), else None at the deadline."""
-        frame = self._recv_until(deadline)
+    def recv_until(self, deadline: float, expected_at: float | None = None) -> Frame | None:
+        """The next frame that arrives before ``deadline`` (monotonic s), else None at the deadline.
+
+        hybrid: spins from ``margin`` before the deadline and, when a frame is expected at
+        ``expected_at``, also within ``margin`` of that moment; blocks in between.
+        """
+        if expected_at is not None and self.policy == "hybrid":
+            frame = self._recv_around(expected_at, deadline - time.monotonic(), deadline)
+        else:
+            frame = self._recv_until(deadline)
         if self.budget is not None:
             self.budget.lap(WAIT)
         return frame
@@ -129,25 +136,33 @@ class Pacer:
             if frame is not None:
                 return frame
 
-    def _recv_around(self, expected_at: float | None, timeout_s: float) -> Frame | None:
+    def _recv_around(
+        self, expected_at: float | None, timeout_s: float, spin_before: float | None = None
+    ) -> Frame | None:
+        """``spin_before``: also spin from ``margin`` before this moment (a release time) on."""
         recv, monotonic = self.transport.recv, time.monotonic
         now = monotonic()
         deadline = now + timeout_s
+        if timeout_s <= 0:
+            return None
         if self.policy == "block" or (expected_at is None and self.policy == "hybrid"):
             return recv(timeout_s)
         if self.policy == "spin":
             spin_from, spin_to = now, deadline
         else:
             spin_from, spin_to = expected_at - self.margin_s, expected_at + self.margin_s  # type: ignore[operator]
+        tail = deadline if spin_before is None else spin_before - self.margin_s  # the last spin starts
         while now < deadline:
             if now < spin_from:
                 frame = recv(min(spin_from, deadline) - now)
-            elif now < spin_to:
+            elif now < spin_to or now >= tail:
                 frame = recv(0)
                 if frame is None:
                     self.spins += 1
             else:
-                return recv(deadline - now)
+                frame = recv(min(tail, deadline) - now)
+                if spin_before is None:
+                    return frame
             if frame is not None:
                 return frame
             now = monotonic()

@@ -129,6 +129,7 @@ def merge_results(
         "tracking": tracking,
         "frames": streams,
         "latency_us": drive.get("latency_us", percentiles([])),
+        "release_to_command_us": drive.get("release_to_command_us", percentiles([])),
         "feedback_age_us": ctrl.get("feedback_age_us", percentiles([])),
         "deadline_misses": timing.get("deadline_misses", 0),
         "timing": timing,
