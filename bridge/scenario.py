@@ -177,6 +177,11 @@ class TimingSpec(_Strict):
         description="realtime: SCHED_FIFO priority of each host's loop thread when the OS permits "
         "it (never required; 0: off)",
     )
+    io_threads_fifo: bool = Field(
+        True, description="realtime, with SCHED_FIFO: each host's other threads (the transport's: zenoh's "
+        "network and callback threads) at SCHED_FIFO one below the loop, so no other process delays a "
+        "frame on its way to the loop",
+    )
     cpu_affinity: bool = Field(
         True, description="realtime: drive on the first CPU, controller on the last (when there are 2+)"
     )

@@ -107,6 +107,9 @@ def test_realtime_run_reports_latency_and_deadlines(tmp_path: Path) -> None:
     assert release["count"] == summary["latency_us"]["count"]
     assert release["p50"] > summary["latency_us"]["p50"] and release["max"] >= summary["latency_us"]["max"]
     assert summary["timing"]["gc_disabled"] is True
+    if summary["timing"]["sched_fifo"]:  # root here: zenoh's threads were raised below the loop
+        assert summary["timing"]["io_threads_fifo"] >= 1
+        assert summary["controller_timing"]["io_threads_fifo"] >= 1
     assert np.isfinite(summary["tracking"]["max_error_0_5s_rad"]).all()
 
 
