@@ -177,6 +177,11 @@ class TimingSpec(_Strict):
         description="realtime: SCHED_FIFO priority of each host's loop thread when the OS permits "
         "it (never required; 0: off)",
     )
+    sched_fifo_lockstep: bool = Field(
+        True, description="lockstep too: each host (in a process of its own, waiting with block) gets "
+        "SCHED_FIFO and io_threads_fifo as in realtime, when the OS permits it; measured, lockstep over "
+        "Zenoh ~25 % faster (docs/performance.md)",
+    )
     io_threads_fifo: bool = Field(
         True, description="realtime, with SCHED_FIFO: each host's other threads (the transport's: zenoh's "
         "network and callback threads) at SCHED_FIFO one below the loop, so no other process delays a "

@@ -60,7 +60,9 @@ def run_controller_host(scenario: Scenario, transport: Transport, options: HostO
                 policy = resolved_policy(timing, transport.kind)
                 result["timing"] = {"wait": policy}
                 realtime = timing.mode == "realtime"
-                section = realtime_section(realtime, timing, "controller", options.fifo_priority, policy)
+                section = realtime_section(
+                    realtime, timing, "controller", options.fifo_priority, policy, transport.kind != "virtual"
+                )
                 with section as rt_info:
                     result["timing"].update(rt_info)
                     # The margin is measured as the loop will wake: FIFO, timer slack and all.

@@ -102,7 +102,10 @@ def run_drive_host(scenario: Scenario, transport: Transport, options: HostOption
             pacer: Pacer | None = None
             try:
                 if timing.mode == "lockstep":
-                    with realtime_section(False, timing, "drive", options.fifo_priority, policy):
+                    own = transport.kind != "virtual"  # "virtual": both hosts are threads of one process
+                    section = realtime_section(False, timing, "drive", options.fifo_priority, policy, own)
+                    with section as lockstep_info:
+                        loop_timing.extra.update(lockstep_info)
                         pacer = _pacer(transport, timing, loop_timing, policy)
                         _drive_lockstep(drive, pacer, abort_cycles, options, timing, loop_timing)
                 else:

@@ -233,6 +233,7 @@ def realtime_section(
     role: str = "drive",
     fifo_priority: int | None = None,
     policy: str = "block",
+    own_process: bool = True,
 ) -> Iterator[dict[str, Any]]:
     """For the paced loop: GC off, and as the scenario asks and the OS permits, SCHED_FIFO, one CPU
     per host and locked memory; for any loop (lockstep too) start-up's objects frozen out of the
@@ -240,6 +241,8 @@ def realtime_section(
 
     ``fifo_priority`` (the hosts' ``--sched-fifo``) overrides ``timing.sched_fifo_priority``;
     ``policy`` is the host's wait policy (spinning ones get a short GIL switch interval).
+    In lockstep (``enabled`` False) a host in a process of its own (``own_process``) that blocks
+    while it waits takes SCHED_FIFO as well (``timing.sched_fifo_lockstep``).
     """
     info: dict[str, Any] = {"gc_disabled": enabled, "gc_frozen": True, "sched_fifo": False}
     restore: list[Any] = []
@@ -247,8 +250,18 @@ def realtime_section(
     # collector's full collections during the loop cost microseconds instead of milliseconds.
     gc.collect()
     gc.freeze()
-    if enabled:
-        gc.disable()
+    # Lockstep hosts that block while they wait take SCHED_FIFO too (never one that spins: two
+    # spinning FIFO loops on two cores would starve the transport's threads).
+    lockstep_fifo = (
+        not enabled
+        and own_process
+        and timing is not None
+        and timing.sched_fifo_lockstep
+        and policy == "block"
+    )
+    if enabled or lockstep_fifo:
+        if enabled:
+            gc.disable()
         priority = fifo_priority
         if priority is None:
             priority = timing.sched_fifo_priority if timing is not None else 0
@@ -267,6 +280,7 @@ def realtime_section(
                     restore.append(lambda: _io_threads_normal(io))
             except OSError as exc:
                 info["sched_fifo_error"] = str(exc)
+    if enabled:
         old_slack = _set_timer_slack(LOOP_TIMER_SLACK_NS)
         if old_slack is not None:
             info["timer_slack_ns"] = LOOP_TIMER_SLACK_NS
@@ -297,9 +311,9 @@ def realtime_section(
     try:
         yield info
     finally:
+        for undo in reversed(restore):
+            with contextlib.suppress(OSError):
+                undo()
         if enabled:
-            for undo in reversed(restore):
-                with contextlib.suppress(OSError):
-                    undo()
             gc.enable()
         gc.unfreeze()
