@@ -17,8 +17,9 @@ from fmu_plant import cli as fmu_cli
 RUN_EPILOG = """exit codes: 0 completed; 1 internal error (a bug: traceback printed); 2 bad input
 (scenario, FMU, transport cannot be opened); 3 peer lost (controller or drives never appeared or
 stopped answering, watchdog); 4 plant FMU error; 5 controller error; 6 transport failed during the
-run; 7 drive fault (a drive was torque-off after start-up); 8 records not written; 130
-interrupted (SIGINT); 143 terminated (SIGTERM). The run folder is written in every case (docs/results.md)."""
+run; 7 drive fault (a drive was torque-off after start-up); 8 records not written; 9 an [expect]
+bound failed (docs/expectations.md; with an `exit_code` expectation met, 0); 130 interrupted (SIGINT);
+143 terminated (SIGTERM). The run folder is written in every case (docs/results.md)."""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -98,6 +99,16 @@ def _register_run(subparsers: argparse._SubParsersAction) -> None:
     run.add_argument("--controller", choices=("bss", "fuzzy"), help="approximator (overrides the scenario)")
     run.add_argument("--out", help="run folder (default: runs/<scenario name>)")
     run.add_argument("--no-progress", action="store_true", help="no progress bar")
+    run.add_argument(
+        "--junit", metavar="FILE", help="write the [expect] verdicts as JUnit XML (one test case each)"
+    )
+    run.add_argument(
+        "--expect",
+        action="append",
+        default=[],
+        metavar="KEY=BOUND",
+        help="add or override an [expect] bound, e.g. --expect max_error_after_5s_rad=0.05 (repeatable)",
+    )
     run.set_defaults(handler=_cmd_run)
 
 
@@ -111,9 +122,18 @@ def _cmd_run(args: argparse.Namespace) -> int:
     scenario = apply_cli_overrides(load_scenario(args.scenario), args)
     if args.controller:
         scenario = scenario.with_overrides(**{"controller.approximator": args.controller})
+    if args.expect:
+        scenario = scenario.with_overrides(expect={**scenario.expect, **_bounds(args.expect)})
     out_dir = Path(args.out) if args.out else Path("runs") / scenario.name
     show = not args.no_progress and sys.stderr.isatty()
     outcome = run_scenario(scenario, out_dir, show_progress=show)
+    from bridge.expectations import Outcome, junit_xml
+
+    outcomes = [Outcome(**item) for item in outcome.summary.get("expectations") or []]
+    for item in outcomes:
+        print(item.line())  # one line per expectation: value, bound, pass or FAIL
+    if args.junit:
+        Path(args.junit).write_bytes(junit_xml(scenario.name, outcomes, outcome.summary.get("wall_s") or 0.0))
     check = outcome.summary.get("plant_check") or {}
     for line in check.get("conversions", []):
         print(f"plant check: {line}", file=sys.stderr)  # what ran converted, said where it is seen
@@ -131,6 +151,21 @@ def _cmd_run(args: argparse.Namespace) -> int:
     if outcome.exit_code != 0:
         print(f"fjr run: {outcome.message} (exit {outcome.exit_code})", file=sys.stderr)
     return outcome.exit_code
+
+
+def _bounds(pairs: list[str]) -> dict[str, float]:
+    from bridge.scenario import ScenarioError
+
+    bounds = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        try:
+            bounds[key.strip()] = float(value)
+        except ValueError:
+            sep = ""
+        if not sep:
+            raise ScenarioError(f"--expect: expected KEY=NUMBER, found {pair!r}")
+    return bounds
 
 
 def _print_summary(summary: dict) -> None:

@@ -29,12 +29,14 @@ from typing import Any
 
 from bridge.cycle.assembly import plant_setup
 from bridge.cycle.plant_check import check_plant
+from bridge.expectations import evaluate
 from bridge.hosts.controller_host import run_controller_host
 from bridge.hosts.drive_host import run_drive_host
 from bridge.hosts.inprocess_host import run_inprocess
 from bridge.hosts.options import HostOptions
 from bridge.hosts.report import (
     EXIT_CONFIG,
+    EXIT_EXPECTATION,
     EXIT_INTERNAL,
     EXIT_INTERRUPTED,
     EXIT_MEANINGS,
@@ -421,4 +423,31 @@ def run_scenario(scenario: Scenario, out_dir: Path, show_progress: bool = True) 
         message += f"; before that, {problems[0]}" + (
             f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""
         )
+    if scenario.expect:
+        code, message = _judge(scenario, out_dir, summary, code, message)
     return RunOutcome(code, out_dir, summary, message)
+
+
+def _judge(
+    scenario: Scenario, out_dir: Path, summary: dict[str, Any], code: int, message: str
+) -> tuple[int, str]:
+    """The scenario's [expect] against the run; summary.json gets ``expectations``.
+
+    With an ``exit_code`` expectation the expectations are the verdict: 0 when all hold, else 9.
+    Without, a run that failed keeps its own code (its failure comes first); a run that completed
+    exits 9 when an expectation fails.
+    """
+    summary["run_exit_code"] = code
+    outcomes = evaluate(scenario.expect, summary)
+    summary["expectations"] = [outcome.as_dict() for outcome in outcomes]
+    write_json(out_dir / "summary.json", summary)
+    failed = [outcome for outcome in outcomes if not outcome.passed]
+    reasons = "; ".join(outcome.line().removeprefix("expect ").removesuffix("  FAIL") for outcome in failed)
+    expected_code = "exit_code" in scenario.expect
+    if code != 0 and not expected_code:
+        return code, message + (f"; and {len(failed)} expectation(s) failed: {reasons}" if failed else "")
+    if failed:
+        return EXIT_EXPECTATION, f"{len(failed)} of {len(outcomes)} expectations failed: {reasons}"
+    if expected_code and code != 0:
+        return 0, f"completed as expected: exit {code} ({message})"
+    return 0, message

@@ -28,6 +28,7 @@ from pydantic import (
     model_validator,
 )
 
+from bridge.expectations import CHECK_BY_KEY
 from bridge.plant_contract import ALWAYS, ROLES, Role
 from bridge.protocol.layout import NODE_IDS
 from controller import ControllerParams
@@ -222,6 +223,17 @@ class SignalSpec(_Strict):
     motor_inertia: list[PositiveFloat] | None = None
 
 
+def _known_expectations(values: dict[str, float]) -> dict[str, float]:
+    unknown = sorted(set(values) - set(CHECK_BY_KEY))
+    if unknown:
+        raise ValueError(f"unknown expectation {unknown[0]!r}; expected one of {sorted(CHECK_BY_KEY)}")
+    return values
+
+
+#: ``[expect]``: bounds on the run's summary figures (bridge.expectations.CHECKS), checked at its end.
+ExpectSpec = Annotated[dict[str, float], AfterValidator(_known_expectations)]
+
+
 class OutputSpec(_Strict):
     plots: bool = Field(True, description="write tracking.png and torque.png into the run folder")
     bus_log: bool = Field(True, description="write the drive side's bus log as bus.log (candump) and bus.blf")
@@ -237,6 +249,10 @@ class Scenario(_Strict):
     controller: ControllerParams = Field(default_factory=ControllerParams)
     disturbance: SignalSpec = Field(default_factory=SignalSpec)
     outputs: OutputSpec = Field(default_factory=OutputSpec)
+    expect: ExpectSpec = Field(
+        default_factory=dict,
+        description="bounds the run must meet (docs/expectations.md); any failing: exit 9",
+    )
     source: str | None = Field(None, exclude=True, description="file the scenario was read from")
 
     @property

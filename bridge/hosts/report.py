@@ -39,6 +39,7 @@ EXIT_CONTROLLER = 5
 EXIT_TRANSPORT = 6
 EXIT_DRIVE_FAULT = 7
 EXIT_RECORDS = 8
+EXIT_EXPECTATION = 9
 EXIT_INTERRUPTED = 130
 EXIT_TERMINATED = 143
 
@@ -51,6 +52,7 @@ EXIT_MEANINGS = {
     EXIT_CONTROLLER: "controller error",
     EXIT_TRANSPORT: "transport failed",
     EXIT_DRIVE_FAULT: "drive fault",
+    EXIT_EXPECTATION: "expectation failed",
     EXIT_RECORDS: "records not written",
     EXIT_INTERRUPTED: "interrupted",
     EXIT_TERMINATED: "terminated",

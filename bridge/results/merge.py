@@ -140,6 +140,11 @@ def merge_results(
         "bus_load_percent": None,
         "bus_load": None,
         "drive_problems": drive.get("drive_problems", []),
+        # The longest run of consecutive cycles for which no command of some joint arrived.
+        "commands_missing_longest_cycles": max(
+            (b - a + 1 for ranges in (drive.get("missing_command_cycles") or {}).values() for a, b in ranges),
+            default=0,
+        ),
         "drive_health": drive.get("drive_health", {}),
         "watchdog_trips": drive.get("watchdog_trips", 0),
         "watchdog_trip_times_s": drive.get("watchdog_trip_times_s", []),
