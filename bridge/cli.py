@@ -100,6 +100,15 @@ def _register_run(subparsers: argparse._SubParsersAction) -> None:
     run.add_argument("--out", help="run folder (default: runs/<scenario name>)")
     run.add_argument("--no-progress", action="store_true", help="no progress bar")
     run.add_argument(
+        "--fault",
+        action="append",
+        default=[],
+        metavar="STREAM[@NODE]:KIND=VALUE[,KIND=VALUE]",
+        help="add a [[faults.rule]], e.g. --fault command:loss=1 or --fault 'feedback@2:gemodel=1/20/50/0' "
+        "(kinds loss, corrupt, duplicate in percent, gemodel p/r/1-h/1-k; repeatable; docs/faults.md)",
+    )
+    run.add_argument("--fault-seed", type=int, metavar="N", help="the faults' seed (overrides [faults].seed)")
+    run.add_argument(
         "--junit", metavar="FILE", help="write the [expect] verdicts as JUnit XML (one test case each)"
     )
     run.add_argument(
@@ -124,6 +133,12 @@ def _cmd_run(args: argparse.Namespace) -> int:
         scenario = scenario.with_overrides(**{"controller.approximator": args.controller})
     if args.expect:
         scenario = scenario.with_overrides(expect={**scenario.expect, **_bounds(args.expect)})
+    if args.fault or args.fault_seed is not None:
+        faults = scenario.faults.model_dump()
+        faults["rule"] += [_fault_rule(text) for text in args.fault]
+        if args.fault_seed is not None:
+            faults["seed"] = args.fault_seed
+        scenario = scenario.with_overrides(faults=faults)
     out_dir = Path(args.out) if args.out else Path("runs") / scenario.name
     show = not args.no_progress and sys.stderr.isatty()
     outcome = run_scenario(scenario, out_dir, show_progress=show)
@@ -151,6 +166,29 @@ def _cmd_run(args: argparse.Namespace) -> int:
     if outcome.exit_code != 0:
         print(f"fjr run: {outcome.message} (exit {outcome.exit_code})", file=sys.stderr)
     return outcome.exit_code
+
+
+def _fault_rule(text: str) -> dict:
+    """``STREAM[@NODE]:KIND=VALUE[,KIND=VALUE]`` as a [[faults.rule]] table (validated by the scenario)."""
+    from bridge.scenario import ScenarioError
+
+    head, sep, body = text.partition(":")
+    stream, _, node = head.partition("@")
+    if not sep or not stream or not body:
+        raise ScenarioError(f"--fault: expected STREAM[@NODE]:KIND=VALUE[,KIND=VALUE], found {text!r}")
+    rule: dict = {"stream": stream.strip()}
+    try:
+        if node:
+            rule["node"] = int(node)
+        for item in body.split(","):
+            kind, eq, value = item.partition("=")
+            if not eq:
+                raise ValueError(item)
+            kind = kind.strip()
+            rule[kind] = [float(v) for v in value.split("/")] if kind == "gemodel" else float(value)
+    except ValueError:
+        raise ScenarioError(f"--fault: expected numbers as in command:loss=1, found {text!r}") from None
+    return rule
 
 
 def _bounds(pairs: list[str]) -> dict[str, float]:

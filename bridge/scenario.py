@@ -223,6 +223,37 @@ class SignalSpec(_Strict):
     motor_inertia: list[PositiveFloat] | None = None
 
 
+FaultStream = Literal["command", "feedback", "status", "sync"]
+Percent = Annotated[float, Field(ge=0, le=100)]
+
+
+class FaultRule(_Strict):
+    """One injected fault (netem's words, percentages): frames of ``stream`` (of ``node`` if given)."""
+
+    stream: FaultStream
+    node: int | None = None
+    loss: Percent = 0.0
+    gemodel: list[Percent] | None = Field(
+        None, description="Gilbert-Elliott burst loss [p, r, 1-h, 1-k] in percent, netem's order"
+    )
+    corrupt: Percent = 0.0
+    duplicate: Percent = 0.0
+
+    @field_validator("gemodel")
+    @classmethod
+    def _four(cls, value: list[float] | None) -> list[float] | None:
+        if value is not None and len(value) != 4:
+            raise ValueError(f"expected [p, r, 1-h, 1-k] (4 percentages), found {len(value)} values")
+        return value
+
+
+class FaultsSpec(_Strict):
+    """``[faults]``: seeded fault injection (docs/faults.md); each rule draws from streams of its own."""
+
+    seed: int = 0
+    rule: list[FaultRule] = Field(default_factory=list)
+
+
 def _known_expectations(values: dict[str, float]) -> dict[str, float]:
     unknown = sorted(set(values) - set(CHECK_BY_KEY))
     if unknown:
@@ -249,6 +280,7 @@ class Scenario(_Strict):
     controller: ControllerParams = Field(default_factory=ControllerParams)
     disturbance: SignalSpec = Field(default_factory=SignalSpec)
     outputs: OutputSpec = Field(default_factory=OutputSpec)
+    faults: FaultsSpec = Field(default_factory=FaultsSpec)
     expect: ExpectSpec = Field(
         default_factory=dict,
         description="bounds the run must meet (docs/expectations.md); any failing: exit 9",
@@ -279,6 +311,18 @@ class Scenario(_Strict):
                 "expected timing.mode = 'lockstep' with transport 'inprocess' (one process has no "
                 f"second side to pace against the clock), found {self.timing.mode!r}"
             )
+        return self
+
+    @model_validator(mode="after")
+    def _faults_where_injected(self) -> Scenario:
+        if self.faults.rule and self.transport.kind != "inprocess":
+            raise ValueError(
+                "expected transport.kind = 'inprocess' with [faults] (injection runs in the in-process "
+                f"loop so far: --transport inprocess), found {self.transport.kind!r}"
+            )
+        for index, rule in enumerate(self.faults.rule):
+            if rule.node is not None and rule.node not in self.drive.node_ids:
+                raise ValueError(f"faults.rule[{index}].node: {rule.node} is not one of drive.node_ids")
         return self
 
     @model_validator(mode="after")

@@ -23,6 +23,7 @@ from bridge.protocol import (
     DriveState,
     DriveStatus,
     E2EReceiver,
+    E2EStatus,
     FaultCode,
     Feedback,
     FeedbackLink,
@@ -162,6 +163,8 @@ class ControllerSide:
         if isinstance(message, _LINK_TYPES):
             check = self._link_rx[index].check(message.counter)
             stats.lost += check.lost
+            if check.status is E2EStatus.REPEATED:
+                stats.duplicated += 1
             if check.usable:
                 self._q[index] = message.q_rad
                 self._qd[index] = message.qd_rad_s
@@ -169,7 +172,10 @@ class ControllerSide:
                 self._feedback_at[index] = now
         if isinstance(message, _MOTOR_TYPES):
             check = self._motor_rx[index].check(message.counter)
-            stats.lost += check.lost
+            if isinstance(message, FeedbackMotor):  # one frame of both halves counts with its link half
+                stats.lost += check.lost
+                if check.status is E2EStatus.REPEATED:
+                    stats.duplicated += 1
             if check.usable:
                 self._qm[index] = message.qm_rad
                 self._qmd[index] = message.qmd_rad_s
@@ -185,6 +191,7 @@ class ControllerSide:
         else:
             delta = (wrapped - self.last_sync_cycle) % SYNC_MODULUS
             if delta == 0:
+                stats.duplicated += 1
                 return []  # a repeated Sync: already answered
             stats.lost += delta - 1
             k = self.last_sync_cycle + delta

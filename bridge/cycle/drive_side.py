@@ -459,12 +459,17 @@ class DriveSide:
         # The cycle this command answers: the latest one with its alive counter (mod 15).
         self.commands.mark_arrival(index, self.cycle - (expected - message.counter) % COUNTER_MODULUS)
         if lockstep:
-            if message.counter != expected or self.commands.have[index]:
-                # An answer to an earlier cycle (arrived after its timeout) or a duplicate: never applied.
+            if message.counter == expected and self.commands.have[index]:
+                stats.duplicated += 1  # this cycle's command again: never applied twice
+                self.units[index].reject_command()
+                return
+            if message.counter != expected:
+                # An answer to an earlier cycle (arrived after its timeout): never applied.
                 stats.late += 1
                 self.units[index].reject_command()
                 return
         elif check.status is E2EStatus.REPEATED:
+            stats.duplicated += 1
             self.units[index].reject_command()
             return
         else:

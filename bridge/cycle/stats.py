@@ -43,6 +43,7 @@ class StreamStats:
     corrupted: int = 0
     late: int = 0
     stale: int = 0  # older than the receiver's freshness window: rejected
+    duplicated: int = 0  # the same frame again (same alive counter, same cycle): never applied twice
 
     def as_dict(self) -> dict[str, int]:
         return {
@@ -52,6 +53,7 @@ class StreamStats:
             "corrupted": self.corrupted,
             "late": self.late,
             "stale": self.stale,
+            "duplicated": self.duplicated,
         }
 
 

@@ -15,6 +15,7 @@ from typing import Any
 from bridge.cycle.assembly import make_controller_side, make_drive_side, make_plant, plant_setup
 from bridge.cycle.controller_side import ControllerSide
 from bridge.cycle.drive_side import DriveSide
+from bridge.cycle.faults import FaultConfigError, FaultInjector, check_corruption_detectable
 from bridge.cycle.plant import PlantError, PlantStepError
 from bridge.hosts.options import HostOptions
 from bridge.hosts.report import (
@@ -53,6 +54,7 @@ def run_inprocess(scenario: Scenario, options: HostOptions, frames: bool = False
     plant = None
     spool: Spool | None = None
     loop_timing: dict[str, Any] = {}
+    faults_report: dict[str, Any] = {}
     try:
         with recorded_ending(drive_ending, lambda: drive.cycle if drive is not None else None):
             try:
@@ -66,7 +68,13 @@ def run_inprocess(scenario: Scenario, options: HostOptions, frames: bool = False
             drive.record.stream_to(out_dir / "plant.csv", spool)
             ctrl.record.stream_to(out_dir / "controller.csv", spool)
             try:
-                _loop(drive, ctrl, options, timing.n_steps, loop_timing, frames)
+                check_corruption_detectable(scenario.faults.rule, scenario.drive.feedback_layout)
+            except FaultConfigError as exc:
+                raise HostAbortError(EXIT_CONFIG, str(exc)) from None
+            try:
+                _loop(
+                    drive, ctrl, options, timing.n_steps, loop_timing, frames, scenario.faults, faults_report
+                )
             except (PlantStepError, FrameError) as exc:
                 raise HostAbortError(EXIT_PLANT, str(exc)) from None
             except (FloatingPointError, ControllerInputError) as exc:
@@ -107,6 +115,8 @@ def run_inprocess(scenario: Scenario, options: HostOptions, frames: bool = False
         if spool is not None:
             with drive_ending.closing("the records"):
                 spool.close()
+        if faults_report:
+            drive_result["faults"] = faults_report
         drive_result["timing"] = loop_timing
         ctrl_result["timing"] = {"wait": "none (in process)"}
         finish_report(out_dir / "drive.json", drive_result, None, drive_ending)
@@ -132,6 +142,8 @@ def _loop(
     n_steps: int,
     timing: dict[str, Any],
     frames: bool = False,
+    scenario_faults: Any = None,
+    fault_report: dict[str, Any] | None = None,
 ) -> None:
     """The in-process loop of bridge.cycle.loop (quantize=True), with the hosts' stop and progress.
 
@@ -148,8 +160,13 @@ def _loop(
     last_progress = 0.0
     drive_on_frame, ctrl_on_frame = drive.on_frame, ctrl.on_frame
     budget = ctrl.budget = drive.budget  # one loop, one budget
-    wire = None if frames else _hand_over(drive, ctrl)
+    faults = FaultInjector(scenario_faults) if scenario_faults is not None else None
+    if faults is not None and not faults.active:
+        faults = None
+    # Faults act on frames: with any, every value goes through the codec as a frame.
+    wire = None if frames or faults is not None else _hand_over(drive, ctrl)
     timing["hand_over"] = "frames" if wire is None else "values (quantized as the codec does)"
+    deliver = faults.apply if faults is not None else None
     # Start-up's objects (numpy, fmpy, the DBC, pydantic models) never die: out of the collector's
     # sight, its full collections during the loop cost microseconds, not milliseconds.
     gc.collect()
@@ -164,11 +181,17 @@ def _loop(
                 for frame in drive.occasional_frames():
                     ctrl_on_frame(frame)
                 drive.take_commands(wire.torques(ctrl.answer_hand_over(k, feedback)))
-            else:
+            elif deliver is None:
                 commands = []
                 for frame in drive.cycle_frames():
                     commands += ctrl_on_frame(frame)
                 for frame in commands:
+                    drive_on_frame(frame)
+            else:  # the frames as the faults let them arrive, each direction its own injection
+                commands = []
+                for frame in deliver(drive.cycle_frames()):
+                    commands += ctrl_on_frame(frame)
+                for frame in deliver(commands):
                     drive_on_frame(frame)
             drive.finish_cycle()
             budget.end_cycle()
@@ -179,6 +202,8 @@ def _loop(
                     last_progress = now
     finally:
         gc.unfreeze()
+        if faults is not None and fault_report is not None:
+            fault_report.update(faults.report())
         wall = monotonic() - started
         timing["wall_s"] = wall
         timing["real_time_factor"] = drive.cycle * drive.dt / wall if wall > 0 else None

@@ -56,15 +56,20 @@ def command_accounting(
     """(lost, in flight) commands, so that sent = received + lost + in flight.
 
     The controller sent one command per joint for every cycle in its record. Those answering a
-    cycle after the last one a command of that joint arrived for were still on their way when the
-    drive stopped (or sent after it stopped); every other command that never arrived was lost.
+    cycle after the last one a command of that joint arrived for (in lockstep: after the last cycle
+    the drive stepped) were still on their way when the drive stopped (or sent after it stopped);
+    every other command that never arrived was lost.
     """
     if ctrl_record is None or not ctrl_record.rows:
         return max(0, sent - received), 0
     answered = np.unique(ctrl_record.column("k").astype(np.int64))
     last = drive.get("last_command_cycle", {})
+    # Lockstep: the drive waited for the commands of every cycle it stepped, the last one too; one
+    # that did not come by then was lost (or came too late), never still on its way.
+    stepped = int(drive.get("cycles", 0)) - 1 if scenario.timing.mode == "lockstep" else -1
     in_flight = sum(
-        int(np.count_nonzero(answered > int(last.get(str(node), -1)))) for node in scenario.drive.node_ids
+        int(np.count_nonzero(answered > max(stepped, int(last.get(str(node), -1)))))
+        for node in scenario.drive.node_ids
     )
     return max(0, sent - received - in_flight), in_flight
 
@@ -98,16 +103,23 @@ def merge_results(
             "corrupted": got.get("corrupted", 0),
             "late": got.get("late", 0),
             "stale": got.get("stale", 0),
+            "duplicated": got.get("duplicated", 0),
         }
         if name == "command":
             # The drive's own count: cycles whose command was not there when it was needed.
             stream["not_in_time"] = stream["lost"]
             stream["lost"], stream["in_flight"] = command_accounting(
-                scenario, drive, ctrl_record, stream["sent"], stream["received"] + stream["corrupted"]
+                scenario,
+                drive,
+                ctrl_record,
+                stream["sent"],
+                stream["received"] - stream["duplicated"] + stream["corrupted"],
             )
         else:
-            # Receiver-detected losses (alive-counter and Sync gaps); the rest was on its way.
-            stream["in_flight"] = stream["sent"] - stream["received"] - stream["corrupted"] - stream["lost"]
+            # Receiver-detected losses (alive-counter and Sync gaps); the rest was on its way. A
+            # duplicate was received but never sent as such.
+            arrived = stream["received"] - stream["duplicated"]
+            stream["in_flight"] = stream["sent"] - arrived - stream["corrupted"] - stream["lost"]
         streams[name] = stream
     timing = drive.get("timing", {})
     processes = {name: dict(info) if isinstance(info, dict) else info for name, info in processes.items()}
@@ -141,6 +153,8 @@ def merge_results(
         "bus_load": None,
         "drive_problems": drive.get("drive_problems", []),
         # The longest run of consecutive cycles for which no command of some joint arrived.
+        # What was injected on purpose ([faults]), per stream and kind, beside frames.* (what was detected).
+        "faults": drive.get("faults"),
         "commands_missing_longest_cycles": max(
             (b - a + 1 for ranges in (drive.get("missing_command_cycles") or {}).values() for a, b in ranges),
             default=0,

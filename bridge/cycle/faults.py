@@ -1,0 +1,146 @@
+"""Seeded fault injection on the frames of a cycle (the scenario's ``[faults]``; docs/faults.md).
+
+Pure: frames in, frames out, no clock. Each rule (one stream, optionally one node) applies netem's
+kinds: Bernoulli ``loss``, Gilbert–Elliott burst loss (``gemodel`` p, r, 1−h, 1−k, stepped as netem's
+``loss_gilb_ell`` does: the loss draw uses the state before the transition), ``corrupt`` (one random
+bit of the data flipped, as netem does) and ``duplicate``. Every rule and kind draws from a random
+stream of its own (seeded from the scenario's seed, the rule's index and the kind) and draws for every
+frame the rule matches, whatever the other draws decided: adding a fault never changes another's
+pattern, and a run is reproducible bit for bit.
+"""
+
+from __future__ import annotations
+
+import random
+from collections.abc import Iterable
+from typing import Any
+
+from bridge.cycle.stats import stream_of_id
+from bridge.protocol import layout
+from bridge.transport import Frame
+from bridge.transport.frame import trusted_frame
+
+KINDS = ("loss", "corrupt", "duplicate", "duplicate_of_corrupted")
+
+
+class FaultConfigError(ValueError):
+    """A fault the scenario asks for that could not be detected or applied (one line)."""
+
+
+def check_corruption_detectable(rules: Iterable[Any], feedback_layout: str) -> None:
+    """Corruption only where the frames carry a CRC: elsewhere a flipped bit is a silent wrong value."""
+    feedback = {
+        "compact": [layout.FEEDBACK_COMPACT],
+        "split": [layout.FEEDBACK_LINK, layout.FEEDBACK_MOTOR],
+        "fd": [layout.FEEDBACK_FD],
+    }[feedback_layout]
+    with_crc = {
+        "command": layout.TORQUE_COMMAND.crc,
+        "feedback": all(spec.crc for spec in feedback),
+        "status": layout.DRIVE_STATUS.crc and layout.DRIVE_COUNTERS.crc,
+        "sync": layout.SYNC.crc,
+    }
+    for index, rule in enumerate(rules):
+        if rule.corrupt and not with_crc[rule.stream]:
+            raise FaultConfigError(
+                f"faults.rule[{index}].corrupt: the {rule.stream} frames of this scenario carry no CRC "
+                f"(feedback layout {feedback_layout!r}), so a corrupted one could not be detected; "
+                "corrupt the command stream, or feedback with drive.feedback_layout = 'split' or 'fd'"
+            )
+
+
+class _Rule:
+    def __init__(self, spec: Any, seed: int, index: int) -> None:
+        self.stream = spec.stream
+        self.node = spec.node
+        self.loss = spec.loss / 100.0
+        self.corrupt = spec.corrupt / 100.0
+        self.duplicate = spec.duplicate / 100.0
+        self.gemodel = None if spec.gemodel is None else [value / 100.0 for value in spec.gemodel]
+        self.bad = False  # Gilbert-Elliott state
+        # One stream per kind: str seeds are hashed by random.Random deterministically (SHA-512).
+        self.rng = {
+            kind: random.Random(f"fjr-faults/{seed}/{index}/{kind}")
+            for kind in ("loss", "corrupt", "duplicate", "gemodel")
+        }
+
+    def matches(self, stream: str, node: int) -> bool:
+        return stream == self.stream and (self.node is None or node == self.node)
+
+    def lose(self) -> bool:
+        lost = self.rng["loss"].random() < self.loss if self.loss else False
+        if self.gemodel is not None:
+            p, r, one_minus_h, one_minus_k = self.gemodel
+            draw = self.rng["gemodel"]
+            transition, loss = draw.random(), draw.random()
+            if self.bad:
+                self.bad = not transition < r
+                lost = loss < one_minus_h or lost
+            else:
+                self.bad = transition < p
+                lost = loss < one_minus_k or lost
+        return lost
+
+
+class FaultInjector:
+    """Applies the scenario's fault rules to frames, counting what it injected per stream and kind."""
+
+    def __init__(self, spec: Any) -> None:
+        self.seed = spec.seed
+        self._rules = [_Rule(rule, spec.seed, index) for index, rule in enumerate(spec.rule)]
+        self.injected: dict[str, dict[str, int]] = {}
+
+    @property
+    def active(self) -> bool:
+        return bool(self._rules)
+
+    def _count(self, stream: str, kind: str) -> None:
+        counts = self.injected.setdefault(stream, dict.fromkeys(KINDS, 0))
+        counts[kind] += 1
+
+    def apply(self, frames: Iterable[Frame]) -> list[Frame]:
+        """The frames as they arrive after the faults: some lost, some corrupted, some twice."""
+        out: list[Frame] = []
+        for frame in frames:
+            stream, node = stream_of_id(frame.arbitration_id), frame.arbitration_id & 0x7F
+            lost = corrupt_bit = None
+            duplicated = False
+            for rule in self._rules:
+                if not rule.matches(stream, node):
+                    continue
+                if rule.lose():
+                    lost = True
+                # Drawn for every matching frame (independent of the loss draw above).
+                corrupt_draw, bit_draw = rule.rng["corrupt"].random(), rule.rng["corrupt"].random()
+                if rule.corrupt and corrupt_draw < rule.corrupt and frame.data:
+                    corrupt_bit = int(bit_draw * 8 * len(frame.data))
+                if rule.duplicate and rule.rng["duplicate"].random() < rule.duplicate:
+                    duplicated = True
+            if lost:
+                self._count(stream, "loss")
+                continue
+            if corrupt_bit is not None:
+                data = bytearray(frame.data)
+                data[corrupt_bit // 8] ^= 1 << (corrupt_bit % 8)
+                frame = trusted_frame(
+                    frame.arbitration_id, bytes(data), frame.is_fd, frame.is_extended_id, frame.timestamp
+                )
+                self._count(stream, "corrupt")
+            out.append(frame)
+            if duplicated:
+                out.append(frame)
+                self._count(stream, "duplicate")
+                if corrupt_bit is not None:
+                    # The copy is corrupted too: the receiver sees two corrupted frames, no duplicate.
+                    self._count(stream, "corrupt")
+                    self._count(stream, "duplicate_of_corrupted")
+        return out
+
+    def report(self) -> dict[str, Any]:
+        """For summary.json: ``seed`` and per stream ``injected`` counts per kind: ``corrupt`` counts
+        every corrupted frame delivered (a corrupted frame that is also duplicated: two), and
+        ``duplicate_of_corrupted`` the duplicates the receiver sees as corrupted, not as duplicates."""
+        result: dict[str, Any] = {"seed": self.seed}
+        for stream, counts in sorted(self.injected.items()):
+            result[stream] = {"injected": dict(counts)}
+        return result

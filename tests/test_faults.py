@@ -1,0 +1,209 @@
+"""Faults on purpose (issue 12): seeded injection with exact accounting, in the in-process loop.
+
+The judges: the receivers' own detection (alive-counter gaps, CRC, the drive's per-cycle command
+slots) against the injector's counts; the Gilbert–Elliott chain against its stationary solution;
+the watchdog's trip cycle against the recorded burst.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import pytest
+from bridge_util import paper, run_fjr
+
+from bridge.cycle.faults import FaultInjector
+from bridge.protocol import layout
+from bridge.run import run_scenario
+from bridge.scenario import FaultsSpec, ScenarioError
+from bridge.transport import Frame
+
+COMMAND_ID = layout.TORQUE_COMMAND.arbitration_id(1)
+
+
+def frames(n: int, arbitration_id: int = COMMAND_ID) -> list[Frame]:
+    return [Frame(arbitration_id, bytes([i % 256, 1, 2, 3, 4, 5, 6, 7])) for i in range(n)]
+
+
+def injector(*rules: dict, seed: int = 1) -> FaultInjector:
+    return FaultInjector(FaultsSpec.model_validate({"seed": seed, "rule": list(rules)}))
+
+
+def test_the_command_id_is_a_command() -> None:
+    from bridge.cycle.stats import stream_of_id
+
+    assert stream_of_id(COMMAND_ID) == "command"
+
+
+# ---- the injector on its own ----------------------------------------------------------------------
+def test_same_seed_same_pattern_and_another_rule_does_not_change_it() -> None:
+    def kept(inj: FaultInjector) -> list[int]:
+        numbered = [Frame(COMMAND_ID, i.to_bytes(4, "little")) for i in range(2000)]
+        out = _without_duplicates(inj.apply(numbered))
+        return [int.from_bytes(frame.data, "little") for frame in out]
+
+    one = kept(injector({"stream": "command", "loss": 5}))
+    assert len(one) < 2000
+    assert one == kept(injector({"stream": "command", "loss": 5}))
+    assert one != kept(injector({"stream": "command", "loss": 5}, seed=2))
+    # A second fault (duplication) on the same stream: the same frames are lost as before.
+    assert one == kept(injector({"stream": "command", "loss": 5}, {"stream": "command", "duplicate": 10}))
+
+
+@pytest.mark.parametrize("percent", [0.1, 1.0, 20.0])
+def test_bernoulli_loss_rate_within_four_sigma(percent: float) -> None:
+    n = 100_000
+    inj = injector({"stream": "command", "loss": percent})
+    kept = len(inj.apply(frames(n)))
+    p = percent / 100
+    assert abs((n - kept) - n * p) < 4 * math.sqrt(n * p * (1 - p)) + 1
+    assert inj.injected["command"]["loss"] == n - kept
+
+
+def test_gilbert_elliott_loss_rate_and_bursts_match_the_chain() -> None:
+    p, r, one_minus_h, one_minus_k = 0.02, 0.25, 1.0, 0.0
+    n = 200_000
+    inj = injector({"stream": "command", "gemodel": [100 * p, 100 * r, 100 * one_minus_h, 100 * one_minus_k]})
+    kept = {frame.data for frame in inj.apply(Frame(COMMAND_ID, i.to_bytes(4, "little")) for i in range(n))}
+    lost = [Frame(COMMAND_ID, i.to_bytes(4, "little")).data not in kept for i in range(n)]
+    bad = p / (p + r)  # stationary probability of the bad state
+    rate = sum(lost) / n
+    assert rate == pytest.approx(bad * one_minus_h + (1 - bad) * one_minus_k, rel=0.05)
+    bursts, run = [], 0
+    for flag in lost:
+        if flag:
+            run += 1
+        elif run:
+            bursts.append(run)
+            run = 0
+    # With 1-h = 1 a burst is a stay in the bad state: geometric with mean 1/r.
+    assert sum(bursts) / len(bursts) == pytest.approx(1 / r, rel=0.05)
+
+
+def test_corruption_flips_exactly_one_bit_and_duplicates_are_the_same_frame() -> None:
+    source = frames(5000)
+    inj = injector({"stream": "command", "corrupt": 10}, {"stream": "command", "duplicate": 10})
+    out = inj.apply(source)
+    assert len(out) == 5000 + inj.injected["command"]["duplicate"]
+    flips = [
+        bin(int.from_bytes(a.data, "little") ^ int.from_bytes(b.data, "little")).count("1")
+        for a, b in zip(source, _without_duplicates(out), strict=True)
+    ]
+    assert set(flips) == {0, 1}
+    corrupted = inj.injected["command"]
+    assert sum(flips) == corrupted["corrupt"] - corrupted["duplicate_of_corrupted"] > 0
+
+
+def _without_duplicates(out: list[Frame]) -> list[Frame]:
+    kept: list[Frame] = []
+    for frame in out:
+        if kept and kept[-1] is frame:
+            continue  # a duplicate is the very same frame object, right after the original
+        kept.append(frame)
+    return kept
+
+
+def test_other_streams_and_nodes_are_left_alone() -> None:
+    inj = injector({"stream": "command", "node": 2, "loss": 100})
+    assert len(inj.apply(frames(100))) == 100  # node 1
+    assert len(inj.apply(frames(100, layout.TORQUE_COMMAND.arbitration_id(2)))) == 0
+
+
+# ---- runs: detected == injected --------------------------------------------------------------------
+def _run(tmp_path: Path, name: str, seconds: float, *rules: dict, seed: int = 11) -> dict:
+    scenario = paper(
+        seconds,
+        **{
+            "transport.kind": "inprocess",
+            "outputs.plots": False,
+            "faults": {"seed": seed, "rule": list(rules)},
+        },
+    )
+    outcome = run_scenario(scenario, tmp_path / name, show_progress=False)
+    summary = json.loads((tmp_path / name / "summary.json").read_text())
+    summary["_exit"] = outcome.exit_code
+    return summary
+
+
+@pytest.mark.parametrize("percent", [0.1, 1.0, 20.0])
+@pytest.mark.parametrize("stream", ["command", "feedback"])
+def test_seeded_loss_is_detected_exactly(tmp_path: Path, stream: str, percent: float) -> None:
+    summary = _run(tmp_path, "run", 2.0, {"stream": stream, "loss": percent})
+    injected = summary["faults"][stream]["injected"]["loss"]
+    frames_ = summary["frames"][stream]
+    assert injected > 0
+    if stream == "command":  # the drive knows per cycle which command did not come
+        assert (frames_["lost"], frames_["in_flight"]) == (injected, 0)
+    else:
+        # The controller sees a loss as a gap in a node's alive counter: the frames lost after the
+        # last one that arrived leave no gap and stay "in flight" (docs/faults.md).
+        assert frames_["lost"] + frames_["in_flight"] == injected
+        assert 0 <= frames_["in_flight"] <= 4
+
+
+def test_a_faulty_run_is_reproducible_and_the_seed_matters(tmp_path: Path) -> None:
+    rule = {"stream": "feedback", "gemodel": [1, 20, 50, 0]}
+    _run(tmp_path, "a", 1.0, rule)
+    _run(tmp_path, "b", 1.0, rule)
+    _run(tmp_path, "c", 1.0, rule, seed=12)
+    plant = {name: (tmp_path / name / "plant.csv").read_bytes() for name in "abc"}
+
+    def without_wall(data: bytes) -> list[list[bytes]]:
+        rows = [line.split(b",") for line in data.splitlines()]
+        wall = rows[0].index(b"wall_s")
+        return [row[:wall] + row[wall + 1 :] for row in rows]
+
+    assert without_wall(plant["a"]) == without_wall(plant["b"])
+    assert without_wall(plant["a"]) != without_wall(plant["c"])
+
+
+def test_corrupted_and_duplicated_commands_are_caught_and_never_applied(tmp_path: Path) -> None:
+    summary = _run(tmp_path, "run", 2.0, {"stream": "command", "corrupt": 2, "duplicate": 2})
+    injected, command = summary["faults"]["command"]["injected"], summary["frames"]["command"]
+    assert injected["corrupt"] > 0 and injected["duplicate"] > 0
+    assert command["corrupted"] == injected["corrupt"]
+    # A duplicate of a corrupted frame fails the CRC first: seen as corrupted, not as a duplicate.
+    assert command["duplicated"] == injected["duplicate"] - injected["duplicate_of_corrupted"]
+    drive = json.loads((tmp_path / "run" / "drive.json").read_text())
+    assert drive["commands_rejected"] == command["corrupted"] + command["duplicated"]
+    originals_corrupted = injected["corrupt"] - injected["duplicate_of_corrupted"]
+    assert drive["commands_applied"] == command["sent"] - originals_corrupted
+
+
+def test_corruption_where_no_crc_could_catch_it_is_refused(tmp_path: Path) -> None:
+    summary = _run(tmp_path, "run", 0.1, {"stream": "feedback", "corrupt": 1})  # compact feedback: no CRC
+    assert summary["_exit"] == 2
+    drive = json.loads((tmp_path / "run" / "drive.json").read_text())
+    assert "carry no CRC" in drive["reason"]
+
+
+def test_a_burst_longer_than_the_watchdog_trips_it_at_the_exact_cycle(tmp_path: Path) -> None:
+    # Bursts of lost commands to node 1 with a mean of 50 cycles (r = 2 %), none lost outside them.
+    summary = _run(tmp_path, "run", 3.0, {"stream": "command", "node": 1, "gemodel": [1, 2, 100, 0]})
+    drive = json.loads((tmp_path / "run" / "drive.json").read_text())
+    ranges = drive["missing_command_cycles"]["1"]
+    first_long = next(a for a, b in ranges if b - a + 1 >= 20)  # watchdog_ms = 20 at dt = 1 ms
+    # The last valid command was for cycle first_long - 1; 20 ms later the drive trips.
+    assert drive["watchdog_trip_times_s"][0] == pytest.approx((first_long - 1 + 20) * 1e-3, abs=1e-9)
+    assert summary["_exit"] == 7  # the arm was torque-off afterwards: a drive fault
+
+
+# ---- the command line -----------------------------------------------------------------------------
+def test_fault_options_on_the_command_line(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    result = run_fjr("run", "paper", "--transport", "inprocess", "--duration", "0.5", "--no-progress",
+                     "--fault", "command:loss=5", "--fault-seed", "4", "--out", str(out),
+                     "--expect", "commands_lost_max=1000")  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["faults"]["seed"] == 4
+    assert summary["frames"]["command"]["lost"] == summary["faults"]["command"]["injected"]["loss"] > 0
+    bad = run_fjr("run", "paper", "--transport", "inprocess", "--fault", "command:loss", "--out", str(out))
+    assert bad.returncode == 2 and "--fault: expected numbers as in command:loss=1" in bad.stderr
+
+
+def test_faults_ask_for_the_in_process_loop_for_now() -> None:
+    with pytest.raises(ScenarioError, match="injection runs in the in-process loop"):
+        paper(1.0, faults={"rule": [{"stream": "command", "loss": 1}]})
