@@ -315,10 +315,10 @@ class Scenario(_Strict):
 
     @model_validator(mode="after")
     def _faults_where_injected(self) -> Scenario:
-        if self.faults.rule and self.transport.kind != "inprocess":
+        if self.faults.rule and self.timing.mode != "lockstep":
             raise ValueError(
-                "expected transport.kind = 'inprocess' with [faults] (injection runs in the in-process "
-                f"loop so far: --transport inprocess), found {self.transport.kind!r}"
+                "expected timing.mode = 'lockstep' with [faults] (injection in simulated time only so "
+                f"far), found {self.timing.mode!r}"
             )
         for index, rule in enumerate(self.faults.rule):
             if rule.node is not None and rule.node not in self.drive.node_ids:

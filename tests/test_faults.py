@@ -11,8 +11,9 @@ import json
 import math
 from pathlib import Path
 
+import numpy as np
 import pytest
-from bridge_util import paper, run_fjr
+from bridge_util import STATE_COLUMNS, paper, plant_columns, run_fjr
 
 from bridge.cycle.faults import FaultInjector
 from bridge.protocol import layout
@@ -204,6 +205,29 @@ def test_fault_options_on_the_command_line(tmp_path: Path) -> None:
     assert bad.returncode == 2 and "--fault: expected numbers as in command:loss=1" in bad.stderr
 
 
-def test_faults_ask_for_the_in_process_loop_for_now() -> None:
-    with pytest.raises(ScenarioError, match="injection runs in the in-process loop"):
-        paper(1.0, faults={"rule": [{"stream": "command", "loss": 1}]})
+def test_faults_ask_for_lockstep_for_now() -> None:
+    with pytest.raises(ScenarioError, match="injection in simulated time only so far"):
+        paper(1.0, **{"timing.mode": "realtime"}, faults={"rule": [{"stream": "command", "loss": 1}]})
+
+
+@pytest.mark.parametrize("kind", ["virtual", "zenoh"])
+def test_faults_over_a_transport_equal_the_in_process_loop_bit_for_bit(tmp_path: Path, kind: str) -> None:
+    rules = [
+        {"stream": "command", "loss": 2, "duplicate": 1},
+        {"stream": "feedback", "node": 2, "gemodel": [1, 20, 50, 0]},
+        {"stream": "sync", "loss": 0.5},
+    ]
+    faults = {"seed": 5, "rule": rules}
+    common = {"outputs.plots": False, "outputs.bus_log": False, "faults": faults}
+    reference = run_scenario(paper(1.5, **common, **{"transport.kind": "inprocess"}), tmp_path / "ip", False)
+    transported = run_scenario(paper(1.5, **common, **{"transport.kind": kind}), tmp_path / kind, False)
+    assert reference.exit_code == transported.exit_code == 0, transported.message
+    a, b = plant_columns(tmp_path / "ip" / "plant.csv"), plant_columns(tmp_path / kind / "plant.csv")
+    for name in STATE_COLUMNS:
+        np.testing.assert_array_equal(a[name], b[name], err_msg=name)
+    assert transported.summary["faults"] == reference.summary["faults"]
+    for stream in ("command", "feedback", "sync"):
+        for field in ("sent", "received", "lost", "duplicated", "corrupted"):
+            assert transported.summary["frames"][stream][field] == reference.summary["frames"][stream][field]
+    # Nothing was waited for in wall time: what the faults took was known to the drive's side.
+    assert transported.summary["timing"]["lockstep_timeouts"] == 0

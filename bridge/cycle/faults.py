@@ -16,7 +16,17 @@ from collections.abc import Iterable
 from typing import Any
 
 from bridge.cycle.stats import stream_of_id
-from bridge.protocol import layout
+from bridge.protocol import (
+    DriveCodec,
+    E2EReceiver,
+    Feedback,
+    FeedbackLink,
+    FeedbackMotor,
+    FrameError,
+    Sync,
+    counter_for_cycle,
+    layout,
+)
 from bridge.transport import Frame
 from bridge.transport.frame import trusted_frame
 
@@ -89,6 +99,7 @@ class FaultInjector:
         self.seed = spec.seed
         self._rules = [_Rule(rule, spec.seed, index) for index, rule in enumerate(spec.rule)]
         self.injected: dict[str, dict[str, int]] = {}
+        self.last_spoiled: list[int] = []
 
     @property
     def active(self) -> bool:
@@ -99,8 +110,14 @@ class FaultInjector:
         counts[kind] += 1
 
     def apply(self, frames: Iterable[Frame]) -> list[Frame]:
-        """The frames as they arrive after the faults: some lost, some corrupted, some twice."""
+        """The frames as they arrive after the faults: some lost, some corrupted, some twice.
+
+        :attr:`last_spoiled` then holds the arbitration ids this call lost or corrupted (a host in
+        lockstep must not wait for what they would have caused: bridge.hosts.drive_host).
+        """
         out: list[Frame] = []
+        spoiled: list[int] = []
+        self.last_spoiled = spoiled
         for frame in frames:
             stream, node = stream_of_id(frame.arbitration_id), frame.arbitration_id & 0x7F
             lost = corrupt_bit = None
@@ -118,8 +135,10 @@ class FaultInjector:
                     duplicated = True
             if lost:
                 self._count(stream, "loss")
+                spoiled.append(frame.arbitration_id)
                 continue
             if corrupt_bit is not None:
+                spoiled.append(frame.arbitration_id)
                 data = bytearray(frame.data)
                 data[corrupt_bit // 8] ^= 1 << (corrupt_bit % 8)
                 frame = trusted_frame(
@@ -144,3 +163,50 @@ class FaultInjector:
         for stream, counts in sorted(self.injected.items()):
             result[stream] = {"injected": dict(counts)}
         return result
+
+
+class ControllerView:
+    """Whether the controller will answer a lockstep cycle, from the frames the faults let through.
+
+    A drive host in lockstep waits for each cycle's commands; when the faults took what the
+    controller needs (a feedback frame, the Sync, or — after a loss — a feedback frame its alive
+    counter check refuses), no command comes, and waiting would only cost the lockstep timeout in
+    wall time. This replays the controller's own rule (bridge.cycle.controller_side: a cycle is
+    answered once its Sync and every node's feedback with that cycle's counter are in, each
+    counter taken only when its E2E check says usable) with receivers of the same kind.
+    """
+
+    def __init__(self, codec: DriveCodec, node_ids: list[int]) -> None:
+        self._codec = codec
+        self._index = {node: i for i, node in enumerate(node_ids)}
+        self._link = [E2EReceiver(f"FeedbackLink_N{node}") for node in node_ids]
+        self._motor = [E2EReceiver(f"FeedbackMotor_N{node}") for node in node_ids]
+        self._link_counter = [-1] * len(node_ids)
+        self._motor_counter = [-1] * len(node_ids)
+
+    def answers(self, cycle: int, frames: Iterable[Frame]) -> bool:
+        """After these frames of ``cycle`` (in the order sent), will the controller answer it?"""
+        synced = False
+        for frame in frames:
+            try:
+                message = self._codec.decode(frame.arbitration_id, frame.data)
+            except FrameError:
+                continue  # refused by the controller's decoder too (CRC, range)
+            if isinstance(message, Sync):
+                synced = True
+                continue
+            index = self._index.get(getattr(message, "node_id", -1))
+            if index is None:
+                continue
+            if (
+                isinstance(message, (FeedbackLink, Feedback))
+                and self._link[index].check(message.counter).usable
+            ):
+                self._link_counter[index] = message.counter
+            if (
+                isinstance(message, (FeedbackMotor, Feedback))
+                and self._motor[index].check(message.counter).usable
+            ):
+                self._motor_counter[index] = message.counter
+        expected = counter_for_cycle(cycle)
+        return synced and all(c == expected for c in self._link_counter + self._motor_counter)

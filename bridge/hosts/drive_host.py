@@ -16,6 +16,12 @@ from typing import Any
 
 from bridge.cycle.assembly import make_drive_side, make_plant, plant_setup
 from bridge.cycle.drive_side import DriveSide
+from bridge.cycle.faults import (
+    ControllerView,
+    FaultConfigError,
+    FaultInjector,
+    check_corruption_detectable,
+)
 from bridge.cycle.plant import PlantError, PlantStepError
 from bridge.cycle.stats import TRANSPORT
 from bridge.hosts.options import HostOptions, open_bus_log
@@ -82,6 +88,7 @@ def run_drive_host(scenario: Scenario, transport: Transport, options: HostOption
     drive: DriveSide | None = None
     plant = None
     ending = Ending()
+    faults: FaultInjector | None = None
     loop_timing = LoopTiming(timing.mode, timing.step_s)
     try:
         with recorded_ending(ending, lambda: drive.cycle if drive is not None else None):
@@ -99,6 +106,14 @@ def run_drive_host(scenario: Scenario, transport: Transport, options: HostOption
             _wait_for_configuration(drive, transport, timing.startup_timeout_s, options)
             abort_cycles = max(1, round(timing.abort_after_lost_ms / 1000.0 / timing.step_s))
             policy = resolved_policy(timing, transport.kind)
+            faults = FaultInjector(scenario.faults) if scenario.faults.rule else None
+            if faults is not None:
+                try:
+                    check_corruption_detectable(scenario.faults.rule, scenario.drive.feedback_layout)
+                except FaultConfigError as exc:
+                    raise HostAbortError(EXIT_CONFIG, str(exc)) from None
+                if timing.mode != "lockstep":
+                    raise HostAbortError(EXIT_CONFIG, "faults: injected in lockstep only so far")
             pacer: Pacer | None = None
             try:
                 if timing.mode == "lockstep":
@@ -107,7 +122,7 @@ def run_drive_host(scenario: Scenario, transport: Transport, options: HostOption
                     with section as lockstep_info:
                         loop_timing.extra.update(lockstep_info)
                         pacer = _pacer(transport, timing, loop_timing, policy)
-                        _drive_lockstep(drive, pacer, abort_cycles, options, timing, loop_timing)
+                        _drive_lockstep(drive, pacer, abort_cycles, options, timing, loop_timing, faults)
                 else:
                     section = realtime_section(True, timing, "drive", options.fifo_priority, policy)
                     with section as rt_info:
@@ -138,6 +153,8 @@ def run_drive_host(scenario: Scenario, transport: Transport, options: HostOption
             result["latency_us"] = percentiles(drive.stats.latency_us)
             result["release_to_command_us"] = percentiles(drive.stats.release_to_command_us)
             result["cycle_budget"] = drive.budget.as_dict()
+            if faults is not None:
+                result["faults"] = faults.report()
         if plant is not None:
             result["fmu_messages"] = plant.messages[-20:]
             plant.close()
@@ -200,12 +217,17 @@ def _drive_lockstep(
     options: HostOptions,
     timing: Any,
     loop_timing: LoopTiming,
+    faults: FaultInjector | None = None,
 ) -> None:
+    """Lockstep cycles. ``faults``: the scenario's injected faults, applied here, at the drive's side
+    of the transport, to the frames it sends and to those it receives, in the order the in-process
+    loop applies them, so that the run equals the in-process one bit for bit."""
     transport = pacer.transport
     budget = pacer.budget = drive.budget
     timeout_s = timing.lockstep_timeout_ms / 1000.0
     n_steps = timing.n_steps
     monotonic = time.monotonic
+    view = ControllerView(drive.codec, drive.node_ids) if faults is not None else None
     loop_timing.started = monotonic()
     last_progress = 0.0
     for k in range(n_steps):
@@ -213,22 +235,34 @@ def _drive_lockstep(
             raise HostAbortError(options.interrupt_code, options.interrupt_reason(f"at cycle {k}"))
         now = monotonic()
         budget.end_cycle()
-        transport.send_many(drive.cycle_frames(now))  # one bundle on Zenoh
+        frames = drive.cycle_frames(now)
+        answered = True  # will the controller answer this cycle?
+        spoiled_nodes: set[int] = set()  # nodes whose command the faults took this cycle
+        if faults is not None:
+            frames = faults.apply(frames)
+            # A cycle whose feedback or Sync the faults took gets no commands: none is waited for.
+            answered = view.answers(drive.cycle, frames)
+        transport.send_many(frames)  # one bundle on Zenoh
         drive.sync_sent(monotonic())
         budget.lap(TRANSPORT)
         # Zenoh liveliness: once the controller's token is gone, do not wait for its commands; the
         # watchdog and the abort rule then end the run in simulated time without wall-clock waits.
         controller_vanished = transport.peer_alive("controller") is False
         deadline = now + (0.0 if controller_vanished else timeout_s)
-        while not drive.commands_complete:
+        while answered and not drive.commands_complete and not drive.missing_nodes() <= spoiled_nodes:
             frame = pacer.recv_until(deadline)
             if frame is None:
                 loop_timing.lockstep_timeouts += 1
                 break
-            replies = drive.on_frame(frame, frame.timestamp or monotonic(), True)
-            if replies:
-                transport.send_many(replies)
-                budget.lap(TRANSPORT)
+            arrived = [frame]
+            if faults is not None:
+                arrived = faults.apply(arrived)
+                spoiled_nodes.update(i & 0x7F for i in faults.last_spoiled)
+            for delivered in arrived:
+                replies = drive.on_frame(delivered, frame.timestamp or monotonic(), True)
+                if replies:
+                    transport.send_many(replies)
+                    budget.lap(TRANSPORT)
         drive.finish_cycle(now, True)
         loop_timing.cycles = k + 1
         if drive.cycles_without_command >= abort_cycles and not options.stopped:
