@@ -19,19 +19,6 @@ from fmu_plant.errors import FmuPlantError
 SOURCE_DIR = Path(__file__).resolve().parent / "src"
 CONFIG_HEADER = SOURCE_DIR / "config.h"
 
-#: The built-in plant's variable name per drive signal (``{i}``: the 1-based joint index); a scenario's
-#: ``[plant.variables]`` maps a third-party FMU's names onto the same roles.
-BUILTIN_SIGNAL_NAMES: dict[str, str] = {
-    "torque": "tau[{i}]",
-    "q": "q[{i}]",
-    "qd": "qd[{i}]",
-    "qm": "qm[{i}]",
-    "qmd": "qmd[{i}]",
-    "d_link": "d_link[{i}]",
-    "d_motor": "d_motor[{i}]",
-    "tau_applied": "tau_applied[{i}]",
-}
-
 _ROW = re.compile(r"^\s*X\((?P<fields>.*)\)\s*\\?\s*$")
 _DEFINE = re.compile(r'^#define\s+(?P<key>MODEL_IDENTIFIER_STRING|INSTANTIATION_TOKEN)\s+"(?P<value>[^"]*)"')
 _TYPES = {"Real", "Integer", "Boolean"}

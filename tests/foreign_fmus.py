@@ -21,6 +21,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from xml.etree import ElementTree
 
+from bridge.plant_contract import ROLES
+
 #: Per-joint physical parameters of every joint of the chain (SI): the paper's normalised joint
 #: (scenarios/presets/paper-normalised.toml: D = I + m·lc² = 1, K = 10, r = 0.1, J = 1, g·m·lc = 10).
 JOINT = {"m": 1.0, "lc": 1.0, "I": 0.0, "K": 10.0, "J": 1.0, "B": 1.0, "fv": 0.5}
@@ -28,20 +30,8 @@ GRAVITY = 10.0
 GEAR_RATIO = 0.1
 RK4_SUBSTEPS = 10
 
-CONTRACT_NAMES = {
-    "torque": "tau[{i}]",
-    "q": "q[{i}]",
-    "qd": "qd[{i}]",
-    "qm": "qm[{i}]",
-    "qmd": "qmd[{i}]",
-    "d_link": "d_link[{i}]",
-    "d_motor": "d_motor[{i}]",
-    "q0": "q0[{i}]",
-    "qd0": "qd0[{i}]",
-    "qmd0": "qmd0[{i}]",
-    "start_at_equilibrium": "start_at_equilibrium",
-    "gear_ratio": "r[{i}]",
-}
+#: The contract's own names (bridge.plant_contract), for every role the chain fills.
+CONTRACT_NAMES = {role.name: role.builtin for role in ROLES if role.name != "tau_applied"}
 
 _SCRIPT = """
 import math
