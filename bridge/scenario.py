@@ -247,11 +247,30 @@ class FaultRule(_Strict):
         return value
 
 
+class FaultEvent(_Strict):
+    """A fault on the timeline: ``kind`` from ``at_s`` for ``duration_ms`` (simulated time)."""
+
+    kind: Literal["link_down", "controller_stall", "drive_reboot"]
+    at_s: Annotated[float, Field(ge=0)]
+    duration_ms: PositiveFloat
+
+    @model_validator(mode="after")
+    def _built(self) -> FaultEvent:
+        if self.kind != "link_down":
+            raise ValueError(f"expected kind 'link_down' (the event built so far), found {self.kind!r}")
+        return self
+
+
 class FaultsSpec(_Strict):
     """``[faults]``: seeded fault injection (docs/faults.md); each rule draws from streams of its own."""
 
     seed: int = 0
     rule: list[FaultRule] = Field(default_factory=list)
+    event: list[FaultEvent] = Field(default_factory=list)
+
+    @property
+    def active(self) -> bool:
+        return bool(self.rule or self.event)
 
 
 def _known_expectations(values: dict[str, float]) -> dict[str, float]:
@@ -315,7 +334,7 @@ class Scenario(_Strict):
 
     @model_validator(mode="after")
     def _faults_where_injected(self) -> Scenario:
-        if self.faults.rule and self.timing.mode != "lockstep":
+        if self.faults.active and self.timing.mode != "lockstep":
             raise ValueError(
                 "expected timing.mode = 'lockstep' with [faults] (injection in simulated time only so "
                 f"far), found {self.timing.mode!r}"

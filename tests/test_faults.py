@@ -231,3 +231,46 @@ def test_faults_over_a_transport_equal_the_in_process_loop_bit_for_bit(tmp_path:
             assert transported.summary["frames"][stream][field] == reference.summary["frames"][stream][field]
     # Nothing was waited for in wall time: what the faults took was known to the drive's side.
     assert transported.summary["timing"]["lockstep_timeouts"] == 0
+
+
+def _link_down(tmp_path: Path, name: str, duration_ms: float, kind: str = "inprocess") -> dict:
+    scenario = paper(
+        1.5,
+        **{
+            "transport.kind": kind,
+            "outputs.plots": False,
+            "outputs.bus_log": False,
+            "faults": {"event": [{"kind": "link_down", "at_s": 1.0, "duration_ms": duration_ms}]},
+        },
+    )
+    outcome = run_scenario(scenario, tmp_path / name, show_progress=False)
+    summary = dict(outcome.summary)
+    summary["_exit"] = outcome.exit_code
+    summary["_drive"] = json.loads((tmp_path / name / "drive.json").read_text())
+    return summary
+
+
+def test_a_link_down_shorter_than_the_watchdog_loses_its_cycles_and_nothing_else(tmp_path: Path) -> None:
+    summary = _link_down(tmp_path, "short", 10.0)  # cycles 1000..1009, both ways
+    assert summary["_exit"] == 0 and summary["watchdog_trips"] == 0
+    injected = summary["faults"]
+    assert injected["sync"]["injected"]["link_down"] == 10
+    assert injected["feedback"]["injected"]["link_down"] == 2 * 10
+    # The controller saw nothing to answer, so sent nothing: no command lost. Cycle 1010 is not
+    # answered either: its feedback's alive counter jumps by 11, which the controller's E2E check
+    # (MaxDeltaCounter 1) refuses once; so 11 cycles without commands, 22 commands not in time.
+    assert (summary["frames"]["command"]["lost"], summary["frames"]["command"]["not_in_time"]) == (0, 22)
+    assert summary["_drive"]["missing_command_cycles"]["1"] == [[1000, 1010]]
+
+
+def test_a_link_down_longer_than_the_watchdog_trips_it_exactly_and_over_zenoh_alike(tmp_path: Path) -> None:
+    summary = _link_down(tmp_path, "long", 30.0)
+    assert summary["_exit"] == 7  # torque off from the trip on (a latched fault)
+    # The last command came for cycle 999 (t = 0.999 s): the 20 ms watchdog trips at t = 1.019 s.
+    assert summary["_drive"]["watchdog_trip_times_s"] == pytest.approx([1.019, 1.019], abs=1e-9)
+    zenoh = _link_down(tmp_path, "zenoh", 30.0, kind="zenoh")
+    assert zenoh["_exit"] == 7 and zenoh["timing"]["lockstep_timeouts"] == 0
+    a, b = plant_columns(tmp_path / "long" / "plant.csv"), plant_columns(tmp_path / "zenoh" / "plant.csv")
+    for name in STATE_COLUMNS:
+        np.testing.assert_array_equal(a[name], b[name], err_msg=name)
+    assert zenoh["faults"] == summary["faults"]

@@ -30,7 +30,7 @@ from bridge.protocol import (
 from bridge.transport import Frame
 from bridge.transport.frame import trusted_frame
 
-KINDS = ("loss", "corrupt", "duplicate", "duplicate_of_corrupted")
+KINDS = ("loss", "corrupt", "duplicate", "duplicate_of_corrupted", "link_down")
 
 
 class FaultConfigError(ValueError):
@@ -98,28 +98,42 @@ class FaultInjector:
     def __init__(self, spec: Any) -> None:
         self.seed = spec.seed
         self._rules = [_Rule(rule, spec.seed, index) for index, rule in enumerate(spec.rule)]
+        # Link down: every frame, both ways, within [at, at + duration) of simulated time. The
+        # bounds are compared in whole microseconds, so k·dt lands on the side it should.
+        self._down = [
+            (round(event.at_s * 1e6), round((event.at_s + event.duration_ms / 1000.0) * 1e6))
+            for event in getattr(spec, "event", ())
+            if event.kind == "link_down"
+        ]
         self.injected: dict[str, dict[str, int]] = {}
         self.last_spoiled: list[int] = []
 
     @property
     def active(self) -> bool:
-        return bool(self._rules)
+        return bool(self._rules or self._down)
 
     def _count(self, stream: str, kind: str) -> None:
         counts = self.injected.setdefault(stream, dict.fromkeys(KINDS, 0))
         counts[kind] += 1
 
-    def apply(self, frames: Iterable[Frame]) -> list[Frame]:
+    def apply(self, frames: Iterable[Frame], time_s: float = 0.0) -> list[Frame]:
         """The frames as they arrive after the faults: some lost, some corrupted, some twice.
 
+        ``time_s``: the simulated time of the cycle they belong to (for the timeline's events).
         :attr:`last_spoiled` then holds the arbitration ids this call lost or corrupted (a host in
         lockstep must not wait for what they would have caused: bridge.hosts.drive_host).
         """
         out: list[Frame] = []
         spoiled: list[int] = []
         self.last_spoiled = spoiled
+        now_us = round(time_s * 1e6)
+        down = any(start <= now_us < end for start, end in self._down)
         for frame in frames:
             stream, node = stream_of_id(frame.arbitration_id), frame.arbitration_id & 0x7F
+            if down:
+                self._count(stream, "link_down")
+                spoiled.append(frame.arbitration_id)
+                continue  # the link is down: nothing arrives, and no rule draws (in every loop alike)
             lost = corrupt_bit = None
             duplicated = False
             for rule in self._rules:

@@ -106,7 +106,7 @@ def run_drive_host(scenario: Scenario, transport: Transport, options: HostOption
             _wait_for_configuration(drive, transport, timing.startup_timeout_s, options)
             abort_cycles = max(1, round(timing.abort_after_lost_ms / 1000.0 / timing.step_s))
             policy = resolved_policy(timing, transport.kind)
-            faults = FaultInjector(scenario.faults) if scenario.faults.rule else None
+            faults = FaultInjector(scenario.faults) if scenario.faults.active else None
             if faults is not None:
                 try:
                     check_corruption_detectable(scenario.faults.rule, scenario.drive.feedback_layout)
@@ -239,7 +239,7 @@ def _drive_lockstep(
         answered = True  # will the controller answer this cycle?
         spoiled_nodes: set[int] = set()  # nodes whose command the faults took this cycle
         if faults is not None:
-            frames = faults.apply(frames)
+            frames = faults.apply(frames, drive.time)
             # A cycle whose feedback or Sync the faults took gets no commands: none is waited for.
             answered = view.answers(drive.cycle, frames)
         transport.send_many(frames)  # one bundle on Zenoh
@@ -256,7 +256,7 @@ def _drive_lockstep(
                 break
             arrived = [frame]
             if faults is not None:
-                arrived = faults.apply(arrived)
+                arrived = faults.apply(arrived, drive.time)
                 spoiled_nodes.update(i & 0x7F for i in faults.last_spoiled)
             for delivered in arrived:
                 replies = drive.on_frame(delivered, frame.timestamp or monotonic(), True)

@@ -189,9 +189,10 @@ def _loop(
                     drive_on_frame(frame)
             else:  # the frames as the faults let them arrive, each direction its own injection
                 commands = []
-                for frame in deliver(drive.cycle_frames()):
+                time_s = drive.time
+                for frame in deliver(drive.cycle_frames(), time_s):
                     commands += ctrl_on_frame(frame)
-                for frame in deliver(commands):
+                for frame in deliver(commands, time_s):
                     drive_on_frame(frame)
             drive.finish_cycle()
             budget.end_cycle()
