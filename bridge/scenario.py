@@ -107,6 +107,11 @@ class DriveSpec(_Strict):
         description="realtime: a command answering a cycle older than this many cycles is stale and never "
         "applied (alive counter mod 15, so at most 7 is unambiguous)",
     )
+    reset_faults: bool = Field(
+        False,
+        description="the controller acknowledges a drive's latched fault (one command with enable = 0, "
+        "then enable = 1 again) when the drive's status reports it",
+    )
     gear_ratio: list[PositiveFloat] | None = Field(
         None, description="r per joint for the wire's link-referred motor values; default: the plant's r[i]"
     )
@@ -179,12 +184,14 @@ class TimingSpec(_Strict):
         "it (never required; 0: off)",
     )
     sched_fifo_lockstep: bool = Field(
-        True, description="lockstep too: each host (in a process of its own, waiting with block) gets "
+        True,
+        description="lockstep too: each host (in a process of its own, waiting with block) gets "
         "SCHED_FIFO and io_threads_fifo as in realtime, when the OS permits it; measured, lockstep over "
         "Zenoh ~25 % faster (docs/performance.md)",
     )
     io_threads_fifo: bool = Field(
-        True, description="realtime, with SCHED_FIFO: each host's other threads (the transport's: zenoh's "
+        True,
+        description="realtime, with SCHED_FIFO: each host's other threads (the transport's: zenoh's "
         "network and callback threads) at SCHED_FIFO one below the loop, so no other process delays a "
         "frame on its way to the loop",
     )
@@ -256,8 +263,10 @@ class FaultEvent(_Strict):
 
     @model_validator(mode="after")
     def _built(self) -> FaultEvent:
-        if self.kind != "link_down":
-            raise ValueError(f"expected kind 'link_down' (the event built so far), found {self.kind!r}")
+        if self.kind == "drive_reboot":
+            raise ValueError(
+                "expected kind 'link_down' or 'controller_stall' (built so far), found 'drive_reboot'"
+            )
         return self
 
 

@@ -274,3 +274,41 @@ def test_a_link_down_longer_than_the_watchdog_trips_it_exactly_and_over_zenoh_al
     for name in STATE_COLUMNS:
         np.testing.assert_array_equal(a[name], b[name], err_msg=name)
     assert zenoh["faults"] == summary["faults"]
+
+
+def test_a_controller_stall_longer_than_the_watchdog_gives_safe_torque_off_then_recovery(
+    tmp_path: Path,
+) -> None:
+    def stalled(kind: str) -> dict:
+        scenario = paper(
+            1.5,
+            **{
+                "transport.kind": kind,
+                "outputs.plots": False,
+                "outputs.bus_log": False,
+                "drive.reset_faults": True,
+                "faults": {"event": [{"kind": "controller_stall", "at_s": 1.0, "duration_ms": 50.0}]},
+            },
+        )
+        outcome = run_scenario(scenario, tmp_path / kind, show_progress=False)
+        summary = dict(outcome.summary)
+        summary["_exit"] = outcome.exit_code
+        summary["_drive"] = json.loads((tmp_path / kind / "drive.json").read_text())
+        return summary
+
+    summary = stalled("inprocess")
+    drive = summary["_drive"]
+    # The last command before the stall answered cycle 999: the watchdog trips 20 ms later.
+    assert drive["watchdog_trip_times_s"] == pytest.approx([1.019, 1.019], abs=1e-9)
+    # The stall ends at cycle 1050: the backlog (late answers, never applied) arrives first; the
+    # status of cycle 1060 still says FAULT, the controller acknowledges (enable 0), and at cycle
+    # 1061 its enable 1 brings both drives back: torque off for cycles 1019..1060.
+    assert drive["final_state"] == ["ENABLED", "ENABLED"]
+    assert [drive["drive_health"][n]["torque_off_cycles"] for n in ("1", "2")] == [42, 42]
+    assert summary["frames"]["command"]["late"] > 0  # the stalled controller's backlog of answers
+    assert summary["_exit"] == 7  # it was torque-off for some cycles: a drive fault, said so
+    assert summary["faults"]["sync"]["injected"]["stall_held"] == 50
+    zenoh = stalled("zenoh")
+    assert zenoh["_drive"]["watchdog_trip_times_s"] == drive["watchdog_trip_times_s"]
+    assert zenoh["_drive"]["drive_health"] == drive["drive_health"]
+    assert zenoh["timing"]["lockstep_timeouts"] == 0

@@ -182,4 +182,5 @@ def make_controller_side(
         scenario.timing.step_s,
         drive.torque_limit_nm,
         record_theta=record_theta,
+        reset_faults=drive.reset_faults,
     )

@@ -59,8 +59,12 @@ class ControllerSide:
         dt: float,
         torque_limit_nm: float,
         record_theta: bool = False,
+        reset_faults: bool = False,
     ) -> None:
         self.controller = controller
+        self.reset_faults = reset_faults
+        self._acknowledged_fault: set[int] = set()
+        self.fault_resets = 0
         self.codec = codec
         self.node_ids = list(node_ids)
         self.n = len(node_ids)
@@ -144,6 +148,9 @@ class ControllerSide:
                 self.stats.streams["status"].received += 1
                 self.drive_state[message.node_id] = message.state
                 self.drive_fault[message.node_id] = message.fault_code
+                if message.state is DriveState.FAULT:
+                    # Still (or again) faulted: acknowledge once more (a late command's is never applied).
+                    self._acknowledged_fault.discard(message.node_id)
         elif isinstance(message, DriveCounters):
             if message.node_id in self._index:
                 self.stats.streams["status"].received += 1
@@ -223,10 +230,26 @@ class ControllerSide:
         torques = self._compute_values(k, measurement, now, age)
         counter = counter_for_cycle(k)
         encode = self.codec.encode_torque_command_values
-        frames = to_frames([encode(node, torques[i], True, counter) for i, node in enumerate(self.node_ids)])
+        frames = to_frames(
+            [encode(node, torques[i], self._enable(node), counter) for i, node in enumerate(self.node_ids)]
+        )
         self.stats.streams["command"].sent += self.n
         self.budget.lap(CODEC)
         return frames
+
+    def _enable(self, node: int) -> bool:
+        """The command's enable bit: 1, but with ``reset_faults`` one 0 (the acknowledge a latched
+        fault needs, docs/protocol.md) for each fault a drive's status reports."""
+        if not self.reset_faults:
+            return True
+        state = self.drive_state.get(node)
+        if state is DriveState.FAULT and node not in self._acknowledged_fault:
+            self._acknowledged_fault.add(node)
+            self.fault_resets += 1
+            return False
+        if state is not DriveState.FAULT:
+            self._acknowledged_fault.discard(node)
+        return True
 
     def answer_hand_over(self, k: int, feedback: list[float]) -> list[float]:
         """In-process hand-over, no frames: Sync k with the decoded feedback of every joint (q, qd,
@@ -286,6 +309,7 @@ class ControllerSide:
             "codec_implementation": self.codec.implementation,
             "stale_feedback_cycles": self.stale_cycles,
             "clipped_commands": self.clipped_commands,
+            "fault_resets": self.fault_resets,
             "decode_errors": dict(self.stats.errors),
             "drive_state": {str(k): v.name for k, v in self.drive_state.items()},
             "drive_fault": {str(k): v.name for k, v in self.drive_fault.items()},

@@ -527,10 +527,6 @@ class DriveSide:
     def commands_complete(self) -> bool:
         return self.commands.complete
 
-    def missing_nodes(self) -> set[int]:
-        """The nodes without a valid command for the current cycle yet."""
-        return {node for node, have in zip(self.node_ids, self.commands.have, strict=True) if not have}
-
     @property
     def cycles_without_command(self) -> int:
         return self.cycle - self.commands.last_valid_cycle

@@ -17,6 +17,7 @@ from typing import Any
 
 from bridge.cycle.stats import stream_of_id
 from bridge.protocol import (
+    SYNC_MODULUS,
     DriveCodec,
     E2EReceiver,
     Feedback,
@@ -30,7 +31,9 @@ from bridge.protocol import (
 from bridge.transport import Frame
 from bridge.transport.frame import trusted_frame
 
-KINDS = ("loss", "corrupt", "duplicate", "duplicate_of_corrupted", "link_down")
+KINDS = ("loss", "corrupt", "duplicate", "duplicate_of_corrupted", "link_down", "stall_held")
+#: The streams a drive sends to the controller (what a stalled controller does not take in).
+_TO_CONTROLLER = frozenset(("feedback", "status", "sync", "config"))
 
 
 class FaultConfigError(ValueError):
@@ -105,12 +108,19 @@ class FaultInjector:
             for event in getattr(spec, "event", ())
             if event.kind == "link_down"
         ]
+        # Controller stall: what is sent to the controller within the stall waits for its end, then
+        # arrives at once, in order, before that cycle's own frames (it processes nothing meanwhile).
+        self._stalls = [
+            (round(event.at_s * 1e6), round((event.at_s + event.duration_ms / 1000.0) * 1e6))
+            for event in getattr(spec, "event", ())
+            if event.kind == "controller_stall"
+        ]
+        self._held: list[Frame] = []
         self.injected: dict[str, dict[str, int]] = {}
-        self.last_spoiled: list[int] = []
 
     @property
     def active(self) -> bool:
-        return bool(self._rules or self._down)
+        return bool(self._rules or self._down or self._stalls)
 
     def _count(self, stream: str, kind: str) -> None:
         counts = self.injected.setdefault(stream, dict.fromkeys(KINDS, 0))
@@ -120,19 +130,22 @@ class FaultInjector:
         """The frames as they arrive after the faults: some lost, some corrupted, some twice.
 
         ``time_s``: the simulated time of the cycle they belong to (for the timeline's events).
-        :attr:`last_spoiled` then holds the arbitration ids this call lost or corrupted (a host in
-        lockstep must not wait for what they would have caused: bridge.hosts.drive_host).
         """
         out: list[Frame] = []
-        spoiled: list[int] = []
-        self.last_spoiled = spoiled
         now_us = round(time_s * 1e6)
         down = any(start <= now_us < end for start, end in self._down)
+        stalled = any(start <= now_us < end for start, end in self._stalls)
+        if self._held and not stalled:
+            out += self._held  # the stall is over: the backlog first, in the order it was sent
+            self._held = []
         for frame in frames:
             stream, node = stream_of_id(frame.arbitration_id), frame.arbitration_id & 0x7F
+            if stalled and stream in _TO_CONTROLLER:
+                self._count(stream, "stall_held")
+                self._held.append(frame)
+                continue
             if down:
                 self._count(stream, "link_down")
-                spoiled.append(frame.arbitration_id)
                 continue  # the link is down: nothing arrives, and no rule draws (in every loop alike)
             lost = corrupt_bit = None
             duplicated = False
@@ -149,10 +162,8 @@ class FaultInjector:
                     duplicated = True
             if lost:
                 self._count(stream, "loss")
-                spoiled.append(frame.arbitration_id)
                 continue
             if corrupt_bit is not None:
-                spoiled.append(frame.arbitration_id)
                 data = bytearray(frame.data)
                 data[corrupt_bit // 8] ^= 1 << (corrupt_bit % 8)
                 frame = trusted_frame(
@@ -180,14 +191,16 @@ class FaultInjector:
 
 
 class ControllerView:
-    """Whether the controller will answer a lockstep cycle, from the frames the faults let through.
+    """How many cycles the controller will answer, from the frames the faults let through.
 
     A drive host in lockstep waits for each cycle's commands; when the faults took what the
     controller needs (a feedback frame, the Sync, or — after a loss — a feedback frame its alive
-    counter check refuses), no command comes, and waiting would only cost the lockstep timeout in
-    wall time. This replays the controller's own rule (bridge.cycle.controller_side: a cycle is
-    answered once its Sync and every node's feedback with that cycle's counter are in, each
-    counter taken only when its E2E check says usable) with receivers of the same kind.
+    counter check refuses), no command comes, and when a stalled controller's backlog arrives at
+    once it answers many cycles. Waiting for anything else would cost the lockstep timeout in
+    wall time, or leave answers in the queue for the next cycle. This replays the controller's own
+    rule (bridge.cycle.controller_side: Sync k makes cycle k pending, answered once every node's
+    feedback with that cycle's counter is in, each counter taken only when its E2E check says
+    usable; a repeated Sync is ignored) with receivers of the same kind.
     """
 
     def __init__(self, codec: DriveCodec, node_ids: list[int]) -> None:
@@ -197,30 +210,49 @@ class ControllerView:
         self._motor = [E2EReceiver(f"FeedbackMotor_N{node}") for node in node_ids]
         self._link_counter = [-1] * len(node_ids)
         self._motor_counter = [-1] * len(node_ids)
+        self._last_sync: int | None = None
+        self._pending: int | None = None
 
-    def answers(self, cycle: int, frames: Iterable[Frame]) -> bool:
-        """After these frames of ``cycle`` (in the order sent), will the controller answer it?"""
-        synced = False
+    def _complete(self, cycle: int) -> bool:
+        expected = counter_for_cycle(cycle)
+        return all(c == expected for c in self._link_counter) and all(
+            c == expected for c in self._motor_counter
+        )
+
+    def answered_cycles(self, frames: Iterable[Frame]) -> int:
+        """How many cycles the controller answers on receiving these frames (in the order sent)."""
+        served = 0
         for frame in frames:
             try:
                 message = self._codec.decode(frame.arbitration_id, frame.data)
             except FrameError:
                 continue  # refused by the controller's decoder too (CRC, range)
             if isinstance(message, Sync):
-                synced = True
-                continue
-            index = self._index.get(getattr(message, "node_id", -1))
-            if index is None:
-                continue
-            if (
-                isinstance(message, (FeedbackLink, Feedback))
-                and self._link[index].check(message.counter).usable
-            ):
-                self._link_counter[index] = message.counter
-            if (
-                isinstance(message, (FeedbackMotor, Feedback))
-                and self._motor[index].check(message.counter).usable
-            ):
-                self._motor_counter[index] = message.counter
-        expected = counter_for_cycle(cycle)
-        return synced and all(c == expected for c in self._link_counter + self._motor_counter)
+                wrapped = message.cycle % SYNC_MODULUS
+                if self._last_sync is None:
+                    cycle = message.cycle
+                else:
+                    delta = (wrapped - self._last_sync) % SYNC_MODULUS
+                    if delta == 0:
+                        continue  # a repeated Sync: already answered
+                    cycle = self._last_sync + delta
+                self._last_sync = cycle
+                self._pending = cycle
+            else:
+                index = self._index.get(getattr(message, "node_id", -1))
+                if index is None or not isinstance(message, (FeedbackLink, FeedbackMotor, Feedback)):
+                    continue
+                if (
+                    isinstance(message, (FeedbackLink, Feedback))
+                    and self._link[index].check(message.counter).usable
+                ):
+                    self._link_counter[index] = message.counter
+                if (
+                    isinstance(message, (FeedbackMotor, Feedback))
+                    and self._motor[index].check(message.counter).usable
+                ):
+                    self._motor_counter[index] = message.counter
+            if self._pending is not None and self._complete(self._pending):
+                served += 1
+                self._pending = None
+        return served

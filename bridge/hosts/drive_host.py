@@ -221,7 +221,8 @@ def _drive_lockstep(
 ) -> None:
     """Lockstep cycles. ``faults``: the scenario's injected faults, applied here, at the drive's side
     of the transport, to the frames it sends and to those it receives, in the order the in-process
-    loop applies them, so that the run equals the in-process one bit for bit."""
+    loop applies them, so that the run equals the in-process one bit for bit. With faults the drive
+    waits for exactly the commands the controller will send this cycle (ControllerView)."""
     transport = pacer.transport
     budget = pacer.budget = drive.budget
     timeout_s = timing.lockstep_timeout_ms / 1000.0
@@ -236,12 +237,11 @@ def _drive_lockstep(
         now = monotonic()
         budget.end_cycle()
         frames = drive.cycle_frames(now)
-        answered = True  # will the controller answer this cycle?
-        spoiled_nodes: set[int] = set()  # nodes whose command the faults took this cycle
-        if faults is not None:
+        if view is not None:
             frames = faults.apply(frames, drive.time)
-            # A cycle whose feedback or Sync the faults took gets no commands: none is waited for.
-            answered = view.answers(drive.cycle, frames)
+            # Commands to wait for: one per node for each cycle the controller will answer now
+            # (none when the faults took what it needs; many when a stalled one catches up).
+            awaited = view.answered_cycles(frames) * drive.n
         transport.send_many(frames)  # one bundle on Zenoh
         drive.sync_sent(monotonic())
         budget.lap(TRANSPORT)
@@ -249,15 +249,15 @@ def _drive_lockstep(
         # watchdog and the abort rule then end the run in simulated time without wall-clock waits.
         controller_vanished = transport.peer_alive("controller") is False
         deadline = now + (0.0 if controller_vanished else timeout_s)
-        while answered and not drive.commands_complete and not drive.missing_nodes() <= spoiled_nodes:
+        while (awaited > 0) if view is not None else not drive.commands_complete:
             frame = pacer.recv_until(deadline)
             if frame is None:
                 loop_timing.lockstep_timeouts += 1
                 break
             arrived = [frame]
-            if faults is not None:
+            if view is not None:
+                awaited -= 1
                 arrived = faults.apply(arrived, drive.time)
-                spoiled_nodes.update(i & 0x7F for i in faults.last_spoiled)
             for delivered in arrived:
                 replies = drive.on_frame(delivered, frame.timestamp or monotonic(), True)
                 if replies:

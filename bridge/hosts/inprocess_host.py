@@ -132,6 +132,8 @@ def _hand_over(drive: DriveSide, ctrl: ControllerSide) -> WireValues | None:
     ratios = [drive.codec.gear_ratio(node) for node in drive.node_ids]
     if ratios != [ctrl.codec.gear_ratio(node) for node in ctrl.node_ids] or drive.node_ids != ctrl.node_ids:
         return None
+    if ctrl.reset_faults:
+        return None  # the enable bit may be 0 (a fault's acknowledge): the values carry no enable
     return WireValues(drive.codec.feedback_layout, ratios)
 
 
