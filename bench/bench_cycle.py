@@ -204,7 +204,7 @@ def main() -> None:
         can_frame_costs()
         return
     if len(sys.argv) > 1 and sys.argv[1] == "--echo-child":
-        bench_zenoh.echo_child(int(sys.argv[2]), int(sys.argv[3]))
+        bench_zenoh.echo_child(int(sys.argv[2]), int(sys.argv[3]), len(sys.argv) > 4)
         return
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--duration", type=float, default=3.0, help="simulated s of each lockstep run")
@@ -222,6 +222,11 @@ def main() -> None:
     print(f"  Zenoh ping-pong (ZenohTransport, 2 processes) : RTT p50 {zenoh_rtt['p50']:.0f} us, p99 "
           f"{zenoh_rtt['p99']:.0f} -> lockstep bound RTF {1e3 / zenoh_rtt['p50']:.2f}; per side: send "
           f"{zenoh_rtt['send_p50']:.1f} us, recv CPU {zenoh_rtt['recv_cpu_p50']:.1f} us")
+    pushed_rtt = bench_zenoh.zenoh_ping_in_receive_thread(3000)
+    print(f"  Zenoh ping-pong, answered in zenoh's thread    : RTT p50 {pushed_rtt['p50']:.0f} us, p99 "
+          f"{pushed_rtt['p99']:.0f} -> lockstep bound RTF {1e3 / pushed_rtt['p50']:.2f} (the callback "
+          f"policy's floor; goal <= 1.2 x this RTT + physics: RTF >= "
+          f"{1e3 / (1.2 * pushed_rtt['p50']):.2f} before physics)")
     try:
         with bench_bridge.network_namespace() as netns:
             can_costs = can_costs_in(netns)

@@ -22,6 +22,7 @@ import argparse
 import os
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -44,18 +45,69 @@ def percentiles_us(samples_s: list[float]) -> dict[str, float]:
     return {"n": len(ordered), "p50": pick(0.50), "p99": pick(0.99), "max": ordered[-1] * 1e6}
 
 
-def echo_child(port: int, count: int) -> None:
-    """The pong side (child process): answer ``count`` pings, then leave."""
+def echo_child(port: int, count: int, in_receive_thread: bool = False) -> None:
+    """The pong side (child process): answer ``count`` pings, then leave; ``in_receive_thread``:
+    answer each in zenoh's thread (Transport.deliver_in_receive_thread), as the callback policy does."""
     endpoint = [f"tcp/127.0.0.1:{port}"]
     with open_transport("zenoh", ROBOT, role="echo", connect=endpoint, receive_ids=[PING_ID]) as transport:
         if not transport.wait_for_peer("ping", 10.0):
             sys.exit("ping peer did not come up")
+        if in_receive_thread:
+            answered = [0]
+            done = threading.Event()
+
+            def answer(frames: list[Frame]) -> None:
+                for frame in frames:
+                    transport.send(Frame(PONG_ID, frame.data))
+                answered[0] += len(frames)
+                if answered[0] >= count:
+                    done.set()
+
+            transport.deliver_in_receive_thread(answer)
+            done.wait(60.0)
+            time.sleep(0.2)
+            return
         for _ in range(count):
             frame = transport.recv(timeout=5.0)
             if frame is None:
                 return
             transport.send(Frame(PONG_ID, frame.data))
         time.sleep(0.2)  # let the last pong leave before the session closes
+
+
+def zenoh_ping_in_receive_thread(count: int, warmup: int = 300) -> dict[str, float]:
+    """Round trip of one frame over two ZenohTransport sessions in two processes, each side
+    answering in zenoh's receiving thread (the ``callback`` wait policy's floor)."""
+    port = free_tcp_port()
+    child = subprocess.Popen(
+        [sys.executable, str(Path(__file__).resolve()), "--echo-child", str(port), str(count + warmup), "1"]
+    )
+    try:
+        endpoint = [f"tcp/127.0.0.1:{port}"]
+        with open_transport("zenoh", ROBOT, role="ping", listen=endpoint, receive_ids=[PONG_ID]) as transport:
+            if not transport.wait_for_peer("echo", 10.0):
+                raise RuntimeError("zenoh echo peer did not come up")
+            time.sleep(0.2)  # subscriptions propagate after liveliness
+            samples: list[float] = []
+            started = [0.0]
+            done = threading.Event()
+
+            def pong(frames: list[Frame]) -> None:
+                samples.append(time.perf_counter() - started[0])
+                if len(samples) >= count + warmup:
+                    done.set()
+                    return
+                started[0] = time.perf_counter()
+                transport.send(Frame(PING_ID, PAYLOAD))
+
+            transport.deliver_in_receive_thread(pong)
+            started[0] = time.perf_counter()
+            transport.send(Frame(PING_ID, PAYLOAD))
+            if not done.wait(60.0):
+                raise RuntimeError(f"pongs stopped after {len(samples)}")
+        return percentiles_us(samples[warmup:])
+    finally:
+        child.wait(timeout=30)
 
 
 def zenoh_ping(count: int, warmup: int = 300) -> dict[str, float]:
@@ -102,10 +154,10 @@ def main() -> None:
     parser.add_argument("--pings", type=int, default=3000, help="round trips of the bare ping-pong")
     parser.add_argument("--repeat", type=int, default=1, help="lockstep runs per figure; the best is shown")
     parser.add_argument("--no-bus-log", action="store_true", help="runs without the bus.log/bus.blf recorder")
-    parser.add_argument("--echo-child", nargs=2, type=int, help=argparse.SUPPRESS)
+    parser.add_argument("--echo-child", nargs="+", type=int, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.echo_child:
-        echo_child(*args.echo_child)
+        echo_child(args.echo_child[0], args.echo_child[1], len(args.echo_child) > 2)
         return
     bus_log = not args.no_bus_log
     layout = bench_bridge.apply_common_arguments(args)

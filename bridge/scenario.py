@@ -167,11 +167,13 @@ class TimingSpec(_Strict):
     abort_after_lost_ms: PositiveFloat = Field(
         100.0, description="simulated time without any valid command after which the drive ends the run"
     )
-    wait: Literal["auto", "block", "spin", "hybrid"] = Field(
+    wait: Literal["auto", "block", "spin", "hybrid", "callback"] = Field(
         "auto",
-        description="how a host waits for frames and release times: block in the kernel, spin, or "
-        "hybrid (block until spin_margin_us before the expected event, then spin); auto: hybrid in "
-        "realtime over python-can, block otherwise (docs/performance.md)",
+        description="how a host waits for frames and release times: block in the kernel, spin, "
+        "hybrid (block until spin_margin_us before the expected event, then spin), or callback "
+        "(Zenoh only: the cycle's work done in the thread its frames arrive on; the realtime drive "
+        "blocks); auto: callback over Zenoh, hybrid in realtime over python-can, block otherwise "
+        "(docs/performance.md)",
     )
     spin_margin_us: Annotated[float, Field(gt=0, le=5000)] | None = Field(
         None,

@@ -19,7 +19,7 @@ from bridge.run import run_scenario
 from bridge.transport import Frame, open_transport
 
 
-@pytest.mark.parametrize("wait", ["block", "spin", "hybrid"])
+@pytest.mark.parametrize("wait", ["block", "spin", "hybrid", "callback"])
 def test_each_wait_policy_gives_the_in_process_result_over_zenoh_processes(wait: str, tmp_path: Path) -> None:
     scenario = paper(0.5, **{"timing.wait": wait, "timing.spin_margin_us": 200.0})
     outcome = run_scenario(scenario, tmp_path, show_progress=False)
@@ -37,13 +37,31 @@ def test_hybrid_over_a_virtual_bus_in_threads_equals_the_in_process_loop(tmp_pat
     assert_equals_in_process(tmp_path, scenario)
 
 
-def test_auto_is_block_in_lockstep_and_over_zenoh_and_hybrid_in_realtime_over_can() -> None:
+def test_auto_is_callback_over_zenoh_block_in_lockstep_and_hybrid_in_realtime_over_can() -> None:
     lockstep = paper(1.0).timing
     realtime = paper(1.0, **{"timing.mode": "realtime"}).timing
     assert resolved_policy(lockstep, "udp_multicast") == "block"
-    assert resolved_policy(realtime, "zenoh") == "block"
+    assert resolved_policy(lockstep, "zenoh") == "callback"
+    assert resolved_policy(realtime, "zenoh") == "callback"
     assert resolved_policy(realtime, "udp_multicast") == "hybrid"
     assert resolved_policy(paper(1.0, **{"timing.wait": "spin"}).timing, "zenoh") == "spin"
+    with pytest.raises(ValueError, match="needs a transport with a receiving thread of its own"):
+        resolved_policy(paper(1.0, **{"timing.wait": "callback"}).timing, "udp_multicast")
+
+
+def test_the_callback_policy_on_a_can_bus_is_refused_in_one_line(tmp_path: Path) -> None:
+    scenario = paper(0.05, **{"transport.kind": "virtual", "timing.wait": "callback"})
+    outcome = run_scenario(scenario, tmp_path, show_progress=False)
+    assert outcome.exit_code == 2
+    assert "timing.wait = 'callback' needs a transport with a receiving thread" in outcome.message
+
+
+def test_the_realtime_drive_blocks_and_its_controller_answers_in_zenohs_thread(tmp_path: Path) -> None:
+    scenario = paper(0.3, **{"timing.mode": "realtime"})
+    outcome = run_scenario(scenario, tmp_path, show_progress=False)
+    assert outcome.exit_code == 0, outcome.message
+    assert outcome.summary["timing"]["wait"] == "block"
+    assert outcome.summary["controller_timing"]["wait"] == "callback"
 
 
 def test_the_margin_is_measured_and_bounded_by_a_third_of_the_period() -> None:
@@ -76,7 +94,7 @@ def test_recv_until_returns_the_frame_or_none_at_the_deadline(policy: str) -> No
 def test_pacer_refuses_an_unknown_policy() -> None:
     bus = open_transport("virtual", "pace-bad")
     try:
-        with pytest.raises(ValueError, match="block, spin or hybrid"):
+        with pytest.raises(ValueError, match="block, spin, hybrid or callback"):
             Pacer(bus, "busy")
     finally:
         bus.close()

@@ -211,6 +211,70 @@ def test_queue_overflow_of_bundles_counts_every_frame_of_a_dropped_bundle() -> N
         assert rx.recv(timeout=0.1) is None
 
 
+def test_frames_handed_over_in_the_receiving_thread_keep_their_order_and_counts(
+    pair: tuple[Transport, Transport],
+) -> None:
+    drive, controller = pair
+    assert drive.has_receive_thread
+    frames = frame_sequence(30, fd=True)
+    for frame in frames[:10]:  # queued before the switch: handed over first, in order
+        controller.send(frame)
+    deadline = time.monotonic() + 5.0
+    while len(drive._samples) < 10 and time.monotonic() < deadline:  # white box: all 10 queued
+        time.sleep(0.01)
+    got: list[Frame] = []
+    threads: set[int] = set()
+    all_in = threading.Event()
+
+    def handler(delivered: list[Frame]) -> None:
+        got.extend(delivered)
+        threads.add(threading.get_ident())
+        if len(got) >= 30:
+            all_in.set()
+
+    assert drive.deliver_in_receive_thread(handler)
+    assert got == frames[:10]  # the queued ones, synchronously, in this thread
+    controller.send_many(frames[10:20])  # one bundle
+    for frame in frames[20:]:
+        controller.send(frame)
+    assert all_in.wait(5.0)
+    assert got == frames
+    assert len(threads - {threading.get_ident()}) == 1  # zenoh's callback thread, not this one
+    assert drive.counters.received == 30
+    assert drive.recv(timeout=0.1) is None  # nothing left behind in the queue
+    drive.deliver_in_receive_thread(None)  # back to recv
+    controller.send(Frame(0x321, b"\x07"))
+    assert drive.recv(timeout=2.0) == Frame(0x321, b"\x07")
+    assert len(got) == 30
+
+
+def test_what_a_receive_thread_handler_raises_is_kept_and_it_is_not_called_again(
+    pair: tuple[Transport, Transport],
+) -> None:
+    drive, controller = pair
+    calls: list[int] = []
+
+    def handler(delivered: list[Frame]) -> None:
+        calls.append(len(delivered))
+        raise RuntimeError("cycle failed")
+
+    drive.deliver_in_receive_thread(handler)
+    controller.send(Frame(0x101, b"\x01"))
+    deadline = time.monotonic() + 5.0
+    while drive.handler_error is None and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert isinstance(drive.handler_error, RuntimeError)
+    controller.send(Frame(0x102, b"\x02"))
+    time.sleep(0.2)
+    assert calls == [1]
+
+
+def test_a_can_bus_has_no_receiving_thread_to_hand_frames_over_in() -> None:
+    with open_transport("virtual", "no-push") as bus:
+        assert not bus.has_receive_thread
+        assert bus.deliver_in_receive_thread(lambda frames: None) is False
+
+
 def test_recv_timeout_returns_none_within_bounds(pair: tuple[Transport, Transport]) -> None:
     drive, _ = pair
     started = time.monotonic()

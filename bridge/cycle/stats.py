@@ -134,7 +134,6 @@ class CycleBudget:
         self._cycle_start = now
         self._mark = now
 
-
     def as_dict(self) -> dict[str, Any]:
         """Per part p50 / p99 / mean / min (µs), the CPU total (all parts but the wait), the wall time."""
 

@@ -8,12 +8,13 @@ from __future__ import annotations
 
 import math
 import os
+import threading
 import time
 from typing import Any
 
 from bridge.cycle.assembly import make_controller_side
 from bridge.cycle.controller_side import ControllerSide
-from bridge.cycle.stats import TRANSPORT
+from bridge.cycle.stats import TRANSPORT, WAIT
 from bridge.hosts.options import HostOptions
 from bridge.hosts.pacing import Pacer, realtime_section, resolved_policy, spin_margin_s
 from bridge.hosts.report import (
@@ -29,7 +30,7 @@ from bridge.protocol import layout
 from bridge.results.metrics import percentiles
 from bridge.results.spool import Spool
 from bridge.scenario import Scenario, ScenarioError
-from bridge.transport import Transport
+from bridge.transport import Frame, Transport
 from controller import ControllerError, ControllerInputError
 
 #: How often the torque-limit configuration is re-sent until every drive has acknowledged it.
@@ -57,7 +58,10 @@ def run_controller_host(scenario: Scenario, transport: Transport, options: HostO
             spool = Spool(idle=timing.mode == "realtime")
             side.record.stream_to(out_dir / "controller.csv", spool)
             try:
-                policy = resolved_policy(timing, transport.kind)
+                try:
+                    policy = resolved_policy(timing, transport.kind)
+                except ValueError as exc:
+                    raise HostAbortError(EXIT_CONFIG, str(exc)) from None
                 result["timing"] = {"wait": policy}
                 realtime = timing.mode == "realtime"
                 section = realtime_section(
@@ -93,18 +97,18 @@ def run_controller_host(scenario: Scenario, transport: Transport, options: HostO
 
 
 def _serve(side: ControllerSide, pacer: Pacer, scenario: Scenario, options: HostOptions) -> None:
+    """Configure the drives, then answer every Sync: frames taken by this loop, or (the ``callback``
+    policy, Zenoh) handled in the transport's receiving thread once the drives are configured."""
     transport = pacer.transport
-    budget = pacer.budget = side.budget
+    pacer.budget = side.budget
     timing = scenario.timing
-    dt = timing.step_s
-    expected_sync: float | None = None  # when the next Sync should arrive (hybrid waits spin then)
-    n_steps = timing.n_steps
+    served = _Served(side, timing.n_steps, timing.step_s)
     idle_s = max(5.0, 20 * timing.lockstep_timeout_ms / 1000.0)
     monotonic = time.monotonic
     started = monotonic()
     last_config = -math.inf
-    last_frame = monotonic()
-    while side.last_cycle is None or side.last_cycle < n_steps - 1:
+    in_receive_thread = pacer.policy == "callback" and transport.has_receive_thread
+    while not served.all_done:
         if options.stopped:
             raise HostAbortError(options.interrupt_code, options.interrupt_reason())
         now = monotonic()
@@ -124,24 +128,97 @@ def _serve(side: ControllerSide, pacer: Pacer, scenario: Scenario, options: Host
                 )
             transport.send_many(side.startup_frames())
             last_config = now
-        frame = pacer.recv_around(expected_sync, POLL_S)
+        if in_receive_thread and side.configured:
+            _serve_in_receive_thread(served, transport, options, idle_s)
+            return
+        frame = pacer.recv_around(served.expected_sync, POLL_S)
         if frame is None:
-            if options.stopped:  # told to stop: that, not what follows from the others stopping too
-                raise HostAbortError(options.interrupt_code, options.interrupt_reason())
-            if side.configured and transport.peer_alive("drive") is False:
-                raise HostAbortError(
-                    EXIT_PEER_LOST,
-                    "drive vanished: its liveliness token is gone (process ended or link lost)",
-                )
-            if side.configured and monotonic() - last_frame > idle_s:
-                raise HostAbortError(EXIT_PEER_LOST, f"no frame from the drives for {idle_s:g} s")
+            _check_idle(served, transport, options, idle_s)
             continue
-        last_frame = frame.timestamp or monotonic()
-        replies = side.on_frame(frame, last_frame)
-        if frame.arbitration_id == SYNC_ID:
-            expected_sync = last_frame + dt
-        if replies:
-            transport.send_many(replies)  # one cycle's commands: one bundle on Zenoh
-            budget.lap(TRANSPORT)
-            if side.configured:
-                budget.end_cycle()  # a controller cycle ends with its commands sent
+        served.on_frames([frame], transport)
+
+
+class _Served:
+    """Frames in, commands out: what the controller host does with each frame it receives."""
+
+    def __init__(self, side: ControllerSide, n_steps: int, dt: float) -> None:
+        self.side = side
+        self.n_steps = n_steps
+        self.dt = dt
+        self.budget = side.budget
+        self.last_frame = time.monotonic()
+        self.expected_sync: float | None = None  # when the next Sync should arrive (hybrid spins then)
+
+    @property
+    def all_done(self) -> bool:
+        last = self.side.last_cycle
+        return last is not None and last >= self.n_steps - 1
+
+    def on_frames(self, frames: list[Frame], transport: Transport) -> None:
+        side, budget = self.side, self.budget
+        for frame in frames:
+            self.last_frame = arrival = frame.timestamp or time.monotonic()
+            replies = side.on_frame(frame, arrival)
+            if frame.arbitration_id == SYNC_ID:
+                self.expected_sync = arrival + self.dt
+            if replies:
+                transport.send_many(replies)  # one cycle's commands: one bundle on Zenoh
+                budget.lap(TRANSPORT)
+                if side.configured:
+                    budget.end_cycle()  # a controller cycle ends with its commands sent
+
+
+def _check_idle(served: _Served, transport: Transport, options: HostOptions, idle_s: float) -> None:
+    """Nothing arrived for a while: stop if told to, or if the drives are gone or silent."""
+    if options.stopped:  # told to stop: that, not what follows from the others stopping too
+        raise HostAbortError(options.interrupt_code, options.interrupt_reason())
+    if not served.side.configured:
+        return
+    if transport.peer_alive("drive") is False:
+        raise HostAbortError(
+            EXIT_PEER_LOST, "drive vanished: its liveliness token is gone (process ended or link lost)"
+        )
+    if time.monotonic() - served.last_frame > idle_s:
+        raise HostAbortError(EXIT_PEER_LOST, f"no frame from the drives for {idle_s:g} s")
+
+
+def _serve_in_receive_thread(
+    served: _Served, transport: Transport, options: HostOptions, idle_s: float
+) -> None:
+    """Answer each Sync in the thread its frames arrive on (no wake-up of this one per cycle); this
+    thread watches for the end, the stop request and silent drives, and raises what the handler
+    raised."""
+    lock = threading.RLock()  # reentrant: queued frames are handed over while this thread holds it
+    done = threading.Event()
+    raised: list[BaseException] = []
+    budget = served.budget
+
+    def on_frames(frames: list[Frame]) -> None:
+        with lock:
+            if raised or served.all_done:
+                return
+            budget.lap(WAIT)
+            try:
+                served.on_frames(frames, transport)
+            except BaseException as exc:  # (raised again in the host's thread)
+                raised.append(exc)
+            if raised or served.all_done:
+                done.set()
+
+    with lock:
+        transport.deliver_in_receive_thread(on_frames)
+    try:
+        while not done.wait(POLL_S):
+            with lock:
+                if raised or served.all_done:
+                    break
+                if time.monotonic() - served.last_frame > POLL_S:
+                    _check_idle(served, transport, options, idle_s)
+                elif options.stopped:
+                    raise HostAbortError(options.interrupt_code, options.interrupt_reason())
+    finally:
+        transport.deliver_in_receive_thread(None)
+    if transport.handler_error is not None:
+        raise transport.handler_error
+    if raised:
+        raise raised[0]

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import os
+import threading
 import time
 from array import array
 from typing import Any
@@ -23,7 +24,7 @@ from bridge.cycle.faults import (
     check_corruption_detectable,
 )
 from bridge.cycle.plant import PlantError, PlantStepError
-from bridge.cycle.stats import TRANSPORT
+from bridge.cycle.stats import TRANSPORT, WAIT
 from bridge.hosts.options import HostOptions, open_bus_log
 from bridge.hosts.pacing import Pacer, realtime_section, resolved_policy, spin_margin_s
 from bridge.hosts.report import (
@@ -40,7 +41,7 @@ from bridge.protocol import FrameError
 from bridge.results.metrics import percentiles
 from bridge.results.spool import Spool
 from bridge.scenario import Scenario, ScenarioError
-from bridge.transport import Transport
+from bridge.transport import Frame, Transport
 
 
 class LoopTiming:
@@ -105,7 +106,13 @@ def run_drive_host(scenario: Scenario, transport: Transport, options: HostOption
                 recorder = open_bus_log(transport, out_dir, spool)
             _wait_for_configuration(drive, transport, timing.startup_timeout_s, options)
             abort_cycles = max(1, round(timing.abort_after_lost_ms / 1000.0 / timing.step_s))
-            policy = resolved_policy(timing, transport.kind)
+            try:
+                policy = resolved_policy(timing, transport.kind)
+            except ValueError as exc:
+                raise HostAbortError(EXIT_CONFIG, str(exc)) from None
+            if policy == "callback" and timing.mode == "realtime":
+                # The paced loop wakes at its release times whatever the frames do: it blocks.
+                policy = "block"
             faults = FaultInjector(scenario.faults) if scenario.faults.active else None
             if faults is not None:
                 try:
@@ -219,66 +226,202 @@ def _drive_lockstep(
     loop_timing: LoopTiming,
     faults: FaultInjector | None = None,
 ) -> None:
-    """Lockstep cycles. ``faults``: the scenario's injected faults, applied here, at the drive's side
-    of the transport, to the frames it sends and to those it receives, in the order the in-process
-    loop applies them, so that the run equals the in-process one bit for bit. With faults the drive
-    waits for exactly the commands the controller will send this cycle (ControllerView)."""
-    transport = pacer.transport
-    budget = pacer.budget = drive.budget
-    timeout_s = timing.lockstep_timeout_ms / 1000.0
-    n_steps = timing.n_steps
-    monotonic = time.monotonic
-    view = ControllerView(drive.codec, drive.node_ids) if faults is not None else None
-    loop_timing.started = monotonic()
-    last_progress = 0.0
-    for k in range(n_steps):
+    """Lockstep cycles, frames taken by the loop (:meth:`Pacer.recv_until`) or, with the
+    ``callback`` policy on a transport that has a receiving thread of its own (Zenoh), handed to
+    the cycles in that thread; either way the same :class:`_LockstepCycles` runs, so the results are
+    the same bit for bit."""
+    cycles = _LockstepCycles(drive, pacer, abort_cycles, options, timing, loop_timing, faults)
+    if pacer.policy == "callback" and _run_in_receive_thread(cycles, pacer.transport, options):
+        return
+    cycles.start()
+    while not cycles.finished:
+        if cycles.waiting:
+            frame = pacer.recv_until(cycles.deadline)
+            if frame is not None:
+                cycles.deliver(frame)
+                continue
+            cycles.finish(timed_out=True)
+        else:
+            cycles.finish(timed_out=False)
+
+
+class _LockstepCycles:
+    """Lockstep cycle after cycle, as steps that frames drive: :meth:`start` sends cycle k's
+    feedback and Sync; :meth:`deliver` takes what comes back; :meth:`finish` steps the plant once
+    the cycle's commands are in (or its wait timed out) and starts the next.
+
+    ``faults``: the scenario's injected faults, applied here, at the drive's side of the transport,
+    to the frames it sends and to those it receives, in the order the in-process loop applies them,
+    so that the run equals the in-process one bit for bit. With faults the drive waits for exactly
+    the commands the controller will send this cycle (ControllerView).
+    """
+
+    def __init__(
+        self,
+        drive: DriveSide,
+        pacer: Pacer,
+        abort_cycles: int,
+        options: HostOptions,
+        timing: Any,
+        loop_timing: LoopTiming,
+        faults: FaultInjector | None,
+    ) -> None:
+        self.drive = drive
+        self.transport = pacer.transport
+        self.budget = pacer.budget = drive.budget
+        self.abort_cycles = abort_cycles
+        self.options = options
+        self.timeout_s = timing.lockstep_timeout_ms / 1000.0
+        self.n_steps = timing.n_steps
+        self.loop_timing = loop_timing
+        self.faults = faults
+        self.view = ControllerView(drive.codec, drive.node_ids) if faults is not None else None
+        self.k = 0
+        self.finished = False
+        self.deadline = 0.0
+        self.awaited = 0
+        self.controller_vanished = False
+        self.cycle_start = 0.0
+        self.last_progress = 0.0
+
+    @property
+    def waiting(self) -> bool:
+        """Whether the current cycle still waits for commands."""
+        if self.view is not None:
+            return self.awaited > 0
+        return not self.drive.commands_complete
+
+    def start(self) -> None:
+        """Cycle k: its feedback, status and Sync sent; its commands awaited until the deadline."""
+        options, drive, budget = self.options, self.drive, self.budget
         if options.stopped:
-            raise HostAbortError(options.interrupt_code, options.interrupt_reason(f"at cycle {k}"))
-        now = monotonic()
+            raise HostAbortError(options.interrupt_code, options.interrupt_reason(f"at cycle {self.k}"))
+        now = self.cycle_start = time.monotonic()
+        if self.k == 0:
+            self.loop_timing.started = now
         budget.end_cycle()
         frames = drive.cycle_frames(now)
-        if view is not None:
-            frames = faults.apply(frames, drive.time)
+        if self.view is not None:
+            frames = self.faults.apply(frames, drive.time)
             # Commands to wait for: one per node for each cycle the controller will answer now
             # (none when the faults took what it needs; many when a stalled one catches up).
-            awaited = view.answered_cycles(frames) * drive.n
-        transport.send_many(frames)  # one bundle on Zenoh
-        drive.sync_sent(monotonic())
+            self.awaited = self.view.answered_cycles(frames) * drive.n
+        self.transport.send_many(frames)  # one bundle on Zenoh
+        drive.sync_sent(time.monotonic())
         budget.lap(TRANSPORT)
         # Zenoh liveliness: once the controller's token is gone, do not wait for its commands; the
         # watchdog and the abort rule then end the run in simulated time without wall-clock waits.
-        controller_vanished = transport.peer_alive("controller") is False
-        deadline = now + (0.0 if controller_vanished else timeout_s)
-        while (awaited > 0) if view is not None else not drive.commands_complete:
-            frame = pacer.recv_until(deadline)
-            if frame is None:
-                loop_timing.lockstep_timeouts += 1
-                break
-            arrived = [frame]
-            if view is not None:
-                awaited -= 1
-                arrived = faults.apply(arrived, drive.time)
-            for delivered in arrived:
-                replies = drive.on_frame(delivered, frame.timestamp or monotonic(), True)
-                if replies:
-                    transport.send_many(replies)
-                    budget.lap(TRANSPORT)
-        drive.finish_cycle(now, True)
-        loop_timing.cycles = k + 1
-        if drive.cycles_without_command >= abort_cycles and not options.stopped:
+        self.controller_vanished = self.transport.peer_alive("controller") is False
+        self.deadline = now + (0.0 if self.controller_vanished else self.timeout_s)
+
+    def deliver(self, frame: Frame) -> None:
+        """One frame received while the cycle waits."""
+        drive = self.drive
+        arrived = [frame]
+        if self.view is not None:
+            self.awaited -= 1
+            arrived = self.faults.apply(arrived, drive.time)
+        for delivered in arrived:
+            replies = drive.on_frame(delivered, frame.timestamp or time.monotonic(), True)
+            if replies:
+                self.transport.send_many(replies)
+                self.budget.lap(TRANSPORT)
+
+    def finish(self, timed_out: bool) -> None:
+        """Step the plant over cycle k (its commands in, or ``timed_out``), then start cycle k + 1."""
+        drive, options, loop_timing = self.drive, self.options, self.loop_timing
+        if timed_out:
+            loop_timing.lockstep_timeouts += 1
+        drive.finish_cycle(self.cycle_start, True)
+        self.k += 1
+        loop_timing.cycles = self.k
+        if drive.cycles_without_command >= self.abort_cycles and not options.stopped:
+            vanished = ""
+            if self.controller_vanished:
+                vanished = " (controller vanished: its liveliness token is gone)"
             raise HostAbortError(
                 EXIT_PEER_LOST,
                 f"no valid command for {drive.cycles_without_command} cycles "
                 f"({drive.cycles_without_command * drive.dt * 1000:g} ms simulated): controller lost"
-                f"{' (controller vanished: its liveliness token is gone)' if controller_vanished else ''}; "
+                f"{vanished}; "
                 f"drives in safe torque off since t={_first_trip(drive)}",
             )
-        if options.progress is not None and now - last_progress > 0.1:
-            options.progress(k + 1, n_steps)
-            last_progress = now
-    if options.progress is not None:
-        options.progress(n_steps, n_steps)
-    loop_timing.ended = monotonic()
+        if options.progress is not None and self.cycle_start - self.last_progress > 0.1:
+            options.progress(self.k, self.n_steps)
+            self.last_progress = self.cycle_start
+        if self.k < self.n_steps:
+            self.start()
+            return
+        self.finished = True
+        if options.progress is not None:
+            options.progress(self.n_steps, self.n_steps)
+        loop_timing.ended = time.monotonic()
+
+
+def _run_in_receive_thread(cycles: _LockstepCycles, transport: Transport, options: HostOptions) -> bool:
+    """Run the cycles in the transport's receiving thread: each command is handled where it arrives
+    (no wake-up of this thread per frame). This thread only starts them, watches the deadline of
+    the waiting cycle and the stop request, and raises what the cycles raised. False: the transport
+    cannot (then the caller pulls)."""
+    # The cycles run in one thread at a time: the receiving one or this one. Reentrant: the frames
+    # already queued are handed over inside deliver_in_receive_thread, while this thread holds it.
+    lock = threading.RLock()
+    done = threading.Event()
+    raised: list[BaseException] = []
+    budget = cycles.budget
+
+    def advance() -> None:
+        while not cycles.finished and not cycles.waiting:
+            cycles.finish(timed_out=False)
+
+    def on_frames(frames: list[Frame]) -> None:
+        with lock:
+            if cycles.finished or raised:
+                return  # after the last cycle, or after an error (the loop ends; nothing is applied)
+            budget.lap(WAIT)
+            try:
+                for frame in frames:
+                    if cycles.finished:
+                        break
+                    cycles.deliver(frame)
+                    advance()
+            except BaseException as exc:  # (raised again in the host's thread)
+                raised.append(exc)
+            if cycles.finished or raised:
+                done.set()
+
+    if not transport.has_receive_thread:
+        return False
+    with lock:
+        cycles.start()
+        advance()
+        transport.deliver_in_receive_thread(on_frames)
+    try:
+        while not done.is_set():
+            with lock:
+                remaining = cycles.deadline - time.monotonic()
+            done.wait(min(max(remaining, 0.0), 0.1))
+            with lock:
+                if cycles.finished or raised:
+                    break
+                if options.stopped:
+                    raise HostAbortError(
+                        options.interrupt_code, options.interrupt_reason(f"at cycle {cycles.k}")
+                    )
+                if cycles.waiting and time.monotonic() >= cycles.deadline:
+                    budget.lap(WAIT)
+                    try:
+                        cycles.finish(timed_out=True)
+                        advance()
+                    except BaseException as exc:  # (raised below, as the handler's)
+                        raised.append(exc)
+    finally:
+        transport.deliver_in_receive_thread(None)
+    if transport.handler_error is not None:
+        raise transport.handler_error
+    if raised:
+        raise raised[0]
+    return True
 
 
 def _drive_realtime(

@@ -43,16 +43,26 @@ LOOP_TIMER_SLACK_NS = 1
 
 
 def resolved_policy(timing: TimingSpec, transport_kind: str) -> str:
-    """``auto`` → ``hybrid`` in realtime over python-can, else ``block``.
+    """``auto`` → ``callback`` over Zenoh, ``hybrid`` in realtime over python-can, else ``block``.
 
     Measured (docs/performance.md): over udp_multicast hybrid takes the drive's release lateness
-    from ~20 µs to ~2 µs and the command latency p99 from ~500 to ~460 µs. Over Zenoh it costs
-    ~90 µs of latency instead: frames arrive on zenoh's thread, which must take the GIL from the
-    spinning loop, and the spinning takes CPU from zenoh's threads on a 2-core machine.
+    from ~20 µs to ~2 µs and the command latency p99 from ~500 to ~460 µs. Over Zenoh frames arrive
+    on zenoh's thread: spinning costs ~90 µs of latency there (that thread must take the GIL from
+    the spinning loop, and the spinning takes CPU from zenoh's threads on a 2-core machine), while
+    handling them in that thread (``callback``) saves the hand-off to the waiting one.
+
+    :raises ValueError: ``callback`` asked for on a transport without a receiving thread.
     """
+    if timing.wait == "callback" and transport_kind != "zenoh":
+        raise ValueError(
+            f"timing.wait = 'callback' needs a transport with a receiving thread of its own (zenoh); "
+            f"{transport_kind!r} reads frames in the caller's thread: use block, spin or hybrid"
+        )
     if timing.wait != "auto":
         return timing.wait
-    return "hybrid" if timing.mode == "realtime" and transport_kind != "zenoh" else "block"
+    if transport_kind == "zenoh":
+        return "callback"
+    return "hybrid" if timing.mode == "realtime" else "block"
 
 
 def wake_lateness_s(samples: int = 200, sleep_s: float = 0.0005) -> list[float]:
@@ -79,15 +89,17 @@ def spin_margin_s(timing: TimingSpec) -> tuple[float, str]:
 class Pacer:
     """A transport's ``recv`` under a wait policy.
 
-    :param policy: ``block``, ``spin`` or ``hybrid``.
+    :param policy: ``block``, ``spin``, ``hybrid``, or ``callback`` (the host hands its cycle to the
+        transport's receiving thread; what it still waits for itself, it waits for as ``block``).
     :param margin_s: hybrid: how long before the expected event spinning starts.
     """
 
     def __init__(self, transport: Transport, policy: str, margin_s: float = 0.0) -> None:
-        if policy not in ("block", "spin", "hybrid"):
-            raise ValueError(f"wait policy must be block, spin or hybrid, got {policy!r}")
+        if policy not in ("block", "spin", "hybrid", "callback"):
+            raise ValueError(f"wait policy must be block, spin, hybrid or callback, got {policy!r}")
         self.transport = transport
         self.policy = policy
+        self._wait = "block" if policy == "callback" else policy  # how recv_until / recv_around wait
         self.margin_s = margin_s
         self.spins = 0  # polls that found nothing (the CPU the policy costs, in turns)
         #: Time in the transport's receive (waiting, polling, taking the frame) is laid to WAIT.
@@ -99,7 +111,7 @@ class Pacer:
         hybrid: spins from ``margin`` before the deadline and, when a frame is expected at
         ``expected_at``, also within ``margin`` of that moment; blocks in between.
         """
-        if expected_at is not None and self.policy == "hybrid":
+        if expected_at is not None and self._wait == "hybrid":
             frame = self._recv_around(expected_at, deadline - time.monotonic(), deadline)
         else:
             frame = self._recv_until(deadline)
@@ -120,7 +132,7 @@ class Pacer:
 
     def _recv_until(self, deadline: float) -> Frame | None:
         recv, monotonic = self.transport.recv, time.monotonic
-        policy, margin = self.policy, self.margin_s
+        policy, margin = self._wait, self.margin_s
         while True:
             remaining = deadline - monotonic()
             if remaining <= 0:
@@ -146,9 +158,9 @@ class Pacer:
         deadline = now + timeout_s
         if timeout_s <= 0:
             return None
-        if self.policy == "block" or (expected_at is None and self.policy == "hybrid"):
+        if self._wait == "block" or (expected_at is None and self._wait == "hybrid"):
             return recv(timeout_s)
-        if self.policy == "spin":
+        if self._wait == "spin":
             spin_from, spin_to = now, deadline
         else:
             spin_from, spin_to = expected_at - self.margin_s, expected_at + self.margin_s  # type: ignore[operator]
@@ -257,7 +269,7 @@ def realtime_section(
         and own_process
         and timing is not None
         and timing.sched_fifo_lockstep
-        and policy == "block"
+        and policy in ("block", "callback")
     )
     if enabled or lockstep_fifo:
         if enabled:
@@ -304,7 +316,7 @@ def realtime_section(
                 info["memory_lock_error"] = error
             else:
                 restore.append(_munlockall)
-        if timing is not None and policy != "block":
+        if timing is not None and policy in ("spin", "hybrid"):
             old_interval = sys.getswitchinterval()
             sys.setswitchinterval(SPIN_SWITCH_INTERVAL_S)
             restore.append(lambda: sys.setswitchinterval(old_interval))

@@ -96,8 +96,10 @@ class BusLoad:
         """A one-line warning if the load exceeds the threshold, else None."""
         if not self.warn:
             return None
-        return (f"CAN bus load {self.percent:.1f} % exceeds {warn_threshold_percent:.0f} % "
-                f"({self.n_joints} joints at {self.rate_hz:g} Hz, {self.describe_bus()})")
+        return (
+            f"CAN bus load {self.percent:.1f} % exceeds {warn_threshold_percent:.0f} % "
+            f"({self.n_joints} joints at {self.rate_hz:g} Hz, {self.describe_bus()})"
+        )
 
     def describe_bus(self) -> str:
         if self.fd:
@@ -106,23 +108,35 @@ class BusLoad:
 
     def summary(self) -> str:
         """Multi-line table: per-message frames/cycle, bits/frame, share of the bus."""
-        lines = [f"bus load {self.percent:.2f} % ({'worst-case' if self.worst_case else 'no'} stuffing): "
-                 f"{self.n_joints} joints at {self.rate_hz:g} Hz on {self.describe_bus()}, "
-                 f"{self.feedback_layout} feedback, "
-                 f"{self.time_per_cycle_s * 1e6:.1f} us of bus time per cycle",
-                 f"  {'message':<16} {'bytes':>5} {'frames/cycle':>12} {'bits/frame':>10} {'share %':>8}"]
+        lines = [
+            f"bus load {self.percent:.2f} % ({'worst-case' if self.worst_case else 'no'} stuffing): "
+            f"{self.n_joints} joints at {self.rate_hz:g} Hz on {self.describe_bus()}, "
+            f"{self.feedback_layout} feedback, "
+            f"{self.time_per_cycle_s * 1e6:.1f} us of bus time per cycle",
+            f"  {'message':<16} {'bytes':>5} {'frames/cycle':>12} {'bits/frame':>10} {'share %':>8}",
+        ]
         for item in self.breakdown:
-            lines.append(f"  {item.name:<16} {item.payload_bytes:>5} {item.frames_per_cycle:>12.3f} "
-                         f"{item.bits_per_frame:>10} {item.percent:>8.2f}")
+            lines.append(
+                f"  {item.name:<16} {item.payload_bytes:>5} {item.frames_per_cycle:>12.3f} "
+                f"{item.bits_per_frame:>10} {item.percent:>8.2f}"
+            )
         if self.warning:
             lines.append(f"  WARNING: {self.warning}")
         return "\n".join(lines)
 
 
-def bus_load(n_joints: int, rate_hz: float, bitrate: int = 1_000_000, fd: bool | None = None,
-             data_bitrate: int | None = None, status_divider: int = 20, counters_divider: int = 100,
-             include_sync: bool = True, worst_case: bool = True,
-             feedback_layout: str | None = None) -> BusLoad:
+def bus_load(
+    n_joints: int,
+    rate_hz: float,
+    bitrate: int = 1_000_000,
+    fd: bool | None = None,
+    data_bitrate: int | None = None,
+    status_divider: int = 20,
+    counters_divider: int = 100,
+    include_sync: bool = True,
+    worst_case: bool = True,
+    feedback_layout: str | None = None,
+) -> BusLoad:
     """Bus load of the drive protocol for ``n_joints`` joints at ``rate_hz`` control cycles per second.
 
     Parameters:
@@ -142,10 +156,13 @@ def bus_load(n_joints: int, rate_hz: float, bitrate: int = 1_000_000, fd: bool |
         feedback_layout = "fd" if fd else "compact"
     if feedback_layout not in layout.FEEDBACK_LAYOUTS:
         raise ValueError(
-            f"feedback_layout: expected one of {layout.FEEDBACK_LAYOUTS}, found {feedback_layout!r}")
+            f"feedback_layout: expected one of {layout.FEEDBACK_LAYOUTS}, found {feedback_layout!r}"
+        )
     if fd is not None and bool(fd) != (feedback_layout == "fd"):
-        raise ValueError(f"fd={fd!r} contradicts feedback_layout={feedback_layout!r}: "
-                         "expected fd=True only with feedback_layout='fd'")
+        raise ValueError(
+            f"fd={fd!r} contradicts feedback_layout={feedback_layout!r}: "
+            "expected fd=True only with feedback_layout='fd'"
+        )
     fd = feedback_layout == "fd"
     if not 1 <= n_joints <= len(layout.NODE_IDS):
         raise ValueError(f"n_joints: expected 1..{len(layout.NODE_IDS)}, found {n_joints}")
@@ -180,10 +197,26 @@ def bus_load(n_joints: int, rate_hz: float, bitrate: int = 1_000_000, fd: bool |
         items.append((spec, per_cycle, bits, frame_time))
     time_per_cycle = sum(per_cycle * frame_time for _, per_cycle, _, frame_time in items)
     breakdown = tuple(
-        FrameLoad(spec.name, fd_padded_length(spec.dlc) if fd else spec.dlc, per_cycle, bits, frame_time,
-                  100.0 * per_cycle * frame_time * rate_hz)
-        for spec, per_cycle, bits, frame_time in items)
-    return BusLoad(n_joints, rate_hz, bitrate, data_rate, fd, worst_case,
-                   100.0 * time_per_cycle * rate_hz,
-                   sum(per_cycle * bits for _, per_cycle, bits, _ in items), time_per_cycle, breakdown,
-                   feedback_layout)
+        FrameLoad(
+            spec.name,
+            fd_padded_length(spec.dlc) if fd else spec.dlc,
+            per_cycle,
+            bits,
+            frame_time,
+            100.0 * per_cycle * frame_time * rate_hz,
+        )
+        for spec, per_cycle, bits, frame_time in items
+    )
+    return BusLoad(
+        n_joints,
+        rate_hz,
+        bitrate,
+        data_rate,
+        fd,
+        worst_case,
+        100.0 * time_per_cycle * rate_hz,
+        sum(per_cycle * bits for _, per_cycle, bits, _ in items),
+        time_per_cycle,
+        breakdown,
+        feedback_layout,
+    )

@@ -101,8 +101,17 @@ class _FastPacker:
             for field in spec.fields:
                 mask = (1 << field.length) - 1
                 tolerance = 0 if field.is_integer else field.scale * 1e-6  # cantools' excess allowance
-                encode.append((field, field.start, mask, field.is_integer, field.scale,
-                               field.minimum - tolerance, field.maximum + tolerance))
+                encode.append(
+                    (
+                        field,
+                        field.start,
+                        mask,
+                        field.is_integer,
+                        field.scale,
+                        field.minimum - tolerance,
+                        field.maximum + tolerance,
+                    )
+                )
                 sign_bit = 1 << (field.length - 1) if field.signed else 0
                 decode.append((field.start, mask, sign_bit, None if field.is_integer else field.scale))
             self._encode_plan[spec.function_code] = (spec.counter_start, spec.crc, spec.dlc, tuple(encode))
@@ -295,8 +304,19 @@ class DriveCodec:
         # arbitration id -> (spec, node, DLC, CRC seed or None, integer fields to range-check, builder,
         # r: the node's gear ratio for motor messages (None: not configured), 1.0 for the others,
         # the compiled FramePlan or None)
-        self._rx: dict[int, tuple[MessageSpec, int, int, int | None, tuple[tuple[int, FieldSpec], ...],
-                                  Callable[..., Message], float | None, Any]] = {}
+        self._rx: dict[
+            int,
+            tuple[
+                MessageSpec,
+                int,
+                int,
+                int | None,
+                tuple[tuple[int, FieldSpec], ...],
+                Callable[..., Message],
+                float | None,
+                Any,
+            ],
+        ] = {}
         for spec in layout.MESSAGE_SPECS:
             checks = tuple(
                 (index, field)

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from bridge.transport.base import FrameObserver, Transport, TransportCounters
+from bridge.transport.base import FrameHandler, FrameObserver, Transport, TransportCounters
 from bridge.transport.errors import FrameError, TransportError
 from bridge.transport.frame import Frame
 from bridge.transport.keymap import HexKeyMap, KeyMap
@@ -26,6 +26,7 @@ __all__ = [
     "BusRecorder",
     "Frame",
     "FrameError",
+    "FrameHandler",
     "FrameObserver",
     "HexKeyMap",
     "KeyMap",

@@ -22,6 +22,8 @@ from bridge.transport.frame import Frame, trusted_frame
 
 #: Called with (frame, is_rx) for every frame sent (is_rx=False) or received (is_rx=True).
 FrameObserver = Callable[[Frame, bool], None]
+#: Called in the transport's receiving thread with the frames of one delivery, in arrival order.
+FrameHandler = Callable[[list[Frame]], None]
 
 
 @dataclass(frozen=True, slots=True)
@@ -49,6 +51,9 @@ class Transport(ABC):
 
     #: Backend name as given to :func:`~bridge.transport.open_transport`.
     kind: str
+    #: Frames arrive on a thread of the backend's own (zenoh's), so
+    #: :meth:`deliver_in_receive_thread` can save the hand-off to the thread that waits.
+    has_receive_thread: bool = False
 
     def __init__(self, kind: str, description: str) -> None:
         self.kind = kind
@@ -59,6 +64,8 @@ class Transport(ABC):
         self._closed = False
         self._close_lock = threading.Lock()
         self._observers: tuple[FrameObserver, ...] = ()
+        #: What a handler given to :meth:`deliver_in_receive_thread` raised (None: nothing).
+        self.handler_error: BaseException | None = None
 
     # ---- public API -------------------------------------------------------------------
     def send(self, frame: Frame) -> None:
@@ -130,6 +137,38 @@ class Transport(ABC):
         for observer in self._observers:
             observer(frame, True)
         return frame
+
+    def deliver_in_receive_thread(self, handler: FrameHandler | None) -> bool:
+        """Push instead of pull: hand every frame received from now on to ``handler`` in the thread
+        that receives it (frames already queued first, in order), instead of returning it from
+        :meth:`recv`; ``None`` goes back to :meth:`recv`. Counters and observers see every frame.
+
+        Why: a frame that arrives on a thread of the transport's own (zenoh's) and is waited for in
+        another pays a thread wake-up of tens of µs on these machines; handled where it arrives, it
+        pays none (measured, bench/bench_zenoh.py). The handler runs under that thread's rules: keep
+        it to the cycle's work, never block in it, and catch what it raises (what escapes is kept in
+        :attr:`handler_error` and the handler is not called again).
+
+        :returns: False when the backend has no receiving thread of its own (python-can: the frame
+            is read by the thread that calls :meth:`recv`, so there is no hand-off to save).
+        """
+        if handler is None:
+            return self._set_handler(None)
+
+        def counted(frames: list[Frame]) -> None:
+            if self.handler_error is not None:
+                return
+            self._received += len(frames)
+            if self._observers:
+                for frame in frames:
+                    for observer in self._observers:
+                        observer(frame, True)
+            try:
+                handler(frames)
+            except BaseException as exc:  # (zenoh's thread would only print it)
+                self.handler_error = exc
+
+        return self._set_handler(counted)
 
     def close(self) -> None:
         """Release the backend; safe to call more than once."""
@@ -203,6 +242,11 @@ class Transport(ABC):
         """Hand several frames to the backend, in order (default: one by one)."""
         for frame in frames:
             self._send(frame)
+
+    def _set_handler(self, handler: FrameHandler | None) -> bool:
+        """Deliver received frames to ``handler`` in the receiving thread; False: not supported."""
+        del handler
+        return False
 
     @abstractmethod
     def _recv(self, timeout: float | None) -> Frame | None:

@@ -59,8 +59,9 @@ def unpack_bundle(payload: bytes, timestamp: float = 0.0) -> list[Frame]:
         arbitration_id, flags, length = unpack_from(payload, offset)
         offset += header_size
         if end - offset < length:
-            raise FrameError(f"frame bundle truncated: frame 0x{arbitration_id:X} says {length} bytes, "
-                             f"{end - offset} left")
+            raise FrameError(
+                f"frame bundle truncated: frame 0x{arbitration_id:X} says {length} bytes, {end - offset} left"
+            )
         if flags & ~(FLAG_FD | FLAG_EXTENDED):
             raise FrameError(f"frame bundle: unknown flags 0x{flags:02X} on frame 0x{arbitration_id:X}")
         frames.append(

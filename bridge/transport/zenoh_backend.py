@@ -40,7 +40,7 @@ from typing import Any
 
 import zenoh
 
-from bridge.transport.base import Transport
+from bridge.transport.base import FrameHandler, Transport
 from bridge.transport.bundle import pack_bundle, unpack_bundle
 from bridge.transport.errors import FrameError, TransportError
 from bridge.transport.frame import Frame, checked_frame
@@ -102,6 +102,8 @@ class ZenohTransport(Transport):
     :param zenoh_options: extra raw ``{json5 path: value}`` inserts.
     :raises TransportError: bad options or the session cannot be opened.
     """
+
+    has_receive_thread = True
 
     def __init__(
         self,
@@ -170,6 +172,10 @@ class ZenohTransport(Transport):
         self._samples: collections.deque[tuple[zenoh.Sample, float]] = collections.deque()
         self._ready: collections.deque[Frame] = collections.deque()  # parsed, not yet returned
         self._waiting = False
+        # deliver_in_receive_thread: frames go to this handler in zenoh's thread instead of the
+        # queue; the lock orders a switch against a sample arriving meanwhile (uncontended: ~0.1 µs).
+        self._handler: FrameHandler | None = None
+        self._handler_lock = threading.Lock()
         self._key_ids: dict[str, int] = {}  # frame key -> arbitration id, as the key map said
         self._wake_r, self._wake_w = os.pipe()
         os.set_blocking(self._wake_r, False)
@@ -263,17 +269,38 @@ class ZenohTransport(Transport):
         except Exception as error:
             raise TransportError(f"zenoh put of a {len(frames)}-frame bundle failed: {error}") from error
 
-    def _on_sample(self, sample: zenoh.Sample) -> None:
-        """zenoh's callback (its thread, holding the GIL): keep the sample, wake recv() if it waits.
+    def _set_handler(self, handler: FrameHandler | None) -> bool:
+        with self._handler_lock:
+            if handler is not None:
+                queued = list(self._ready)
+                self._ready.clear()
+                while self._samples:
+                    queued += self._frames_of(*self._samples.popleft())
+                if queued:
+                    handler(queued)
+            self._handler = handler
+        return True
 
-        Nothing is parsed here: a sample's frames are taken apart in the thread that receives them
-        (:meth:`_frames_of`), so zenoh's thread holds the GIL for ~1 µs instead of ~30 µs of Python
-        that the waiting loop would otherwise wait for (measured: bench/bench_zenoh.py).
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        """zenoh's callback (its thread, holding the GIL): keep the sample, wake recv() if it waits;
+        or, with a handler (deliver_in_receive_thread), hand its frames over here and now.
+
+        Queued, nothing is parsed here: a sample's frames are taken apart in the thread that receives
+        them (:meth:`_frames_of`), so zenoh's thread holds the GIL for ~1 µs instead of ~30 µs of
+        Python that the waiting loop would otherwise wait for (measured: bench/bench_zenoh.py).
         """
-        samples = self._samples
-        if len(samples) >= self._capacity:
-            self._drop_oldest()
-        samples.append((sample, time.monotonic()))
+        arrival = time.monotonic()
+        with self._handler_lock:  # a switch of handler happens before or after this sample, whole
+            handler = self._handler
+            if handler is not None:
+                frames = self._frames_of(sample, arrival)
+                if frames:
+                    handler(frames)
+                return
+            samples = self._samples
+            if len(samples) >= self._capacity:
+                self._drop_oldest()
+            samples.append((sample, arrival))
         if self._waiting:  # set by recv() before it looks at the samples for the last time
             try:  # noqa: SIM105 (hot path: try costs nothing, contextlib.suppress ~1 µs)
                 os.write(self._wake_w, b"\0")
