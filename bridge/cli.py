@@ -105,7 +105,8 @@ def _register_run(subparsers: argparse._SubParsersAction) -> None:
         default=[],
         metavar="STREAM[@NODE]:KIND=VALUE[,KIND=VALUE]",
         help="add a [[faults.rule]], e.g. --fault command:loss=1 or --fault 'feedback@2:gemodel=1/20/50/0' "
-        "(kinds loss, corrupt, duplicate in percent, gemodel p/r/1-h/1-k; repeatable; docs/faults.md)",
+        "(kinds loss, corrupt, duplicate, reorder in percent, gemodel p/r/1-h/1-k, delay_ms, jitter_ms, "
+        "distribution=uniform|normal; repeatable; docs/faults.md)",
     )
     run.add_argument("--fault-seed", type=int, metavar="N", help="the faults' seed (overrides [faults].seed)")
     run.add_argument(
@@ -185,7 +186,12 @@ def _fault_rule(text: str) -> dict:
             if not eq:
                 raise ValueError(item)
             kind = kind.strip()
-            rule[kind] = [float(v) for v in value.split("/")] if kind == "gemodel" else float(value)
+            if kind == "gemodel":
+                rule[kind] = [float(v) for v in value.split("/")]
+            elif kind == "distribution":
+                rule[kind] = value.strip()
+            else:
+                rule[kind] = float(value)
     except ValueError:
         raise ScenarioError(f"--fault: expected numbers as in command:loss=1, found {text!r}") from None
     return rule

@@ -247,6 +247,27 @@ class FaultRule(_Strict):
     )
     corrupt: Percent = 0.0
     duplicate: Percent = 0.0
+    delay_ms: Annotated[float, Field(ge=0, le=1000)] = Field(
+        0.0, description="delay of every matching frame (simulated time in lockstep)"
+    )
+    jitter_ms: Annotated[float, Field(ge=0, le=1000)] = Field(
+        0.0, description="random variation of the delay (uniform in ±jitter, or the normal's sigma)"
+    )
+    distribution: Literal["uniform", "normal"] = Field(
+        "uniform", description="of the jitter, as netem's (uniform without a table); never below 0"
+    )
+    reorder: Percent = Field(
+        0.0, description="percent of the frames sent at once, without the delay (netem's reorder)"
+    )
+
+    @model_validator(mode="after")
+    def _reorder_needs_a_delay(self) -> FaultRule:
+        if self.reorder and not self.delay_ms:
+            raise ValueError(
+                "reorder: expected delay_ms > 0 with it (as netem's: frames are reordered by sending "
+                "some at once while the others are delayed)"
+            )
+        return self
 
     @field_validator("gemodel")
     @classmethod

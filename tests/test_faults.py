@@ -312,3 +312,134 @@ def test_a_controller_stall_longer_than_the_watchdog_gives_safe_torque_off_then_
     assert zenoh["_drive"]["watchdog_trip_times_s"] == drive["watchdog_trip_times_s"]
     assert zenoh["_drive"]["drive_health"] == drive["drive_health"]
     assert zenoh["timing"]["lockstep_timeouts"] == 0
+
+
+# ---- delay, jitter, reorder (simulated time) ---------------------------------------------------
+def _cycles(inj: FaultInjector, sent: dict[int, list[Frame]], n_cycles: int, dt_s: float = 0.001) -> dict:
+    """Cycle k hands ``sent[k]`` to the injector at k·dt; returns what arrives in each cycle."""
+    return {k: inj.apply(sent.get(k, []), k * dt_s, "drive") for k in range(n_cycles)}
+
+
+@pytest.mark.parametrize(
+    ("delay_ms", "arrives_in"),
+    [(0.0, 3), (0.001, 4), (0.999, 4), (1.0, 4), (2.5, 6), (3.0, 6), (3.001, 7)],
+)
+def test_a_delayed_frame_arrives_in_cycle_k_plus_the_delay_in_cycles_rounded_up(
+    delay_ms: float, arrives_in: int
+) -> None:
+    inj = injector({"stream": "command", "delay_ms": delay_ms}) if delay_ms else injector()
+    marked = Frame(COMMAND_ID, b"\x2a" * 8)
+    arrived = _cycles(inj, {3: [marked]}, 10)
+    assert [k for k, got in arrived.items() if got] == [arrives_in]
+    assert inj.report().get("command", {}).get("injected", {}).get("delay", 0) == (1 if delay_ms else 0)
+
+
+def test_delayed_frames_arrive_before_the_cycles_own_in_order_of_arrival_then_of_sending() -> None:
+    inj = injector({"stream": "command", "node": 1, "delay_ms": 2.0})
+    late_a, late_b = Frame(COMMAND_ID, b"\x01"), Frame(COMMAND_ID, b"\x02")
+    own = Frame(layout.TORQUE_COMMAND.arbitration_id(2), b"\x03")  # node 2: not delayed
+    arrived = _cycles(inj, {0: [late_a, late_b], 2: [own]}, 4)
+    assert arrived[2] == [late_a, late_b, own]
+    assert arrived[0] == arrived[1] == arrived[3] == []
+
+
+def test_jitter_reorders_as_netem_does_and_every_overtaken_frame_is_counted() -> None:
+    inj = injector({"stream": "command", "delay_ms": 3.0, "jitter_ms": 2.0}, seed=4)
+    sent = {k: [Frame(COMMAND_ID, k.to_bytes(2, "little"))] for k in range(400)}
+    arrived = _cycles(inj, sent, 410)
+    order = [int.from_bytes(frame.data, "little") for k in range(410) for frame in arrived[k]]
+    assert sorted(order) == list(range(400))  # nothing lost, nothing twice
+    overtaken = sum(1 for i, value in enumerate(order) if value < max(order[: i + 1]))
+    assert overtaken > 20  # ±2 ms around 3 ms reorders often
+    counts = inj.report()["command"]["injected"]
+    assert counts["overtaken"] == overtaken
+    assert counts["delay"] == 400  # uniform in [1, 5] ms: never 0
+
+
+def test_normal_jitter_never_goes_below_zero_and_its_spread_is_sigma() -> None:
+    rule = {"stream": "command", "delay_ms": 2.0, "jitter_ms": 1.0, "distribution": "normal"}
+    inj = injector(rule, seed=9)
+    delays = [inj._rules[0].delay()[0] for _ in range(20000)]  # white box: the draws themselves
+    assert min(delays) >= 0
+    assert np.mean(delays) == pytest.approx(2000.0, abs=30.0)  # truncation at 0 is 2 sigma away
+    assert np.std(delays) == pytest.approx(1000.0, rel=0.05)
+
+
+def test_reorder_sends_that_share_at_once_and_needs_a_delay() -> None:
+    inj = injector({"stream": "command", "delay_ms": 1.0, "reorder": 25.0}, seed=2)
+    arrived = _cycles(inj, {k: [Frame(COMMAND_ID, k.to_bytes(2, "little"))] for k in range(2000)}, 2002)
+    counts = inj.report()["command"]["injected"]
+    at_once = sum(1 for k in range(2000) if Frame(COMMAND_ID, k.to_bytes(2, "little")) in arrived[k])
+    assert counts["reorder"] == at_once
+    assert counts["reorder"] + counts["delay"] == 2000
+    assert abs(counts["reorder"] - 500) < 4 * math.sqrt(2000 * 0.25 * 0.75)
+    with pytest.raises(ValueError, match="reorder: expected delay_ms > 0"):
+        FaultsSpec.model_validate({"rule": [{"stream": "command", "reorder": 10}]})
+
+
+def test_a_delay_rule_does_not_change_another_rules_losses() -> None:
+    loss = {"stream": "command", "loss": 10.0}
+    alone = injector(loss, seed=8)
+    with_delay = injector(loss, {"stream": "command", "delay_ms": 1.0, "jitter_ms": 1.0}, seed=8)
+    sent = {k: [Frame(COMMAND_ID, k.to_bytes(2, "little"))] for k in range(500)}
+    got_alone = {f.data for frames_ in _cycles(alone, sent, 505).values() for f in frames_}
+    got_delayed = {f.data for frames_ in _cycles(with_delay, sent, 505).values() for f in frames_}
+    assert got_alone == got_delayed
+
+
+@pytest.mark.parametrize("kind", ["inprocess", "zenoh"])
+def test_delayed_commands_arrive_late_overtaken_ones_count_as_reordered_none_is_applied(
+    tmp_path: Path, kind: str
+) -> None:
+    rules = [{"stream": "command", "delay_ms": 1.0, "jitter_ms": 1.0, "reorder": 95.0}]
+    scenario = paper(
+        1.0,
+        **{"transport.kind": kind, "outputs.plots": False, "faults": {"seed": 21, "rule": rules}},
+    )
+    outcome = run_scenario(scenario, tmp_path / kind, show_progress=False)
+    assert outcome.exit_code == 0, outcome.message
+    injected = outcome.summary["faults"]["command"]["injected"]
+    command = outcome.summary["frames"]["command"]
+    assert injected["delay"] > 0 and injected["overtaken"] > 0
+    # The controller answers every cycle on time: every late command is one the faults delayed.
+    assert command["late"] == injected["delay"] - injected["delayed_at_end"]
+    assert command["reordered"] == injected["overtaken"]
+    assert command["lost"] == 0
+    assert command["sent"] == command["received"] + command["in_flight"]
+    assert command["not_in_time"] == injected["delay"]  # each delayed command left its cycle without one
+    drive = json.loads((tmp_path / kind / "drive.json").read_text())
+    assert drive["commands_rejected"] == command["late"]  # never applied
+
+
+def test_delayed_and_jittered_feedback_and_sync_are_told_from_losses(tmp_path: Path) -> None:
+    rules = [
+        {"stream": "feedback", "delay_ms": 0.5, "jitter_ms": 1.5, "reorder": 80.0, "loss": 1.0},
+        {"stream": "sync", "delay_ms": 2.0, "reorder": 95.0, "loss": 0.5},
+    ]
+    summary = _run(tmp_path, "fb", 2.0, *rules, seed=3)
+    assert summary["_exit"] == 0
+    for stream in ("feedback", "sync"):
+        injected = summary["faults"][stream]["injected"]
+        frames_ = summary["frames"][stream]
+        assert injected["overtaken"] > 10, stream
+        assert frames_["reordered"] == injected["overtaken"], stream
+        # Every loss found by a gap (or still in flight: after the last frame that came, or delayed
+        # past the end), and none of the overtaken ones mistaken for one.
+        missing = injected["loss"] + injected["delayed_at_end"]
+        assert frames_["lost"] + frames_["in_flight"] == missing, stream
+        assert frames_["lost"] >= injected["loss"] - 2, stream
+        assert frames_["sent"] == frames_["received"] + frames_["lost"] + frames_["in_flight"], stream
+
+
+def test_delay_and_reorder_from_the_command_line(tmp_path: Path) -> None:
+    run = run_fjr(
+        "run", "paper", "--transport", "inprocess", "--duration", "0.3", "--no-progress",
+        "--out", str(tmp_path / "cli"),
+        "--fault", "feedback:delay_ms=0.5,jitter_ms=0.5,distribution=normal,reorder=50",
+    )  # fmt: skip
+    assert run.returncode == 0, run.stderr
+    summary = json.loads((tmp_path / "cli" / "summary.json").read_text())
+    rule = json.loads((tmp_path / "cli" / "scenario.json").read_text())["faults"]["rule"][0]
+    chosen = (rule["delay_ms"], rule["jitter_ms"], rule["distribution"], rule["reorder"])
+    assert chosen == (0.5, 0.5, "normal", 50.0)
+    assert summary["faults"]["feedback"]["injected"]["delay"] > 0

@@ -30,6 +30,7 @@ from bridge.protocol import (
     FeedbackMotor,
     FrameError,
     Sync,
+    SyncReceiver,
     TorqueLimitAck,
     TorqueLimitConfig,
     counter_for_cycle,
@@ -89,7 +90,7 @@ class ControllerSide:
         self._frames_per_feedback = 2 if codec.feedback_layout == "split" else 1
         self._link_rx = [E2EReceiver(f"FeedbackLink_N{node}") for node in node_ids]
         self._motor_rx = [E2EReceiver(f"FeedbackMotor_N{node}") for node in node_ids]
-        self.last_sync_cycle: int | None = None
+        self._sync_rx = SyncReceiver(SYNC_MODULUS)
         self._pending_cycle: int | None = None
         self.stale_cycles = 0
         self.clipped_commands = 0
@@ -120,6 +121,11 @@ class ControllerSide:
             )
             self.stats.streams["config"].sent += 1
         return frames
+
+    @property
+    def last_sync_cycle(self) -> int | None:
+        """The latest cycle a Sync announced (unwrapped)."""
+        return self._sync_rx.last_cycle
 
     @property
     def configured(self) -> bool:
@@ -172,6 +178,9 @@ class ControllerSide:
             stats.lost += check.lost
             if check.status is E2EStatus.REPEATED:
                 stats.duplicated += 1
+            elif check.status is E2EStatus.REORDERED:
+                stats.lost -= 1  # a gap counted it lost: it was overtaken instead (never used)
+                stats.reordered += 1
             if check.usable:
                 self._q[index] = message.q_rad
                 self._qd[index] = message.qd_rad_s
@@ -183,6 +192,9 @@ class ControllerSide:
                 stats.lost += check.lost
                 if check.status is E2EStatus.REPEATED:
                     stats.duplicated += 1
+                elif check.status is E2EStatus.REORDERED:
+                    stats.lost -= 1
+                    stats.reordered += 1
             if check.usable:
                 self._qm[index] = message.qm_rad
                 self._qmd[index] = message.qmd_rad_s
@@ -191,23 +203,22 @@ class ControllerSide:
     def _on_sync(self, message: Sync, now: float) -> list[Frame]:
         stats = self.stats.streams["sync"]
         stats.received += 1
-        # Sync carries k modulo SYNC_MODULUS (CANopen-style counter byte): unwrap against the last cycle.
-        wrapped = message.cycle % SYNC_MODULUS
-        if self.last_sync_cycle is None:
-            k = message.cycle
-        else:
-            delta = (wrapped - self.last_sync_cycle) % SYNC_MODULUS
-            if delta == 0:
-                stats.duplicated += 1
-                return []  # a repeated Sync: already answered
-            stats.lost += delta - 1
-            k = self.last_sync_cycle + delta
-        self.last_sync_cycle = k
+        # Sync carries k modulo SYNC_MODULUS (CiA 301-style counter byte): unwrapped against the last.
+        check = self._sync_rx.check(message.cycle % SYNC_MODULUS)
+        status = check.status
+        if status is E2EStatus.REPEATED:
+            stats.duplicated += 1
+            return []  # a repeated Sync: already answered
+        stats.lost += check.lost
+        if status is E2EStatus.REORDERED:
+            stats.lost -= 1  # a gap counted it lost: it was overtaken instead
+            stats.reordered += 1
+            return []  # overtaken by a later Sync: its cycle was given up when that one came
         if self._pending_cycle is not None:
             # The previous cycle's feedback never completed before this Sync: that cycle goes
             # unanswered (the drive holds its last command) and is counted.
             self.stale_cycles += 1
-        self._pending_cycle = k
+        self._pending_cycle = check.cycle
         return self._serve_pending(now)
 
     def _feedback_complete(self, k: int) -> bool:
@@ -261,7 +272,7 @@ class ControllerSide:
         n = self.n
         self.stats.streams["feedback"].received += len(self._link_rx) * self._frames_per_feedback
         self.stats.streams["sync"].received += 1
-        self.last_sync_cycle = k
+        self._sync_rx.last_cycle = k
         # Fresh slices, never written to afterwards: the latest feedback and the measurement at once.
         q, qd, qm, qmd = feedback[0:n], feedback[n : 2 * n], feedback[2 * n : 3 * n], feedback[3 * n :]
         self._q, self._qd, self._qm, self._qmd = q, qd, qm, qmd

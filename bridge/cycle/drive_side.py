@@ -308,6 +308,7 @@ class DriveSide:
         self._index = {node: i for i, node in enumerate(self.node_ids)}
         self.commands = CommandSlots(self.units)
         self._command_rx = [E2EReceiver(f"TorqueCommand_N{node}") for node in self.node_ids]
+        self._latest_answered = [-1] * self.n  # per joint: the latest cycle a command arrived for
         # Per alive counter: when cycle k's Sync left (the round trip's start) and when the cycle
         # was released (its feedback sampled: the sensor-to-actuator latency's start).
         self._sync_sent_at = [math.nan] * COUNTER_MODULUS
@@ -457,7 +458,12 @@ class DriveSide:
         check = self._command_rx[index].check(message.counter)
         expected = counter_for_cycle(self.cycle)
         # The cycle this command answers: the latest one with its alive counter (mod 15).
-        self.commands.mark_arrival(index, self.cycle - (expected - message.counter) % COUNTER_MODULUS)
+        answers = self.cycle - (expected - message.counter) % COUNTER_MODULUS
+        self.commands.mark_arrival(index, answers)
+        if answers < self._latest_answered[index]:
+            stats.reordered += 1  # a command for a later cycle came first: this one was overtaken
+        else:
+            self._latest_answered[index] = answers
         if lockstep:
             if message.counter == expected and self.commands.have[index]:
                 stats.duplicated += 1  # this cycle's command again: never applied twice
@@ -470,6 +476,10 @@ class DriveSide:
                 return
         elif check.status is E2EStatus.REPEATED:
             stats.duplicated += 1
+            self.units[index].reject_command()
+            return
+        elif check.status is E2EStatus.REORDERED:
+            # Overtaken by a later command (counted above): applying it would roll the torque back.
             self.units[index].reject_command()
             return
         else:

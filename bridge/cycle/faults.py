@@ -3,10 +3,17 @@
 Pure: frames in, frames out, no clock. Each rule (one stream, optionally one node) applies netem's
 kinds: Bernoulli ``loss``, Gilbert–Elliott burst loss (``gemodel`` p, r, 1−h, 1−k, stepped as netem's
 ``loss_gilb_ell`` does: the loss draw uses the state before the transition), ``corrupt`` (one random
-bit of the data flipped, as netem does) and ``duplicate``. Every rule and kind draws from a random
-stream of its own (seeded from the scenario's seed, the rule's index and the kind) and draws for every
-frame the rule matches, whatever the other draws decided: adding a fault never changes another's
-pattern, and a run is reproducible bit for bit.
+bit of the data flipped, as netem does), ``duplicate``, and ``delay_ms`` + ``jitter_ms`` (uniform or
+normal) with ``reorder`` (that share of the frames sent at once, the others delayed: netem's reorder).
+Every rule and kind draws from a random stream of its own (seeded from the scenario's seed, the rule's
+index and the kind) and draws for every frame the rule matches, whatever the other draws decided:
+adding a fault never changes another's pattern, and a run is reproducible bit for bit.
+
+Delay is simulated time (lockstep): a frame sent in the cycle at t with delay d arrives at t + d (whole
+µs) and is handed over in the first cycle whose time is not before that — cycle k + ⌈d / dt⌉ — before
+that cycle's own frames, the delayed ones in order of arrival (then of sending). A command delayed at
+all therefore misses the cycle it answers (the drive steps at once in lockstep). Jitter reorders
+frames as it does in netem.
 """
 
 from __future__ import annotations
@@ -20,18 +27,31 @@ from bridge.protocol import (
     SYNC_MODULUS,
     DriveCodec,
     E2EReceiver,
+    E2EStatus,
     Feedback,
     FeedbackLink,
     FeedbackMotor,
     FrameError,
     Sync,
+    SyncReceiver,
     counter_for_cycle,
     layout,
 )
 from bridge.transport import Frame
 from bridge.transport.frame import trusted_frame
 
-KINDS = ("loss", "corrupt", "duplicate", "duplicate_of_corrupted", "link_down", "stall_held")
+KINDS = (
+    "loss",
+    "corrupt",
+    "duplicate",
+    "duplicate_of_corrupted",
+    "delay",
+    "reorder",
+    "overtaken",
+    "delayed_at_end",
+    "link_down",
+    "stall_held",
+)
 #: The streams a drive sends to the controller (what a stalled controller does not take in).
 _TO_CONTROLLER = frozenset(("feedback", "status", "sync", "config"))
 
@@ -71,10 +91,15 @@ class _Rule:
         self.duplicate = spec.duplicate / 100.0
         self.gemodel = None if spec.gemodel is None else [value / 100.0 for value in spec.gemodel]
         self.bad = False  # Gilbert-Elliott state
+        self.delay_us = round(getattr(spec, "delay_ms", 0.0) * 1000.0)
+        self.jitter_us = getattr(spec, "jitter_ms", 0.0) * 1000.0
+        self.normal = getattr(spec, "distribution", "uniform") == "normal"
+        self.reorder = getattr(spec, "reorder", 0.0) / 100.0
+        self.delays = bool(self.delay_us or self.jitter_us)
         # One stream per kind: str seeds are hashed by random.Random deterministically (SHA-512).
         self.rng = {
             kind: random.Random(f"fjr-faults/{seed}/{index}/{kind}")
-            for kind in ("loss", "corrupt", "duplicate", "gemodel")
+            for kind in ("loss", "corrupt", "duplicate", "gemodel", "delay", "reorder")
         }
 
     def matches(self, stream: str, node: int) -> bool:
@@ -93,6 +118,21 @@ class _Rule:
                 self.bad = transition < p
                 lost = loss < one_minus_k or lost
         return lost
+
+    def delay(self) -> tuple[int, bool]:
+        """(this frame's delay in µs, whether netem's reorder sent it at once instead)."""
+        if self.reorder and self.rng["reorder"].random() < self.reorder:
+            if self.jitter_us:
+                self.rng["delay"].random()  # drawn for every frame: the jitter's pattern stays
+            return 0, True
+        delay = float(self.delay_us)
+        if self.jitter_us:
+            draw = self.rng["delay"]
+            if self.normal:
+                delay += draw.gauss(0.0, self.jitter_us)
+            else:
+                delay += (2.0 * draw.random() - 1.0) * self.jitter_us
+        return max(0, round(delay)), False
 
 
 class FaultInjector:
@@ -116,6 +156,10 @@ class FaultInjector:
             if event.kind == "controller_stall"
         ]
         self._held: list[Frame] = []
+        # Delayed frames on their way: (arrival µs, sending order, toward, frame, corrupted).
+        self._delayed: list[tuple[int, int, str, Frame, bool]] = []
+        self._sent = 0  # sending order of every frame given to apply()
+        self._latest: dict[int, int] = {}  # per arbitration id: the latest sending order delivered
         self.injected: dict[str, dict[str, int]] = {}
 
     @property
@@ -126,19 +170,36 @@ class FaultInjector:
         counts = self.injected.setdefault(stream, dict.fromkeys(KINDS, 0))
         counts[kind] += 1
 
-    def apply(self, frames: Iterable[Frame], time_s: float = 0.0) -> list[Frame]:
-        """The frames as they arrive after the faults: some lost, some corrupted, some twice.
+    def apply(self, frames: Iterable[Frame], time_s: float = 0.0, toward: str | None = None) -> list[Frame]:
+        """The frames as they arrive after the faults: some lost, some corrupted, some twice, some
+        later (and the earlier cycles' delayed frames that arrive now, first).
 
-        ``time_s``: the simulated time of the cycle they belong to (for the timeline's events).
+        ``time_s``: the simulated time of the cycle they belong to (for delays and the timeline's
+        events). ``toward``: ``"controller"`` or ``"drive"``, which way these frames go (for the
+        delayed frames due now; taken from the first frame when not given). Call it every cycle for
+        each direction, with no frames too, so that delayed frames arrive when due.
         """
+        frames = list(frames)
+        if toward is None:
+            if not frames:
+                return []
+            toward = "drive" if stream_of_id(frames[0].arbitration_id) == "command" else "controller"
         out: list[Frame] = []
         now_us = round(time_s * 1e6)
         down = any(start <= now_us < end for start, end in self._down)
-        stalled = any(start <= now_us < end for start, end in self._stalls)
-        if self._held and not stalled:
+        stalled = toward == "controller" and any(start <= now_us < end for start, end in self._stalls)
+        if self._held and not stalled and toward == "controller":
             out += self._held  # the stall is over: the backlog first, in the order it was sent
             self._held = []
+        if self._delayed:
+            due = [held for held in self._delayed if held[2] == toward and held[0] <= now_us]
+            if due:
+                self._delayed = [held for held in self._delayed if held not in due]
+                for _arrival, order, _toward, frame, corrupted in sorted(due, key=lambda held: held[:2]):
+                    self._arrive(frame, order, corrupted, stalled, out)
         for frame in frames:
+            order = self._sent
+            self._sent += 1
             stream, node = stream_of_id(frame.arbitration_id), frame.arbitration_id & 0x7F
             if stalled and stream in _TO_CONTROLLER:
                 self._count(stream, "stall_held")
@@ -149,6 +210,7 @@ class FaultInjector:
                 continue  # the link is down: nothing arrives, and no rule draws (in every loop alike)
             lost = corrupt_bit = None
             duplicated = False
+            delay_us = 0
             for rule in self._rules:
                 if not rule.matches(stream, node):
                     continue
@@ -160,6 +222,11 @@ class FaultInjector:
                     corrupt_bit = int(bit_draw * 8 * len(frame.data))
                 if rule.duplicate and rule.rng["duplicate"].random() < rule.duplicate:
                     duplicated = True
+                if rule.delays:
+                    rule_delay, at_once = rule.delay()
+                    if at_once and not lost:
+                        self._count(stream, "reorder")
+                    delay_us = max(delay_us, rule_delay)  # several rules: the longest delay
             if lost:
                 self._count(stream, "loss")
                 continue
@@ -170,20 +237,47 @@ class FaultInjector:
                     frame.arbitration_id, bytes(data), frame.is_fd, frame.is_extended_id, frame.timestamp
                 )
                 self._count(stream, "corrupt")
-            out.append(frame)
+            copies = [frame, frame] if duplicated else [frame]
             if duplicated:
-                out.append(frame)
                 self._count(stream, "duplicate")
                 if corrupt_bit is not None:
                     # The copy is corrupted too: the receiver sees two corrupted frames, no duplicate.
                     self._count(stream, "corrupt")
                     self._count(stream, "duplicate_of_corrupted")
+            for copy in copies:
+                if delay_us > 0:
+                    self._count(stream, "delay")
+                    self._delayed.append((now_us + delay_us, order, toward, copy, corrupt_bit is not None))
+                else:
+                    self._arrive(copy, order, corrupt_bit is not None, stalled, out)
         return out
+
+    def _arrive(self, frame: Frame, order: int, corrupted: bool, stalled: bool, out: list[Frame]) -> None:
+        """A frame reaches its receiver (or, during a stall, the controller's backlog)."""
+        stream = stream_of_id(frame.arbitration_id)
+        if stalled and stream in _TO_CONTROLLER:
+            self._count(stream, "stall_held")
+            self._held.append(frame)
+            return
+        if not corrupted:  # a corrupted frame is refused by its CRC: its receiver never orders it
+            latest = self._latest.get(frame.arbitration_id, -1)
+            if order < latest:
+                self._count(stream, "overtaken")  # a later frame of its kind and node came first
+            else:
+                self._latest[frame.arbitration_id] = order
+        out.append(frame)
 
     def report(self) -> dict[str, Any]:
         """For summary.json: ``seed`` and per stream ``injected`` counts per kind: ``corrupt`` counts
-        every corrupted frame delivered (a corrupted frame that is also duplicated: two), and
-        ``duplicate_of_corrupted`` the duplicates the receiver sees as corrupted, not as duplicates."""
+        every corrupted frame delivered (a corrupted frame that is also duplicated: two),
+        ``duplicate_of_corrupted`` the duplicates the receiver sees as corrupted, not as duplicates;
+        ``delay`` the frames handed over in a later cycle, ``reorder`` those netem's reorder sent at
+        once, ``overtaken`` those that arrived after a later one of the same id (what the receivers
+        can count as reordered), ``delayed_at_end`` those still on their way when the run ended.
+        Call once, at the end."""
+        for _arrival, _order, _toward, frame, _corrupted in self._delayed:
+            self._count(stream_of_id(frame.arbitration_id), "delayed_at_end")
+        self._delayed = []
         result: dict[str, Any] = {"seed": self.seed}
         for stream, counts in sorted(self.injected.items()):
             result[stream] = {"injected": dict(counts)}
@@ -200,7 +294,7 @@ class ControllerView:
     wall time, or leave answers in the queue for the next cycle. This replays the controller's own
     rule (bridge.cycle.controller_side: Sync k makes cycle k pending, answered once every node's
     feedback with that cycle's counter is in, each counter taken only when its E2E check says
-    usable; a repeated Sync is ignored) with receivers of the same kind.
+    usable; a repeated or overtaken Sync is ignored) with receivers of the same kind.
     """
 
     def __init__(self, codec: DriveCodec, node_ids: list[int]) -> None:
@@ -210,7 +304,7 @@ class ControllerView:
         self._motor = [E2EReceiver(f"FeedbackMotor_N{node}") for node in node_ids]
         self._link_counter = [-1] * len(node_ids)
         self._motor_counter = [-1] * len(node_ids)
-        self._last_sync: int | None = None
+        self._sync = SyncReceiver(SYNC_MODULUS)
         self._pending: int | None = None
 
     def _complete(self, cycle: int) -> bool:
@@ -228,16 +322,10 @@ class ControllerView:
             except FrameError:
                 continue  # refused by the controller's decoder too (CRC, range)
             if isinstance(message, Sync):
-                wrapped = message.cycle % SYNC_MODULUS
-                if self._last_sync is None:
-                    cycle = message.cycle
-                else:
-                    delta = (wrapped - self._last_sync) % SYNC_MODULUS
-                    if delta == 0:
-                        continue  # a repeated Sync: already answered
-                    cycle = self._last_sync + delta
-                self._last_sync = cycle
-                self._pending = cycle
+                check = self._sync.check(message.cycle % SYNC_MODULUS)
+                if check.status is E2EStatus.REPEATED or check.status is E2EStatus.REORDERED:
+                    continue  # already answered, or overtaken by a later one (given up)
+                self._pending = check.cycle
             else:
                 index = self._index.get(getattr(message, "node_id", -1))
                 if index is None or not isinstance(message, (FeedbackLink, FeedbackMotor, Feedback)):

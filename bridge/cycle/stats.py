@@ -44,6 +44,7 @@ class StreamStats:
     late: int = 0
     stale: int = 0  # older than the receiver's freshness window: rejected
     duplicated: int = 0  # the same frame again (same alive counter, same cycle): never applied twice
+    reordered: int = 0  # overtaken by a later frame of its kind and node: arrived after it, never used
 
     def as_dict(self) -> dict[str, int]:
         return {
@@ -54,6 +55,7 @@ class StreamStats:
             "late": self.late,
             "stale": self.stale,
             "duplicated": self.duplicated,
+            "reordered": self.reordered,
         }
 
 

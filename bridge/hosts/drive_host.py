@@ -302,7 +302,7 @@ class _LockstepCycles:
         budget.end_cycle()
         frames = drive.cycle_frames(now)
         if self.view is not None:
-            frames = self.faults.apply(frames, drive.time)
+            frames = self.faults.apply(frames, drive.time, "controller")
             # Commands to wait for: one per node for each cycle the controller will answer now
             # (none when the faults took what it needs; many when a stalled one catches up).
             self.awaited = self.view.answered_cycles(frames) * drive.n
@@ -320,7 +320,7 @@ class _LockstepCycles:
         arrived = [frame]
         if self.view is not None:
             self.awaited -= 1
-            arrived = self.faults.apply(arrived, drive.time)
+            arrived = self.faults.apply(arrived, drive.time, "drive")
         for delivered in arrived:
             replies = drive.on_frame(delivered, frame.timestamp or time.monotonic(), True)
             if replies:
@@ -332,6 +332,11 @@ class _LockstepCycles:
         drive, options, loop_timing = self.drive, self.options, self.loop_timing
         if timed_out:
             loop_timing.lockstep_timeouts += 1
+        if self.faults is not None:
+            # Commands delayed from earlier cycles and due now, when no command of this cycle came
+            # to bring them (the in-process loop hands them over in the same place).
+            for delivered in self.faults.apply([], drive.time, "drive"):
+                drive.on_frame(delivered, time.monotonic(), True)
         drive.finish_cycle(self.cycle_start, True)
         self.k += 1
         loop_timing.cycles = self.k

@@ -192,9 +192,9 @@ def _loop(
             else:  # the frames as the faults let them arrive, each direction its own injection
                 commands = []
                 time_s = drive.time
-                for frame in deliver(drive.cycle_frames(), time_s):
+                for frame in deliver(drive.cycle_frames(), time_s, "controller"):
                     commands += ctrl_on_frame(frame)
-                for frame in deliver(commands, time_s):
+                for frame in deliver(commands, time_s, "drive"):
                     drive_on_frame(frame)
             drive.finish_cycle()
             budget.end_cycle()

@@ -15,7 +15,15 @@ from __future__ import annotations
 
 from .codec import BACKENDS, DriveCodec, FeedbackLayout, Frame, join_feedback
 from .dbc import DBC_NAME, dbc_path, load_database
-from .e2e import E2ECheck, E2EReceiver, E2EStatus, counter_for_cycle, next_counter
+from .e2e import (
+    E2ECheck,
+    E2EReceiver,
+    E2EStatus,
+    SyncCheck,
+    SyncReceiver,
+    counter_for_cycle,
+    next_counter,
+)
 from .errors import (
     CounterError,
     CrcMismatchError,
@@ -81,6 +89,8 @@ __all__ = [
     "OutOfRangeError",
     "ProtocolDefinitionError",
     "Sync",
+    "SyncCheck",
+    "SyncReceiver",
     "TorqueCommand",
     "TorqueLimitAck",
     "TorqueLimitConfig",

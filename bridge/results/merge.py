@@ -104,6 +104,7 @@ def merge_results(
             "late": got.get("late", 0),
             "stale": got.get("stale", 0),
             "duplicated": got.get("duplicated", 0),
+            "reordered": got.get("reordered", 0),
         }
         if name == "command":
             # The drive's own count: cycles whose command was not there when it was needed.
@@ -115,6 +116,11 @@ def merge_results(
                 stream["sent"],
                 stream["received"] - stream["duplicated"] + stream["corrupted"],
             )
+            # Injected delay: commands still on their way (held by the fault injector) at the end.
+            held = drive.get("faults", {}).get("command", {}).get("injected", {}).get("delayed_at_end", 0)
+            held = min(held, stream["lost"])
+            stream["lost"] -= held
+            stream["in_flight"] += held
         else:
             # Receiver-detected losses (alive-counter and Sync gaps); the rest was on its way. A
             # duplicate was received but never sent as such.
