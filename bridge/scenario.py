@@ -283,13 +283,14 @@ class FaultEvent(_Strict):
     kind: Literal["link_down", "controller_stall", "drive_reboot"]
     at_s: Annotated[float, Field(ge=0)]
     duration_ms: PositiveFloat
+    node: int | None = Field(
+        None, description="drive_reboot: the drive that loses its power (default: every drive)"
+    )
 
     @model_validator(mode="after")
-    def _built(self) -> FaultEvent:
-        if self.kind == "drive_reboot":
-            raise ValueError(
-                "expected kind 'link_down' or 'controller_stall' (built so far), found 'drive_reboot'"
-            )
+    def _node_for_reboots_only(self) -> FaultEvent:
+        if self.node is not None and self.kind != "drive_reboot":
+            raise ValueError(f"node: only a drive_reboot names a drive, found kind {self.kind!r}")
         return self
 
 
@@ -374,6 +375,9 @@ class Scenario(_Strict):
         for index, rule in enumerate(self.faults.rule):
             if rule.node is not None and rule.node not in self.drive.node_ids:
                 raise ValueError(f"faults.rule[{index}].node: {rule.node} is not one of drive.node_ids")
+        for index, event in enumerate(self.faults.event):
+            if event.node is not None and event.node not in self.drive.node_ids:
+                raise ValueError(f"faults.event[{index}].node: {event.node} is not one of drive.node_ids")
         return self
 
     @model_validator(mode="after")

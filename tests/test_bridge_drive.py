@@ -87,3 +87,22 @@ def test_torque_limit_configuration_is_capped_by_the_drive_maximum() -> None:
     drive.accept_command(0.0, 40.0, enable=True)
     assert drive.torque_for_step(0.0) == 30.0
     assert drive.set_torque_limit(500.0) == (100.0, True)
+
+
+def test_a_reboot_forgets_the_state_keeps_the_counts_and_waits_for_a_configuration() -> None:
+    drive = DriveUnit(node_id=1, torque_limit_nm=50.0, watchdog_s=0.02, max_torque_limit_nm=100.0)
+    drive.set_torque_limit(20.0)
+    drive.accept_command(0.0, 30.0, True)
+    assert drive.torque_for_step(0.0) == 20.0
+    drive.torque_for_step(0.05)  # watchdog: FAULT
+    assert drive.state is DriveState.FAULT and drive.watchdog_trips == 1
+    drive.reboot()
+    assert (drive.state, drive.fault_code, drive.torque_limit_nm) == (
+        DriveState.NOT_CONFIGURED, FaultCode.NONE, 50.0  # the power-on limit, not the configured 20
+    )
+    assert (drive.rx_ok, drive.watchdog_trips, drive.reboots) == (1, 1, 1)  # the run's counts stay
+    assert drive.torque_for_step(0.06) == 0.0
+    assert drive.set_torque_limit(30.0) == (30.0, False)
+    assert drive.state is DriveState.DISABLED  # configured: a plain enable brings it up, no acknowledge
+    drive.accept_command(0.07, 25.0, True)
+    assert drive.state is DriveState.ENABLED and drive.torque_for_step(0.07) == 25.0

@@ -46,6 +46,7 @@ def test_virtual_lockstep_equals_in_process_loop_bit_for_bit(tmp_path: Path) -> 
         "stale": 0,
         "duplicated": 0,
         "reordered": 0,
+        "refused": 0,
         "not_in_time": 0,
     }
     assert summary["watchdog_trips"] == 0

@@ -443,3 +443,59 @@ def test_delay_and_reorder_from_the_command_line(tmp_path: Path) -> None:
     chosen = (rule["delay_ms"], rule["jitter_ms"], rule["distribution"], rule["reorder"])
     assert chosen == (0.5, 0.5, "normal", 50.0)
     assert summary["faults"]["feedback"]["injected"]["delay"] > 0
+
+
+# ---- drive reboot ------------------------------------------------------------------------------
+@pytest.mark.parametrize("kind", ["inprocess", "zenoh"])
+def test_a_drive_reboot_mid_run_loses_its_state_and_re_handshakes(tmp_path: Path, kind: str) -> None:
+    event = {"kind": "drive_reboot", "node": 1, "at_s": 1.0, "duration_ms": 10.0}
+    common = {"outputs.plots": False, "faults": {"seed": 1, "event": [event]}}
+    outcome = run_scenario(paper(1.5, **common, **{"transport.kind": kind}), tmp_path / kind, False)
+    # Node 1 was torque-off from its power loss until it was configured and enabled again: the
+    # run is not clean (exit 7), and it says why.
+    assert outcome.exit_code == 7, outcome.message
+    assert "node 1 was torque-off for 20 cycles from t=1.000 s (NOT_CONFIGURED" in outcome.message
+    plant = plant_columns(tmp_path / kind / "plant.csv")
+    state = plant["drive_state[1]"]
+    assert set(state[:1000]) == {1.0} and set(state[1020:]) == {1.0}  # ENABLED before and after
+    assert set(state[1000:1020]) == {3.0}  # NOT_CONFIGURED from the power loss to the re-configuration
+    assert set(plant["tau_applied[1]"][1000:1020]) == {0.0}
+    assert set(plant["drive_state[2]"]) == {1.0}  # 10 ms without commands: under the 20 ms watchdog
+    drive = json.loads((tmp_path / kind / "drive.json").read_text())
+    controller = json.loads((tmp_path / kind / "controller.json").read_text())
+    assert drive["reboots"] == {"1": 1}
+    # The re-handshake: its status at cycle 1020 said NOT_CONFIGURED, the controller configured it
+    # again (one TorqueLimitConfig, one ack), and the commands in between were refused.
+    assert controller["reconfigurations"] == 1
+    config = outcome.summary["frames"]["config"]
+    assert config["sent"] == config["received"] == 3  # start-up's two, and the one re-configuration
+    assert controller["streams"]["config"]["received"] == 3  # and an ack for each
+    injected = outcome.summary["faults"]
+    assert injected["feedback"]["injected"]["drive_off"] == 10  # compact feedback: one frame a cycle
+    assert injected["status"]["injected"]["drive_off"] == 2  # the status and counters of cycle 1000
+    # Back at cycle 1010: its first feedback after the gap fails the alive-counter check, so the
+    # controller answers cycles 1011..1019, whose commands node 1 refuses (not configured).
+    assert outcome.summary["frames"]["command"]["refused"] == 9
+    assert drive["commands_rejected"] == 9
+
+
+def test_the_reboot_in_process_and_over_zenoh_are_the_same_run(tmp_path: Path) -> None:
+    event = {"kind": "drive_reboot", "at_s": 0.5, "duration_ms": 5.0}  # every drive
+    common = {"outputs.plots": False, "outputs.bus_log": False, "faults": {"seed": 2, "event": [event]}}
+    ip = run_scenario(paper(1.0, **common, **{"transport.kind": "inprocess"}), tmp_path / "ip", False)
+    zn = run_scenario(paper(1.0, **common, **{"transport.kind": "zenoh"}), tmp_path / "zn", False)
+    assert ip.exit_code == zn.exit_code == 7
+    a, b = plant_columns(tmp_path / "ip" / "plant.csv"), plant_columns(tmp_path / "zn" / "plant.csv")
+    for name in (*STATE_COLUMNS, "drive_state[1]", "drive_state[2]"):
+        np.testing.assert_array_equal(a[name], b[name], err_msg=name)
+    assert ip.summary["faults"] == zn.summary["faults"]
+    assert ip.summary["frames"] == zn.summary["frames"]
+    assert zn.summary["timing"]["lockstep_timeouts"] == 0
+
+
+def test_only_a_reboot_names_a_drive_and_it_must_be_one_of_the_scenarios() -> None:
+    with pytest.raises(ValueError, match="node: only a drive_reboot names a drive"):
+        FaultsSpec.model_validate({"event": [{"kind": "link_down", "node": 1, "at_s": 1, "duration_ms": 5}]})
+    with pytest.raises(ScenarioError, match=r"faults.event\[0\].node: 7 is not one of drive.node_ids"):
+        reboot = {"kind": "drive_reboot", "node": 7, "at_s": 1, "duration_ms": 5}
+        paper(1.0, **{"faults": {"event": [reboot]}})

@@ -61,6 +61,9 @@ EXACT = [
     (FeedbackMotor(2, 6.0, -1.0, 9), 0x202, "3609366e018ffd"),  # r = 0.5: wire 3.0 rad, -0.5 rad/s
     (DriveStatus(3, DriveState.FAULT, FaultCode.WATCHDOG_EXPIRED, True, True, -12.5, 50.0, 4), 0x303,
      "66a40396e7470d03"),
+    # after a reboot: State 3 at bit 12 (byte 1's high nibble 3, its low nibble the counter 7)
+    (DriveStatus(2, DriveState.NOT_CONFIGURED, FaultCode.NONE, False, False, 0.0, 50.0, 7), 0x302,
+     "0f37000000400d03"),
     (DriveCounters(4, 16777215, 17, 4095, 0), 0x384, "6900ffffff11f0ff"),
     (TorqueLimitConfig(5, 50.0, 1), 0x405, "66016a18"),
     (TorqueLimitAck(6, LimitResult.CLAMPED, 40.0, 2), 0x486, "6e128813"),
@@ -308,7 +311,7 @@ class TestRejected:
         arbitration_id, data = codec.encode_drive_status(status)
         payload = bytearray(data)
         payload[1] |= 0x70  # State = 7
-        with pytest.raises(OutOfRangeError, match=r"N1\.State: expected 0 <= value <= 2, found 7"):
+        with pytest.raises(OutOfRangeError, match=r"N1\.State: expected 0 <= value <= 3, found 7"):
             codec.decode(arbitration_id, reprotect(arbitration_id, payload))
         payload = bytearray(data)
         payload[2] |= 0xFE  # FaultCode = 127
@@ -350,7 +353,7 @@ class TestRejected:
         FeedbackMotor(1, 2 * 16.8, 0.0, 0),  # r = 0.5: wire value 16.8 rad
         TorqueLimitConfig(1, -0.01, 0), TorqueLimitAck(1, LimitResult.ACCEPTED, 524.3, 0),
         DriveCounters(1, 2**24, 0, 0, 0), DriveCounters(1, -1, 0, 0, 0), DriveCounters(1, 0, 4096, 0, 0),
-        DriveStatus(1, 3, FaultCode.NONE, False, False, 0.0, 0.0, 0), Sync(-1),
+        DriveStatus(1, 4, FaultCode.NONE, False, False, 0.0, 0.0, 0), Sync(-1),
         # compact (r = 0.5): wire ranges [-4.194304, 4.1943] rad, [-6.5536, 6.5534] rad/s,
         # [-4.096, 4.095] rad, [-10.24, 10.22] rad/s
         Feedback(1, 4.19431, 0.0, 0.0, 0.0, 0), Feedback(1, -4.19431, 0.0, 0.0, 0.0, 0),

@@ -66,6 +66,8 @@ class ControllerSide:
         self.reset_faults = reset_faults
         self._acknowledged_fault: set[int] = set()
         self.fault_resets = 0
+        self.reconfigurations = 0  # drives configured again after they reported a reboot
+        self.ever_configured = False  # every drive acknowledged once (start-up is over)
         self.codec = codec
         self.node_ids = list(node_ids)
         self.n = len(node_ids)
@@ -157,6 +159,14 @@ class ControllerSide:
                 if message.state is DriveState.FAULT:
                     # Still (or again) faulted: acknowledge once more (a late command's is never applied).
                     self._acknowledged_fault.discard(message.node_id)
+                elif message.state is DriveState.NOT_CONFIGURED:
+                    # The drive rebooted: configure it again, as at start-up (a CANopen master does
+                    # the same on a node's boot-up); until its ack it refuses every command.
+                    self.acknowledged.pop(message.node_id, None)
+                    self.reconfigurations += 1
+                    self.stats.streams["config"].sent += 1
+                    config = TorqueLimitConfig(message.node_id, self.torque_limit_nm, 0)
+                    return to_frames([self.codec.encode_torque_limit_config(config)])
         elif isinstance(message, DriveCounters):
             if message.node_id in self._index:
                 self.stats.streams["status"].received += 1
@@ -165,6 +175,8 @@ class ControllerSide:
             if message.node_id in self._index:
                 self.stats.streams["config"].received += 1
                 self.acknowledged[message.node_id] = message.torque_limit_nm
+                if len(self.acknowledged) == self.n:
+                    self.ever_configured = True
         return []
 
     def _on_feedback(self, message: Any, now: float) -> None:
@@ -321,6 +333,7 @@ class ControllerSide:
             "stale_feedback_cycles": self.stale_cycles,
             "clipped_commands": self.clipped_commands,
             "fault_resets": self.fault_resets,
+            "reconfigurations": self.reconfigurations,
             "decode_errors": dict(self.stats.errors),
             "drive_state": {str(k): v.name for k, v in self.drive_state.items()},
             "drive_fault": {str(k): v.name for k, v in self.drive_fault.items()},

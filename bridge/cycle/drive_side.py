@@ -464,6 +464,10 @@ class DriveSide:
             stats.reordered += 1  # a command for a later cycle came first: this one was overtaken
         else:
             self._latest_answered[index] = answers
+        if self.units[index].state is DriveState.NOT_CONFIGURED:
+            stats.refused += 1  # rebooted and not configured again yet: no command is taken
+            self.units[index].reject_command()
+            return
         if lockstep:
             if message.counter == expected and self.commands.have[index]:
                 stats.duplicated += 1  # this cycle's command again: never applied twice
@@ -497,6 +501,15 @@ class DriveSide:
             return
         self._record_latency(message.counter, now)
         self.commands.accept(index, message.torque_nm, message.enable, self.cycle, self.time)
+
+    def reboot(self, node: int) -> None:
+        """Drive ``node`` lost its power (a fault on the timeline): its state is gone, its command
+        stream's counter check starts afresh, and it must be configured again before it takes a
+        command (it reports NOT_CONFIGURED in its status)."""
+        index = self._index[node]
+        self.units[index].reboot()
+        self._command_rx[index].reset()
+        self.configured.discard(node)
 
     def sync_sent(self, at: float) -> None:
         """The current cycle's frames (its Sync last) were handed to the transport at ``at``."""
@@ -601,6 +614,7 @@ class DriveSide:
             "codec_implementation": self.codec.implementation,
             "sim_time_s": self.time,
             "watchdog_trips": self.watchdog_trips,
+            "reboots": {str(u.node_id): u.reboots for u in self.units if u.reboots},
             "watchdog_trip_times_s": [t for u in self.units for t in u.watchdog_trip_times_s],
             "commands_rejected": sum(u.rx_invalid for u in self.units),
             "commands_applied": sum(u.rx_ok for u in self.units),

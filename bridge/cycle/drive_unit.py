@@ -4,7 +4,9 @@ State machine (docs/protocol.md): DISABLED → ENABLED on a valid command with e
 ENABLED → DISABLED on enable = 0; any state → FAULT (safe torque off, torque 0) when no valid
 command arrived for ``watchdog_ms``; FAULT is latched until a valid command with enable = 0
 (acknowledge) followed by enable = 1. Invalid commands are never applied: they are counted and
-do not feed the watchdog. A valid command is held (zero-order hold) until the next one.
+do not feed the watchdog. A valid command is held (zero-order hold) until the next one. A reboot
+(power lost: :meth:`DriveUnit.reboot`) forgets everything but the run's counts and leaves the drive
+NOT_CONFIGURED: no torque, commands refused, until a TorqueLimitConfig makes it DISABLED again.
 
 Time is the simulation time of the control cycle, so the watchdog trips at the same cycle in
 every run of a lockstep scenario, whatever the wall clock does.
@@ -37,6 +39,23 @@ class DriveUnit:
     rx_invalid: int = 0
     saturated: bool = False
     applied_nm: float = 0.0
+    reboots: int = 0
+    power_on_limit_nm: float = field(init=False, default=0.0)
+
+    def __post_init__(self) -> None:
+        self.power_on_limit_nm = self.torque_limit_nm  # what a reboot comes back with
+
+    def reboot(self) -> None:
+        """Power lost: every state but the run's counts is gone; the drive waits to be configured."""
+        self.reboots += 1
+        self.state = DriveState.NOT_CONFIGURED
+        self.fault_code = FaultCode.NONE
+        self.fault_acknowledged = False
+        self.setpoint_nm = 0.0
+        self.last_valid_time_s = None
+        self.saturated = False
+        self.applied_nm = 0.0
+        self.torque_limit_nm = self.power_on_limit_nm
 
     def accept_command(self, time_s: float, torque_nm: float, enable: bool) -> None:
         """A command that passed every check (CRC, counter, range, finite) for the cycle at ``time_s``."""
@@ -74,6 +93,8 @@ class DriveUnit:
         """Apply a configured limit; returns (limit in force, whether it was clamped)."""
         clamped = requested_nm > self.max_torque_limit_nm
         self.torque_limit_nm = min(requested_nm, self.max_torque_limit_nm)
+        if self.state is DriveState.NOT_CONFIGURED:
+            self.state = DriveState.DISABLED  # configured again after a reboot
         return self.torque_limit_nm, clamped
 
     def torque_for_step(self, time_s: float) -> float:

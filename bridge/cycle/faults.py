@@ -26,6 +26,8 @@ from bridge.cycle.stats import stream_of_id
 from bridge.protocol import (
     SYNC_MODULUS,
     DriveCodec,
+    DriveState,
+    DriveStatus,
     E2EReceiver,
     E2EStatus,
     Feedback,
@@ -51,6 +53,7 @@ KINDS = (
     "delayed_at_end",
     "link_down",
     "stall_held",
+    "drive_off",
 )
 #: The streams a drive sends to the controller (what a stalled controller does not take in).
 _TO_CONTROLLER = frozenset(("feedback", "status", "sync", "config"))
@@ -155,6 +158,14 @@ class FaultInjector:
             for event in getattr(spec, "event", ())
             if event.kind == "controller_stall"
         ]
+        # Drive reboot: the node's power is off within the window (nothing to or from it; Sync, which
+        # the emulator's bus master sends, goes on); its state is lost at the start (boots_due).
+        self._off = [
+            (round(event.at_s * 1e6), round((event.at_s + event.duration_ms / 1000.0) * 1e6), event.node)
+            for event in getattr(spec, "event", ())
+            if event.kind == "drive_reboot"
+        ]
+        self._booted: set[int] = set()  # indices into _off whose power loss was handed out
         self._held: list[Frame] = []
         # Delayed frames on their way: (arrival µs, sending order, toward, frame, corrupted).
         self._delayed: list[tuple[int, int, str, Frame, bool]] = []
@@ -164,7 +175,23 @@ class FaultInjector:
 
     @property
     def active(self) -> bool:
-        return bool(self._rules or self._down or self._stalls)
+        return bool(self._rules or self._down or self._stalls or self._off)
+
+    def reboots_due(self, time_s: float, node_ids: Iterable[int]) -> list[int]:
+        """The drives whose power goes off in the cycle at ``time_s`` (each once): the caller resets
+        them (DriveSide.reboot) before the cycle's frames."""
+        now_us = round(time_s * 1e6)
+        due: list[int] = []
+        for index, (start, end, node) in enumerate(self._off):
+            if index not in self._booted and start <= now_us < end:
+                self._booted.add(index)
+                due += list(node_ids) if node is None else [node]
+        return due
+
+    def _powered_off(self, now_us: int, stream: str, node: int) -> bool:
+        if stream == "sync":
+            return False
+        return any(start <= now_us < end and (off in (None, node)) for start, end, off in self._off)
 
     def _count(self, stream: str, kind: str) -> None:
         counts = self.injected.setdefault(stream, dict.fromkeys(KINDS, 0))
@@ -208,6 +235,9 @@ class FaultInjector:
             if down:
                 self._count(stream, "link_down")
                 continue  # the link is down: nothing arrives, and no rule draws (in every loop alike)
+            if self._off and self._powered_off(now_us, stream, node):
+                self._count(stream, "drive_off")
+                continue  # its drive has no power: it sends nothing and takes nothing in
             lost = corrupt_bit = None
             duplicated = False
             delay_us = 0
@@ -306,12 +336,21 @@ class ControllerView:
         self._motor_counter = [-1] * len(node_ids)
         self._sync = SyncReceiver(SYNC_MODULUS)
         self._pending: int | None = None
+        #: TorqueLimitConfig frames the controller sends (one per NOT_CONFIGURED status it reads).
+        self.config_replies = 0
 
     def _complete(self, cycle: int) -> bool:
         expected = counter_for_cycle(cycle)
         return all(c == expected for c in self._link_counter) and all(
             c == expected for c in self._motor_counter
         )
+
+    def frames_answered(self, frames: Iterable[Frame]) -> int:
+        """How many frames the controller sends back on receiving these: one command per node for
+        each cycle it answers, and one configuration per rebooted drive's status."""
+        before = self.config_replies
+        cycles = self.answered_cycles(frames)
+        return cycles * len(self._index) + self.config_replies - before
 
     def answered_cycles(self, frames: Iterable[Frame]) -> int:
         """How many cycles the controller answers on receiving these frames (in the order sent)."""
@@ -326,6 +365,10 @@ class ControllerView:
                 if check.status is E2EStatus.REPEATED or check.status is E2EStatus.REORDERED:
                     continue  # already answered, or overtaken by a later one (given up)
                 self._pending = check.cycle
+            elif isinstance(message, DriveStatus):
+                if message.state is DriveState.NOT_CONFIGURED and message.node_id in self._index:
+                    self.config_replies += 1  # a rebooted drive: the controller configures it again
+                continue
             else:
                 index = self._index.get(getattr(message, "node_id", -1))
                 if index is None or not isinstance(message, (FeedbackLink, FeedbackMotor, Feedback)):

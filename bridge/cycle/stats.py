@@ -45,6 +45,7 @@ class StreamStats:
     stale: int = 0  # older than the receiver's freshness window: rejected
     duplicated: int = 0  # the same frame again (same alive counter, same cycle): never applied twice
     reordered: int = 0  # overtaken by a later frame of its kind and node: arrived after it, never used
+    refused: int = 0  # commands to a drive not configured (after a reboot): received, never applied
 
     def as_dict(self) -> dict[str, int]:
         return {
@@ -56,6 +57,7 @@ class StreamStats:
             "stale": self.stale,
             "duplicated": self.duplicated,
             "reordered": self.reordered,
+            "refused": self.refused,
         }
 
 

@@ -112,7 +112,9 @@ def _serve(side: ControllerSide, pacer: Pacer, scenario: Scenario, options: Host
         if options.stopped:
             raise HostAbortError(options.interrupt_code, options.interrupt_reason())
         now = monotonic()
-        if not side.configured and now - last_config > CONFIG_RESEND_S:
+        # Start-up only: a drive that reboots later says so in its status and is configured again
+        # by the controller side itself (one frame, in the cycle's order: lockstep stays exact).
+        if not side.ever_configured and now - last_config > CONFIG_RESEND_S:
             if now - started > timing.startup_timeout_s:
                 # Say which it is: nobody there at all, or drives there that did not answer.
                 reached = transport.peer_alive("drive")
@@ -128,7 +130,7 @@ def _serve(side: ControllerSide, pacer: Pacer, scenario: Scenario, options: Host
                 )
             transport.send_many(side.startup_frames())
             last_config = now
-        if in_receive_thread and side.configured:
+        if in_receive_thread and side.ever_configured:
             _serve_in_receive_thread(served, transport, options, idle_s)
             return
         frame = pacer.recv_around(served.expected_sync, POLL_S)
@@ -164,7 +166,7 @@ class _Served:
             if replies:
                 transport.send_many(replies)  # one cycle's commands: one bundle on Zenoh
                 budget.lap(TRANSPORT)
-                if side.configured:
+                if side.ever_configured:
                     budget.end_cycle()  # a controller cycle ends with its commands sent
 
 
@@ -172,7 +174,7 @@ def _check_idle(served: _Served, transport: Transport, options: HostOptions, idl
     """Nothing arrived for a while: stop if told to, or if the drives are gone or silent."""
     if options.stopped:  # told to stop: that, not what follows from the others stopping too
         raise HostAbortError(options.interrupt_code, options.interrupt_reason())
-    if not served.side.configured:
+    if not served.side.ever_configured:
         return
     if transport.peer_alive("drive") is False:
         raise HostAbortError(

@@ -300,12 +300,16 @@ class _LockstepCycles:
         if self.k == 0:
             self.loop_timing.started = now
         budget.end_cycle()
+        if self.faults is not None:
+            for node in self.faults.reboots_due(drive.time, drive.node_ids):
+                drive.reboot(node)  # a drive_reboot on the timeline: its power goes off now
         frames = drive.cycle_frames(now)
         if self.view is not None:
             frames = self.faults.apply(frames, drive.time, "controller")
-            # Commands to wait for: one per node for each cycle the controller will answer now
-            # (none when the faults took what it needs; many when a stalled one catches up).
-            self.awaited = self.view.answered_cycles(frames) * drive.n
+            # Frames to wait for: one command per node for each cycle the controller will answer
+            # now (none when the faults took what it needs; many when a stalled one catches up),
+            # and a configuration for each rebooted drive's status.
+            self.awaited = self.view.frames_answered(frames)
         self.transport.send_many(frames)  # one bundle on Zenoh
         drive.sync_sent(time.monotonic())
         budget.lap(TRANSPORT)

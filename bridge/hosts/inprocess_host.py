@@ -192,10 +192,14 @@ def _loop(
             else:  # the frames as the faults let them arrive, each direction its own injection
                 commands = []
                 time_s = drive.time
+                for node in faults.reboots_due(time_s, drive.node_ids):
+                    drive.reboot(node)
                 for frame in deliver(drive.cycle_frames(), time_s, "controller"):
                     commands += ctrl_on_frame(frame)
                 for frame in deliver(commands, time_s, "drive"):
-                    drive_on_frame(frame)
+                    # A rebooted drive's TorqueLimitAck goes straight back, as a host sends it.
+                    for reply in drive_on_frame(frame):
+                        ctrl_on_frame(reply)
             drive.finish_cycle()
             budget.end_cycle()
             if options.progress is not None and (k & 0x3FF) == 0:

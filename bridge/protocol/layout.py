@@ -144,7 +144,7 @@ DRIVE_STATUS = MessageSpec(
     8,
     False,
     (
-        FieldSpec("State", 12, 3, False, 1, 0, 2),
+        FieldSpec("State", 12, 3, False, 1, 0, 3),
         FieldSpec("Saturated", 15, 1, False, 1, 0, 1),
         FieldSpec("WatchdogTripped", 16, 1, False, 1, 0, 1),
         FieldSpec("FaultCode", 17, 7, False, 1, 0, 5),

@@ -16,6 +16,7 @@ class DriveState(IntEnum):
     DISABLED = 0  # no torque; waits for enable = 1
     ENABLED = 1  # applies valid torque commands
     FAULT = 2  # safe torque off, latched until a valid command with enable = 0, then enable = 1
+    NOT_CONFIGURED = 3  # after a reboot: no torque, commands refused until a TorqueLimitConfig
 
 
 class FaultCode(IntEnum):

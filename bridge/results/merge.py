@@ -105,6 +105,7 @@ def merge_results(
             "stale": got.get("stale", 0),
             "duplicated": got.get("duplicated", 0),
             "reordered": got.get("reordered", 0),
+            "refused": got.get("refused", 0),
         }
         if name == "command":
             # The drive's own count: cycles whose command was not there when it was needed.
