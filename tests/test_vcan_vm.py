@@ -23,10 +23,16 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 #: The vcan-gated tests and the files that hold them; each must PASS inside the VM.
-GATED_FILES = ("tests/test_transport_virtual.py", "tests/test_bridge_processes.py")
+#: The netem tests (the VM's kernel has sch_netem, this host's has not) run last: one of them
+#: reloads the vcan module with echo=1.
+GATED_FILES = ("tests/test_transport_virtual.py", "tests/test_bridge_processes.py", "tests/test_netem.py")
 GATED_TESTS = (
     "tests/test_transport_virtual.py::test_socketcan_vcan0_back_to_back",
     "tests/test_bridge_processes.py::test_socketcan_vcan0_lockstep_equals_in_process",
+    "tests/test_netem.py::test_netem_on_vcan0_without_echo_drops_nothing_local_receivers_see",
+    "tests/test_netem.py::test_netem_on_an_echoing_vcan0_loses_what_it_drops",
+    "tests/test_netem.py::test_netem_loss_under_udp_multicast_is_counted_exactly_by_the_hosts",
+    "tests/test_netem.py::test_zenoh_lockstep_over_a_delayed_veth_equals_the_in_process_loop",
 )
 #: Wall-time bound for boot + tests + power-off (measured here: ~170 s).
 VM_TIMEOUT_S = 480.0
@@ -73,7 +79,7 @@ def test_vcan_gated_tests_pass_inside_a_vm_with_real_vcan0() -> None:
     command = [
         "sh", "-c", 'echo "interfaces: $(ls /sys/class/net | tr "\\n" " ")"; exec "$@"', "sh",
         sys.executable, "-m", "pytest", "-q", "-rA", "-p", "no:cacheprovider", "--durations=5",
-        "-m", "vcan", *GATED_FILES,
+        "-m", "vcan or netem", *GATED_FILES,
     ]  # fmt: skip
     try:
         run = vcan_vm.run_in_vm(command, timeout_s=VM_TIMEOUT_S, cwd=REPO, image=image)
