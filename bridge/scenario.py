@@ -367,11 +367,6 @@ class Scenario(_Strict):
 
     @model_validator(mode="after")
     def _faults_where_injected(self) -> Scenario:
-        if self.faults.active and self.timing.mode != "lockstep":
-            raise ValueError(
-                "expected timing.mode = 'lockstep' with [faults] (injection in simulated time only so "
-                f"far), found {self.timing.mode!r}"
-            )
         for index, rule in enumerate(self.faults.rule):
             if rule.node is not None and rule.node not in self.drive.node_ids:
                 raise ValueError(f"faults.rule[{index}].node: {rule.node} is not one of drive.node_ids")

@@ -205,9 +205,30 @@ def test_fault_options_on_the_command_line(tmp_path: Path) -> None:
     assert bad.returncode == 2 and "--fault: expected numbers as in command:loss=1" in bad.stderr
 
 
-def test_faults_ask_for_lockstep_for_now() -> None:
-    with pytest.raises(ScenarioError, match="injection in simulated time only so far"):
-        paper(1.0, **{"timing.mode": "realtime"}, faults={"rule": [{"stream": "command", "loss": 1}]})
+def test_realtime_faults_are_counted_exactly_as_in_lockstep(tmp_path: Path) -> None:
+    rules = [{"stream": "command", "loss": 5.0, "duplicate": 2.0, "corrupt": 1.0}]
+    common = {"transport.kind": "zenoh", "timing.mode": "realtime", "outputs.plots": False}
+    scenario = paper(2.0, **common, faults={"seed": 4, "rule": rules})
+    outcome = run_scenario(scenario, tmp_path / "rt", show_progress=False)
+    assert outcome.exit_code == 0, outcome.message
+    injected = outcome.summary["faults"]["command"]["injected"]
+    command = outcome.summary["frames"]["command"]
+    assert injected["loss"] > 100 and injected["duplicate"] > 40 and injected["corrupt"] > 20
+    assert command["corrupted"] == injected["corrupt"]
+    assert command["duplicated"] == injected["duplicate"] - injected["duplicate_of_corrupted"]
+    assert command["lost"] + command["in_flight"] == injected["loss"]
+    assert command["lost"] >= injected["loss"] - 2  # at most the last cycle's still on their way
+
+
+def test_a_realtime_delay_is_wall_time(tmp_path: Path) -> None:
+    common = {"transport.kind": "zenoh", "timing.mode": "realtime", "outputs.plots": False}
+    rules = [{"stream": "command", "delay_ms": 0.6}]
+    outcome = run_scenario(paper(1.0, **common, faults={"rule": rules}), tmp_path / "d", show_progress=False)
+    assert outcome.exit_code == 0, outcome.message
+    injected = outcome.summary["faults"]["command"]["injected"]
+    assert injected["delay"] >= 1990  # every command (but those sent after the drive stopped)
+    # The round trip the drive measures (Sync sent -> command handed over) holds the 0.6 ms.
+    assert outcome.summary["latency_us"]["p50"] >= 600
 
 
 @pytest.mark.parametrize("kind", ["virtual", "zenoh"])

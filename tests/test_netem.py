@@ -70,10 +70,10 @@ needs_netem = pytest.mark.skipif(NETEM_MISSING is not None, reason=f"netem: {NET
 
 
 def qdisc_counts(device: str, namespace: str | None = None) -> dict[str, int]:
-    """``Sent N pkt (dropped M ...`` of the device's root qdisc, as the kernel counts them."""
+    """``Sent N pkt (dropped M ...`` of the device's netem qdisc, as the kernel counts them."""
     prefix = _in(namespace) if namespace else []
     text = _sh(*prefix, "tc", "-s", "qdisc", "show", "dev", device).stdout
-    match = re.search(r"Sent \d+ bytes (\d+) pkt \(dropped (\d+)", text)
+    match = re.search(r"qdisc netem .*?\n\s*Sent \d+ bytes (\d+) pkt \(dropped (\d+)", text)
     assert match is not None, text
     return {"sent": int(match.group(1)), "dropped": int(match.group(2))}
 
@@ -170,7 +170,15 @@ def test_netem_loss_under_udp_multicast_is_counted_exactly_by_the_hosts(tmp_path
     path = tmp_path / "paper-udp.toml"
     path.write_text(text)
     with network_namespace() as ns:
-        _sh(*_in(ns), "tc", "qdisc", "add", "dev", "lo", "root", "netem", "loss", "2%")
+        # netem on UDP only (the frames' datagrams), so the kernel's count is of frames alone: a
+        # prio qdisc whose third band is netem, and u32 filters sending UDP there. Multicast
+        # listener reports and the like take the other bands, untouched.
+        tc = [*_in(ns), "tc"]
+        _sh(*tc, "qdisc", "add", "dev", "lo", "root", "handle", "1:", "prio")
+        _sh(*tc, "qdisc", "add", "dev", "lo", "parent", "1:3", "handle", "30:", "netem", "loss", "2%")
+        for protocol, match, prio in (("ipv6", "ip6", "1"), ("ip", "ip", "2")):
+            _sh(*tc, "filter", "add", "dev", "lo", "parent", "1:", "protocol", protocol, "prio", prio,
+                "u32", "match", match, "protocol", "17", "0xff", "flowid", "1:3")  # fmt: skip
         run = subprocess.run(
             [*_in(ns), *FJR, "run", str(path), "--duration", "0.3", "--out", str(tmp_path / "run"),
              "--no-progress"],

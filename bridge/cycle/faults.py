@@ -197,7 +197,19 @@ class FaultInjector:
         counts = self.injected.setdefault(stream, dict.fromkeys(KINDS, 0))
         counts[kind] += 1
 
-    def apply(self, frames: Iterable[Frame], time_s: float = 0.0, toward: str | None = None) -> list[Frame]:
+    def next_due_s(self, toward: str) -> float | None:
+        """Realtime (``wall_s`` given to :meth:`apply`): when the next delayed frame going ``toward``
+        is due, on the same clock (None: none on its way); the host wakes then to hand it over."""
+        due = [held[0] for held in self._delayed if held[2] == toward]
+        return min(due) / 1e6 if due else None
+
+    def apply(
+        self,
+        frames: Iterable[Frame],
+        time_s: float = 0.0,
+        toward: str | None = None,
+        wall_s: float | None = None,
+    ) -> list[Frame]:
         """The frames as they arrive after the faults: some lost, some corrupted, some twice, some
         later (and the earlier cycles' delayed frames that arrive now, first).
 
@@ -205,6 +217,10 @@ class FaultInjector:
         events). ``toward``: ``"controller"`` or ``"drive"``, which way these frames go (for the
         delayed frames due now; taken from the first frame when not given). Call it every cycle for
         each direction, with no frames too, so that delayed frames arrive when due.
+
+        ``wall_s`` (realtime): delays run on this clock (seconds, :func:`time.monotonic`) instead of
+        simulated time; a delayed frame is handed over by the first call at or after its due time
+        (see :meth:`next_due_s`), stamped with that time as its arrival.
         """
         frames = list(frames)
         if toward is None:
@@ -213,16 +229,21 @@ class FaultInjector:
             toward = "drive" if stream_of_id(frames[0].arbitration_id) == "command" else "controller"
         out: list[Frame] = []
         now_us = round(time_s * 1e6)
+        clock_us = now_us if wall_s is None else round(wall_s * 1e6)  # what delays run on
         down = any(start <= now_us < end for start, end in self._down)
         stalled = toward == "controller" and any(start <= now_us < end for start, end in self._stalls)
         if self._held and not stalled and toward == "controller":
             out += self._held  # the stall is over: the backlog first, in the order it was sent
             self._held = []
         if self._delayed:
-            due = [held for held in self._delayed if held[2] == toward and held[0] <= now_us]
+            due = [held for held in self._delayed if held[2] == toward and held[0] <= clock_us]
             if due:
                 self._delayed = [held for held in self._delayed if held not in due]
                 for _arrival, order, _toward, frame, corrupted in sorted(due, key=lambda held: held[:2]):
+                    if wall_s is not None:  # it arrives now, not when it was sent
+                        frame = trusted_frame(
+                            frame.arbitration_id, frame.data, frame.is_fd, frame.is_extended_id, wall_s
+                        )
                     self._arrive(frame, order, corrupted, stalled, out)
         for frame in frames:
             order = self._sent
@@ -277,7 +298,7 @@ class FaultInjector:
             for copy in copies:
                 if delay_us > 0:
                     self._count(stream, "delay")
-                    self._delayed.append((now_us + delay_us, order, toward, copy, corrupt_bit is not None))
+                    self._delayed.append((clock_us + delay_us, order, toward, copy, corrupt_bit is not None))
                 else:
                     self._arrive(copy, order, corrupt_bit is not None, stalled, out)
         return out

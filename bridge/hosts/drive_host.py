@@ -119,8 +119,6 @@ def run_drive_host(scenario: Scenario, transport: Transport, options: HostOption
                     check_corruption_detectable(scenario.faults.rule, scenario.drive.feedback_layout)
                 except FaultConfigError as exc:
                     raise HostAbortError(EXIT_CONFIG, str(exc)) from None
-                if timing.mode != "lockstep":
-                    raise HostAbortError(EXIT_CONFIG, "faults: injected in lockstep only so far")
             pacer: Pacer | None = None
             try:
                 if timing.mode == "lockstep":
@@ -136,7 +134,9 @@ def run_drive_host(scenario: Scenario, transport: Transport, options: HostOption
                         loop_timing.extra.update(rt_info)
                         # The margin is measured as the loop will wake: FIFO, timer slack and all.
                         pacer = _pacer(transport, timing, loop_timing, policy)
-                        _drive_realtime(drive, pacer, abort_cycles, options, loop_timing, timing.n_steps)
+                        _drive_realtime(
+                            drive, pacer, abort_cycles, options, loop_timing, timing.n_steps, faults
+                        )
             except (PlantStepError, FrameError) as exc:  # the FMU failed, or left the wire's range
                 raise HostAbortError(EXIT_PLANT, str(exc)) from None
             finally:
@@ -440,8 +440,13 @@ def _drive_realtime(
     options: HostOptions,
     loop_timing: LoopTiming,
     n_steps: int,
+    faults: FaultInjector | None = None,
 ) -> None:
-    """Wall-clock paced: cycle k starts at t0 + k·dt (absolute schedule: no drift accumulates)."""
+    """Wall-clock paced: cycle k starts at t0 + k·dt (absolute schedule: no drift accumulates).
+
+    ``faults``: applied at the drive's side both ways as in lockstep, their delays on the wall
+    clock: the loop also wakes when a delayed frame is due, and hands it over (or sends it) then.
+    """
     transport = pacer.transport
     budget = pacer.budget = drive.budget
     monotonic = time.monotonic
@@ -455,6 +460,34 @@ def _drive_realtime(
     # hybrid waiting spins around that moment too, so the command is not seen a wake-up late.
     round_trip_s: float | None = None
     start = t0
+
+    def take(frame: Frame) -> None:
+        replies = drive.on_frame(frame, frame.timestamp or monotonic(), False)
+        if replies:
+            transport.send_many(replies)
+            budget.lap(TRANSPORT)
+
+    def received(frame: Frame) -> list[Frame]:
+        if faults is None:
+            return [frame]
+        return faults.apply([frame], drive.time, "drive", monotonic())
+
+    def release_due() -> None:
+        """The delayed frames due now: commands handed to the drive, the drive's frames sent."""
+        now = monotonic()
+        for frame in faults.apply([], drive.time, "drive", now):  # type: ignore[union-attr]
+            take(frame)
+        outgoing = faults.apply([], drive.time, "controller", now)  # type: ignore[union-attr]
+        if outgoing:
+            transport.send_many(outgoing)
+            budget.lap(TRANSPORT)
+
+    def wake_at(release: float) -> float:
+        if faults is None:
+            return release
+        due = [t for t in (faults.next_due_s("drive"), faults.next_due_s("controller")) if t is not None]
+        return min([release, *due])
+
     for k in range(n_steps):
         if options.stopped:
             raise HostAbortError(options.interrupt_code, options.interrupt_reason(f"at cycle {k}"))
@@ -464,18 +497,22 @@ def _drive_realtime(
             expected = None
             if round_trip_s is not None and k > 0 and not drive.commands_complete:
                 expected = start + round_trip_s
-            frame = pacer.recv_until(release, expected)
+            wake = wake_at(release)
+            frame = pacer.recv_until(wake, expected)
             if frame is None:
+                if wake < release:
+                    release_due()
+                    continue
                 break
-            arrival = frame.timestamp or monotonic()
             was_complete = drive.commands_complete
-            replies = drive.on_frame(frame, arrival, False)
-            if replies:
-                transport.send_many(replies)
-                budget.lap(TRANSPORT)
+            for delivered in received(frame):
+                take(delivered)
+            arrival = frame.timestamp or monotonic()
             if k > 0 and not was_complete and drive.commands_complete and arrival - start < dt:
                 seen = arrival - start
                 round_trip_s = seen if round_trip_s is None else 0.9 * round_trip_s + 0.1 * seen
+        if faults is not None:
+            release_due()  # what is due at the release itself
         start = monotonic()
         budget.end_cycle()
         if k > 0:
@@ -486,7 +523,13 @@ def _drive_realtime(
                     f"no valid command for {drive.cycles_without_command} cycles: controller lost; "
                     f"drives in safe torque off since t={_first_trip(drive)}",
                 )
-        transport.send_many(drive.cycle_frames(start))  # one bundle on Zenoh
+        if faults is not None:
+            for node in faults.reboots_due(drive.time, drive.node_ids):
+                drive.reboot(node)
+        frames = drive.cycle_frames(start)
+        if faults is not None:
+            frames = faults.apply(frames, drive.time, "controller", start)
+        transport.send_many(frames)  # one bundle on Zenoh
         done = monotonic()
         drive.sync_sent(done)
         budget.lap(TRANSPORT)
@@ -501,8 +544,16 @@ def _drive_realtime(
             last_progress = start
     # The last cycle's commands: collect until its period ends, then step it.
     end = t0 + n_steps * dt
-    while (frame := pacer.recv_until(end)) is not None:
-        drive.on_frame(frame, frame.timestamp or monotonic(), False)
+    while True:
+        wake = wake_at(end)
+        frame = pacer.recv_until(wake)
+        if frame is None:
+            if wake < end:
+                release_due()
+                continue
+            break
+        for delivered in received(frame):
+            take(delivered)
     drive.finish_cycle(monotonic(), False)
     if options.progress is not None:
         options.progress(n_steps, n_steps)
