@@ -232,7 +232,9 @@ class SignalSpec(_Strict):
     motor_inertia: list[PositiveFloat] | None = None
 
 
-FaultStream = Literal["command", "feedback", "status", "sync"]
+#: ``config``: the TorqueLimitConfig / Ack frames of the run's cycles (a rebooted drive's
+#: re-configuration); start-up's handshake comes before the faults' timeline begins.
+FaultStream = Literal["command", "feedback", "status", "sync", "config"]
 Percent = Annotated[float, Field(ge=0, le=100)]
 
 

@@ -520,3 +520,25 @@ def test_only_a_reboot_names_a_drive_and_it_must_be_one_of_the_scenarios() -> No
     with pytest.raises(ScenarioError, match=r"faults.event\[0\].node: 7 is not one of drive.node_ids"):
         reboot = {"kind": "drive_reboot", "node": 7, "at_s": 1, "duration_ms": 5}
         paper(1.0, **{"faults": {"event": [reboot]}})
+
+
+@pytest.mark.parametrize("kind", ["inprocess", "zenoh"])
+def test_a_lost_reconfiguration_is_sent_again_at_the_next_status(tmp_path: Path, kind: str) -> None:
+    # The first configuration after the reboot is lost: the drive stays NOT_CONFIGURED, says so in
+    # its next status (20 cycles on), and the second one brings it back.
+    event = {"kind": "drive_reboot", "node": 1, "at_s": 1.0, "duration_ms": 5.0}
+    # Lose every other config frame of node 1, the first one first (in the good state 1-k = 100 %).
+    rule = {"stream": "config", "node": 1, "gemodel": [100, 100, 0, 100]}
+    faults = {"seed": 1, "event": [event], "rule": [rule]}
+    outcome = run_scenario(paper(1.3, **{"transport.kind": kind, "outputs.plots": False, "faults": faults}),
+                           tmp_path / kind, show_progress=False)  # fmt: skip
+    assert outcome.exit_code == 7, outcome.message
+    state = plant_columns(tmp_path / kind / "plant.csv")["drive_state[1]"]
+    assert set(state[1000:1040]) == {3.0} and state[1040] == 1.0
+    controller = json.loads((tmp_path / kind / "controller.json").read_text())
+    assert controller["reconfigurations"] == 2
+    injected = outcome.summary["faults"]["config"]["injected"]
+    # Lost: the configuration of cycle 1020, and the ack of the one of cycle 1040 (so the drive is
+    # configured, while the controller still waits for its ack: it commands it all the same).
+    assert injected["loss"] == 2
+    assert controller["streams"]["config"]["received"] == 2  # start-up's acks only

@@ -75,6 +75,7 @@ def check_corruption_detectable(rules: Iterable[Any], feedback_layout: str) -> N
         "feedback": all(spec.crc for spec in feedback),
         "status": layout.DRIVE_STATUS.crc and layout.DRIVE_COUNTERS.crc,
         "sync": layout.SYNC.crc,
+        "config": layout.TORQUE_LIMIT_CONFIG.crc and layout.TORQUE_LIMIT_ACK.crc,
     }
     for index, rule in enumerate(rules):
         if rule.corrupt and not with_crc[rule.stream]:

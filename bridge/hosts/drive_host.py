@@ -327,6 +327,8 @@ class _LockstepCycles:
             arrived = self.faults.apply(arrived, drive.time, "drive")
         for delivered in arrived:
             replies = drive.on_frame(delivered, frame.timestamp or time.monotonic(), True)
+            if replies and self.faults is not None:
+                replies = self.faults.apply(replies, drive.time, "controller")  # a rebooted drive's ack
             if replies:
                 self.transport.send_many(replies)
                 self.budget.lap(TRANSPORT)
@@ -340,7 +342,9 @@ class _LockstepCycles:
             # Commands delayed from earlier cycles and due now, when no command of this cycle came
             # to bring them (the in-process loop hands them over in the same place).
             for delivered in self.faults.apply([], drive.time, "drive"):
-                drive.on_frame(delivered, time.monotonic(), True)
+                replies = drive.on_frame(delivered, time.monotonic(), True)
+                if replies:
+                    self.transport.send_many(self.faults.apply(replies, drive.time, "controller"))
         drive.finish_cycle(self.cycle_start, True)
         self.k += 1
         loop_timing.cycles = self.k
@@ -463,6 +467,8 @@ def _drive_realtime(
 
     def take(frame: Frame) -> None:
         replies = drive.on_frame(frame, frame.timestamp or monotonic(), False)
+        if replies and faults is not None:
+            replies = faults.apply(replies, drive.time, "controller", monotonic())
         if replies:
             transport.send_many(replies)
             budget.lap(TRANSPORT)

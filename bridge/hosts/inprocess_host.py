@@ -197,9 +197,11 @@ def _loop(
                 for frame in deliver(drive.cycle_frames(), time_s, "controller"):
                     commands += ctrl_on_frame(frame)
                 for frame in deliver(commands, time_s, "drive"):
-                    # A rebooted drive's TorqueLimitAck goes straight back, as a host sends it.
-                    for reply in drive_on_frame(frame):
-                        ctrl_on_frame(reply)
+                    # A rebooted drive's TorqueLimitAck goes back at once, as a host sends it.
+                    replies = drive_on_frame(frame)
+                    if replies:
+                        for reply in deliver(replies, time_s, "controller"):
+                            ctrl_on_frame(reply)
             drive.finish_cycle()
             budget.end_cycle()
             if options.progress is not None and (k & 0x3FF) == 0:
