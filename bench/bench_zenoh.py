@@ -19,17 +19,19 @@ Run: ``.venv/bin/python bench/bench_zenoh.py [--duration 3] [--pings 3000] [--re
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import subprocess
 import sys
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import bench_bridge  # sibling script: the shared run helpers
 
-from bridge.transport import Frame, free_tcp_port, open_transport
+from bridge.transport import Frame, Transport, free_tcp_port, open_transport
 
 ROBOT = "bench"
 PING_ID, PONG_ID = 0x101, 0x181
@@ -78,9 +80,34 @@ def echo_child(port: int, count: int, in_receive_thread: bool = False) -> None:
 def zenoh_ping_in_receive_thread(count: int, warmup: int = 300) -> dict[str, float]:
     """Round trip of one frame over two ZenohTransport sessions in two processes, each side
     answering in zenoh's receiving thread (the ``callback`` wait policy's floor)."""
+    with _echo_peer(count + warmup, in_receive_thread=True) as transport:
+        samples: list[float] = []
+        started = [0.0]
+        done = threading.Event()
+
+        def pong(frames: list[Frame]) -> None:
+            samples.append(time.perf_counter() - started[0])
+            if len(samples) >= count + warmup:
+                done.set()
+                return
+            started[0] = time.perf_counter()
+            transport.send(Frame(PING_ID, PAYLOAD))
+
+        transport.deliver_in_receive_thread(pong)
+        started[0] = time.perf_counter()
+        transport.send(Frame(PING_ID, PAYLOAD))
+        if not done.wait(60.0):
+            raise RuntimeError(f"pongs stopped after {len(samples)}")
+    return percentiles_us(samples[warmup:])
+
+
+@contextlib.contextmanager
+def _echo_peer(pings: int, in_receive_thread: bool = False) -> Iterator[Transport]:
+    """This side's ZenohTransport, with the echo child (a process of its own) connected to it."""
     port = free_tcp_port()
+    extra = ["1"] if in_receive_thread else []
     child = subprocess.Popen(
-        [sys.executable, str(Path(__file__).resolve()), "--echo-child", str(port), str(count + warmup), "1"]
+        [sys.executable, str(Path(__file__).resolve()), "--echo-child", str(port), str(pings), *extra]
     )
     try:
         endpoint = [f"tcp/127.0.0.1:{port}"]
@@ -88,63 +115,35 @@ def zenoh_ping_in_receive_thread(count: int, warmup: int = 300) -> dict[str, flo
             if not transport.wait_for_peer("echo", 10.0):
                 raise RuntimeError("zenoh echo peer did not come up")
             time.sleep(0.2)  # subscriptions propagate after liveliness
-            samples: list[float] = []
-            started = [0.0]
-            done = threading.Event()
-
-            def pong(frames: list[Frame]) -> None:
-                samples.append(time.perf_counter() - started[0])
-                if len(samples) >= count + warmup:
-                    done.set()
-                    return
-                started[0] = time.perf_counter()
-                transport.send(Frame(PING_ID, PAYLOAD))
-
-            transport.deliver_in_receive_thread(pong)
-            started[0] = time.perf_counter()
-            transport.send(Frame(PING_ID, PAYLOAD))
-            if not done.wait(60.0):
-                raise RuntimeError(f"pongs stopped after {len(samples)}")
-        return percentiles_us(samples[warmup:])
+            yield transport
     finally:
         child.wait(timeout=30)
 
 
 def zenoh_ping(count: int, warmup: int = 300) -> dict[str, float]:
     """Round trip of one frame over two ZenohTransport sessions in two processes."""
-    port = free_tcp_port()
-    child = subprocess.Popen(
-        [sys.executable, str(Path(__file__).resolve()), "--echo-child", str(port), str(count + warmup)]
-    )
-    try:
-        endpoint = [f"tcp/127.0.0.1:{port}"]
-        with open_transport("zenoh", ROBOT, role="ping", listen=endpoint, receive_ids=[PONG_ID]) as transport:
-            if not transport.wait_for_peer("echo", 10.0):
-                raise RuntimeError("zenoh echo peer did not come up")
-            time.sleep(0.2)  # subscriptions propagate after liveliness
-            samples, sends, receives = [], [], []
-            cpu = time.thread_time
-            for index in range(count + warmup):
-                started = time.perf_counter()
-                transport.send(Frame(PING_ID, PAYLOAD))
-                sent = time.perf_counter()
-                cpu_before = cpu()
-                reply = transport.recv(timeout=2.0)
-                received_cpu = cpu() - cpu_before  # this thread's CPU in recv (not its wait)
-                elapsed = time.perf_counter() - started
-                if reply is None:
-                    raise RuntimeError(f"no pong for ping {index}")
-                if index >= warmup:
-                    samples.append(elapsed)
-                    sends.append(sent - started)
-                    receives.append(received_cpu)
+    with _echo_peer(count + warmup) as transport:
+        samples, sends, receives = [], [], []
+        cpu = time.thread_time
+        for index in range(count + warmup):
+            started = time.perf_counter()
+            transport.send(Frame(PING_ID, PAYLOAD))
+            sent = time.perf_counter()
+            cpu_before = cpu()
+            reply = transport.recv(timeout=2.0)
+            received_cpu = cpu() - cpu_before  # this thread's CPU in recv (not its wait)
+            elapsed = time.perf_counter() - started
+            if reply is None:
+                raise RuntimeError(f"no pong for ping {index}")
+            if index >= warmup:
+                samples.append(elapsed)
+                sends.append(sent - started)
+                receives.append(received_cpu)
         figures = percentiles_us(samples)
         # The library's own cost on this side of one round trip: what no bridge code can go below.
         figures["send_p50"] = percentiles_us(sends)["p50"]
         figures["recv_cpu_p50"] = percentiles_us(receives)["p50"]
-        return figures
-    finally:
-        child.wait(timeout=30)
+    return figures
 
 
 def main() -> None:

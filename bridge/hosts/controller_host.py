@@ -16,7 +16,13 @@ from bridge.cycle.assembly import make_controller_side
 from bridge.cycle.controller_side import ControllerSide
 from bridge.cycle.stats import TRANSPORT, WAIT
 from bridge.hosts.options import HostOptions
-from bridge.hosts.pacing import Pacer, realtime_section, resolved_policy, spin_margin_s
+from bridge.hosts.pacing import (
+    Pacer,
+    raise_what_the_handler_raised,
+    realtime_section,
+    resolved_policy,
+    spin_margin_s,
+)
 from bridge.hosts.report import (
     EXIT_CONFIG,
     EXIT_CONTROLLER,
@@ -220,7 +226,4 @@ def _serve_in_receive_thread(
                     raise HostAbortError(options.interrupt_code, options.interrupt_reason())
     finally:
         transport.deliver_in_receive_thread(None)
-    if transport.handler_error is not None:
-        raise transport.handler_error
-    if raised:
-        raise raised[0]
+    raise_what_the_handler_raised(transport, raised)

@@ -26,7 +26,13 @@ from bridge.cycle.faults import (
 from bridge.cycle.plant import PlantError, PlantStepError
 from bridge.cycle.stats import TRANSPORT, WAIT
 from bridge.hosts.options import HostOptions, open_bus_log
-from bridge.hosts.pacing import Pacer, realtime_section, resolved_policy, spin_margin_s
+from bridge.hosts.pacing import (
+    Pacer,
+    raise_what_the_handler_raised,
+    realtime_section,
+    resolved_policy,
+    spin_margin_s,
+)
 from bridge.hosts.report import (
     EXIT_CONFIG,
     EXIT_DRIVE_FAULT,
@@ -430,10 +436,7 @@ def _run_in_receive_thread(cycles: _LockstepCycles, transport: Transport, option
                         raised.append(exc)
     finally:
         transport.deliver_in_receive_thread(None)
-    if transport.handler_error is not None:
-        raise transport.handler_error
-    if raised:
-        raise raised[0]
+    raise_what_the_handler_raised(transport, raised)
     return True
 
 

@@ -182,6 +182,15 @@ class Pacer:
         return None
 
 
+def raise_what_the_handler_raised(transport: Transport, raised: list[BaseException]) -> None:
+    """After a host's cycle ran in the transport's receiving thread: raise, in the host's thread,
+    what escaped its handler (kept by the transport) or what the handler caught and kept."""
+    if transport.handler_error is not None:
+        raise transport.handler_error
+    if raised:
+        raise raised[0]
+
+
 def _io_threads_fifo(priority: int) -> list[int]:
     """SCHED_FIFO ``priority`` for the process's other threads (zenoh's, python-can's); their ids."""
     me = threading.get_native_id()
