@@ -73,6 +73,12 @@ CHECKS: tuple[Check, ...] = (
     ),
     Check("watchdog_trips_max", MAX, "watchdog_trips", lambda summary: summary.get("watchdog_trips")),
     Check("watchdog_trips_min", MIN, "watchdog_trips", lambda summary: summary.get("watchdog_trips")),
+    Check(
+        "watchdog_trip_after_event_ms_max",
+        MAX,
+        "watchdog_trip_after_event_ms",
+        lambda summary: summary.get("watchdog_trip_after_event_ms"),
+    ),
     Check("real_time_factor_min", MIN, "real_time_factor", lambda summary: summary.get("real_time_factor")),
     Check(
         "exit_code",

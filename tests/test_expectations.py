@@ -24,6 +24,7 @@ SUMMARY = {
     "real_time_factor": 3.2,
     "commands_missing_longest_cycles": 5,
     "run_exit_code": 7,
+    "watchdog_trip_after_event_ms": 20.0,
 }
 
 
@@ -43,6 +44,8 @@ SUMMARY = {
         ("latency_p99_us_max", 400, False),
         ("watchdog_trips_max", 0, False),
         ("watchdog_trips_min", 1, True),
+        ("watchdog_trip_after_event_ms_max", 20, True),  # "must trip within 20 ms of the stall"
+        ("watchdog_trip_after_event_ms_max", 19, False),
         ("real_time_factor_min", 4, False),
         ("consecutive_commands_missing_max", 5, True),
         ("exit_code", 7, True),

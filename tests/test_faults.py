@@ -544,3 +544,15 @@ def test_a_lost_reconfiguration_is_sent_again_at_the_next_status(tmp_path: Path,
     # configured, while the controller still waits for its ack: it commands it all the same).
     assert injected["loss"] == 2
     assert controller["streams"]["config"]["received"] == 2  # start-up's acks only
+
+
+def test_must_trip_within_x_ms_of_a_stall_is_an_expectation(tmp_path: Path) -> None:
+    stall = {"kind": "controller_stall", "at_s": 1.0, "duration_ms": 50.0}
+    common = {"transport.kind": "inprocess", "outputs.plots": False, "faults": {"seed": 1, "event": [stall]}}
+    expect = {"watchdog_trip_after_event_ms_max": 20.0, "exit_code": 7}
+    outcome = run_scenario(paper(1.3, **common, expect=expect), tmp_path / "ok", show_progress=False)
+    assert outcome.exit_code == 0, outcome.message  # tripped as expected: the verdict passes
+    assert outcome.summary["watchdog_trip_after_event_ms"] == pytest.approx(19.0, abs=1e-6)
+    strict = {"watchdog_trip_after_event_ms_max": 18.0, "exit_code": 7}
+    failed = run_scenario(paper(1.3, **common, expect=strict), tmp_path / "strict", show_progress=False)
+    assert failed.exit_code == 9

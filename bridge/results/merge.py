@@ -74,6 +74,16 @@ def command_accounting(
     return max(0, sent - received - in_flight), in_flight
 
 
+def trip_after_first_event_ms(scenario: Scenario, trip_times_s: list[float]) -> float | None:
+    """How long after the first fault event on the timeline (its start) a watchdog first tripped,
+    in ms of simulated time; None without an event, or without a trip at or after it."""
+    starts = sorted(event.at_s for event in scenario.faults.event)
+    if not starts:
+        return None
+    after = sorted(t for t in trip_times_s if t >= starts[0] - 1e-9)
+    return (after[0] - starts[0]) * 1000.0 if after else None
+
+
 def merge_results(
     scenario: Scenario, out_dir: Path, processes: dict[str, Any], wall_s: float
 ) -> dict[str, Any]:
@@ -159,9 +169,9 @@ def merge_results(
         "bus_load_percent": None,
         "bus_load": None,
         "drive_problems": drive.get("drive_problems", []),
-        # The longest run of consecutive cycles for which no command of some joint arrived.
         # What was injected on purpose ([faults]), per stream and kind, beside frames.* (what was detected).
         "faults": drive.get("faults"),
+        # The longest run of consecutive cycles for which no command of some joint arrived.
         "commands_missing_longest_cycles": max(
             (b - a + 1 for ranges in (drive.get("missing_command_cycles") or {}).values() for a, b in ranges),
             default=0,
@@ -169,6 +179,9 @@ def merge_results(
         "drive_health": drive.get("drive_health", {}),
         "watchdog_trips": drive.get("watchdog_trips", 0),
         "watchdog_trip_times_s": drive.get("watchdog_trip_times_s", []),
+        "watchdog_trip_after_event_ms": trip_after_first_event_ms(
+            scenario, drive.get("watchdog_trip_times_s", [])
+        ),
         "commands_rejected": drive.get("commands_rejected", 0),
         "stale_feedback_cycles": ctrl.get("stale_feedback_cycles", 0),
         "clipped_commands": ctrl.get("clipped_commands", 0),
