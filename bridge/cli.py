@@ -106,7 +106,7 @@ def _register_run(subparsers: argparse._SubParsersAction) -> None:
         metavar="STREAM[@NODE]:KIND=VALUE[,KIND=VALUE]",
         help="add a [[faults.rule]], e.g. --fault command:loss=1 or --fault 'feedback@2:gemodel=1/20/50/0' "
         "(kinds loss, corrupt, duplicate, reorder in percent, gemodel p/r/1-h/1-k, delay_ms, jitter_ms, "
-        "distribution=uniform|normal; repeatable; docs/faults.md)",
+        "distribution=uniform|normal, direction=to_drive|to_controller; repeatable; docs/faults.md)",
     )
     run.add_argument("--fault-seed", type=int, metavar="N", help="the faults' seed (overrides [faults].seed)")
     run.add_argument(
@@ -188,7 +188,7 @@ def _fault_rule(text: str) -> dict:
             kind = kind.strip()
             if kind == "gemodel":
                 rule[kind] = [float(v) for v in value.split("/")]
-            elif kind == "distribution":
+            elif kind in ("distribution", "direction"):
                 rule[kind] = value.strip()
             else:
                 rule[kind] = float(value)

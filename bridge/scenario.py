@@ -243,6 +243,10 @@ class FaultRule(_Strict):
 
     stream: FaultStream
     node: int | None = None
+    direction: Literal["to_drive", "to_controller"] | None = Field(
+        None,
+        description="only the frames going this way (default both: each stream but config goes one way)",
+    )
     loss: Percent = 0.0
     gemodel: list[Percent] | None = Field(
         None, description="Gilbert-Elliott burst loss [p, r, 1-h, 1-k] in percent, netem's order"

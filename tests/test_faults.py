@@ -556,3 +556,16 @@ def test_must_trip_within_x_ms_of_a_stall_is_an_expectation(tmp_path: Path) -> N
     strict = {"watchdog_trip_after_event_ms_max": 18.0, "exit_code": 7}
     failed = run_scenario(paper(1.3, **common, expect=strict), tmp_path / "strict", show_progress=False)
     assert failed.exit_code == 9
+
+
+def test_a_rule_can_take_one_direction_of_the_config_stream(tmp_path: Path) -> None:
+    event = {"kind": "drive_reboot", "node": 1, "at_s": 1.0, "duration_ms": 5.0}
+    acks_lost = {"stream": "config", "direction": "to_controller", "loss": 100.0}
+    faults = {"seed": 1, "event": [event], "rule": [acks_lost]}
+    scenario = paper(1.1, **{"transport.kind": "inprocess", "outputs.plots": False, "faults": faults})
+    outcome = run_scenario(scenario, tmp_path / "acks", show_progress=False)
+    state = plant_columns(tmp_path / "acks" / "plant.csv")["drive_state[1]"]
+    assert state[1020] == 1.0  # the configuration itself got through: the drive is back at once
+    controller = json.loads((tmp_path / "acks" / "controller.json").read_text())
+    assert controller["streams"]["config"]["received"] == 2  # only start-up's acks: this one was lost
+    assert outcome.summary["faults"]["config"]["injected"]["loss"] == 1

@@ -90,6 +90,8 @@ class _Rule:
     def __init__(self, spec: Any, seed: int, index: int) -> None:
         self.stream = spec.stream
         self.node = spec.node
+        direction = getattr(spec, "direction", None)  # "to_drive" | "to_controller" | None: both
+        self.toward = None if direction is None else direction.removeprefix("to_")
         self.loss = spec.loss / 100.0
         self.corrupt = spec.corrupt / 100.0
         self.duplicate = spec.duplicate / 100.0
@@ -106,8 +108,12 @@ class _Rule:
             for kind in ("loss", "corrupt", "duplicate", "gemodel", "delay", "reorder")
         }
 
-    def matches(self, stream: str, node: int) -> bool:
-        return stream == self.stream and (self.node is None or node == self.node)
+    def matches(self, stream: str, node: int, toward: str) -> bool:
+        return (
+            stream == self.stream
+            and (self.node is None or node == self.node)
+            and (self.toward is None or toward == self.toward)
+        )
 
     def lose(self) -> bool:
         lost = self.rng["loss"].random() < self.loss if self.loss else False
@@ -264,7 +270,7 @@ class FaultInjector:
             duplicated = False
             delay_us = 0
             for rule in self._rules:
-                if not rule.matches(stream, node):
+                if not rule.matches(stream, node, toward):
                     continue
                 if rule.lose():
                     lost = True
