@@ -37,6 +37,7 @@ from bridge.hosts.options import HostOptions
 from bridge.hosts.wiring import ROLE_CONTROLLER, ROLE_DRIVE, DriveKeyMap, open_for_role, receive_ids
 from bridge.protocol import layout
 from bridge.results.records import read_csv
+from bridge.run import run_scenario
 from bridge.scenario import SCENARIO_DIR, Scenario, load_scenario
 from bridge.transport import Frame, Transport, free_tcp_port, open_transport
 
@@ -304,11 +305,26 @@ def _read_ready(process: subprocess.Popen[str], timeout: float) -> dict:
     return json.loads(lines[0])
 
 
-def test_controller_over_zenoh_gateway_virtual_bus_drive_threads_equals_in_process(tmp_path: Path) -> None:
+#: Seeded faults at the drive's side of the CAN bus: the gateway path equals the in-process loop too.
+GATEWAY_FAULTS = {
+    "seed": 3,
+    "rule": [
+        {"stream": "command", "loss": 2.0, "duplicate": 1.0},
+        {"stream": "feedback", "delay_ms": 1.0, "reorder": 90.0},
+    ],
+}
+
+
+@pytest.mark.parametrize("faults", [None, GATEWAY_FAULTS], ids=["clean", "faults"])
+def test_controller_over_zenoh_gateway_virtual_bus_drive_threads_equals_in_process(
+    tmp_path: Path, faults: dict | None
+) -> None:
     """Drive host and gateway as threads sharing a ``virtual`` bus; the controller a separate process."""
     port = free_tcp_port()
     channel = f"gw-e2e-{uuid.uuid4().hex[:8]}"
     scenario = _paper(1.0, **{"transport.zenoh.listen": [_endpoint(port)]})
+    if faults is not None:
+        scenario = scenario.with_overrides(faults=faults)
     drive_scenario = scenario.with_overrides(**{"transport.kind": "virtual", "transport.channel": channel})
     scenario_file = tmp_path / "scenario.json"
     scenario_file.write_text(scenario.model_dump_json())
@@ -364,8 +380,22 @@ def test_controller_over_zenoh_gateway_virtual_bus_drive_threads_equals_in_proce
     assert report[CAN_TO_ZENOH]["forwarded"] == ctrl["transport_counters"]["received"]
     for direction in (ZENOH_TO_CAN, CAN_TO_ZENOH):
         assert report[direction]["dropped"] == 0 and report[direction]["errors"] == 0
-    assert drive["streams"]["command"]["lost"] == 0
-    _assert_plant_equals_in_process(tmp_path, scenario)
+    if faults is None:
+        assert drive["streams"]["command"]["lost"] == 0
+        _assert_plant_equals_in_process(tmp_path, scenario)
+        return
+    # The faults' own run in one process: the same plant, the same accounting.
+    in_process = scenario.with_overrides(**{"transport.kind": "inprocess", "outputs.plots": False})
+    reference = run_scenario(in_process, tmp_path / "ip", show_progress=False)
+    assert reference.exit_code == 0, reference.message
+    header, data = read_csv(tmp_path / "plant.csv")
+    ref_header, ref_data = read_csv(tmp_path / "ip" / "plant.csv")
+    for name in STATE_COLUMNS:
+        np.testing.assert_array_equal(data[:, header.index(name)], ref_data[:, ref_header.index(name)], name)
+    ref_drive = json.loads((tmp_path / "ip" / "drive.json").read_text())
+    assert drive["faults"] == ref_drive["faults"]
+    assert drive["streams"]["command"] == ref_drive["streams"]["command"]
+    assert drive["faults"]["command"]["injected"]["loss"] > 0
 
 
 @pytest.mark.netns
