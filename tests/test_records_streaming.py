@@ -99,3 +99,53 @@ def test_rows_appended_after_a_read_go_on_after_the_last_row() -> None:
     assert record.column("x").tolist() == [0.5 * k for k in range(12)]
     with pytest.raises(ValueError, match="a row of 2 numbers was expected"):
         record.append([1.0, 2.0, 3.0])
+
+
+
+def test_the_candump_log_is_whole_lines_wherever_a_kill_9_cuts_a_write(tmp_path: Path) -> None:
+    # Linux stops a write killed by SIGKILL between pages (seen in CI: a torn last line that
+    # python-can's LogReader refuses). The spool never writes across a page boundary and keeps
+    # lines off them, so the file cut at any page boundary must read back as whole frames.
+    from bridge.results import spool
+
+    log_path = tmp_path / "bus.log"
+    bus_log = spool._BusLog(str(log_path), None, "fjr0")
+    count = 6000
+    frames = b"".join(
+        spool.FRAME_RECORD.pack(1e-3 * k, k % 2048, k % 2, k % 9, k.to_bytes(8, "little"))
+        for k in range(count)
+    )
+    size = spool.FRAME_RECORD.size
+    for block in range(3):
+        bus_log.frames(frames[block * 2000 * size : (block + 1) * 2000 * size])
+        bus_log.write(final=block == 2)
+    bus_log.close()
+    whole = log_path.read_bytes()
+    assert len(whole) > 20 * 4096
+    expected = [(k % 2048, k.to_bytes(8, "little")[: k % 9]) for k in range(count)]
+    read = [(m.arbitration_id, bytes(m.data)) for m in can.LogReader(str(log_path))]
+    assert read == expected
+    cut_path = tmp_path / "cut.log"
+    for cut in range(4096, len(whole), 4096):
+        cut_path.write_bytes(whole[:cut])
+        prefix = [(m.arbitration_id, bytes(m.data)) for m in can.LogReader(str(cut_path))]
+        assert prefix == expected[: len(prefix)] and len(prefix) >= cut // 64, f"cut at {cut}"
+
+
+def test_a_csv_cut_anywhere_reads_back_as_its_whole_rows(tmp_path: Path) -> None:
+    # A row cut inside its last number still parses ("0.12" of "0.125"); only the line end tells.
+    path = tmp_path / "r.csv"
+    rows = [[k, 0.125 * k, -1e-3 * k] for k in range(40)]
+    recorder = ColumnRecorder(["k", "a", "b"], capacity=8)
+    for row in rows:
+        recorder.append(row)
+    recorder.write_csv(path)
+    whole = path.read_bytes()
+    cut_path = tmp_path / "cut.csv"
+    header_end = whole.index(b"\n") + 1
+    for cut in range(header_end, len(whole) + 1):
+        cut_path.write_bytes(whole[:cut])
+        _header, data = read_csv(cut_path)
+        whole_rows = whole[header_end:cut].count(b"\n")
+        expected = np.asarray(rows[:whole_rows]).reshape(-1, 3)
+        np.testing.assert_array_equal(data, expected, err_msg=f"cut at {cut}")

@@ -210,7 +210,9 @@ def read_csv(path: Path) -> tuple[list[str], np.ndarray]:
     any other malformed line is an error naming the file and the line.
     """
     with path.open(newline="") as handle:
-        lines = list(csv.reader(handle))
+        text = handle.read()
+    # A line without its line end was cut in its write, even if its numbers parse ("0.12" of "0.125").
+    lines = list(csv.reader(text.splitlines() if text.endswith("\n") else text.splitlines()[:-1]))
     if not lines:
         raise ValueError(f"{path}: empty record (no header)")
     header, body = lines[0], lines[1:]

@@ -17,6 +17,7 @@ from __future__ import annotations
 import contextlib
 import fcntl
 import heapq
+import io
 import itertools
 import os
 import pickle
@@ -200,7 +201,10 @@ class _BusLog:
         import can
 
         self._can = can
-        self.writers = [can.CanutilsLogWriter(log_path)]
+        # python-can's candump writer formats into memory; _WholeLineFile puts the lines on disk.
+        self._log_text = io.StringIO()
+        self._log_file = _WholeLineFile(log_path)
+        self.writers = [can.CanutilsLogWriter(self._log_text)]
         if blf_path:
             self.writers.append(can.BLFWriter(blf_path))
         self.channel = channel
@@ -225,13 +229,61 @@ class _BusLog:
             )  # fmt: skip
             for writer in self.writers:
                 writer.on_message_received(record)
-        for writer in self.writers:
+        self._log_file.append(self._log_text.getvalue().encode())
+        self._log_text.seek(0)
+        self._log_text.truncate()
+        for writer in self.writers[1:]:
             writer.file.flush()
 
     def close(self) -> None:
         self.write(final=True)
+        self._log_file.close()
         for writer in self.writers:
             writer.stop()
+
+
+class _WholeLineFile:
+    """A text file that a kill -9 at any moment leaves as whole lines.
+
+    Linux copies a write into the page cache page by page and, when a fatal signal is pending,
+    stops between pages with a short write; a spool killed (with its host) inside a write left a
+    torn last line, which python-can's LogReader refuses (seen in CI). So no write here crosses a
+    page boundary, and a line that would straddle one is moved past it: the gap is filled with
+    spaces and a newline, a blank line that python-can's LogReader and can-utils' canplayer skip.
+    """
+
+    PAGE = 4096
+
+    def __init__(self, path: str) -> None:
+        self.fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        self.size = 0
+
+    def append(self, text: bytes) -> None:
+        page = self.PAGE
+        chunk = bytearray()
+        start = 0
+        while start < len(text):
+            end = text.index(b"\n", start) + 1
+            line = text[start:end]
+            room = page - (self.size + len(chunk)) % page
+            if len(line) > room and len(line) <= page:  # it would straddle: pad to the boundary
+                chunk += b" " * (room - 1) + b"\n"
+            chunk += line
+            start = end
+        self.size = _write_in_pages(self.fd, self.size, bytes(chunk), page)
+
+    def close(self) -> None:
+        os.close(self.fd)
+
+
+def _write_in_pages(fd: int, size: int, data: bytes, page: int) -> int:
+    """Write ``data`` at the end of a file of ``size`` bytes, no write crossing a page boundary."""
+    view = memoryview(data)
+    while view:
+        written = os.write(fd, view[: page - size % page])
+        size += written
+        view = view[written:]
+    return size
 
 
 def _write_all(fd: int, data: bytes) -> None:
