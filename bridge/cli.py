@@ -33,7 +33,22 @@ def build_parser() -> argparse.ArgumentParser:
     _register_hosts(subparsers)
     _register_compare(subparsers)
     _register_gateway(subparsers)
+    profiles = subparsers.add_parser(
+        "profiles",
+        help="list the drive protocols (profiles) and the file that defines each",
+        description="List the drive protocols this installation speaks, with each one's source-of-truth "
+        "file (DBC) inside the installed package and how far it goes (docs/profiles.md).",
+    )
+    profiles.set_defaults(handler=_cmd_profiles)
     return parser
+
+
+def _cmd_profiles(args: argparse.Namespace) -> int:
+    from bridge.protocol.profiles import profile_table
+
+    for name, protocol, source, status in profile_table():
+        print(f"{name}\t{protocol}\n\tsource: {source}\n\tstatus: {status}")
+    return 0
 
 
 def _register_fmu_check(commands: argparse._SubParsersAction) -> None:

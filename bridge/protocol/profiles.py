@@ -1,0 +1,43 @@
+"""The drive protocols (profiles) this installation speaks, each with its source-of-truth file.
+
+``fjr`` is the project's own protocol (``fjr_drive.dbc``); ``odrive`` is ODrive CANSimple as the DBC
+that ODrive publishes defines it (shipped in the ``odrive-can`` package). ``status`` says honestly how
+far each one goes (docs/profiles.md).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+from bridge.protocol import dbc, odrive
+
+
+@dataclass(frozen=True)
+class Profile:
+    name: str
+    protocol: str
+    source: Callable[[], Path]  # the file the profile's frames are defined by
+    status: str
+
+
+PROFILES: tuple[Profile, ...] = (
+    Profile(
+        "fjr",
+        "fjr-hil drive protocol (CAN / CAN FD, CRC-8 + alive counter)",
+        dbc.dbc_path,
+        "runs end to end over every transport",
+    ),
+    Profile(
+        "odrive",
+        "ODrive CANSimple, firmware 0.6 (torque control)",
+        odrive.dbc_path,
+        "codec and emulated axis, driven by odrive-can's ODriveCAN in tests; not yet selectable in scenarios",
+    ),
+)
+
+
+def profile_table() -> list[tuple[str, str, str, str]]:
+    """(name, protocol, source file, status) per profile, for ``fjr profiles``."""
+    return [(p.name, p.protocol, str(p.source()), p.status) for p in PROFILES]

@@ -1,0 +1,207 @@
+"""Proof against a client nobody here wrote: odrive-can's ``ODriveCAN`` (asyncio, python-can) brings
+the emulated ODrive axes to closed loop, sets torque and reads the estimates, over a python-can
+``virtual`` bus, with the real plant FMU behind the axes.
+
+The 1 kHz loop below (wall clock: ODriveCAN's own timeouts are wall-clock) is this test's harness: it
+steps the paper plant with each axis's torque and feeds the motor encoder estimates back, as the drive
+host will once the profile is wired into runs.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+import signal
+import struct
+import sys
+import threading
+import time
+import uuid
+
+import can
+import pytest
+
+odrive_can = pytest.importorskip("odrive_can")
+
+from netns_util import NetnsUnavailableError, netns_popen, network_namespace  # noqa: E402
+
+from bridge.cycle.assembly import make_plant, plant_setup  # noqa: E402
+from bridge.cycle.odrive_axis import OdriveAxis  # noqa: E402
+from bridge.protocol.odrive import OdriveCodec  # noqa: E402
+from bridge.scenario import load_scenario, scenario_path  # noqa: E402
+
+DT = 0.001
+#: 0.2 N·m as the wire carries it (CANSimple's torque is a float32).
+TORQUE_0 = struct.unpack("<f", struct.pack("<f", 0.2))[0]
+
+
+class EmulatedOdrives:
+    """The axes of node ids 0 and 1 in front of the paper plant's two joints, on a bus of their own."""
+
+    def __init__(self, channel: str, watchdog_timeout_s: float, interface: str = "virtual") -> None:
+        scenario = load_scenario(scenario_path("paper"))
+        self.setup = plant_setup(scenario)
+        self.plant = make_plant(scenario, self.setup)
+        self.ratios = list(self.setup.gear_ratio)
+        codec = OdriveCodec()
+        self.axes = [
+            OdriveAxis(node, codec, torque_limit_nm=0.8, watchdog_timeout_s=watchdog_timeout_s)
+            for node in (0, 1)
+        ]
+        self.bus = can.Bus(interface=interface, channel=channel)
+        self.stop = threading.Event()
+        self.torques: list[list[float]] = []
+        self.thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        start = time.monotonic()
+        k = 0
+        while not self.stop.is_set():
+            now_s = k * DT
+            while (message := self.bus.recv(0)) is not None:
+                node = message.arbitration_id >> 5
+                if node < len(self.axes):
+                    for reply in self.axes[node].on_frame(
+                        message.arbitration_id, bytes(message.data), message.is_remote_frame, now_s
+                    ):
+                        self._send(reply)
+            # The FMU's torque input is link-referred (u = r · motor torque); ODrive speaks motor N·m.
+            motor = [axis.torque_for_step(now_s) for axis in self.axes]
+            self.torques.append(motor)
+            self.plant.step(DT, [r * t for r, t in zip(self.ratios, motor, strict=True)])
+            values = self.plant.output_values()
+            for i, axis in enumerate(self.axes):
+                # The motor encoder, in motor turns: the plant's motor angle is link-referred.
+                axis.measured(
+                    values[4 + i] * self.ratios[i] / (2 * math.pi),
+                    values[6 + i] * self.ratios[i] / (2 * math.pi),
+                )
+                for frame in axis.cyclic_frames(now_s + DT):
+                    self._send(frame)
+            k += 1
+            time.sleep(max(0.0, start + k * DT - time.monotonic()))
+
+    def _send(self, frame: tuple[int, bytes]) -> None:
+        self.bus.send(can.Message(arbitration_id=frame[0], data=frame[1], is_extended_id=False))
+
+    def __enter__(self) -> EmulatedOdrives:
+        self.thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop.set()
+        self.thread.join(5)
+        self.bus.shutdown()
+        self.plant.close()
+
+
+def drive_with_odrive_can(interface: str, channel: str) -> dict:
+    """What ODriveCAN does with two axes (start, closed loop, torque, Get_Torques, silence)."""
+    estimates: dict[int, list[dict]] = {0: [], 1: []}
+
+    async def client() -> dict:
+        clients = [
+            odrive_can.ODriveCAN(axis, can.Bus(interface=interface, channel=channel)) for axis in (0, 1)
+        ]
+        setpoints = [0.0, 0.0]
+        feeding = True
+
+        async def feed() -> None:
+            # A torque stream every 10 ms keeps the 50 ms watchdog fed, as a real client's loop does
+            # (ODriveCAN's set_axis_state waits for a Heartbeat and sends nothing meanwhile).
+            while feeding:
+                for odrv, torque in zip(clients, setpoints, strict=True):
+                    odrv.set_input_torque(torque)
+                await asyncio.sleep(0.01)
+
+        for odrv in clients:
+            odrv.feedback_callback = lambda msg, o: estimates[o.axis_id].append(msg.data)
+            await odrv.start()  # waits for the first Heartbeat
+            odrv.check_alive()
+            odrv.check_errors()
+        feeder = asyncio.create_task(feed())
+        for odrv in clients:
+            odrv.set_controller_mode("TORQUE_CONTROL", "PASSTHROUGH")
+            odrv.set_limits(velocity_limit=40.0, current_limit=20.0)
+            await odrv.set_axis_state("CLOSED_LOOP_CONTROL")  # waits for the Heartbeat to say so
+        positions_before = [estimates[a][-1]["Pos_Estimate"] for a in (0, 1)]
+        setpoints[:] = [0.2, -0.5]  # 0.3 s of +0.2 N·m on axis 0 and -0.5 on axis 1
+        await asyncio.sleep(0.3)
+        torques = await clients[1]._request("Get_Torques")  # odrive-can has no public getter for it
+        result = {"positions_before": positions_before, "torques_1": torques}
+        feeding = False
+        await feeder
+        # Silence: the watchdog (50 ms) must drop both axes to IDLE with its error.
+        await asyncio.sleep(0.3)
+        result["state"] = [str(odrv.axis_state) for odrv in clients]  # (cantools' named values)
+        result["errors"] = [str(odrv._last_heartbeat.data["Axis_Error"]) for odrv in clients]
+        for odrv in clients:
+            odrv.stop()
+        return result
+
+    result = asyncio.run(asyncio.wait_for(client(), 30))
+    result["after"] = [estimates[a][-1]["Pos_Estimate"] for a in (0, 1)]
+    return result
+
+
+def test_odrive_can_client_runs_the_emulated_axes_in_closed_loop_torque_control() -> None:
+    channel = f"odrive-{uuid.uuid4().hex[:8]}"
+    with EmulatedOdrives(channel, watchdog_timeout_s=0.05) as drives:
+        result = drive_with_odrive_can("virtual", channel)
+    check_client_result(result, drives.torques, [axis.watchdog_trips for axis in drives.axes])
+
+
+def check_client_result(result: dict, torques: list[list[float]], watchdog_trips: list[int]) -> None:
+    assert result["torques_1"] == {"Torque_Target": -0.5, "Torque_Estimate": -0.5}
+    applied = [t for t in torques if t != [0.0, 0.0]]
+    assert applied and {tuple(t) for t in applied} <= {(TORQUE_0, -0.5), (TORQUE_0, 0.0), (0.0, -0.5)}
+    assert sum(t == [TORQUE_0, -0.5] for t in torques) > 200  # most of the 0.3 s at 1 kHz
+    after = result["after"]
+    # The plant answered: each motor turned the way its torque pushed.
+    assert after[0] > result["positions_before"][0] and after[1] < result["positions_before"][1]
+    assert result["state"] == ["IDLE", "IDLE"]
+    assert result["errors"] == ["WATCHDOG_TIMER_EXPIRED", "WATCHDOG_TIMER_EXPIRED"]
+    assert watchdog_trips == [1, 1]
+
+
+def test_odrive_can_client_over_udp_multicast_between_two_processes_in_a_netns() -> None:
+    # Each side in a process of its own inside a namespace made here (python-can's udp_multicast
+    # loops frames back: the axes ignore their own, ODriveCAN filters by command).
+    try:
+        namespace = network_namespace()
+        name = namespace.__enter__()
+    except NetnsUnavailableError as exc:
+        pytest.skip(str(exc))
+    try:
+        group = "239.74.163.9"
+        drives = netns_popen(name, [__file__, "drives", group])
+        try:
+            assert drives.stdout is not None and drives.stdout.readline().strip() == "ready"
+            client = netns_popen(name, [__file__, "client", group])
+            out, err = client.communicate(timeout=60)
+            assert client.returncode == 0, err
+        finally:
+            drives.terminate()
+            drives_out, _drives_err = drives.communicate(timeout=20)
+        result = json.loads(out.strip().splitlines()[-1])
+        torques, trips = json.loads(drives_out.strip().splitlines()[-1])
+        check_client_result(result, torques, trips)
+    finally:
+        namespace.__exit__(None, None, None)
+
+
+def _child(role: str, group: str) -> None:
+    if role == "drives":
+        stop = threading.Event()
+        signal.signal(signal.SIGTERM, lambda *_: stop.set())
+        with EmulatedOdrives(group, watchdog_timeout_s=0.05, interface="udp_multicast") as drives:
+            print("ready", flush=True)
+            stop.wait(60)
+        print(json.dumps([drives.torques, [axis.watchdog_trips for axis in drives.axes]]), flush=True)
+    else:
+        print(json.dumps(drive_with_odrive_can("udp_multicast", group)), flush=True)
+
+
+if __name__ == "__main__":
+    _child(sys.argv[1], sys.argv[2])
