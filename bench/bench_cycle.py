@@ -206,6 +206,9 @@ def main() -> None:
     if len(sys.argv) > 1 and sys.argv[1] == "--echo-child":
         bench_zenoh.echo_child(int(sys.argv[2]), int(sys.argv[3]), len(sys.argv) > 4)
         return
+    if len(sys.argv) > 1 and sys.argv[1] == "--skeleton-child":
+        bench_zenoh.skeleton_controller_child(int(sys.argv[2]), int(sys.argv[3]))
+        return
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--duration", type=float, default=3.0, help="simulated s of each lockstep run")
     parser.add_argument("--realtime-seconds", type=float, default=60.0)
@@ -255,8 +258,33 @@ def main() -> None:
             f"{inprocess_rtf[1]:.2f} (runs {inprocess_rtf[0]:.1f}-{inprocess_rtf[2]:.1f})",
         )
     )
-    zenoh = bench_bridge.run_transported({"transport.kind": "zenoh", "timing.duration_s": args.duration})
-    rows.append(("lockstep Zenoh, RTF", ">= 4", f"{zenoh['real_time_factor']:.2f}"))
+    # The product and the skeleton (transport + physics, no protocol) alternated: same machine phase.
+    zenoh_runs, skeletons = [], []
+    for _ in range(3):
+        zenoh_runs.append(
+            bench_bridge.run_transported({"transport.kind": "zenoh", "timing.duration_s": args.duration})
+        )
+        skeletons.append(bench_zenoh.zenoh_lockstep_skeleton(round(args.duration * 1000)))
+    zenoh = sorted(zenoh_runs, key=lambda run: run["real_time_factor"])[1]
+    skeleton_rtf = sorted(run["real_time_factor"] for run in skeletons)
+    rows.append(
+        (
+            "lockstep Zenoh, RTF (median of 3)",
+            ">= 4",
+            f"{zenoh['real_time_factor']:.2f} (runs "
+            + "/".join(f"{run['real_time_factor']:.2f}" for run in zenoh_runs)
+            + ")",
+        )
+    )
+    rows.append(
+        (
+            "  skeleton beside it: transport + physics only",
+            "(ceiling)",
+            f"{skeleton_rtf[1]:.2f} (runs "
+            + "/".join(f"{run['real_time_factor']:.2f}" for run in skeletons)
+            + ")",
+        )
+    )
     rows.append(("  CPU beyond physics p50 (us)", "<= 25 each", cpu_beyond_physics(zenoh)))
     try:
         with bench_bridge.network_namespace() as netns:

@@ -146,6 +146,108 @@ def zenoh_ping(count: int, warmup: int = 300) -> dict[str, float]:
     return figures
 
 
+SKELETON_FEEDBACK, SKELETON_COMMAND, SKELETON_SYNC = 0x181, 0x101, 0x080
+
+
+def skeleton_controller_child(port: int, cycles: int) -> None:
+    """(child) The controller half of :func:`zenoh_lockstep_skeleton`: the real BSS step on the
+    feedback, struct-packed commands back, in zenoh's receiving thread."""
+    import struct
+
+    from bridge.cycle.assembly import make_controller_side
+    from bridge.scenario import load_scenario, scenario_path
+    from controller import Measurement
+
+    controller = make_controller_side(load_scenario(scenario_path("paper"))).controller
+    endpoint = [f"tcp/127.0.0.1:{port}"]
+    ids = [SKELETON_FEEDBACK, SKELETON_FEEDBACK + 1, SKELETON_SYNC]
+    with open_transport("zenoh", ROBOT, role="controller", connect=endpoint, receive_ids=ids) as transport:
+        if not transport.wait_for_peer("drive", 10.0):
+            sys.exit("skeleton drive did not come up")
+        done = threading.Event()
+        cycle = [0]
+
+        def answer(frames: list[Frame]) -> None:
+            one, two = (struct.unpack("<dddd", frame.data) for frame in frames[:2])  # q, qd, qm, qmd
+            measurement = Measurement.of(*([one[i], two[i]] for i in range(4)))
+            torques = controller.step_values(cycle[0] * 0.001, measurement, 0.001)
+            cycle[0] += 1
+            transport.send_many(
+                [Frame(SKELETON_COMMAND + i, struct.pack("<f", torques[i]) + bytes(4)) for i in (0, 1)]
+            )
+            if cycle[0] >= cycles:
+                done.set()
+
+        transport.deliver_in_receive_thread(answer)
+        done.wait(120.0)
+        time.sleep(0.3)
+
+
+def zenoh_lockstep_skeleton(cycles: int = 3000) -> dict[str, float]:
+    """Lockstep of the paper plant over two ZenohTransport processes with no protocol at all: each
+    cycle the real FMU step and the real BSS step, frames packed with ``struct``, answered in
+    zenoh's receiving threads (the callback policy). What is left is the transport and the physics,
+    so its RTF is the ceiling of any speed-up of the protocol side (codec, E2E, bookkeeping,
+    recording), compiled or not."""
+    import struct
+
+    from bridge.cycle.assembly import make_plant, plant_setup
+    from bridge.scenario import load_scenario, scenario_path
+
+    scenario = load_scenario(scenario_path("paper"))
+    setup = plant_setup(scenario)
+    port = free_tcp_port()
+    child = subprocess.Popen(
+        [sys.executable, str(Path(__file__).resolve()), "--skeleton-child", str(port), str(cycles)]
+    )
+    try:
+        with (
+            make_plant(scenario, setup) as plant,
+            open_transport(
+                "zenoh",
+                ROBOT,
+                role="drive",
+                listen=[f"tcp/127.0.0.1:{port}"],
+                receive_ids=[SKELETON_COMMAND, SKELETON_COMMAND + 1],
+            ) as transport,
+        ):
+            if not transport.wait_for_peer("controller", 10.0):
+                raise RuntimeError("skeleton controller did not come up")
+            time.sleep(0.5)  # its subscription propagates after liveliness
+            done = threading.Event()
+            cycle = [0]
+            waiting: list[Frame] = []
+
+            def send_feedback() -> None:
+                v = plant.output_values()  # q, qd, qm, qmd of joint 1 and of joint 2: one frame each
+                joints = (struct.pack("<dddd", *v[i : 8 : 2]) for i in (0, 1))
+                frames = [Frame(SKELETON_FEEDBACK + i, data, is_fd=True) for i, data in enumerate(joints)]
+                transport.send_many([*frames, Frame(SKELETON_SYNC, bytes([cycle[0] & 0xFF]))])
+
+            def step(frames: list[Frame]) -> None:
+                waiting.extend(frames)
+                if len(waiting) < 2:
+                    return
+                plant.step(0.001, [struct.unpack("<f", frame.data[:4])[0] for frame in waiting[:2]])
+                del waiting[:]
+                cycle[0] += 1
+                if cycle[0] >= cycles:
+                    done.set()
+                    return
+                send_feedback()
+
+            transport.deliver_in_receive_thread(step)
+            started = time.perf_counter()
+            send_feedback()
+            if not done.wait(120.0):
+                raise RuntimeError(f"skeleton stopped after {cycle[0]} cycles")
+            wall = time.perf_counter() - started
+    finally:
+        child.wait(timeout=30)
+    rtf = cycle[0] * 1e-3 / wall
+    return {"cycles": cycle[0], "us_per_cycle": wall / cycle[0] * 1e6, "real_time_factor": rtf}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     bench_bridge.add_common_arguments(parser)
@@ -154,7 +256,11 @@ def main() -> None:
     parser.add_argument("--repeat", type=int, default=1, help="lockstep runs per figure; the best is shown")
     parser.add_argument("--no-bus-log", action="store_true", help="runs without the bus.log/bus.blf recorder")
     parser.add_argument("--echo-child", nargs="+", type=int, help=argparse.SUPPRESS)
+    parser.add_argument("--skeleton-child", nargs=2, type=int, help=argparse.SUPPRESS)
     args = parser.parse_args()
+    if args.skeleton_child:
+        skeleton_controller_child(*args.skeleton_child)
+        return
     if args.echo_child:
         echo_child(args.echo_child[0], args.echo_child[1], len(args.echo_child) > 2)
         return
