@@ -43,6 +43,9 @@ class EmulatedOdrives:
         scenario = load_scenario(scenario_path("paper"))
         self.setup = plant_setup(scenario)
         self.plant = make_plant(scenario, self.setup)
+        # Its twin with no torque: what the plant does by itself, to tell the torque's effect apart.
+        self.free = make_plant(scenario, self.setup)
+        self.torque_share: list[list[float]] = []  # per step: motor angle driven − free (rad)
         self.ratios = list(self.setup.gear_ratio)
         codec = OdriveCodec()
         self.axes = [
@@ -70,7 +73,9 @@ class EmulatedOdrives:
             motor = [axis.torque_for_step(now_s) for axis in self.axes]
             self.torques.append(motor)
             self.plant.step(DT, [r * t for r, t in zip(self.ratios, motor, strict=True)])
-            values = self.plant.output_values()
+            self.free.step(DT, [0.0, 0.0])
+            values, free = self.plant.output_values(), self.free.output_values()
+            self.torque_share.append([values[4 + i] - free[4 + i] for i in (0, 1)])
             for i, axis in enumerate(self.axes):
                 # The motor encoder, in motor turns: the plant's motor angle is link-referred.
                 axis.measured(
@@ -94,6 +99,7 @@ class EmulatedOdrives:
         self.thread.join(5)
         self.bus.shutdown()
         self.plant.close()
+        self.free.close()
 
 
 def drive_with_odrive_can(interface: str, channel: str) -> dict:
@@ -125,11 +131,14 @@ def drive_with_odrive_can(interface: str, channel: str) -> dict:
             odrv.set_controller_mode("TORQUE_CONTROL", "PASSTHROUGH")
             odrv.set_limits(velocity_limit=40.0, current_limit=20.0)
             await odrv.set_axis_state("CLOSED_LOOP_CONTROL")  # waits for the Heartbeat to say so
-        positions_before = [estimates[a][-1]["Pos_Estimate"] for a in (0, 1)]
+        estimates_before = [len(estimates[a]) for a in (0, 1)]
         setpoints[:] = [0.2, -0.5]  # 0.3 s of +0.2 N·m on axis 0 and -0.5 on axis 1
         await asyncio.sleep(0.3)
         torques = await clients[1]._request("Get_Torques")  # odrive-can has no public getter for it
-        result = {"positions_before": positions_before, "torques_1": torques}
+        result = {
+            "estimates_during": [len(estimates[a]) - estimates_before[a] for a in (0, 1)],
+            "torques_1": torques,
+        }
         feeding = False
         await feeder
         # Silence: the watchdog (50 ms) must drop both axes to IDLE with its error.
@@ -141,7 +150,6 @@ def drive_with_odrive_can(interface: str, channel: str) -> dict:
         return result
 
     result = asyncio.run(asyncio.wait_for(client(), 30))
-    result["after"] = [estimates[a][-1]["Pos_Estimate"] for a in (0, 1)]
     return result
 
 
@@ -149,17 +157,24 @@ def test_odrive_can_client_runs_the_emulated_axes_in_closed_loop_torque_control(
     channel = f"odrive-{uuid.uuid4().hex[:8]}"
     with EmulatedOdrives(channel, watchdog_timeout_s=0.05) as drives:
         result = drive_with_odrive_can("virtual", channel)
-    check_client_result(result, drives.torques, [axis.watchdog_trips for axis in drives.axes])
+    check_client_result(
+        result, drives.torques, drives.torque_share, [axis.watchdog_trips for axis in drives.axes]
+    )
 
 
-def check_client_result(result: dict, torques: list[list[float]], watchdog_trips: list[int]) -> None:
+def check_client_result(
+    result: dict, torques: list[list[float]], torque_share: list[list[float]], watchdog_trips: list[int]
+) -> None:
     assert result["torques_1"] == {"Torque_Target": -0.5, "Torque_Estimate": -0.5}
     applied = [t for t in torques if t != [0.0, 0.0]]
     assert applied and {tuple(t) for t in applied} <= {(TORQUE_0, -0.5), (TORQUE_0, 0.0), (0.0, -0.5)}
     assert sum(t == [TORQUE_0, -0.5] for t in torques) > 200  # most of the 0.3 s at 1 kHz
-    after = result["after"]
-    # The plant answered: each motor turned the way its torque pushed.
-    assert after[0] > result["positions_before"][0] and after[1] < result["positions_before"][1]
+    assert min(result["estimates_during"]) > 100  # the encoder estimates kept coming (1 kHz)
+    # The plant answered: the torque's share of each motor's motion (driven minus the free twin)
+    # went the way its torque pushed, over the steps it was applied.
+    steps = [k for k, t in enumerate(torques) if t == [TORQUE_0, -0.5]]
+    share = [torque_share[steps[-1]][i] - torque_share[steps[0]][i] for i in (0, 1)]
+    assert share[0] > 0 > share[1]
     assert result["state"] == ["IDLE", "IDLE"]
     assert result["errors"] == ["WATCHDOG_TIMER_EXPIRED", "WATCHDOG_TIMER_EXPIRED"]
     assert watchdog_trips == [1, 1]
@@ -185,8 +200,8 @@ def test_odrive_can_client_over_udp_multicast_between_two_processes_in_a_netns()
             drives.terminate()
             drives_out, _drives_err = drives.communicate(timeout=20)
         result = json.loads(out.strip().splitlines()[-1])
-        torques, trips = json.loads(drives_out.strip().splitlines()[-1])
-        check_client_result(result, torques, trips)
+        torques, share, trips = json.loads(drives_out.strip().splitlines()[-1])
+        check_client_result(result, torques, share, trips)
     finally:
         namespace.__exit__(None, None, None)
 
@@ -198,7 +213,8 @@ def _child(role: str, group: str) -> None:
         with EmulatedOdrives(group, watchdog_timeout_s=0.05, interface="udp_multicast") as drives:
             print("ready", flush=True)
             stop.wait(60)
-        print(json.dumps([drives.torques, [axis.watchdog_trips for axis in drives.axes]]), flush=True)
+        trips = [axis.watchdog_trips for axis in drives.axes]
+        print(json.dumps([drives.torques, drives.torque_share, trips]), flush=True)
     else:
         print(json.dumps(drive_with_odrive_can("udp_multicast", group)), flush=True)
 

@@ -1,7 +1,8 @@
 """The drive protocols (profiles) this installation speaks, each with its source-of-truth file.
 
 ``fjr`` is the project's own protocol (``fjr_drive.dbc``); ``odrive`` is ODrive CANSimple as the DBC
-that ODrive publishes defines it (shipped in the ``odrive-can`` package). ``status`` says honestly how
+that ODrive publishes defines it (shipped in the ``odrive-can`` package); ``cia402`` is CANopen CiA 402
+as ``cia402_cst.eds`` defines its object dictionary. ``status`` says honestly how
 far each one goes (docs/profiles.md).
 """
 
@@ -11,14 +12,14 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from bridge.protocol import dbc, odrive
+from bridge.protocol import cia402, dbc, odrive
 
 
 @dataclass(frozen=True)
 class Profile:
     name: str
     protocol: str
-    source: Callable[[], Path]  # the file the profile's frames are defined by
+    source: Callable[[], Path]  # the file the profile's frames (DBC) or objects (EDS) are defined by
     status: str
 
 
@@ -34,6 +35,13 @@ PROFILES: tuple[Profile, ...] = (
         "ODrive CANSimple, firmware 0.6 (torque control)",
         odrive.dbc_path,
         "codec and emulated axis, driven by odrive-can's ODriveCAN in tests; not yet selectable in scenarios",
+    ),
+    Profile(
+        "cia402",
+        "CANopen CiA 402, cyclic synchronous torque",
+        cia402.eds_path,
+        "EDS and emulated drive (canopen LocalNode), driven by canopen's BaseNode402 in tests; "
+        "not yet selectable in scenarios",
     ),
 )
 

@@ -1,0 +1,291 @@
+"""Emulated CiA 402 servo drives in cyclic synchronous torque (CST), on the ``canopen`` package.
+
+The object dictionary comes from ``bridge/protocol/cia402_cst.eds`` (the cia402 profile's source of
+truth). Each drive is a ``canopen.LocalNode``: canopen's own SDO server, NMT slave and EMCY producer.
+What ``LocalNode`` leaves to its user (canopen's docs and issues #145, #328, #558) is done here, on
+simulated time:
+
+* SYNC: on each SYNC the drive latches the RPDOs received since the last one (CiA 301 synchronous
+  RPDOs act at the next SYNC), runs the CiA 402 state machine on the controlword, and sends its
+  TPDOs (transmission type 1: every SYNC) with what the plant shows now;
+* PDOs are packed and unpacked from the mapping records (0x1600.., 0x1A00..) as the master last
+  configured them, only in NMT OPERATIONAL;
+* the heartbeat producer (0x1017) runs on simulated time, and the consumer (0x1016) watches the
+  master's heartbeat; a lost master heartbeat, or no RPDO for ``rpdo_timeout_s``, is a fault with
+  the reaction 0x6007 says, and an EMCY.
+
+Frames go in and out through :class:`FrameNetwork` (canopen's ``Network`` with no bus), so a host can
+carry them over any transport.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from bridge.protocol.cia402 import (
+    EMCY_HEARTBEAT,
+    EMCY_RPDO_TIMEOUT,
+    FAULT,
+    MODE_CST,
+    OPERATION_ENABLED,
+    QUICK_STOP_ACTIVE,
+    READY_TO_SWITCH_ON,
+    SWITCH_ON_DISABLED,
+    SWITCHED_ON,
+    eds_path,
+)
+
+Frame = tuple[int, bytes, bool]  # arbitration id, data, remote
+
+
+class _SimulatedPeriodic:
+    """What canopen's NMT slave starts for its heartbeat; sent by the drive on simulated time."""
+
+    def __init__(self, can_id: int, data: bytes, period_s: float) -> None:
+        self.can_id, self.data, self.period_s = can_id, bytes(data), period_s
+        self.next_s: float | None = None
+        self.stopped = False
+
+    def update(self, data: bytes) -> None:
+        self.data = bytes(data)
+
+    def stop(self) -> None:
+        self.stopped = True
+
+
+class FrameNetwork:
+    """canopen's ``Network`` without a bus: frames given to :meth:`receive`, frames sent in
+    :attr:`outbox` (the transport seam: a host moves them over whatever it uses)."""
+
+    def __new__(cls) -> Any:
+        import canopen
+
+        class _Network(canopen.Network):
+            def __init__(self) -> None:
+                super().__init__(bus=None)
+                self.outbox: list[Frame] = []
+                self.periodic: list[_SimulatedPeriodic] = []
+
+            def send_message(self, can_id: int, data: bytes, remote: bool = False) -> None:
+                self.outbox.append((can_id, bytes(data), remote))
+
+            def send_periodic(self, can_id: int, data: bytes, period: float, remote: bool = False) -> Any:
+                task = _SimulatedPeriodic(can_id, data, period)
+                self.periodic.append(task)
+                return task
+
+            def receive(self, can_id: int, data: bytes, timestamp: float = 0.0) -> None:
+                self.notify(can_id, bytearray(data), timestamp)
+
+            def take(self) -> list[Frame]:
+                frames, self.outbox = self.outbox, []
+                return frames
+
+        return _Network()
+
+
+class Cia402Drive:
+    """One emulated CST drive (a canopen LocalNode) in front of one joint."""
+
+    def __init__(self, node_id: int, network: Any, od_path: Path | None = None) -> None:
+        import canopen
+
+        self.node_id = node_id
+        self.network = network
+        self.node = canopen.LocalNode(node_id, canopen.import_od(str(od_path or eds_path()), node_id))
+        network.add_node(self.node)
+        self.od = self.node.object_dictionary
+        self.state = SWITCH_ON_DISABLED
+        self.error_code = 0
+        self.fault_reason = ""
+        self.applied_nm = 0.0
+        self._controlword = 0
+        self._latched: dict[tuple[int, int], bytes] = {}  # RPDO values since the last SYNC
+        self._last_rpdo_s: float | None = None
+        self._last_master_heartbeat_s: float | None = None
+        self.rpdo_timeout_s = 0.0  # 0: off
+        self.faults = 0
+        self.emcy_sent: list[int] = []
+        for cob_id in self._rpdo_cob_ids():
+            network.subscribe(cob_id, self._on_rpdo)
+        self._watched_heartbeat: int | None = None
+        self._watch_heartbeat_of(self._consumer_entry())
+        self.node.add_write_callback(self._on_write)
+        self._now_s = 0.0
+        # Power on: boot-up message, then PRE-OPERATIONAL (the heartbeat starts there).
+        self.node.nmt.send_command(0x81)
+        self.node.nmt.send_command(0x80)
+
+    # ---- the object dictionary ------------------------------------------------------------------------
+    def get(self, index: int, sub: int = 0) -> Any:
+        return self.node.sdo[index].raw if sub == 0 else self.node.sdo[index][sub].raw
+
+    def set(self, index: int, value: Any, sub: int = 0) -> None:
+        variable = self.od[index] if sub == 0 else self.od[index][sub]
+        self.node.set_data(index, sub, variable.encode_raw(value), check_writable=False)
+
+    def _mapping(self, record: int) -> list[tuple[int, int, int]]:
+        count = self.node.sdo[record][0].raw
+        entries = [self.node.sdo[record][sub].raw for sub in range(1, count + 1)]
+        return [(entry >> 16, (entry >> 8) & 0xFF, entry & 0xFF) for entry in entries]
+
+    def _rpdo_cob_ids(self) -> list[int]:
+        return [self.node.sdo[index][1].raw & 0x7FF for index in (0x1400, 0x1401)]
+
+    def _consumer_entry(self) -> tuple[int, float] | None:
+        entry = self.node.sdo[0x1016][1].raw
+        node, ms = entry >> 16 & 0x7F, entry & 0xFFFF
+        return (node, ms / 1000.0) if node and ms else None
+
+    @property
+    def operational(self) -> bool:
+        return self.node.nmt.state == "OPERATIONAL"
+
+    # ---- frames in ---------------------------------------------------------------------------------
+    def _on_rpdo(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        if not self.operational:
+            return
+        record = 0x1600 + self._rpdo_cob_ids().index(can_id)
+        offset = 0
+        for index, sub, bits in self._mapping(record):
+            size = bits // 8
+            self._latched[(index, sub)] = bytes(data[offset : offset + size])
+            offset += size
+        self._last_rpdo_s = self._now_s
+
+    def _on_master_heartbeat(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        self._last_master_heartbeat_s = self._now_s
+
+    def _on_write(self, index: int, subindex: int, od: Any, data: bytes) -> None:
+        """An SDO download (or our own update): a new consumer heartbeat entry is watched."""
+        if index == 0x1016 and subindex == 1:
+            entry = int.from_bytes(bytes(data)[:4], "little")
+            node, ms = entry >> 16 & 0x7F, entry & 0xFFFF
+            self._watch_heartbeat_of((node, ms / 1000.0) if node and ms else None)
+
+    def _watch_heartbeat_of(self, consumer: tuple[int, float] | None) -> None:
+        if self._watched_heartbeat is not None:
+            self.network.unsubscribe(0x700 + self._watched_heartbeat, self._on_master_heartbeat)
+            self._watched_heartbeat = None
+        if consumer is not None:
+            self._watched_heartbeat = consumer[0]
+            self._last_master_heartbeat_s = None  # watched from its first heartbeat on
+            self.network.subscribe(0x700 + consumer[0], self._on_master_heartbeat)
+
+    # ---- the cycle ---------------------------------------------------------------------------------
+    def on_sync(self, now_s: float, measured: Callable[[], tuple[int, int, int, int]]) -> float:
+        """SYNC at ``now_s``: latch the RPDOs, run the state machine, send the TPDOs; returns the
+        torque (N·m) to apply until the next SYNC. ``measured()`` gives the encoder counts now:
+        (motor position, motor velocity, load position, load velocity) in increments (/s)."""
+        self._now_s = now_s
+        self._heartbeat(now_s)
+        for (index, sub), raw in self._latched.items():
+            self.node.set_data(index, sub, raw, check_writable=False)
+        self._latched.clear()
+        self._watch(now_s)
+        self._state_machine(self.get(0x6040))
+        self.set(0x6061, self.get(0x6060))
+        torque = self._torque()
+        position, velocity, load_position, load_velocity = measured()
+        self.set(0x6041, self.state)
+        self.set(0x6064, position)
+        self.set(0x606C, velocity)
+        self.set(0x60E4, load_position, sub=1)
+        self.set(0x60E5, load_velocity, sub=1)
+        rated = self.get(0x6076) / 1000.0
+        self.set(0x6077, round(torque / rated * 1000.0) if rated else 0)
+        if self.operational:
+            for number in range(3):
+                self._send_tpdo(number)
+        self.applied_nm = torque
+        return torque
+
+    def _send_tpdo(self, number: int) -> None:
+        cob_id = self.node.sdo[0x1800 + number][1].raw
+        if cob_id & 0x80000000:
+            return  # PDO not valid (bit 31)
+        data = b"".join(
+            bytes(self.node.get_data(index, sub, check_readable=False))[: bits // 8]
+            for index, sub, bits in self._mapping(0x1A00 + number)
+        )
+        self.network.send_message(cob_id & 0x7FF, data)
+
+    def _heartbeat(self, now_s: float) -> None:
+        for task in self.network.periodic:
+            if task.stopped or task.can_id != 0x700 + self.node_id:
+                continue
+            if task.next_s is None or now_s >= task.next_s - 1e-9:
+                self.network.send_message(task.can_id, task.data)
+                task.next_s = now_s + task.period_s
+
+    def _watch(self, now_s: float) -> None:
+        """Lost master heartbeat / RPDO timeout in OPERATION ENABLED → the 0x6007 reaction."""
+        if self.state != OPERATION_ENABLED:
+            return
+        consumer = self._consumer_entry()
+        if consumer is not None and self._last_master_heartbeat_s is not None:
+            if now_s - self._last_master_heartbeat_s > consumer[1]:
+                self._abort_connection(EMCY_HEARTBEAT, "master heartbeat lost")
+                return
+        if self.rpdo_timeout_s > 0 and self._last_rpdo_s is not None:
+            if now_s - self._last_rpdo_s > self.rpdo_timeout_s:
+                self._abort_connection(EMCY_RPDO_TIMEOUT, "no RPDO")
+
+    def _abort_connection(self, code: int, reason: str) -> None:
+        option = self.get(0x6007)
+        if option == 1:
+            self._fault(code, reason)
+        elif option == 2:
+            self.state = SWITCH_ON_DISABLED
+        elif option == 3:
+            self.state = QUICK_STOP_ACTIVE
+
+    def _fault(self, code: int, reason: str) -> None:
+        self.state = FAULT
+        self.error_code = code
+        self.fault_reason = reason
+        self.faults += 1
+        self.set(0x603F, code)
+        self.node.emcy.send(code, 0x11)  # error register: generic + communication
+        self.emcy_sent.append(code)
+
+    def _state_machine(self, controlword: int) -> None:
+        """The CiA 402 transition a new controlword asks for (fault reset on the rising edge of
+        bit 7). A controlword repeated by every RPDO asks nothing new: after a fault reaction (a
+        quick stop, a disable voltage) the master must walk the state machine again."""
+        previous, self._controlword = self._controlword, controlword
+        if controlword == previous:
+            return
+        state = self.state
+        if state == FAULT:
+            if controlword & 0x80 and not previous & 0x80:
+                self.state = SWITCH_ON_DISABLED
+                self.error_code = 0
+                self.set(0x603F, 0)
+            return
+        if controlword & 0x80:
+            return
+        command = controlword & 0x0F
+        if not controlword & 0x02:  # disable voltage
+            self.state = SWITCH_ON_DISABLED
+        elif not controlword & 0x04:  # quick stop (active low)
+            self.state = QUICK_STOP_ACTIVE if state == OPERATION_ENABLED else SWITCH_ON_DISABLED
+        elif command in (0x06, 0x0E):  # shutdown
+            if state in (SWITCH_ON_DISABLED, SWITCHED_ON, OPERATION_ENABLED, READY_TO_SWITCH_ON):
+                self.state = READY_TO_SWITCH_ON
+        elif command == 0x07:  # switch on (from OPERATION ENABLED: disable operation)
+            if state in (READY_TO_SWITCH_ON, OPERATION_ENABLED, SWITCHED_ON):
+                self.state = SWITCHED_ON
+        elif command == 0x0F:  # enable operation
+            if state in (SWITCHED_ON, QUICK_STOP_ACTIVE, OPERATION_ENABLED):
+                self.state = OPERATION_ENABLED
+
+    def _torque(self) -> float:
+        """Target torque (per mille of rated) clamped to 0x6072, in N·m; 0 unless CST is on."""
+        if self.state != OPERATION_ENABLED or self.get(0x6061) != MODE_CST:
+            return 0.0
+        limit = self.get(0x6072)
+        target = max(-limit, min(limit, self.get(0x6071)))
+        return target * self.get(0x6076) / 1e6  # per mille of mN·m

@@ -1,0 +1,35 @@
+"""CiA 402 (CANopen drive profile) facts the cia402 profile needs: its EDS, the statusword states,
+the operation mode and the CiA 301 emergency codes used. The EDS (``cia402_cst.eds``, in this folder)
+is the profile's single source of truth, as ``fjr_drive.dbc`` is for the native protocol.
+"""
+
+from __future__ import annotations
+
+from importlib import resources
+from pathlib import Path
+
+EDS_NAME = "cia402_cst.eds"
+SYNC_ID = 0x80
+MODE_CST = 10
+
+# Statusword values (CiA 402; canopen's State402.SW_MASK reads them back).
+NOT_READY, SWITCH_ON_DISABLED, READY_TO_SWITCH_ON = 0x00, 0x40, 0x21
+SWITCHED_ON, OPERATION_ENABLED, QUICK_STOP_ACTIVE, FAULT = 0x23, 0x27, 0x07, 0x08
+STATE_NAMES = {
+    NOT_READY: "NOT READY TO SWITCH ON",
+    SWITCH_ON_DISABLED: "SWITCH ON DISABLED",
+    READY_TO_SWITCH_ON: "READY TO SWITCH ON",
+    SWITCHED_ON: "SWITCHED ON",
+    OPERATION_ENABLED: "OPERATION ENABLED",
+    QUICK_STOP_ACTIVE: "QUICK STOP ACTIVE",
+    FAULT: "FAULT",
+}
+#: CiA 301 emergency error codes used.
+EMCY_HEARTBEAT = 0x8130  # life guard or heartbeat error
+EMCY_RPDO_TIMEOUT = 0x8250
+
+
+def eds_path() -> Path:
+    """The packaged bridge/protocol/cia402_cst.eds."""
+    return Path(str(resources.files("bridge.protocol").joinpath(EDS_NAME)))
+

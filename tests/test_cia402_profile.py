@@ -1,0 +1,301 @@
+"""The CiA 402 (CST) profile's drive: its EDS against the CiA 402 object list, its rules in
+simulated time with frames written out by hand, and canopen's own ``BaseNode402`` as the master
+(a client nobody here wrote) driving two emulated drives in front of the real plant FMU.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+import threading
+import time
+import uuid
+
+import can
+import pytest
+
+canopen = pytest.importorskip("canopen")
+
+from canopen.objectdictionary import datatypes as dt  # noqa: E402
+from canopen.profiles.p402 import BaseNode402  # noqa: E402
+
+from bridge.cycle.assembly import make_plant, plant_setup  # noqa: E402
+from bridge.cycle.cia402_drive import Cia402Drive, FrameNetwork, eds_path  # noqa: E402
+from bridge.scenario import load_scenario, scenario_path  # noqa: E402
+
+# The CiA 402 / CiA 301 objects a CST drive needs, with their types as the standards give them
+# (../shared/notes/profiles-and-faults.md §1), not as our EDS says.
+OBJECTS = [
+    (0x6040, 0, dt.UNSIGNED16, True),
+    (0x6041, 0, dt.UNSIGNED16, True),
+    (0x6060, 0, dt.INTEGER8, True),
+    (0x6061, 0, dt.INTEGER8, True),
+    (0x6071, 0, dt.INTEGER16, True),
+    (0x6072, 0, dt.UNSIGNED16, False),
+    (0x6076, 0, dt.UNSIGNED32, False),
+    (0x6077, 0, dt.INTEGER16, True),
+    (0x6064, 0, dt.INTEGER32, True),
+    (0x606C, 0, dt.INTEGER32, True),
+    (0x60E4, 1, dt.INTEGER32, True),
+    (0x60E5, 1, dt.INTEGER32, True),
+    (0x1006, 0, dt.UNSIGNED32, False),
+    (0x1007, 0, dt.UNSIGNED32, False),
+    (0x1017, 0, dt.UNSIGNED16, False),
+    (0x1016, 1, dt.UNSIGNED32, False),
+    (0x6007, 0, dt.INTEGER16, False),
+    (0x6502, 0, dt.UNSIGNED32, False),
+]
+
+
+@pytest.mark.parametrize(("index", "sub", "data_type", "mappable"), OBJECTS)
+def test_the_eds_has_each_cst_object_with_its_cia402_type(
+    index: int, sub: int, data_type: int, mappable: bool
+) -> None:
+    od = canopen.import_od(str(eds_path()), 1)
+    variable = od[index] if sub == 0 else od[index][sub]
+    assert (variable.data_type, variable.pdo_mappable) == (data_type, mappable)
+
+
+def test_the_eds_advertises_cst_and_maps_it_as_the_notes_say() -> None:
+    od = canopen.import_od(str(eds_path()), 5)
+    assert od[0x6502].default & 0x0200  # bit 9: cyclic synchronous torque
+    assert od[0x1000].default == 0x00020192  # CiA 402 device profile
+    mapping = {
+        record: [od[record][s].default for s in range(1, od[record][0].default + 1)]
+        for record in (0x1600, 0x1601, 0x1A00, 0x1A01, 0x1A02)
+    }
+    assert mapping == {
+        0x1600: [0x60400010, 0x60710010],
+        0x1601: [0x60600008],
+        0x1A00: [0x60410010, 0x60640020, 0x60610008],
+        0x1A01: [0x606C0020, 0x60770010],
+        0x1A02: [0x60E40120, 0x60E50120],
+    }
+    assert [od[i][1].default for i in (0x1400, 0x1401, 0x1800, 0x1801, 0x1802)] == [
+        0x205,
+        0x305,
+        0x185,
+        0x285,
+        0x385,
+    ]
+
+
+# ---- the rules, in simulated time, frames by hand ---------------------------------------------------
+NODE = 4
+
+
+def _drive() -> tuple[Cia402Drive, object]:
+    network = FrameNetwork()
+    drive = Cia402Drive(NODE, network)
+    return drive, network
+
+
+def _sync(drive: Cia402Drive, network: object, now_s: float, counts=(1000, -20, 300, 4)) -> list:
+    network.take()
+    network.receive(0x80, b"")
+    drive.on_sync(now_s, lambda: counts)
+    return network.take()
+
+
+def _rpdo(network: object, controlword: int, torque_permille: int = 0, mode: int | None = None) -> None:
+    network.receive(0x200 + NODE, struct.pack("<Hh", controlword, torque_permille))
+    if mode is not None:
+        network.receive(0x300 + NODE, struct.pack("<b", mode))
+
+
+def _operational(drive: Cia402Drive, network: object) -> None:
+    network.receive(0x000, bytes([0x01, NODE]))  # NMT start
+    assert drive.node.nmt.state == "OPERATIONAL"
+
+
+def test_power_on_sends_boot_up_and_nothing_cyclic_before_nmt_start() -> None:
+    drive, network = _drive()
+    assert network.take()[0] == (0x700 + NODE, b"\x00", False)  # boot-up
+    assert _sync(drive, network, 0.001) == []  # PRE-OPERATIONAL: no PDO
+    _operational(drive, network)
+    frames = {frame[0]: frame[1] for frame in _sync(drive, network, 0.002)}
+    assert frames[0x180 + NODE] == struct.pack("<HiB", 0x40, 1000, 0)  # SWITCH ON DISABLED, position, mode
+    assert frames[0x280 + NODE] == struct.pack("<ih", -20, 0)
+    assert frames[0x380 + NODE] == struct.pack("<ii", 300, 4)
+
+
+def test_the_state_machine_walk_and_the_torque_clamped_to_max_torque() -> None:
+    drive, network = _drive()
+    _operational(drive, network)
+    drive.set(0x6076, 50_000)  # rated 50 N·m
+    drive.set(0x6072, 400)  # max 40 % of it: 20 N·m
+    walk = [(0x06, 0x21), (0x07, 0x23), (0x0F, 0x27)]
+    for k, (controlword, expected) in enumerate(walk):
+        _rpdo(network, controlword, 900, mode=10)
+        assert drive.state != expected  # RPDOs act at the next SYNC, not on arrival
+        _sync(drive, network, 0.001 * (k + 1))
+        assert drive.state == expected
+    assert drive.applied_nm == pytest.approx(20.0)  # 90 % asked, clamped to 40 % of 50 N·m
+    frames = {frame[0]: frame[1] for frame in _sync(drive, network, 0.004)}
+    assert struct.unpack("<ih", frames[0x280 + NODE])[1] == 400  # torque actual, per mille
+    _rpdo(network, 0x02, 0)  # quick stop from OPERATION ENABLED
+    _sync(drive, network, 0.005)
+    assert drive.state == 0x07 and drive.applied_nm == 0.0
+    _rpdo(network, 0x00)  # disable voltage
+    _sync(drive, network, 0.006)
+    assert drive.state == 0x40
+
+
+def test_no_torque_outside_cst() -> None:
+    drive, network = _drive()
+    _operational(drive, network)
+    for k, controlword in enumerate((0x06, 0x07, 0x0F)):
+        _rpdo(network, controlword, 100, mode=9)  # cyclic synchronous velocity: not this drive's
+        _sync(drive, network, 0.001 * (k + 1))
+    assert drive.state == 0x27 and drive.applied_nm == 0.0
+
+
+@pytest.mark.parametrize(("option", "state"), [(1, 0x08), (2, 0x40), (3, 0x07), (0, 0x27)])
+def test_no_rpdo_for_too_long_is_the_abort_connection_reaction_of_0x6007(option: int, state: int) -> None:
+    drive, network = _drive()
+    _operational(drive, network)
+    drive.rpdo_timeout_s = 0.005
+    drive.set(0x6007, option)
+    for k, controlword in enumerate((0x06, 0x07, 0x0F)):
+        _rpdo(network, controlword, 100, mode=10)
+        _sync(drive, network, 0.001 * (k + 1))
+    assert drive.state == 0x27
+    frames = []
+    for k in range(4, 12):  # silence: the last RPDO came at 3 ms
+        frames += _sync(drive, network, 0.001 * k)
+    assert drive.state == state
+    emcy = [data for cob, data, _ in frames if cob == 0x80 + NODE]
+    if option == 1:
+        assert emcy == [struct.pack("<HB5s", 0x8250, 0x11, b"")]  # CiA 301 "RPDO timeout"
+        assert drive.get(0x603F) == 0x8250
+        _rpdo(network, 0x80)  # fault reset: the rising edge of bit 7
+        _sync(drive, network, 0.012)
+        assert drive.state == 0x40 and drive.get(0x603F) == 0
+    else:
+        assert emcy == []
+
+
+# ---- canopen's BaseNode402 as the master, the real plant behind -------------------------------------
+INCREMENTS = 65536  # 0x608F: increments per motor revolution (the load encoder alike)
+PERIOD_S = 0.004
+
+
+class EmulatedCia402:
+    """Drives of nodes 1 and 2 in front of the paper plant, stepping it on each SYNC (harness)."""
+
+    def __init__(self, channel: str) -> None:
+        scenario = load_scenario(scenario_path("paper"))
+        setup = plant_setup(scenario)
+        self.plant = make_plant(scenario, setup)
+        # Its twin, stepped with no torque: what the plant does by itself (gravity, springs, start
+        # values), so that the test can tell the torque's effect from the plant's own motion.
+        self.free = make_plant(scenario, setup)
+        self.motor_angles: list[tuple[list[float], list[float]]] = []  # (driven, free) per SYNC
+        self.ratios = list(setup.gear_ratio)
+        self.network = FrameNetwork()
+        self.drives = [Cia402Drive(node, self.network) for node in (1, 2)]
+        self.bus = can.Bus(interface="virtual", channel=channel)
+        self.stop = threading.Event()
+        self.syncs = 0
+        self.thread = threading.Thread(target=self._run, daemon=True)
+
+    def _counts(self, i: int):
+        v = self.plant.output_values()
+        r, turn = self.ratios[i], INCREMENTS / (2 * math.pi)
+        return lambda: (
+            round(r * v[4 + i] * turn),
+            round(r * v[6 + i] * turn),
+            round(v[i] * turn),
+            round(v[2 + i] * turn),
+        )
+
+    def _run(self) -> None:
+        torques = [0.0, 0.0]
+        while not self.stop.is_set():
+            for can_id, data, remote in self.network.take():
+                self.bus.send(
+                    can.Message(
+                        arbitration_id=can_id, data=data, is_remote_frame=remote, is_extended_id=False
+                    )
+                )
+            message = self.bus.recv(0.001)
+            if message is None:
+                continue
+            self.network.receive(message.arbitration_id, bytes(message.data), message.timestamp)
+            if message.arbitration_id == 0x80:
+                self.syncs += 1
+                now_s = self.syncs * PERIOD_S
+                # The step since the last SYNC ran with the torque applied then (u = r · motor torque).
+                self.plant.step(PERIOD_S, [r * t for r, t in zip(self.ratios, torques, strict=True)])
+                self.free.step(PERIOD_S, [0.0, 0.0])
+                driven, free = self.plant.output_values(), self.free.output_values()
+                self.motor_angles.append((driven[4:6], free[4:6]))
+                torques = [drive.on_sync(now_s, self._counts(i)) for i, drive in enumerate(self.drives)]
+
+    def __enter__(self) -> EmulatedCia402:
+        self.thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop.set()
+        self.thread.join(5)
+        self.bus.shutdown()
+        self.plant.close()
+        self.free.close()
+
+
+def test_canopen_basenode402_brings_the_emulated_drives_to_cst_and_torques_the_plant() -> None:
+    channel = f"cia402-{uuid.uuid4().hex[:8]}"
+    with EmulatedCia402(channel) as emulated:
+        master = canopen.Network()
+        master.connect(interface="virtual", channel=channel)
+        heartbeat = None
+        try:
+            nodes = [BaseNode402(node, str(eds_path())) for node in (1, 2)]
+            emergencies: list[tuple[int, int]] = []
+            for node in nodes:
+                master.add_node(node)
+                node.emcy.add_callback(lambda error, n=node.id: emergencies.append((n, error.code)))
+                node.nmt.state = "PRE-OPERATIONAL"
+                node.sdo[0x6076].raw = 2000  # rated 2 N·m, so per mille = 2 mN·m
+                node.sdo[0x1016][1].raw = (0x7F << 16) | 100  # watch the master's heartbeat: 100 ms
+                node.setup_402_state_machine(read_pdos=True)
+                node.nmt.state = "OPERATIONAL"
+            heartbeat = master.send_periodic(0x77F, [0x05], 0.01)  # the master's own heartbeat
+            # A 4 ms cycle: canopen's SYNC and PDO senders are Python threads, and BaseNode402 polls
+            # in a busy loop; at 1 ms they starve each other on 2 cores (the drive does not mind).
+            master.sync.start(PERIOD_S)
+            for node in nodes:
+                for number in (1, 2):
+                    node.rpdo[number].start(PERIOD_S)  # BaseNode402 sends no synchronous RPDO by itself
+            time.sleep(0.05)
+            for node in nodes:
+                node.op_mode = "CYCLIC SYNCHRONOUS TORQUE"
+                node.state = "OPERATION ENABLED"
+            reasons = [(d.state, d.fault_reason, d.emcy_sent) for d in emulated.drives]
+            assert [node.state for node in nodes] == ["OPERATION ENABLED"] * 2, reasons
+            start = len(emulated.motor_angles)
+            nodes[0].rpdo["Target torque"].raw = 100  # +0.2 N·m
+            nodes[1].rpdo["Target torque"].raw = -250  # -0.5 N·m
+            time.sleep(0.4)
+            torque_actual = [node.tpdo_values[0x6077] for node in nodes]
+            (driven_0, free_0), (driven_1, free_1) = emulated.motor_angles[start], emulated.motor_angles[-1]
+            # The torque's share of the motion: driven minus free (the same plant, no torque).
+            moved = [(driven_1[i] - driven_0[i]) - (free_1[i] - free_0[i]) for i in (0, 1)]
+            heartbeat.stop()  # the master falls silent: each drive must fault (0x6007 = 1)
+            heartbeat = None
+            time.sleep(0.5)
+            states = [node.state for node in nodes]
+        finally:
+            if heartbeat is not None:
+                heartbeat.stop()
+            for node in nodes:
+                for number in (1, 2):
+                    node.rpdo[number].stop()
+            master.sync.stop()
+            master.disconnect()
+    assert torque_actual == [100, -250]
+    assert [d.applied_nm for d in emulated.drives] == [0.0, 0.0]  # faulted: torque off
+    assert moved[0] > 0 > moved[1]  # each motor turned further the way its torque pushed
+    assert states == ["FAULT", "FAULT"]
+    assert sorted(emergencies) == [(1, 0x8130), (2, 0x8130)]  # CiA 301 heartbeat error
