@@ -112,6 +112,11 @@ def _register_run(subparsers: argparse._SubParsersAction) -> None:
     run.add_argument("--mode", choices=("lockstep", "realtime"), help="timing mode (overrides the scenario)")
     run.add_argument("--duration", type=float, help="simulated seconds (overrides the scenario)")
     run.add_argument("--controller", choices=("bss", "fuzzy"), help="approximator (overrides the scenario)")
+    run.add_argument(
+        "--profile",
+        choices=("fjr", "odrive", "cia402"),
+        help="drive protocol both ends speak (overrides drive.profile; docs/profiles.md)",
+    )
     run.add_argument("--out", help="run folder (default: runs/<scenario name>)")
     run.add_argument("--no-progress", action="store_true", help="no progress bar")
     run.add_argument(

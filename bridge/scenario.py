@@ -115,10 +115,52 @@ class DriveSpec(_Strict):
     gear_ratio: list[PositiveFloat] | None = Field(
         None, description="r per joint for the wire's link-referred motor values; default: the plant's r[i]"
     )
+    profile: Literal["fjr", "odrive", "cia402"] = Field(
+        "fjr",
+        description="the drive protocol both ends speak: fjr (bridge/protocol/fjr_drive.dbc), odrive "
+        "(ODrive CANSimple: a motor axis and a link encoder node per joint); cia402 is not yet "
+        "selectable in runs (docs/profiles.md)",
+    )
+    link_encoder_node_ids: list[int] | None = Field(
+        None,
+        description="odrive: the node per joint whose encoder gives the link angle; default node id + 16",
+    )
+    torque_constant_nm_per_a: PositiveFloat = Field(
+        0.08, description="odrive: motor torque per ampere; the current limit is torque limit / r / this"
+    )
 
     @property
     def fd(self) -> bool:
         return self.feedback_layout == "fd"
+
+    @property
+    def link_nodes(self) -> list[int]:
+        """odrive: the link encoder node of each joint."""
+        if self.link_encoder_node_ids is not None:
+            return list(self.link_encoder_node_ids)
+        return [node + 16 for node in self.node_ids]
+
+    @model_validator(mode="after")
+    def _profile_runs(self) -> DriveSpec:
+        if self.profile == "cia402":
+            raise ValueError(
+                "profile 'cia402': the emulated CiA 402 drives exist (fjr profiles), but the controller "
+                "host's CANopen master does not yet: not selectable in runs (docs/profiles.md)"
+            )
+        if self.profile == "odrive":
+            links = self.link_nodes
+            if len(links) != len(self.node_ids):
+                raise ValueError(
+                    f"link_encoder_node_ids: expected one per joint ({len(self.node_ids)}), "
+                    f"found {len(links)}"
+                )
+            clash = sorted(set(links) & set(self.node_ids))
+            if clash or len(set(links)) != len(links) or not all(0 <= node <= 62 for node in links):
+                raise ValueError(
+                    f"link_encoder_node_ids: expected distinct ODrive node ids 0..62 apart from node_ids, "
+                    f"found {links}"
+                )
+        return self
 
     @field_validator("node_ids")
     @classmethod
@@ -379,6 +421,15 @@ class Scenario(_Strict):
         for index, event in enumerate(self.faults.event):
             if event.node is not None and event.node not in self.drive.node_ids:
                 raise ValueError(f"faults.event[{index}].node: {event.node} is not one of drive.node_ids")
+        return self
+
+    @model_validator(mode="after")
+    def _profile_features(self) -> Scenario:
+        if self.drive.profile != "fjr" and (self.faults.active or self.faults.rule or self.faults.event):
+            raise ValueError(
+                f"faults: not yet injected with drive.profile {self.drive.profile!r} (they act on the fjr "
+                "protocol's streams); remove [faults] or use profile 'fjr'"
+            )
         return self
 
     @model_validator(mode="after")

@@ -315,16 +315,20 @@ GATEWAY_FAULTS = {
 }
 
 
-@pytest.mark.parametrize("faults", [None, GATEWAY_FAULTS], ids=["clean", "faults"])
+@pytest.mark.parametrize("case", ["clean", "faults", "odrive"])
 def test_controller_over_zenoh_gateway_virtual_bus_drive_threads_equals_in_process(
-    tmp_path: Path, faults: dict | None
+    tmp_path: Path, case: str
 ) -> None:
-    """Drive host and gateway as threads sharing a ``virtual`` bus; the controller a separate process."""
+    """Drive host and gateway as threads sharing a ``virtual`` bus; the controller a separate process.
+    Cases: the fjr protocol clean and with seeded faults, and the odrive profile's frames."""
     port = free_tcp_port()
     channel = f"gw-e2e-{uuid.uuid4().hex[:8]}"
     scenario = _paper(1.0, **{"transport.zenoh.listen": [_endpoint(port)]})
+    faults = GATEWAY_FAULTS if case == "faults" else None
     if faults is not None:
         scenario = scenario.with_overrides(faults=faults)
+    if case == "odrive":
+        scenario = scenario.with_overrides(**{"drive.profile": "odrive"})
     drive_scenario = scenario.with_overrides(**{"transport.kind": "virtual", "transport.channel": channel})
     scenario_file = tmp_path / "scenario.json"
     scenario_file.write_text(scenario.model_dump_json())

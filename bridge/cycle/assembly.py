@@ -16,6 +16,7 @@ import numpy as np
 
 from bridge.cycle.controller_side import ControllerSide
 from bridge.cycle.drive_side import DisturbanceTorques, DriveConfig, DriveSide, make_codec
+from bridge.cycle.odrive_sides import OdriveControllerSide, OdriveDriveSide
 from bridge.cycle.plant import FmuPlant, PlantError
 from bridge.cycle.plant_check import PlantCheck, check_plant
 from bridge.scenario import Scenario, ScenarioError, plant_parameters
@@ -166,6 +167,16 @@ def make_drive_side(scenario: Scenario, plant: FmuPlant, setup: PlantSetup) -> D
             scenario.disturbance.scale,
         )
     codec = make_codec(drive.node_ids, setup.gear_ratio, drive.feedback_layout)
+    if drive.profile == "odrive":
+        return OdriveDriveSide(
+            plant,
+            codec,
+            config,
+            list(setup.gear_ratio),
+            drive.link_nodes,
+            drive.torque_constant_nm_per_a,
+            disturbance,
+        )
     return DriveSide(plant, codec, config, disturbance)
 
 
@@ -175,6 +186,18 @@ def make_controller_side(
     """The controller side; its gear ratios come from the scenario unless given (no FMU is read)."""
     drive = scenario.drive
     gear_ratio = wire_gear_ratios(scenario) if gear_ratio is None else gear_ratio
+    if drive.profile == "odrive":
+        return OdriveControllerSide(
+            make_controller(scenario.controller),
+            make_codec(drive.node_ids, gear_ratio, drive.feedback_layout),
+            drive.node_ids,
+            scenario.timing.step_s,
+            drive.torque_limit_nm,
+            list(gear_ratio),
+            drive.link_nodes,
+            drive.torque_constant_nm_per_a,
+            record_theta=record_theta,
+        )
     return ControllerSide(
         make_controller(scenario.controller),
         make_codec(drive.node_ids, gear_ratio, drive.feedback_layout),

@@ -290,6 +290,10 @@ class DriveHealth:
 class DriveSide:
     """Emulated drives around one FMU instance; steps only when told to."""
 
+    #: The in-process loop may hand values over without frames (WireValues: the fjr codec's rounding);
+    #: another profile's side says False, and the loop runs its frames.
+    values_hand_over = True
+
     def __init__(
         self,
         plant: FmuPlant,

@@ -40,7 +40,14 @@ from typing import Any
 
 from bridge.hosts.main import load_any
 from bridge.hosts.report import EXIT_CONFIG, EXIT_INTERRUPTED, EXIT_OK, EXIT_PEER_LOST
-from bridge.hosts.wiring import ROLE_CONTROLLER, ROLE_DRIVE, DriveKeyMap, receive_ids
+from bridge.hosts.wiring import (
+    ROLE_CONTROLLER,
+    ROLE_DRIVE,
+    DriveKeyMap,
+    OdriveKeyMap,
+    odrive_receive_ids,
+    receive_ids,
+)
 from bridge.protocol import layout
 from bridge.results.jsonio import read_json, write_json
 from bridge.results.metrics import percentiles
@@ -360,8 +367,21 @@ class Gateway:
 def gateway_ids(scenario: Scenario) -> tuple[list[int], list[int]]:
     """(ids forwarded Zenoh → CAN, ids forwarded CAN → Zenoh) for the scenario's nodes."""
     nodes = scenario.drive.node_ids
+    if scenario.drive.profile == "odrive":
+        links = scenario.drive.link_nodes
+        return odrive_receive_ids(ROLE_DRIVE, nodes, links), odrive_receive_ids(ROLE_CONTROLLER, nodes, links)
     layout_name = scenario.drive.feedback_layout
     return receive_ids(ROLE_DRIVE, nodes, layout_name), receive_ids(ROLE_CONTROLLER, nodes, layout_name)
+
+
+def _closing_ids(scenario: Scenario) -> list[int]:
+    """The frame that ends a cycle on CAN: the Sync; with the odrive profile (no Sync) the encoder
+    estimate of the last joint's link node, the last frame of every cycle."""
+    if scenario.drive.profile == "odrive":
+        from bridge.protocol.odrive import OdriveCodec
+
+        return [OdriveCodec().arbitration_id(scenario.drive.link_nodes[-1], "Get_Encoder_Estimates")]
+    return [layout.SYNC.arbitration_id(0)]
 
 
 def _endpoints(value: Sequence[str] | str | None) -> list[str]:
@@ -430,7 +450,11 @@ def run_gateway(
             options: dict[str, Any] = {
                 "role": ROLE_GATEWAY,
                 "mode": mode,
-                "key_map": DriveKeyMap(zenoh_spec.robot),
+                "key_map": (
+                    OdriveKeyMap(zenoh_spec.robot)
+                    if scenario.drive.profile == "odrive"
+                    else DriveKeyMap(zenoh_spec.robot)
+                ),
                 "receive_ids": to_can_ids,
                 "listen": listen,
                 "connect": connect,
@@ -455,7 +479,7 @@ def run_gateway(
             to_zenoh_ids=to_zenoh_ids,
             stand_in=stand_in,
             drive_silence_s=drive_silence_s,
-            closing_ids=[layout.SYNC.arbitration_id(0)],
+            closing_ids=_closing_ids(scenario),
         ).start()
         if ready is not None:
             ready({"zenoh_listen": listen, "zenoh_connect": connect, "can": report["can"]})

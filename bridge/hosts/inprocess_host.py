@@ -128,7 +128,10 @@ def run_inprocess(scenario: Scenario, options: HostOptions, frames: bool = False
 
 
 def _hand_over(drive: DriveSide, ctrl: ControllerSide) -> WireValues | None:
-    """The hand-over of values without frames, or None when the two ends' gear ratios differ."""
+    """The hand-over of values without frames, or None when the two ends' gear ratios differ (or
+    the profile is not the fjr protocol, whose rounding WireValues reproduces)."""
+    if not drive.values_hand_over:
+        return None
     ratios = [drive.codec.gear_ratio(node) for node in drive.node_ids]
     if ratios != [ctrl.codec.gear_ratio(node) for node in ctrl.node_ids] or drive.node_ids != ctrl.node_ids:
         return None

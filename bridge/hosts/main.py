@@ -64,6 +64,8 @@ def apply_cli_overrides(scenario: Scenario, args: argparse.Namespace) -> Scenari
         overrides["transport.zenoh.listen"] = args.listen
     if getattr(args, "connect", None):
         overrides["transport.zenoh.connect"] = args.connect
+    if getattr(args, "profile", None):
+        overrides["drive.profile"] = args.profile
     return scenario.with_overrides(**overrides) if overrides else scenario
 
 
@@ -77,6 +79,11 @@ def add_host_arguments(parser: argparse.ArgumentParser) -> None:
         "--mode", choices=("lockstep", "realtime"), help="timing mode (overrides the scenario)"
     )
     parser.add_argument("--duration", type=float, help="simulated seconds (overrides the scenario)")
+    parser.add_argument(
+        "--profile",
+        choices=("fjr", "odrive", "cia402"),
+        help="drive protocol both ends speak (overrides drive.profile; docs/profiles.md)",
+    )
     parser.add_argument(
         "--listen", action="append", metavar="ENDPOINT",
         help="Zenoh endpoint the drive side listens on (default tcp/127.0.0.1:7447; repeatable)",

@@ -56,6 +56,58 @@ class DriveKeyMap:
         return f"DriveKeyMap({self.robot!r})"
 
 
+class OdriveKeyMap:
+    """The ``odrive`` profile's ids ↔ ``fjr/<robot>/odrive/n<node>/<command>`` (every command of
+    ODrive's DBC, nodes 0..62), e.g. ``fjr/arm/odrive/n1/set_input_torque``."""
+
+    def __init__(self, robot: str) -> None:
+        from bridge.protocol.odrive import MAX_NODE, OdriveCodec
+
+        self.robot = check_segment(robot, "robot name")
+        codec = OdriveCodec()
+        self._key_by_id = {
+            codec.arbitration_id(node, name): f"{KEY_PREFIX}/{self.robot}/odrive/n{node}/{name.lower()}"
+            for node in range(MAX_NODE + 1)
+            for name in codec.names
+        }
+        self._id_by_key = {key: arbitration_id for arbitration_id, key in self._key_by_id.items()}
+
+    def key_for(self, arbitration_id: int) -> str:
+        try:
+            return self._key_by_id[arbitration_id]
+        except KeyError:
+            raise KeyError(
+                f"arbitration id 0x{arbitration_id:03x} is not an ODrive CANSimple message"
+            ) from None
+
+    def arbitration_id_for(self, key: str) -> int:
+        return self._id_by_key[key]
+
+    def __repr__(self) -> str:
+        return f"OdriveKeyMap({self.robot!r})"
+
+
+#: What each end of the odrive profile listens to: the controller's commands, the axes' messages.
+ODRIVE_TO_DRIVE = (
+    "Set_Controller_Mode",
+    "Set_Limits",
+    "Set_Axis_State",
+    "Set_Input_Torque",
+    "Estop",
+    "Clear_Errors",
+)
+
+
+def odrive_receive_ids(role: str, node_ids: list[int], link_nodes: list[int]) -> list[int]:
+    from bridge.protocol.odrive import OdriveCodec
+
+    codec = OdriveCodec()
+    if role == ROLE_DRIVE:
+        return [codec.arbitration_id(node, name) for node in node_ids for name in ODRIVE_TO_DRIVE]
+    estimates = [codec.arbitration_id(node, "Get_Encoder_Estimates") for node in [*node_ids, *link_nodes]]
+    return estimates + [codec.arbitration_id(node, "Heartbeat") for node in node_ids]
+
+
 _FEEDBACK_SPECS = {
     "compact": [layout.FEEDBACK_COMPACT],
     "split": [layout.FEEDBACK_LINK, layout.FEEDBACK_MOTOR],
@@ -90,13 +142,17 @@ def zenoh_endpoints(scenario: Scenario, role: str) -> list[str]:
 def open_for_role(scenario: Scenario, role: str, **extra: Any) -> Transport:
     """Open the scenario's transport for ``role`` (``drive`` or ``controller``)."""
     spec = scenario.transport
-    ids = receive_ids(role, scenario.drive.node_ids, scenario.drive.feedback_layout)
+    drive = scenario.drive
+    if drive.profile == "odrive":
+        ids = odrive_receive_ids(role, drive.node_ids, drive.link_nodes)
+    else:
+        ids = receive_ids(role, drive.node_ids, drive.feedback_layout)
     if spec.kind == "zenoh":
         zenoh = spec.zenoh
         options: dict[str, Any] = {
             "role": role,
             "mode": zenoh.mode,
-            "key_map": DriveKeyMap(zenoh.robot),
+            "key_map": OdriveKeyMap(zenoh.robot) if drive.profile == "odrive" else DriveKeyMap(zenoh.robot),
             "receive_ids": ids,
         }
         if zenoh.mode == "peer" and role == ROLE_DRIVE:

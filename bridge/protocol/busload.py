@@ -220,3 +220,50 @@ def bus_load(
         breakdown,
         feedback_layout,
     )
+
+
+def odrive_bus_load(
+    n_joints: int,
+    rate_hz: float,
+    bitrate: int = 1_000_000,
+    heartbeat_cycles: int = 100,
+    worst_case: bool = True,
+) -> BusLoad:
+    """Bus load of the ``odrive`` profile (classic CAN): per cycle Get_Encoder_Estimates of the motor
+    axis and of the link encoder node of each joint and one Set_Input_Torque per joint; a Heartbeat per
+    joint every ``heartbeat_cycles``. The DLCs are those of ODrive's DBC."""
+    from .odrive import OdriveCodec
+
+    if n_joints < 1 or not (rate_hz > 0 and math.isfinite(rate_hz)) or bitrate <= 0:
+        raise ValueError(
+            f"expected n_joints >= 1, rate_hz > 0, bitrate > 0; found {n_joints}, {rate_hz}, {bitrate}"
+        )
+    codec = OdriveCodec()
+    schedule = [
+        ("Get_Encoder_Estimates", 2.0 * n_joints),
+        ("Set_Input_Torque", float(n_joints)),
+        ("Heartbeat", n_joints / heartbeat_cycles if heartbeat_cycles else 0.0),
+    ]
+    items = []
+    for name, per_cycle in schedule:
+        payload = codec.dlc(name)
+        bits = classic_frame_bits(payload, worst_case)
+        items.append(
+            FrameLoad(
+                name, payload, per_cycle, bits, bits / bitrate, 100.0 * per_cycle * bits / bitrate * rate_hz
+            )
+        )
+    time_per_cycle = sum(item.frames_per_cycle * item.time_per_frame_s for item in items)
+    return BusLoad(
+        n_joints,
+        rate_hz,
+        bitrate,
+        bitrate,
+        False,
+        worst_case,
+        100.0 * time_per_cycle * rate_hz,
+        sum(item.frames_per_cycle * item.bits_per_frame for item in items),
+        time_per_cycle,
+        tuple(items),
+        "odrive",
+    )

@@ -79,6 +79,10 @@ class OdriveCodec:
         found = self._message(message).get_signal_by_name(signal)
         return {str(name): int(value) for value, name in found.choices.items()}
 
+    def dlc(self, name: str) -> int:
+        """The data length of command ``name`` (ODrive's DBC)."""
+        return int(self._message(name).length)
+
     def command_id(self, name: str) -> int:
         return int(self._message(name).frame_id)
 

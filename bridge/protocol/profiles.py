@@ -34,7 +34,8 @@ PROFILES: tuple[Profile, ...] = (
         "odrive",
         "ODrive CANSimple, firmware 0.6 (torque control)",
         odrive.dbc_path,
-        "codec and emulated axis, driven by odrive-can's ODriveCAN in tests; not yet selectable in scenarios",
+        "runs end to end (drive.profile = 'odrive'); odrive-can's ODriveCAN drives the axes in tests; "
+        "no [faults] yet",
     ),
     Profile(
         "cia402",

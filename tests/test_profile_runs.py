@@ -1,0 +1,83 @@
+"""Runs with ``drive.profile = "odrive"``: the paper scenario end to end in ODrive CANSimple frames.
+Lockstep over Zenoh and python-can equals the in-process loop bit for bit, the result equals the
+exact (unquantized) loop to float32's precision, the bus load is what the frames add up to, and the
+profiles not selectable yet are refused in one line.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from bridge_util import STATE_COLUMNS, paper, plant_columns, run_fjr
+
+from bridge.cycle.loop import run_closed_loop
+from bridge.protocol.busload import classic_frame_bits
+from bridge.run import run_scenario
+from bridge.scenario import ScenarioError
+
+ODRIVE = {"drive.profile": "odrive"}
+
+
+@pytest.mark.parametrize("transport", ["zenoh", "virtual"])
+def test_odrive_lockstep_over_a_transport_equals_the_in_process_run_bit_for_bit(
+    tmp_path: Path, transport: str
+) -> None:
+    one = run_scenario(
+        paper(1.0, **ODRIVE, **{"transport.kind": "inprocess"}), tmp_path / "one", show_progress=False
+    )
+    two = run_scenario(
+        paper(1.0, **ODRIVE, **{"transport.kind": transport}), tmp_path / "two", show_progress=False
+    )
+    assert one.exit_code == two.exit_code == 0, (one.message, two.message)
+    a, b = plant_columns(tmp_path / "one" / "plant.csv"), plant_columns(tmp_path / "two" / "plant.csv")
+    for name in (*STATE_COLUMNS, "tau_cmd[1]", "tau_cmd[2]"):
+        np.testing.assert_array_equal(a[name], b[name], err_msg=name)
+    frames = two.summary["frames"]
+    assert frames["command"]["sent"] == frames["command"]["received"] == 2000
+    assert frames["feedback"]["sent"] == frames["feedback"]["received"] == 4000  # motor + link node per joint
+    assert two.summary["tracking"] == one.summary["tracking"]
+
+
+def test_odrive_run_is_closer_to_the_exact_loop_than_the_fixed_point_wire(tmp_path: Path) -> None:
+    # Independent of the profile's code: the loop with no wire at all (quantize=False). CANSimple
+    # carries float32 turns and N·m, far finer than the fjr protocol's fixed point (compact layout):
+    # the odrive run must differ from the exact loop (the wire is there), by much less than fjr's.
+    outcome = run_scenario(
+        paper(2.0, **ODRIVE, **{"transport.kind": "inprocess"}), tmp_path, show_progress=False
+    )
+    assert outcome.exit_code == 0, outcome.message
+    odrive = plant_columns(tmp_path / "plant.csv")
+    exact = run_closed_loop(paper(2.0), quantize=False).drive_record
+    fixed_point = run_closed_loop(paper(2.0), quantize=True).drive_record
+    for name in ("q[1]", "q[2]", "qm[1]", "qm[2]", "tau_applied[1]", "tau_applied[2]"):
+        off_odrive = np.max(np.abs(odrive[name] - exact.column(name)))
+        off_fjr = np.max(np.abs(fixed_point.column(name) - exact.column(name)))
+        assert 0 < off_odrive < off_fjr / 50, (name, off_odrive, off_fjr)  # measured: 1/110 .. 1/400
+
+
+def test_odrive_bus_load_is_the_frames_of_a_cycle(tmp_path: Path) -> None:
+    outcome = run_scenario(
+        paper(0.2, **ODRIVE, **{"transport.kind": "inprocess"}), tmp_path, show_progress=False
+    )
+    # Per cycle at 1 kHz: 4 encoder estimates + 2 torques + 2/100 heartbeats, 8 bytes each, classic CAN.
+    bits = classic_frame_bits(8)
+    assert bits == 135  # 47 + 64 + 24 worst-case stuff bits
+    expected = 100.0 * (6 + 0.02) * bits / 1e6 * 1000
+    assert outcome.summary["bus_load_percent"] == pytest.approx(expected, rel=1e-12)
+    assert outcome.summary["bus_load"]["profile"] == "odrive"
+
+
+def test_cia402_is_refused_for_runs_in_one_line() -> None:
+    result = run_fjr("run", "paper", "--profile", "cia402", "--duration", "0.1")
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and "cia402" in lines[0] and "not selectable in runs" in lines[0]
+
+
+def test_faults_and_clashing_link_nodes_are_refused_with_odrive() -> None:
+    with pytest.raises(ScenarioError, match=r"not yet injected with drive\.profile 'odrive'"):
+        paper(0.1, **ODRIVE, faults={"seed": 1, "rule": [{"stream": "command", "loss": 1.0}]})
+    with pytest.raises(ScenarioError, match="link_encoder_node_ids"):
+        paper(0.1, **ODRIVE, **{"drive.link_encoder_node_ids": [2, 3]})
