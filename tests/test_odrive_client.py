@@ -18,6 +18,7 @@ import sys
 import threading
 import time
 import uuid
+from pathlib import Path
 
 import can
 import pytest
@@ -206,7 +207,95 @@ def test_odrive_can_client_over_udp_multicast_between_two_processes_in_a_netns()
         namespace.__exit__(None, None, None)
 
 
+def drive_fjr_drive_with_odrive_can(group: str) -> dict:
+    """What ODriveCAN does against ``fjr drive --profile odrive`` (no remote-frame queries: the
+    bridge's transports carry data frames only): start, closed loop, torque, silence."""
+    estimates: dict[int, list[dict]] = {1: [], 2: []}
+
+    async def client() -> dict:
+        clients = [
+            odrive_can.ODriveCAN(axis, can.Bus(interface="udp_multicast", channel=group)) for axis in (1, 2)
+        ]
+        setpoints, feeding = [0.0, 0.0], [True]
+
+        async def feed() -> None:
+            while feeding[0]:
+                for odrv, torque in zip(clients, setpoints, strict=True):
+                    odrv.set_input_torque(torque)
+                await asyncio.sleep(0.01)
+
+        for odrv in clients:
+            odrv.feedback_callback = lambda msg, o: estimates[o.axis_id].append(msg.data)
+            await odrv.start()  # the drive host's start-up Heartbeat
+            odrv.check_errors()
+        feeder = asyncio.create_task(feed())
+        for odrv in clients:
+            odrv.set_controller_mode("TORQUE_CONTROL", "PASSTHROUGH")
+            await odrv.set_axis_state("CLOSED_LOOP_CONTROL")
+        await asyncio.sleep(0.2)  # the drive host starts cycling: estimates at 1 kHz
+        before = [len(estimates[a]) for a in (1, 2)]
+        setpoints[:] = [0.2, -0.5]
+        await asyncio.sleep(0.3)
+        result = {"estimates_during": [len(estimates[a]) - before[a - 1] for a in (1, 2)]}
+        feeding[0] = False
+        await feeder
+        await asyncio.sleep(0.4)  # silence: the 20 ms watchdog trips; a Heartbeat every 100 ms says so
+        result["state"] = [str(odrv.axis_state) for odrv in clients]
+        result["errors"] = [str(odrv._last_heartbeat.data["Axis_Error"]) for odrv in clients]
+        for odrv in clients:
+            odrv._running = False  # (stop() would send IDLE; the axes are IDLE already)
+        return result
+
+    return asyncio.run(asyncio.wait_for(client(), 60))
+
+
+def test_odrive_can_client_drives_fjr_drive_over_udp_multicast_in_a_netns(tmp_path: Path) -> None:
+    # The product this time: `fjr drive --profile odrive` in realtime, the plant FMU behind its axes,
+    # and ODriveCAN in another process, both inside a namespace made here.
+    scenario = load_scenario(scenario_path("paper")).with_overrides(
+        **{"timing.abort_after_lost_ms": 1000.0, "drive.watchdog_ms": 20.0}
+    )
+    scenario_file = tmp_path / "scenario.json"
+    scenario_file.write_text(scenario.model_dump_json())
+    try:
+        namespace = network_namespace()
+        name = namespace.__enter__()
+    except NetnsUnavailableError as exc:
+        pytest.skip(str(exc))
+    group = "239.74.163.11"
+    try:
+        drive = netns_popen(
+            name,
+            [
+                "-m", "bridge.cli", "drive", str(scenario_file), "--profile", "odrive", "--transport",
+                "udp_multicast", "--channel", group, "--mode", "realtime", "--duration", "5",
+                "--out", str(tmp_path / "drive"),
+            ],
+        )  # fmt: skip
+        try:
+            time.sleep(3.0)  # the drive host is up (imports, the FMU) and sends its Heartbeat
+            client = netns_popen(name, [__file__, "fjr-drive-client", group])
+            out, err = client.communicate(timeout=90)
+            assert client.returncode == 0, err
+        finally:
+            _drive_out, drive_err = drive.communicate(timeout=60)
+    finally:
+        namespace.__exit__(None, None, None)
+    result = json.loads(out.strip().splitlines()[-1])
+    assert min(result["estimates_during"]) > 200  # ~300 ms of 1 kHz encoder estimates per axis
+    assert result["state"] == ["IDLE", "IDLE"]
+    assert result["errors"] == ["WATCHDOG_TIMER_EXPIRED", "WATCHDOG_TIMER_EXPIRED"]
+    report = json.loads((tmp_path / "drive" / "drive.json").read_text())
+    assert report["watchdog_trips"] == 2
+    # The client vanished: the drive host ends the run as a lost controller, and says so.
+    assert drive.returncode == 3 and "controller lost" in drive_err, drive_err[-2000:]
+    assert report["profile"] == "odrive" and report["commands_applied"] > 50
+
+
 def _child(role: str, group: str) -> None:
+    if role == "fjr-drive-client":
+        print(json.dumps(drive_fjr_drive_with_odrive_can(group)), flush=True)
+        return
     if role == "drives":
         stop = threading.Event()
         signal.signal(signal.SIGTERM, lambda *_: stop.set())

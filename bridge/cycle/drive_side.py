@@ -545,6 +545,11 @@ class DriveSide:
         self.stats.streams["config"].sent += 1
         return to_frames([self.codec.encode_torque_limit_ack(ack)])
 
+    def startup_frames(self, now: float) -> list[Frame]:
+        """What the drives send by themselves while they wait to be configured (wall clock ``now``):
+        nothing for fjr drives, which speak only when spoken to until then."""
+        return []
+
     def accept_torques(self, torques: Sequence[float]) -> None:
         """In-process path without a wire: valid commands (enable = 1) for every joint this cycle."""
         for i in range(self.n):

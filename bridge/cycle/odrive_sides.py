@@ -33,6 +33,8 @@ from controller import Controller, Measurement
 TWO_PI = 2.0 * math.pi
 #: How many cycles the drive end sends a Heartbeat of each motor axis (and at cycle 0).
 HEARTBEAT_CYCLES = 100
+#: The Heartbeat period while the axes wait to be configured (ODrive's default rate).
+STARTUP_HEARTBEAT_S = 0.1
 
 
 def _frame(pair: tuple[int, bytes]) -> Frame:
@@ -148,6 +150,7 @@ class OdriveDriveSide(DriveSide):
         self.health = DriveHealth(self.units)
         self._axis_index = {axis.node_id: i for i, axis in enumerate(self.axes)}
         self._input_torque_id = self.odrive.command_id("Set_Input_Torque")
+        self._last_startup_heartbeat = -math.inf
 
     def cycle_frames(self, now: float = 0.0) -> list[Frame]:
         """Encoder estimates of every motor axis and link encoder node; Heartbeats when due."""
@@ -174,6 +177,15 @@ class OdriveDriveSide(DriveSide):
         self._released_at[counter_for_cycle(self.cycle)] = now
         self.budget.lap(CODEC)
         return frames
+
+    def startup_frames(self, now: float) -> list[Frame]:
+        """An ODrive sends its Heartbeat from power-on, configured or not (a client such as
+        odrive-can's ODriveCAN waits for it before anything else): every 100 ms of wall time."""
+        if now - self._last_startup_heartbeat < STARTUP_HEARTBEAT_S:
+            return []
+        self._last_startup_heartbeat = now
+        self.stats.streams["status"].sent += self.n
+        return [_frame(axis._heartbeat()) for axis in self.axes]
 
     def occasional_frames(self) -> list[Frame]:
         if self.cycle % HEARTBEAT_CYCLES:

@@ -210,7 +210,10 @@ def _wait_for_configuration(
             raise HostAbortError(
                 EXIT_PEER_LOST, f"start-up: {what} within {timeout_s:g} s ({transport.route})"
             )
-        frame = transport.recv(min(remaining, 0.1))
+        startup = drive.startup_frames(time.monotonic())  # an ODrive's Heartbeat, from power-on
+        if startup:
+            transport.send_many(startup)
+        frame = transport.recv(min(remaining, 0.05))
         if frame is None:
             continue
         replies = drive.on_frame(frame, frame.timestamp or time.monotonic())
