@@ -118,8 +118,8 @@ class DriveSpec(_Strict):
     profile: Literal["fjr", "odrive", "cia402"] = Field(
         "fjr",
         description="the drive protocol both ends speak: fjr (bridge/protocol/fjr_drive.dbc), odrive "
-        "(ODrive CANSimple: a motor axis and a link encoder node per joint); cia402 is not yet "
-        "selectable in runs (docs/profiles.md)",
+        "(ODrive CANSimple: a motor axis and a link encoder node per joint), cia402 (CANopen CiA 402 "
+        "cyclic synchronous torque, bridge/protocol/cia402_cst.eds) (docs/profiles.md)",
     )
     link_encoder_node_ids: list[int] | None = Field(
         None,
@@ -142,11 +142,6 @@ class DriveSpec(_Strict):
 
     @model_validator(mode="after")
     def _profile_runs(self) -> DriveSpec:
-        if self.profile == "cia402":
-            raise ValueError(
-                "profile 'cia402': the emulated CiA 402 drives exist (fjr profiles), but the controller "
-                "host's CANopen master does not yet: not selectable in runs (docs/profiles.md)"
-            )
         if self.profile == "odrive":
             links = self.link_nodes
             if len(links) != len(self.node_ids):

@@ -315,20 +315,20 @@ GATEWAY_FAULTS = {
 }
 
 
-@pytest.mark.parametrize("case", ["clean", "faults", "odrive"])
+@pytest.mark.parametrize("case", ["clean", "faults", "odrive", "cia402"])
 def test_controller_over_zenoh_gateway_virtual_bus_drive_threads_equals_in_process(
     tmp_path: Path, case: str
 ) -> None:
     """Drive host and gateway as threads sharing a ``virtual`` bus; the controller a separate process.
-    Cases: the fjr protocol clean and with seeded faults, and the odrive profile's frames."""
+    Cases: the fjr protocol clean and with seeded faults, and the odrive and cia402 profiles' frames."""
     port = free_tcp_port()
     channel = f"gw-e2e-{uuid.uuid4().hex[:8]}"
     scenario = _paper(1.0, **{"transport.zenoh.listen": [_endpoint(port)]})
     faults = GATEWAY_FAULTS if case == "faults" else None
     if faults is not None:
         scenario = scenario.with_overrides(faults=faults)
-    if case == "odrive":
-        scenario = scenario.with_overrides(**{"drive.profile": "odrive"})
+    if case in ("odrive", "cia402"):
+        scenario = scenario.with_overrides(**{"drive.profile": case})
     drive_scenario = scenario.with_overrides(**{"transport.kind": "virtual", "transport.channel": channel})
     scenario_file = tmp_path / "scenario.json"
     scenario_file.write_text(scenario.model_dump_json())
@@ -381,7 +381,14 @@ def test_controller_over_zenoh_gateway_virtual_bus_drive_threads_equals_in_proce
     assert report[ZENOH_TO_CAN]["forwarded"] == ctrl["transport_counters"]["sent"]
     assert report[ZENOH_TO_CAN]["forwarded"] == drive["transport_counters"]["received"]
     assert report[CAN_TO_ZENOH]["forwarded"] == drive["transport_counters"]["sent"]
-    assert report[CAN_TO_ZENOH]["forwarded"] == ctrl["transport_counters"]["received"]
+    if case in ("odrive", "cia402"):
+        # These drives speak before they are spoken to (ODrive Heartbeats from power-on, CANopen
+        # boot-up messages): the ones sent before the controller's session existed reach nobody.
+        before_the_controller = report[CAN_TO_ZENOH]["forwarded"] - ctrl["transport_counters"]["received"]
+        assert 0 <= before_the_controller <= 60
+        assert ctrl["streams"]["feedback"]["received"] == drive["streams"]["feedback"]["sent"]
+    else:
+        assert report[CAN_TO_ZENOH]["forwarded"] == ctrl["transport_counters"]["received"]
     for direction in (ZENOH_TO_CAN, CAN_TO_ZENOH):
         assert report[direction]["dropped"] == 0 and report[direction]["errors"] == 0
     if faults is None:

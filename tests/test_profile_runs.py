@@ -1,7 +1,7 @@
-"""Runs with ``drive.profile = "odrive"``: the paper scenario end to end in ODrive CANSimple frames.
-Lockstep over Zenoh and python-can equals the in-process loop bit for bit, the result equals the
-exact (unquantized) loop to float32's precision, the bus load is what the frames add up to, and the
-profiles not selectable yet are refused in one line.
+"""Runs with ``drive.profile = "odrive"`` and ``"cia402"``: the paper scenario end to end in ODrive
+CANSimple and CANopen frames. Lockstep over Zenoh and python-can equals the in-process loop bit for
+bit; the results are compared with the exact (unquantized) loop; the bus load is what the frames add
+up to; what a profile cannot do yet is refused in one line.
 """
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from bridge_util import STATE_COLUMNS, paper, plant_columns, run_fjr
+from bridge_util import STATE_COLUMNS, paper, plant_columns
 
 from bridge.cycle.loop import run_closed_loop
 from bridge.protocol.busload import classic_frame_bits
@@ -20,23 +20,28 @@ from bridge.scenario import ScenarioError
 ODRIVE = {"drive.profile": "odrive"}
 
 
-@pytest.mark.parametrize("transport", ["zenoh", "virtual"])
-def test_odrive_lockstep_over_a_transport_equals_the_in_process_run_bit_for_bit(
-    tmp_path: Path, transport: str
+@pytest.mark.parametrize(
+    ("profile", "transport", "feedback_frames"),
+    [("odrive", "zenoh", 4), ("odrive", "virtual", 4), ("cia402", "zenoh", 6), ("cia402", "virtual", 6)],
+)
+def test_lockstep_over_a_transport_equals_the_in_process_run_bit_for_bit(
+    tmp_path: Path, profile: str, transport: str, feedback_frames: int
 ) -> None:
+    # feedback frames per cycle: odrive a motor and a link node per joint; cia402 three TPDOs a drive
+    chosen = {"drive.profile": profile}
     one = run_scenario(
-        paper(1.0, **ODRIVE, **{"transport.kind": "inprocess"}), tmp_path / "one", show_progress=False
+        paper(0.5, **chosen, **{"transport.kind": "inprocess"}), tmp_path / "one", show_progress=False
     )
     two = run_scenario(
-        paper(1.0, **ODRIVE, **{"transport.kind": transport}), tmp_path / "two", show_progress=False
+        paper(0.5, **chosen, **{"transport.kind": transport}), tmp_path / "two", show_progress=False
     )
     assert one.exit_code == two.exit_code == 0, (one.message, two.message)
     a, b = plant_columns(tmp_path / "one" / "plant.csv"), plant_columns(tmp_path / "two" / "plant.csv")
     for name in (*STATE_COLUMNS, "tau_cmd[1]", "tau_cmd[2]"):
         np.testing.assert_array_equal(a[name], b[name], err_msg=name)
     frames = two.summary["frames"]
-    assert frames["command"]["sent"] == frames["command"]["received"] == 2000
-    assert frames["feedback"]["sent"] == frames["feedback"]["received"] == 4000  # motor + link node per joint
+    assert frames["command"]["sent"] == frames["command"]["received"] == 1000
+    assert frames["feedback"]["sent"] == frames["feedback"]["received"] == 500 * feedback_frames
     assert two.summary["tracking"] == one.summary["tracking"]
 
 
@@ -57,6 +62,18 @@ def test_odrive_run_is_closer_to_the_exact_loop_than_the_fixed_point_wire(tmp_pa
         assert 0 < off_odrive < off_fjr / 50, (name, off_odrive, off_fjr)  # measured: 1/110 .. 1/400
 
 
+def test_cia402_bus_load_is_its_pdos_and_sync(tmp_path: Path) -> None:
+    outcome = run_scenario(
+        paper(0.1, **{"drive.profile": "cia402", "transport.kind": "inprocess"}),
+        tmp_path,
+        show_progress=False,
+    )
+    # Per cycle and drive: TPDO1 7 bytes, TPDO2 6, TPDO3 8, RPDO1 4; one SYNC of 0 bytes.
+    bits = 2 * sum(classic_frame_bits(n) for n in (7, 6, 8, 4)) + classic_frame_bits(0)
+    assert bits == 2 * (125 + 115 + 135 + 95) + 55
+    assert outcome.summary["bus_load_percent"] == pytest.approx(100.0 * bits / 1e6 * 1000, rel=1e-12)
+
+
 def test_odrive_bus_load_is_the_frames_of_a_cycle(tmp_path: Path) -> None:
     outcome = run_scenario(
         paper(0.2, **ODRIVE, **{"transport.kind": "inprocess"}), tmp_path, show_progress=False
@@ -69,11 +86,22 @@ def test_odrive_bus_load_is_the_frames_of_a_cycle(tmp_path: Path) -> None:
     assert outcome.summary["bus_load"]["profile"] == "odrive"
 
 
-def test_cia402_is_refused_for_runs_in_one_line() -> None:
-    result = run_fjr("run", "paper", "--profile", "cia402", "--duration", "0.1")
-    assert result.returncode == 2
-    lines = result.stderr.strip().splitlines()
-    assert len(lines) == 1 and "cia402" in lines[0] and "not selectable in runs" in lines[0]
+def test_cia402_walks_the_state_machine_then_torques_and_tracks_like_fjr(tmp_path: Path) -> None:
+    outcome = run_scenario(
+        paper(1.0, **{"drive.profile": "cia402", "transport.kind": "inprocess"}),
+        tmp_path,
+        show_progress=False,
+    )
+    assert outcome.exit_code == 0, outcome.message
+    plant = plant_columns(tmp_path / "plant.csv")
+    # The master's walk: SWITCH ON DISABLED -> READY -> SWITCHED ON -> OPERATION ENABLED by the
+    # RPDOs of cycles 0, 1, 2, each acted on at the next SYNC; torque from the step at SYNC 3 on.
+    assert plant["drive_state[1]"][:4].tolist() == [0.0, 0.0, 1.0, 1.0]
+    assert plant["tau_applied[1]"][:2].tolist() == [0.0, 0.0] and plant["tau_applied[1]"][2] != 0.0
+    exact = run_closed_loop(paper(1.0), quantize=False).drive_record
+    # The torque travels in per mille of the limit (0.05 N·m steps for 50 N·m): within that of
+    # the exact loop's, once both run (a step of the plant later).
+    assert np.max(np.abs(plant["q[1]"] - exact.column("q[1]"))) < 0.01
 
 
 def test_faults_and_clashing_link_nodes_are_refused_with_odrive() -> None:

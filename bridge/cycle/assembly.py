@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from bridge.cycle.cia402_sides import Cia402ControllerSide, Cia402DriveSide
 from bridge.cycle.controller_side import ControllerSide
 from bridge.cycle.drive_side import DisturbanceTorques, DriveConfig, DriveSide, make_codec
 from bridge.cycle.odrive_sides import OdriveControllerSide, OdriveDriveSide
@@ -167,6 +168,8 @@ def make_drive_side(scenario: Scenario, plant: FmuPlant, setup: PlantSetup) -> D
             scenario.disturbance.scale,
         )
     codec = make_codec(drive.node_ids, setup.gear_ratio, drive.feedback_layout)
+    if drive.profile == "cia402":
+        return Cia402DriveSide(plant, codec, config, list(setup.gear_ratio), disturbance)
     if drive.profile == "odrive":
         return OdriveDriveSide(
             plant,
@@ -186,6 +189,16 @@ def make_controller_side(
     """The controller side; its gear ratios come from the scenario unless given (no FMU is read)."""
     drive = scenario.drive
     gear_ratio = wire_gear_ratios(scenario) if gear_ratio is None else gear_ratio
+    if drive.profile == "cia402":
+        return Cia402ControllerSide(
+            make_controller(scenario.controller),
+            make_codec(drive.node_ids, gear_ratio, drive.feedback_layout),
+            drive.node_ids,
+            scenario.timing.step_s,
+            drive.torque_limit_nm,
+            list(gear_ratio),
+            record_theta=record_theta,
+        )
     if drive.profile == "odrive":
         return OdriveControllerSide(
             make_controller(scenario.controller),

@@ -176,9 +176,15 @@ class Cia402Drive:
 
     # ---- the cycle ---------------------------------------------------------------------------------
     def on_sync(self, now_s: float, measured: Callable[[], tuple[int, int, int, int]]) -> float:
-        """SYNC at ``now_s``: latch the RPDOs, run the state machine, send the TPDOs; returns the
-        torque (N·m) to apply until the next SYNC. ``measured()`` gives the encoder counts now:
-        (motor position, motor velocity, load position, load velocity) in increments (/s)."""
+        """SYNC at ``now_s`` as a drive on a bus sees it: :meth:`sync`, then :meth:`transmit` of what
+        ``measured()`` shows now. Returns the torque (N·m) to apply until the next SYNC."""
+        torque = self.sync(now_s)
+        self.transmit(*measured())
+        return torque
+
+    def sync(self, now_s: float) -> float:
+        """SYNC at ``now_s``: latch the RPDOs received since the last one, run the state machine;
+        returns the torque (N·m) to apply until the next SYNC."""
         self._now_s = now_s
         self._heartbeat(now_s)
         for (index, sub), raw in self._latched.items():
@@ -188,19 +194,22 @@ class Cia402Drive:
         self._state_machine(self.get(0x6040))
         self.set(0x6061, self.get(0x6060))
         torque = self._torque()
-        position, velocity, load_position, load_velocity = measured()
+        self.applied_nm = torque
+        rated = self.get(0x6076) / 1000.0
+        self.set(0x6077, round(torque / rated * 1000.0) if rated else 0)
+        return torque
+
+    def transmit(self, position: int, velocity: int, load_position: int, load_velocity: int) -> None:
+        """The TPDOs (in NMT OPERATIONAL), with the encoders' counts now: motor position and velocity,
+        load position and velocity, in increments (/s)."""
         self.set(0x6041, self.state)
         self.set(0x6064, position)
         self.set(0x606C, velocity)
         self.set(0x60E4, load_position, sub=1)
         self.set(0x60E5, load_velocity, sub=1)
-        rated = self.get(0x6076) / 1000.0
-        self.set(0x6077, round(torque / rated * 1000.0) if rated else 0)
         if self.operational:
             for number in range(3):
                 self._send_tpdo(number)
-        self.applied_nm = torque
-        return torque
 
     def _send_tpdo(self, number: int) -> None:
         cob_id = self.node.sdo[0x1800 + number][1].raw

@@ -40,14 +40,7 @@ from typing import Any
 
 from bridge.hosts.main import load_any
 from bridge.hosts.report import EXIT_CONFIG, EXIT_INTERRUPTED, EXIT_OK, EXIT_PEER_LOST
-from bridge.hosts.wiring import (
-    ROLE_CONTROLLER,
-    ROLE_DRIVE,
-    DriveKeyMap,
-    OdriveKeyMap,
-    odrive_receive_ids,
-    receive_ids,
-)
+from bridge.hosts.wiring import ROLE_CONTROLLER, ROLE_DRIVE, key_map_for, profile_receive_ids
 from bridge.protocol import layout
 from bridge.results.jsonio import read_json, write_json
 from bridge.results.metrics import percentiles
@@ -366,21 +359,19 @@ class Gateway:
 # ---- run_gateway ---------------------------------------------------------------------------
 def gateway_ids(scenario: Scenario) -> tuple[list[int], list[int]]:
     """(ids forwarded Zenoh → CAN, ids forwarded CAN → Zenoh) for the scenario's nodes."""
-    nodes = scenario.drive.node_ids
-    if scenario.drive.profile == "odrive":
-        links = scenario.drive.link_nodes
-        return odrive_receive_ids(ROLE_DRIVE, nodes, links), odrive_receive_ids(ROLE_CONTROLLER, nodes, links)
-    layout_name = scenario.drive.feedback_layout
-    return receive_ids(ROLE_DRIVE, nodes, layout_name), receive_ids(ROLE_CONTROLLER, nodes, layout_name)
+    return profile_receive_ids(scenario, ROLE_DRIVE), profile_receive_ids(scenario, ROLE_CONTROLLER)
 
 
 def _closing_ids(scenario: Scenario) -> list[int]:
-    """The frame that ends a cycle on CAN: the Sync; with the odrive profile (no Sync) the encoder
-    estimate of the last joint's link node, the last frame of every cycle."""
+    """The frame that ends a drive cycle on CAN: the Sync; with the odrive profile (no Sync) the
+    encoder estimate of the last joint's link node; with cia402 (the master sends SYNC) the last
+    drive's TPDO3."""
     if scenario.drive.profile == "odrive":
         from bridge.protocol.odrive import OdriveCodec
 
         return [OdriveCodec().arbitration_id(scenario.drive.link_nodes[-1], "Get_Encoder_Estimates")]
+    if scenario.drive.profile == "cia402":
+        return [0x380 + scenario.drive.node_ids[-1]]  # the last drive's TPDO3 ends its cycle
     return [layout.SYNC.arbitration_id(0)]
 
 
@@ -450,11 +441,7 @@ def run_gateway(
             options: dict[str, Any] = {
                 "role": ROLE_GATEWAY,
                 "mode": mode,
-                "key_map": (
-                    OdriveKeyMap(zenoh_spec.robot)
-                    if scenario.drive.profile == "odrive"
-                    else DriveKeyMap(zenoh_spec.robot)
-                ),
+                "key_map": key_map_for(scenario),
                 "receive_ids": to_can_ids,
                 "listen": listen,
                 "connect": connect,

@@ -87,6 +87,69 @@ class OdriveKeyMap:
         return f"OdriveKeyMap({self.robot!r})"
 
 
+#: CANopen's COB-IDs by function code, as the cia402 profile's Zenoh keys name them.
+CANOPEN_FUNCTIONS = {
+    0x080: "emcy", 0x180: "tpdo1", 0x280: "tpdo2", 0x380: "tpdo3", 0x200: "rpdo1", 0x300: "rpdo2",
+    0x580: "sdo_tx", 0x600: "sdo_rx", 0x700: "heartbeat",
+}  # fmt: skip
+
+
+class Cia402KeyMap:
+    """The ``cia402`` profile's COB-IDs ↔ ``fjr/<robot>/cia402/<n<node>|all>/<object>``, e.g.
+    ``fjr/arm/cia402/n1/rpdo1``, ``fjr/arm/cia402/all/sync`` (nodes 1..127)."""
+
+    def __init__(self, robot: str) -> None:
+        self.robot = check_segment(robot, "robot name")
+        prefix = f"{KEY_PREFIX}/{self.robot}/cia402"
+        self._key_by_id = {0x000: f"{prefix}/all/nmt", 0x080: f"{prefix}/all/sync"}
+        for function, name in CANOPEN_FUNCTIONS.items():
+            for node in range(1, 128):
+                self._key_by_id[function + node] = f"{prefix}/n{node}/{name}"
+        self._id_by_key = {key: arbitration_id for arbitration_id, key in self._key_by_id.items()}
+
+    def key_for(self, arbitration_id: int) -> str:
+        try:
+            return self._key_by_id[arbitration_id]
+        except KeyError:
+            raise KeyError(
+                f"arbitration id 0x{arbitration_id:03x} is not a CANopen object of the profile"
+            ) from None
+
+    def arbitration_id_for(self, key: str) -> int:
+        return self._id_by_key[key]
+
+    def __repr__(self) -> str:
+        return f"Cia402KeyMap({self.robot!r})"
+
+
+def cia402_receive_ids(role: str, node_ids: list[int]) -> list[int]:
+    """The drive end hears NMT, SYNC, its RPDOs and SDO requests; the master the rest."""
+    if role == ROLE_DRIVE:
+        return [0x000, 0x080] + [base + node for base in (0x200, 0x300, 0x600) for node in node_ids]
+    return [base + node for base in (0x080, 0x180, 0x280, 0x380, 0x580, 0x700) for node in node_ids]
+
+
+def key_map_for(scenario: Scenario) -> Any:
+    """The Zenoh key map of the scenario's drive profile."""
+    robot = scenario.transport.zenoh.robot
+    profile = scenario.drive.profile
+    if profile == "odrive":
+        return OdriveKeyMap(robot)
+    if profile == "cia402":
+        return Cia402KeyMap(robot)
+    return DriveKeyMap(robot)
+
+
+def profile_receive_ids(scenario: Scenario, role: str) -> list[int]:
+    """The ids ``role`` listens to in the scenario's drive profile."""
+    drive = scenario.drive
+    if drive.profile == "odrive":
+        return odrive_receive_ids(role, drive.node_ids, drive.link_nodes)
+    if drive.profile == "cia402":
+        return cia402_receive_ids(role, drive.node_ids)
+    return receive_ids(role, drive.node_ids, drive.feedback_layout)
+
+
 #: What each end of the odrive profile listens to: the controller's commands, the axes' messages.
 ODRIVE_TO_DRIVE = (
     "Set_Controller_Mode",
@@ -142,17 +205,13 @@ def zenoh_endpoints(scenario: Scenario, role: str) -> list[str]:
 def open_for_role(scenario: Scenario, role: str, **extra: Any) -> Transport:
     """Open the scenario's transport for ``role`` (``drive`` or ``controller``)."""
     spec = scenario.transport
-    drive = scenario.drive
-    if drive.profile == "odrive":
-        ids = odrive_receive_ids(role, drive.node_ids, drive.link_nodes)
-    else:
-        ids = receive_ids(role, drive.node_ids, drive.feedback_layout)
+    ids = profile_receive_ids(scenario, role)
     if spec.kind == "zenoh":
         zenoh = spec.zenoh
         options: dict[str, Any] = {
             "role": role,
             "mode": zenoh.mode,
-            "key_map": OdriveKeyMap(zenoh.robot) if drive.profile == "odrive" else DriveKeyMap(zenoh.robot),
+            "key_map": key_map_for(scenario),
             "receive_ids": ids,
         }
         if zenoh.mode == "peer" and role == ROLE_DRIVE:

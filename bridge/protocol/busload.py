@@ -267,3 +267,49 @@ def odrive_bus_load(
         tuple(items),
         "odrive",
     )
+
+
+def cia402_bus_load(
+    n_joints: int, rate_hz: float, bitrate: int = 1_000_000, worst_case: bool = True
+) -> BusLoad:
+    """Bus load of the ``cia402`` profile (classic CAN) with the EDS's PDO mapping: per cycle and
+    drive TPDO1 (statusword, position, mode: 7 bytes), TPDO2 (velocity, torque: 6), TPDO3 (load
+    position and velocity: 8) and RPDO1 (controlword, target torque: 4); one SYNC (no data)."""
+    if n_joints < 1 or not (rate_hz > 0 and math.isfinite(rate_hz)) or bitrate <= 0:
+        raise ValueError(
+            f"expected n_joints >= 1, rate_hz > 0, bitrate > 0; found {n_joints}, {rate_hz}, {bitrate}"
+        )
+    schedule = [
+        ("TPDO1", 7, n_joints),
+        ("TPDO2", 6, n_joints),
+        ("TPDO3", 8, n_joints),
+        ("RPDO1", 4, n_joints),
+        ("SYNC", 0, 1),
+    ]
+    items = []
+    for name, payload, per_cycle in schedule:
+        bits = classic_frame_bits(payload, worst_case)
+        items.append(
+            FrameLoad(
+                name,
+                payload,
+                float(per_cycle),
+                bits,
+                bits / bitrate,
+                100.0 * per_cycle * bits / bitrate * rate_hz,
+            )
+        )
+    time_per_cycle = sum(item.frames_per_cycle * item.time_per_frame_s for item in items)
+    return BusLoad(
+        n_joints,
+        rate_hz,
+        bitrate,
+        bitrate,
+        False,
+        worst_case,
+        100.0 * time_per_cycle * rate_hz,
+        sum(item.frames_per_cycle * item.bits_per_frame for item in items),
+        time_per_cycle,
+        tuple(items),
+        "cia402",
+    )

@@ -41,8 +41,8 @@ PROFILES: tuple[Profile, ...] = (
         "cia402",
         "CANopen CiA 402, cyclic synchronous torque",
         cia402.eds_path,
-        "EDS and emulated drive (canopen LocalNode), driven by canopen's BaseNode402 in tests; "
-        "not yet selectable in scenarios",
+        "runs end to end (drive.profile = 'cia402'; the controller host is the CANopen master); "
+        "canopen's BaseNode402 drives the drives in tests; no [faults] yet",
     ),
 )
 

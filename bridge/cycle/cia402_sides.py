@@ -1,0 +1,342 @@
+"""The two ends of a cycle for the ``cia402`` profile (CANopen CiA 402, cyclic synchronous torque).
+
+The drive end is one emulated CST drive per joint (:class:`~bridge.cycle.cia402_drive.Cia402Drive`,
+a canopen LocalNode on the EDS). The controller end is a small CANopen master: at start-up it
+configures each drive by SDO (rated torque 0x6076, max torque 0x6072 = the torque limit, mode of
+operation 10, cycle period 0x1006) and starts them by NMT; each cycle it walks the CiA 402 state
+machine from the statusword and sends RPDO1 (controlword, target torque), then SYNC.
+
+In CANopen the master owns the cycle. In lockstep, cycle k's TPDOs are the drive's state at t_k. The
+master answers them with cycle k's RPDOs and then SYNC k+1. On SYNC k+1 the drive latches those
+RPDOs, steps the FMU over [t_k, t_k+1] and sends the TPDOs of k+1. This is the timing of the fjr
+protocol, with CANopen's frames.
+
+Units: torque per mille of the rated torque (the master sets it to the torque limit at the motor,
+limit / r, so ±1000 ‰ is ±the limit); positions in encoder increments, 65 536 per revolution (0x608F),
+velocities increments/s; the load encoder (0x60E4 / 0x60E5) gives the link angle. Those resolutions
+are this profile's quantization.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from typing import Any
+
+from bridge.cycle.cia402_drive import Cia402Drive, FrameNetwork
+from bridge.cycle.controller_side import ControllerSide
+from bridge.cycle.drive_side import CommandSlots, DisturbanceTorques, DriveConfig, DriveHealth, DriveSide
+from bridge.cycle.plant import FmuPlant
+from bridge.cycle.stats import BOOKKEEPING, CODEC
+from bridge.protocol import DriveCodec, DriveState, FaultCode, counter_for_cycle
+from bridge.protocol.cia402 import EMCY_RPDO_TIMEOUT, FAULT, OPERATION_ENABLED, SYNC_ID
+from bridge.transport import Frame
+from bridge.transport.frame import trusted_frame
+from controller import Controller, Measurement
+
+INCREMENTS_PER_TURN = 65536  # the EDS's 0x608F
+TURN = 2.0 * math.pi
+NMT, EMCY, TPDO1, TPDO2, TPDO3, RPDO1, SDO_TX, SDO_RX, HEARTBEAT = (
+    0x000, 0x080, 0x180, 0x280, 0x380, 0x200, 0x580, 0x600, 0x700,
+)  # fmt: skip
+_TPDO1, _TPDO2, _TPDO3 = struct.Struct("<HiB"), struct.Struct("<ih"), struct.Struct("<ii")
+_RPDO1 = struct.Struct("<Hh")
+
+
+def _frames(pairs: list[tuple[int, bytes, bool]]) -> list[Frame]:
+    return [trusted_frame(can_id, data, False) for can_id, data, _remote in pairs]
+
+
+def _counts(value: float) -> int:
+    return round(value / TURN * INCREMENTS_PER_TURN)
+
+
+class Cia402Unit:
+    """A CiA 402 drive seen through the drive rules' interface (DriveUnit's)."""
+
+    def __init__(self, drive: Cia402Drive, gear_ratio: float) -> None:
+        self.drive = drive
+        self.node_id = drive.node_id
+        self.gear_ratio = gear_ratio
+        self.rx_ok = 0
+        self.rx_invalid = 0
+        self.reboots = 0
+        self.saturated = False
+        self.watchdog_trips = 0
+        self.watchdog_trip_times_s: list[float] = []
+
+    @property
+    def state(self) -> DriveState:
+        if self.drive.state == FAULT:
+            return DriveState.FAULT
+        return DriveState.ENABLED if self.drive.state == OPERATION_ENABLED else DriveState.DISABLED
+
+    @property
+    def fault_code(self) -> FaultCode:
+        if self.drive.state != FAULT:
+            return FaultCode.NONE
+        return (
+            FaultCode.WATCHDOG_EXPIRED if self.drive.error_code == EMCY_RPDO_TIMEOUT else FaultCode.INTERNAL
+        )
+
+    @property
+    def applied_nm(self) -> float:
+        return self.gear_ratio * self.drive.applied_nm
+
+    @property
+    def torque_limit_nm(self) -> float:
+        return self.gear_ratio * self.drive.get(0x6072) * self.drive.get(0x6076) / 1e6
+
+    @property
+    def watchdog_tripped(self) -> bool:
+        return self.fault_code is FaultCode.WATCHDOG_EXPIRED
+
+    def torque_for_step(self, time_s: float) -> float:
+        """SYNC at ``time_s``: the FMU's (link-referred) torque over the step, r × the drive's."""
+        drive = self.drive
+        faults = drive.faults
+        torque = drive.sync(time_s)
+        if drive.faults != faults and drive.error_code == EMCY_RPDO_TIMEOUT:
+            self.watchdog_trips += 1
+            self.watchdog_trip_times_s.append(time_s)
+        limit = drive.get(0x6072)
+        self.saturated = drive.state == OPERATION_ENABLED and abs(drive.get(0x6071)) > limit
+        return self.gear_ratio * torque
+
+    def accept_command(self, time_s: float, torque_nm: float, enable: bool) -> None:
+        self.rx_ok += 1  # the drive latched the RPDO itself (canopen's subscription)
+
+    def reject_command(self) -> None:
+        self.rx_invalid += 1
+
+    def trip(self, time_s: float, code: FaultCode) -> None:
+        self.drive._fault(0x5000, f"emulator: {code.name}")  # CiA 301: device hardware
+
+
+class Cia402DriveSide(DriveSide):
+    """The FMU behind emulated CiA 402 CST drives, one per joint, on one CANopen network."""
+
+    values_hand_over = False  # the in-process loop runs the PDOs (their resolutions are the profile's)
+
+    def __init__(
+        self,
+        plant: FmuPlant,
+        codec: DriveCodec,
+        config: DriveConfig,
+        gear_ratios: list[float],
+        disturbance: DisturbanceTorques | None = None,
+    ) -> None:
+        super().__init__(plant, codec, config, disturbance)
+        self.gear_ratios = list(gear_ratios)
+        self.network = FrameNetwork()
+        self.drives = [Cia402Drive(node, self.network) for node in self.node_ids]
+        for drive in self.drives:
+            drive.rpdo_timeout_s = config.watchdog_ms / 1000.0  # the drive's command watchdog
+        self.units = [Cia402Unit(drive, r) for drive, r in zip(self.drives, self.gear_ratios, strict=True)]
+        self.commands = CommandSlots(self.units)
+        self.health = DriveHealth(self.units)
+        self._boot_ups = _frames(self.network.take())  # power-on: each drive's boot-up message
+        self._sync_seen = False
+
+    def startup_frames(self, now: float) -> list[Frame]:
+        """The boot-up messages (once): a CANopen master waits for them, or for a heartbeat."""
+        frames, self._boot_ups = self._boot_ups, []
+        return frames
+
+    def cycle_frames(self, now: float = 0.0) -> list[Frame]:
+        """The TPDOs of every drive: its state and encoders at the start of cycle k."""
+        values, n = self._values, self.n
+        for i, (drive, r) in enumerate(zip(self.drives, self.gear_ratios, strict=True)):
+            drive.transmit(
+                _counts(r * values[2 * n + i]),
+                _counts(r * values[3 * n + i]),
+                _counts(values[i]),
+                _counts(values[n + i]),
+            )
+        frames = _frames(self.network.take())
+        self.stats.streams["feedback"].sent += sum(1 for f in frames if f.arbitration_id & 0x780 != EMCY)
+        self._sync_sent_at[counter_for_cycle(self.cycle)] = now
+        self._released_at[counter_for_cycle(self.cycle)] = now
+        self.budget.lap(CODEC)
+        return frames
+
+    def occasional_frames(self) -> list[Frame]:
+        return []
+
+    @property
+    def commands_complete(self) -> bool:
+        return self._sync_seen and self.commands.complete
+
+    def on_frame(self, frame: Frame, now: float = 0.0, lockstep: bool = True) -> list[Frame]:
+        can_id, data = frame.arbitration_id, frame.data
+        self.network.receive(can_id, data)  # canopen: the SDO server, NMT, the RPDO latches
+        self.budget.lap(CODEC)
+        function, node = can_id & 0x780, can_id & 0x7F
+        index = self._index.get(node)
+        if can_id == SYNC_ID:
+            self.stats.streams["sync"].received += 1
+            self._sync_seen = True
+        elif function == RPDO1 and index is not None:
+            stats = self.stats.streams["command"]
+            stats.received += 1
+            if lockstep and self.commands.have[index]:
+                stats.duplicated += 1
+            self.commands.mark_arrival(index, self.cycle)
+            self._record_latency(counter_for_cycle(self.cycle), now)
+            drive = self.drives[index]
+            _controlword, permille = _RPDO1.unpack(data) if len(data) == _RPDO1.size else (0, 0)
+            commanded = self.gear_ratios[index] * permille * drive.get(0x6076) / 1e6
+            self.commands.accept(index, commanded, True, self.cycle, self.time)
+        elif function == SDO_RX or can_id == NMT:
+            self.stats.streams["config"].received += 1
+        for drive in self.drives:
+            if drive.operational:
+                self.configured.add(drive.node_id)
+        self.budget.lap(BOOKKEEPING)
+        replies = _frames(self.network.take())  # SDO responses
+        self.stats.streams["config"].sent += len(replies)
+        return replies
+
+    def finish_cycle(self, now: float = 0.0, lockstep: bool = True) -> None:
+        super().finish_cycle(now, lockstep)
+        self._sync_seen = False
+
+    def reboot(self, node: int) -> None:
+        raise NotImplementedError("drive_reboot is not modelled for the cia402 profile")
+
+    def summary(self) -> dict[str, Any]:
+        result = super().summary()
+        result["profile"] = "cia402"
+        result["emcy"] = {str(d.node_id): d.emcy_sent for d in self.drives if d.emcy_sent}
+        return result
+
+
+def _sdo_download(node: int, index: int, sub: int, value: int, size: int) -> Frame:
+    """An expedited SDO download (CiA 301): command 0x23 / 0x2B / 0x2F for 4 / 2 / 1 bytes."""
+    command = {4: 0x23, 2: 0x2B, 1: 0x2F}[size]
+    payload = value.to_bytes(size, "little", signed=value < 0).ljust(4, b"\0")
+    return trusted_frame(SDO_RX + node, bytes([command, index & 0xFF, index >> 8, sub]) + payload, False)
+
+
+class Cia402ControllerSide(ControllerSide):
+    """A CANopen master in front of the controller: configures the drives, walks their state machine,
+    answers each full set of TPDOs with RPDOs and SYNC."""
+
+    def __init__(
+        self,
+        controller: Controller,
+        codec: DriveCodec,
+        node_ids: list[int],
+        dt: float,
+        torque_limit_nm: float,
+        gear_ratios: list[float],
+        record_theta: bool = False,
+    ) -> None:
+        super().__init__(controller, codec, node_ids, dt, torque_limit_nm, record_theta=record_theta)
+        self.gear_ratios = list(gear_ratios)
+        self._statusword = [0] * self.n
+        self._have = [False] * (3 * self.n)
+        self._sdo_acks: dict[int, int] = {}
+        self._next_cycle = 0
+        self.sdo_aborts: list[str] = []
+        self.emergencies: dict[int, list[int]] = {}
+
+    def _configuration(self, node: int, ratio: float) -> list[tuple[int, int, int, int]]:
+        rated_mnm = round(self.torque_limit_nm / ratio * 1000.0)
+        return [
+            (0x6076, 0, rated_mnm, 4),  # rated torque = the limit at the motor: ±1000 ‰ is ±the limit
+            (0x6072, 0, 1000, 2),  # max torque: 100 % of that (the torque limit)
+            (0x6060, 0, 10, 1),  # modes of operation: cyclic synchronous torque
+            (0x1006, 0, round(self.dt * 1e6), 4),  # communication cycle period, µs
+        ]
+
+    def startup_frames(self) -> list[Frame]:
+        """SDO downloads of each drive's configuration, then NMT start of all nodes."""
+        frames = []
+        for node, ratio in zip(self.node_ids, self.gear_ratios, strict=True):
+            for index, sub, value, size in self._configuration(node, ratio):
+                frames.append(_sdo_download(node, index, sub, value, size))
+        frames.append(trusted_frame(NMT, bytes([0x01, 0x00]), False))  # start remote node: all
+        self.stats.streams["config"].sent += len(frames)
+        return frames
+
+    @property
+    def last_sync_cycle(self) -> int | None:
+        return self.last_cycle
+
+    def on_frame(self, frame: Frame, now: float = 0.0) -> list[Frame]:
+        can_id, data = frame.arbitration_id, frame.data
+        function, node = can_id & 0x780, can_id & 0x7F
+        index = self._index.get(node)
+        self.budget.lap(CODEC)
+        if index is None:
+            return []
+        if function == SDO_TX:
+            self.stats.streams["config"].received += 1
+            if data[:1] == b"\x60":
+                self._sdo_acks[node] = self._sdo_acks.get(node, 0) + 1
+                if self._sdo_acks[node] >= len(self._configuration(node, 1.0)):
+                    self.acknowledged[node] = self.torque_limit_nm
+                    self.ever_configured = len(self.acknowledged) == self.n
+            elif data[:1] == b"\x80":
+                code = int.from_bytes(data[4:8], "little")
+                self.sdo_aborts.append(f"node {node}: 0x{data[2]:02X}{data[1]:02X} abort 0x{code:08X}")
+            return []
+        if function == EMCY:
+            self.stats.streams["status"].received += 1
+            self.emergencies.setdefault(node, []).append(int.from_bytes(data[:2], "little"))
+            return []
+        slot = {TPDO1: 0, TPDO2: 1, TPDO3: 2}.get(function)
+        if slot is None:
+            return []  # boot-up / heartbeat
+        i, r = index, self.gear_ratios[index]
+        if slot == 0:
+            self._statusword[i], position, _mode = _TPDO1.unpack(data)
+            self._qm[i] = position * TURN / INCREMENTS_PER_TURN / r
+        elif slot == 1:
+            velocity, _torque = _TPDO2.unpack(data)
+            self._qmd[i] = velocity * TURN / INCREMENTS_PER_TURN / r
+        else:
+            load_position, load_velocity = _TPDO3.unpack(data)
+            self._q[i] = load_position * TURN / INCREMENTS_PER_TURN
+            self._qd[i] = load_velocity * TURN / INCREMENTS_PER_TURN
+        self._have[3 * i + slot] = True
+        self.stats.streams["feedback"].received += 1
+        self.budget.lap(BOOKKEEPING)
+        return self._answer(now) if all(self._have) else []
+
+    def _controlword(self, statusword: int) -> int:
+        """The next step of the state machine walk to OPERATION ENABLED (CiA 402 transitions)."""
+        if statusword & 0x4F == 0x40:  # switch on disabled
+            return 0x06  # shutdown
+        if statusword & 0x6F == 0x21:  # ready to switch on
+            return 0x07  # switch on
+        if statusword & 0x4F == 0x08:  # fault: stays (no automatic reset, as fjr's reset_faults = false)
+            return 0x00
+        return 0x0F  # switched on, operation enabled, quick stop active: enable operation
+
+    def _answer(self, now: float) -> list[Frame]:
+        self._have = [False] * (3 * self.n)
+        k = self._next_cycle
+        self._next_cycle += 1
+        measurement = Measurement.of(self._q[:], self._qd[:], self._qm[:], self._qmd[:])
+        torques = self._compute_values(k, measurement, now, 0.0)
+        limit = self.torque_limit_nm
+        frames = []
+        for i, node in enumerate(self.node_ids):
+            permille = max(-1000, min(1000, round(torques[i] / limit * 1000.0)))
+            frames.append(
+                trusted_frame(RPDO1 + node, _RPDO1.pack(self._controlword(self._statusword[i]), permille))
+            )
+        frames.append(trusted_frame(SYNC_ID, b"", False))  # SYNC k+1: the drives act on these RPDOs
+        self.stats.streams["command"].sent += self.n
+        self.stats.streams["sync"].sent += 1
+        self.budget.lap(CODEC)
+        return frames
+
+    def summary(self) -> dict[str, Any]:
+        result = super().summary()
+        result["profile"] = "cia402"
+        result["sdo_aborts"] = self.sdo_aborts
+        result["emergencies"] = {str(node): codes for node, codes in self.emergencies.items()}
+        return result
