@@ -10,6 +10,7 @@ import struct
 import threading
 import time
 import uuid
+from typing import ClassVar
 
 import can
 import pytest
@@ -20,8 +21,10 @@ from canopen.objectdictionary import datatypes as dt  # noqa: E402
 from canopen.profiles.p402 import BaseNode402  # noqa: E402
 
 from bridge.cycle.assembly import make_plant, plant_setup  # noqa: E402
-from bridge.cycle.cia402_drive import Cia402Drive, FrameNetwork, eds_path  # noqa: E402
+from bridge.cycle.cia402_drive import Cia402Drive, FrameNetwork  # noqa: E402
+from bridge.protocol.cia402 import eds_path  # noqa: E402
 from bridge.scenario import load_scenario, scenario_path  # noqa: E402
+from bridge.transport import Frame  # noqa: E402
 
 # The CiA 402 / CiA 301 objects a CST drive needs, with their types as the standards give them
 # (../shared/notes/profiles-and-faults.md §1), not as our EDS says.
@@ -299,3 +302,171 @@ def test_canopen_basenode402_brings_the_emulated_drives_to_cst_and_torques_the_p
     assert moved[0] > 0 > moved[1]  # each motor turned further the way its torque pushed
     assert states == ["FAULT", "FAULT"]
     assert sorted(emergencies) == [(1, 0x8130), (2, 0x8130)]  # CiA 301 heartbeat error
+
+
+# ---- our master against a slave that is not ours ----------------------------------------------------
+def _independent_cst_od() -> canopen.ObjectDictionary:
+    """A CST drive's object dictionary written here from the CiA 402 / CiA 301 object lists, not from
+    bridge/protocol/cia402_cst.eds, and unlike it: every PDO invalid and unmapped by default, so
+    nothing works unless the master configures it."""
+    from canopen.objectdictionary import ODRecord, ODVariable
+
+    od = canopen.ObjectDictionary()
+
+    def variable(name: str, index: int, sub: int, data_type: int, default: int = 0) -> ODVariable:
+        var = ODVariable(name, index, sub)
+        var.data_type, var.access_type, var.default, var.pdo_mappable = data_type, "rw", default, True
+        return var
+
+    for index, name, data_type, default in [
+        (0x1000, "Device type", dt.UNSIGNED32, 0x00020192),
+        (0x1001, "Error register", dt.UNSIGNED8, 0),
+        (0x1006, "Communication cycle period", dt.UNSIGNED32, 0),
+        (0x1017, "Producer heartbeat time", dt.UNSIGNED16, 0),
+        (0x6040, "Controlword", dt.UNSIGNED16, 0),
+        (0x6041, "Statusword", dt.UNSIGNED16, 0x40),
+        (0x6060, "Modes of operation", dt.INTEGER8, 0),
+        (0x6061, "Modes of operation display", dt.INTEGER8, 0),
+        (0x6064, "Position actual value", dt.INTEGER32, 0),
+        (0x606C, "Velocity actual value", dt.INTEGER32, 0),
+        (0x6071, "Target torque", dt.INTEGER16, 0),
+        (0x6072, "Max torque", dt.UNSIGNED16, 0),
+        (0x6076, "Motor rated torque", dt.UNSIGNED32, 0),
+        (0x6077, "Torque actual value", dt.INTEGER16, 0),
+        (0x6502, "Supported drive modes", dt.UNSIGNED32, 0x0200),
+    ]:
+        od.add_object(variable(name, index, 0, data_type, default))
+    for index, name in (
+        (0x60E4, "Additional position actual value"),
+        (0x60E5, "Additional velocity actual value"),
+    ):
+        record = ODRecord(name, index)
+        record.add_member(variable("Highest sub-index", index, 0, dt.UNSIGNED8, 1))
+        record.add_member(variable(f"{name} 1", index, 1, dt.INTEGER32))
+        od.add_object(record)
+    for communication in (0x1400, 0x1800, 0x1801, 0x1802):
+        record = ODRecord(f"PDO communication 0x{communication:04X}", communication)
+        record.add_member(variable("Highest sub-index", communication, 0, dt.UNSIGNED8, 2))
+        record.add_member(variable("COB-ID", communication, 1, dt.UNSIGNED32, 0x80000000))  # invalid
+        record.add_member(variable("Transmission type", communication, 2, dt.UNSIGNED8, 0xFF))
+        od.add_object(record)
+        mapping = ODRecord(f"PDO mapping 0x{communication + 0x200:04X}", communication + 0x200)
+        mapping.add_member(variable("Number of mapped objects", communication + 0x200, 0, dt.UNSIGNED8, 0))
+        for sub in range(1, 9):
+            mapping.add_member(variable(f"Mapped object {sub}", communication + 0x200, sub, dt.UNSIGNED32))
+        od.add_object(mapping)
+    return od
+
+
+class IndependentSlave:
+    """A CST drive written here: canopen's LocalNode (SDO server, NMT) on the independent object
+    dictionary, and this test's own PDO packing and state transitions on SYNC."""
+
+    #: (statusword, controlword) -> statusword: CiA 402's walk to OPERATION ENABLED, as this test reads it.
+    TRANSITIONS: ClassVar[dict[tuple[int, int], int]] = {
+        (0x40, 0x06): 0x21,
+        (0x21, 0x07): 0x23,
+        (0x23, 0x0F): 0x27,
+        (0x27, 0x0F): 0x27,
+    }
+
+    def __init__(self, node: int) -> None:
+        self.network = FrameNetwork()
+        self.node = canopen.LocalNode(node, _independent_cst_od())
+        self.network.add_node(self.node)
+        self.node.nmt.send_command(0x81)
+        self.node.nmt.send_command(0x80)
+        self.id = node
+        self.latched: bytes | None = None
+        self.received_torques: list[int] = []
+
+    def _raw(self, index: int, sub: int = 0) -> int:
+        return (
+            self.node.sdo[index].raw
+            if sub == 0 and index not in (0x60E4, 0x60E5)
+            else self.node.sdo[index][sub].raw
+        )
+
+    def _mapping(self, record: int) -> list[tuple[int, int, int]]:
+        entries = [self.node.sdo[record][sub].raw for sub in range(1, self.node.sdo[record][0].raw + 1)]
+        return [(e >> 16, (e >> 8) & 0xFF, e & 0xFF) for e in entries]
+
+    def receive(self, can_id: int, data: bytes) -> list[tuple[int, bytes]]:
+        self.network.receive(can_id, data)
+        rpdo = self.node.sdo[0x1400][1].raw
+        if can_id == rpdo & 0x7FF and not rpdo & 0x80000000 and self.node.nmt.state == "OPERATIONAL":
+            self.latched = bytes(data)
+        if can_id == 0x80:
+            self.sync()
+        return [(c, d) for c, d, _ in self.network.take()]
+
+    def sync(self) -> None:
+        if self.latched is not None:
+            offset = 0
+            for index, _sub, bits in self._mapping(0x1600):  # (sub-index 0 for these two objects)
+                size = bits // 8
+                value = int.from_bytes(self.latched[offset : offset + size], "little", signed=index == 0x6071)
+                self.node.sdo[index].raw = value
+                offset += size
+            state = self.node.sdo[0x6041].raw
+            self.node.sdo[0x6041].raw = self.TRANSITIONS.get((state, self.node.sdo[0x6040].raw), state)
+            self.received_torques.append(self.node.sdo[0x6071].raw)
+            self.latched = None
+        self.node.sdo[0x6061].raw = self.node.sdo[0x6060].raw
+        self.node.sdo[0x6064].raw = 1000 * self.id
+        self.node.sdo[0x60E4][1].raw = 500 * self.id
+        for number in range(3):
+            cob_id = self.node.sdo[0x1800 + number][1].raw
+            if cob_id & 0x80000000 or self.node.nmt.state != "OPERATIONAL":
+                continue
+            data = b"".join(
+                bytes(self.node.get_data(index, sub))[: bits // 8]
+                for index, sub, bits in self._mapping(0x1A00 + number)
+            )
+            self.network.send_message(cob_id & 0x7FF, data)
+
+
+def test_our_master_configures_and_drives_a_slave_that_is_not_ours() -> None:
+    from bridge.cycle.assembly import make_controller_side
+
+    scenario = load_scenario(scenario_path("paper")).with_overrides(**{"drive.profile": "cia402"})
+    master = make_controller_side(scenario)
+    slaves = {node: IndependentSlave(node) for node in (1, 2)}
+    for slave in slaves.values():
+        slave.network.take()  # boot-up
+
+    def deliver(frames: list) -> list:
+        answers = []
+        for frame in frames:
+            for node, slave in slaves.items():
+                if frame.arbitration_id in (0x000, 0x080) or frame.arbitration_id & 0x7F == node:
+                    answers += slave.receive(frame.arbitration_id, frame.data)
+        return answers
+
+    for can_id, data in deliver(master.startup_frames()):
+        master.on_frame(Frame(can_id, data))
+    assert master.ever_configured and master.sdo_aborts == []
+    for node, slave in slaves.items():
+        sdo = slave.node.sdo
+        assert (sdo[0x6072].raw, sdo[0x6060].raw, sdo[0x1006].raw) == (1000, 10, 1000)
+        ratio = master.gear_ratios[master.node_ids.index(node)]
+        assert sdo[0x6076].raw == round(50.0 / ratio * 1000)  # the 50 N·m limit at the motor, mN·m
+        assert [sdo[0x1A00][s].raw for s in range(1, sdo[0x1A00][0].raw + 1)] == [
+            0x60410010,
+            0x60640020,
+            0x60610008,
+        ]
+        assert sdo[0x1400][1].raw == 0x200 + node and sdo[0x1800][2].raw == 1
+        assert slave.node.nmt.state == "OPERATIONAL"
+    for slave in slaves.values():
+        slave.sync()  # SYNC 0: the first TPDOs
+    tpdos = [frame for slave in slaves.values() for frame in slave.network.take()]
+    for _cycle in range(6):
+        answers = []
+        for can_id, data, _remote in tpdos:
+            answers += master.on_frame(Frame(can_id, data))
+        assert answers[-1].arbitration_id == 0x80  # the RPDOs, then SYNC
+        tpdos = [(c, d, False) for c, d in deliver(answers)]
+    assert [slave.node.sdo[0x6041].raw for slave in slaves.values()] == [0x27, 0x27]  # walked to OE
+    u = master.record.column("u[1]")
+    assert slaves[1].received_torques == [max(-1000, min(1000, round(v / 50.0 * 1000))) for v in u]

@@ -39,6 +39,13 @@ TURN = 2.0 * math.pi
 NMT, EMCY, TPDO1, TPDO2, TPDO3, RPDO1, SDO_TX, SDO_RX, HEARTBEAT = (
     0x000, 0x080, 0x180, 0x280, 0x380, 0x200, 0x580, 0x600, 0x700,
 )  # fmt: skip
+#: The PDO mapping this master configures (index << 16 | sub << 8 | bits) and packs accordingly.
+RPDO1_MAPPING = (0x60400010, 0x60710010)  # controlword, target torque
+TPDO_MAPPINGS = (
+    (0x60410010, 0x60640020, 0x60610008),  # statusword, position actual, mode display
+    (0x606C0020, 0x60770010),  # velocity actual, torque actual
+    (0x60E40120, 0x60E50120),  # load position, load velocity (the link encoder)
+)
 _TPDO1, _TPDO2, _TPDO3 = struct.Struct("<HiB"), struct.Struct("<ih"), struct.Struct("<ii")
 _RPDO1 = struct.Struct("<Hh")
 
@@ -242,8 +249,25 @@ class Cia402ControllerSide(ControllerSide):
         self.emergencies: dict[int, list[int]] = {}
 
     def _configuration(self, node: int, ratio: float) -> list[tuple[int, int, int, int]]:
+        """(index, sub, value, size) of every SDO download to ``node``, in order: the PDO mapping
+        the master relies on (CiA 301's procedure: PDO invalid, count 0, entries, count, valid,
+        transmission type 1 = every SYNC), then the drive's CST settings."""
         rated_mnm = round(self.torque_limit_nm / ratio * 1000.0)
-        return [
+        writes: list[tuple[int, int, int, int]] = []
+        for communication, cob_id, entries in (
+            (0x1400, RPDO1 + node, RPDO1_MAPPING),
+            (0x1800, TPDO1 + node, TPDO_MAPPINGS[0]),
+            (0x1801, TPDO2 + node, TPDO_MAPPINGS[1]),
+            (0x1802, TPDO3 + node, TPDO_MAPPINGS[2]),
+        ):
+            mapping = communication + 0x200
+            writes.append((communication, 1, cob_id | 0x80000000, 4))
+            writes.append((mapping, 0, 0, 1))
+            writes += [(mapping, sub, entry, 4) for sub, entry in enumerate(entries, start=1)]
+            writes.append((mapping, 0, len(entries), 1))
+            writes.append((communication, 2, 1, 1))
+            writes.append((communication, 1, cob_id, 4))
+        return writes + [
             (0x6076, 0, rated_mnm, 4),  # rated torque = the limit at the motor: ±1000 ‰ is ±the limit
             (0x6072, 0, 1000, 2),  # max torque: 100 % of that (the torque limit)
             (0x6060, 0, 10, 1),  # modes of operation: cyclic synchronous torque
@@ -251,7 +275,7 @@ class Cia402ControllerSide(ControllerSide):
         ]
 
     def startup_frames(self) -> list[Frame]:
-        """SDO downloads of each drive's configuration, then NMT start of all nodes."""
+        """SDO downloads of each drive's PDO mapping and configuration, then NMT start of all nodes."""
         frames = []
         for node, ratio in zip(self.node_ids, self.gear_ratios, strict=True):
             for index, sub, value, size in self._configuration(node, ratio):
