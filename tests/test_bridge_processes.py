@@ -125,10 +125,13 @@ def _wait_for_progress(process: subprocess.Popen[str], cycles: int, timeout: flo
     raise AssertionError(f"drive host did not reach cycle {cycles} within {timeout} s")
 
 
-def test_killed_controller_trips_watchdog_and_ends_the_run_cleanly(tmp_path: Path) -> None:
+@pytest.mark.parametrize("profile", ["fjr", "odrive", "cia402"])
+def test_killed_controller_trips_watchdog_and_ends_the_run_cleanly(tmp_path: Path, profile: str) -> None:
+    # Safe torque off in each profile's own terms: a fjr drive's watchdog, an ODrive axis's watchdog
+    # (IDLE with WATCHDOG_TIMER_EXPIRED), a CiA 402 drive's RPDO timeout (FAULT with EMCY 0x8250).
     port = free_tcp_port()
     scenario = paper(30.0, **{"transport.zenoh.listen": [f"tcp/127.0.0.1:{port}"],
-                              "timing.lockstep_timeout_ms": 20.0})  # fmt: skip
+                              "timing.lockstep_timeout_ms": 20.0, "drive.profile": profile})  # fmt: skip
     scenario_file = tmp_path / "scenario.json"
     scenario_file.write_text(scenario.model_dump_json())
     drive = subprocess.Popen(
@@ -170,6 +173,10 @@ def test_killed_controller_trips_watchdog_and_ends_the_run_cleanly(tmp_path: Pat
     assert after.any()
     assert np.all(plant["tau_applied[1]"][after] == 0.0)
     assert np.all(plant["tau_applied[2]"][after] == 0.0)
+    if profile == "odrive":
+        assert report["axis_errors"] == {"1": 0x01000000, "2": 0x01000000}  # WATCHDOG_TIMER_EXPIRED
+    if profile == "cia402":
+        assert report["emcy"] == {"1": [0x8250], "2": [0x8250]}  # CiA 301: RPDO timeout
 
 
 def test_fjr_run_ends_non_zero_when_a_child_dies(tmp_path: Path) -> None:

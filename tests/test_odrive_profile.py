@@ -127,10 +127,10 @@ def test_the_watchdog_drops_the_axis_to_idle_with_its_error_in_simulated_time() 
     axis = _axis(watchdog_timeout_s=0.02)
     _closed_loop_in_torque_mode(axis, 0.0)
     _send(axis, "Set_Input_Torque", {"Input_Torque": 0.3}, 0.0)
-    assert axis.torque_for_step(0.020) == pytest.approx(0.3)  # 20 ms: not yet
-    assert axis.torque_for_step(0.021) == 0.0  # more than 20 ms since the last frame
+    assert axis.torque_for_step(0.019) == pytest.approx(0.3)  # 19 ms: not yet
+    assert axis.torque_for_step(0.020) == 0.0  # 20 ms without a frame: the timeout has elapsed
     assert axis.state == 1 and axis.axis_error == 0x01000000 and axis.watchdog_trips == 1
-    heartbeat = CODEC.decode(*axis.cyclic_frames(0.021)[-1])
+    heartbeat = CODEC.decode(*axis.cyclic_frames(0.020)[-1])
     assert heartbeat.values["Axis_State"] == 1 and heartbeat.values["Axis_Error"] == 0x01000000
     _send(axis, "Set_Axis_State", {"Axis_Requested_State": 8}, 0.03)
     assert axis.state == 1  # refused while the error is active

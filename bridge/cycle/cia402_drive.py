@@ -38,6 +38,8 @@ from bridge.protocol.cia402 import (
 )
 
 Frame = tuple[int, bytes, bool]  # arbitration id, data, remote
+#: Half a microsecond of slack: k·dt reaching a timeout exactly counts as expired (as fjr's watchdog).
+_TIME_EPS_S = 5e-7
 
 
 class _SimulatedPeriodic:
@@ -175,6 +177,10 @@ class Cia402Drive:
             self.network.subscribe(0x700 + consumer[0], self._on_master_heartbeat)
 
     # ---- the cycle ---------------------------------------------------------------------------------
+    def clock(self, now_s: float) -> None:
+        """The simulated time frames arrive at until the next SYNC (a host's cycle time)."""
+        self._now_s = now_s
+
     def on_sync(self, now_s: float, measured: Callable[[], tuple[int, int, int, int]]) -> float:
         """SYNC at ``now_s`` as a drive on a bus sees it: :meth:`sync`, then :meth:`transmit` of what
         ``measured()`` shows now. Returns the torque (N·m) to apply until the next SYNC."""
@@ -235,11 +241,11 @@ class Cia402Drive:
             return
         consumer = self._consumer_entry()
         if consumer is not None and self._last_master_heartbeat_s is not None:
-            if now_s - self._last_master_heartbeat_s > consumer[1]:
+            if now_s - self._last_master_heartbeat_s + _TIME_EPS_S >= consumer[1]:
                 self._abort_connection(EMCY_HEARTBEAT, "master heartbeat lost")
                 return
         if self.rpdo_timeout_s > 0 and self._last_rpdo_s is not None:
-            if now_s - self._last_rpdo_s > self.rpdo_timeout_s:
+            if now_s - self._last_rpdo_s + _TIME_EPS_S >= self.rpdo_timeout_s:
                 self._abort_connection(EMCY_RPDO_TIMEOUT, "no RPDO")
 
     def _abort_connection(self, code: int, reason: str) -> None:

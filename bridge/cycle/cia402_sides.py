@@ -176,6 +176,8 @@ class Cia402DriveSide(DriveSide):
 
     def on_frame(self, frame: Frame, now: float = 0.0, lockstep: bool = True) -> list[Frame]:
         can_id, data = frame.arbitration_id, frame.data
+        for drive in self.drives:
+            drive.clock(self.time)  # a frame arriving in cycle k arrives at t_k (its watchdogs' time)
         self.network.receive(can_id, data)  # canopen: the SDO server, NMT, the RPDO latches
         self.budget.lap(CODEC)
         function, node = can_id & 0x780, can_id & 0x7F

@@ -20,6 +20,9 @@ import math
 from bridge.protocol.odrive import OdriveCodec, OdriveMessage
 
 Frame = tuple[int, bytes]
+#: Half a microsecond of slack, so that k·dt reaching the timeout exactly counts as expired (as the
+#: fjr drive's watchdog does).
+_TIME_EPS_S = 5e-7
 
 
 class OdriveAxis:
@@ -133,7 +136,7 @@ class OdriveAxis:
             self.state == self.CLOSED_LOOP
             and self.watchdog_timeout_s > 0
             and self.last_fed_s is not None
-            and now_s - self.last_fed_s > self.watchdog_timeout_s
+            and now_s - self.last_fed_s + _TIME_EPS_S >= self.watchdog_timeout_s
         ):
             self.axis_error |= self.WATCHDOG_EXPIRED
             self.state = self.IDLE
