@@ -99,6 +99,8 @@ class Cia402Drive:
         self.node = canopen.LocalNode(node_id, canopen.import_od(str(od_path or eds_path()), node_id))
         network.add_node(self.node)
         self.od = self.node.object_dictionary
+        self._variables: dict[tuple[int, int], Any] = {}
+        self._pdo_cache: dict[int, Any] = {}
         self.state = SWITCH_ON_DISABLED
         self.error_code = 0
         self.fault_reason = ""
@@ -122,19 +124,35 @@ class Cia402Drive:
 
     # ---- the object dictionary ------------------------------------------------------------------------
     def get(self, index: int, sub: int = 0) -> Any:
-        return self.node.sdo[index].raw if sub == 0 else self.node.sdo[index][sub].raw
+        """An object's value, from the LocalNode's data (what an SDO upload would read)."""
+        variable = self._variables.get((index, sub))
+        if variable is None:
+            entry = self.od[index]  # a variable, or a record / array whose sub-index is asked
+            variable = self._variables[index, sub] = entry if hasattr(entry, "decode_raw") else entry[sub]
+        return variable.decode_raw(self.node.get_data(index, sub, check_readable=False))
 
     def set(self, index: int, value: Any, sub: int = 0) -> None:
         variable = self.od[index] if sub == 0 else self.od[index][sub]
         self.node.set_data(index, sub, variable.encode_raw(value), check_writable=False)
 
     def _mapping(self, record: int) -> list[tuple[int, int, int]]:
-        count = self.node.sdo[record][0].raw
-        entries = [self.node.sdo[record][sub].raw for sub in range(1, count + 1)]
-        return [(entry >> 16, (entry >> 8) & 0xFF, entry & 0xFF) for entry in entries]
+        """(index, sub, bits) of a PDO mapping record, as last configured (kept until a write to
+        a PDO object: reading it by SDO for every PDO cost most of a cycle)."""
+        mapping = self._pdo_cache.get(record)
+        if mapping is None:
+            entries = [self.get(record, sub) for sub in range(1, self.get(record, 0) + 1)]
+            mapping = [(entry >> 16, (entry >> 8) & 0xFF, entry & 0xFF) for entry in entries]
+            self._pdo_cache[record] = mapping
+        return mapping
+
+    def _cob_id(self, communication: int) -> int:
+        cob_id = self._pdo_cache.get(communication)
+        if cob_id is None:
+            cob_id = self._pdo_cache[communication] = self.get(communication, 1)
+        return cob_id
 
     def _rpdo_cob_ids(self) -> list[int]:
-        return [self.node.sdo[index][1].raw & 0x7FF for index in (0x1400, 0x1401)]
+        return [self._cob_id(index) & 0x7FF for index in (0x1400, 0x1401)]
 
     def _consumer_entry(self) -> tuple[int, float] | None:
         entry = self.node.sdo[0x1016][1].raw
@@ -161,7 +179,10 @@ class Cia402Drive:
         self._last_master_heartbeat_s = self._now_s
 
     def _on_write(self, index: int, subindex: int, od: Any, data: bytes) -> None:
-        """An SDO download (or our own update): a new consumer heartbeat entry is watched."""
+        """An SDO download (or our own update): a PDO's configuration is read afresh; a new consumer
+        heartbeat entry is watched."""
+        if 0x1400 <= index <= 0x1BFF:
+            self._pdo_cache.clear()
         if index == 0x1016 and subindex == 1:
             entry = int.from_bytes(bytes(data)[:4], "little")
             node, ms = entry >> 16 & 0x7F, entry & 0xFFFF
@@ -218,7 +239,7 @@ class Cia402Drive:
                 self._send_tpdo(number)
 
     def _send_tpdo(self, number: int) -> None:
-        cob_id = self.node.sdo[0x1800 + number][1].raw
+        cob_id = self._cob_id(0x1800 + number)
         if cob_id & 0x80000000:
             return  # PDO not valid (bit 31)
         data = b"".join(
