@@ -189,34 +189,16 @@ def make_controller_side(
     """The controller side; its gear ratios come from the scenario unless given (no FMU is read)."""
     drive = scenario.drive
     gear_ratio = wire_gear_ratios(scenario) if gear_ratio is None else gear_ratio
-    if drive.profile == "cia402":
-        return Cia402ControllerSide(
-            make_controller(scenario.controller),
-            make_codec(drive.node_ids, gear_ratio, drive.feedback_layout),
-            drive.node_ids,
-            scenario.timing.step_s,
-            drive.torque_limit_nm,
-            list(gear_ratio),
-            record_theta=record_theta,
-        )
-    if drive.profile == "odrive":
-        return OdriveControllerSide(
-            make_controller(scenario.controller),
-            make_codec(drive.node_ids, gear_ratio, drive.feedback_layout),
-            drive.node_ids,
-            scenario.timing.step_s,
-            drive.torque_limit_nm,
-            list(gear_ratio),
-            drive.link_nodes,
-            drive.torque_constant_nm_per_a,
-            record_theta=record_theta,
-        )
-    return ControllerSide(
+    common = (
         make_controller(scenario.controller),
         make_codec(drive.node_ids, gear_ratio, drive.feedback_layout),
         drive.node_ids,
         scenario.timing.step_s,
         drive.torque_limit_nm,
-        record_theta=record_theta,
-        reset_faults=drive.reset_faults,
     )
+    if drive.profile == "cia402":
+        return Cia402ControllerSide(*common, list(gear_ratio), record_theta=record_theta)
+    if drive.profile == "odrive":
+        odrive = (list(gear_ratio), drive.link_nodes, drive.torque_constant_nm_per_a)
+        return OdriveControllerSide(*common, *odrive, record_theta=record_theta)
+    return ControllerSide(*common, record_theta=record_theta, reset_faults=drive.reset_faults)

@@ -26,6 +26,7 @@ from typing import Any
 from bridge.cycle.cia402_drive import Cia402Drive, FrameNetwork
 from bridge.cycle.controller_side import ControllerSide
 from bridge.cycle.drive_side import CommandSlots, DisturbanceTorques, DriveConfig, DriveHealth, DriveSide
+from bridge.cycle.drive_unit import AdaptedUnit
 from bridge.cycle.plant import FmuPlant
 from bridge.cycle.stats import BOOKKEEPING, CODEC
 from bridge.protocol import DriveCodec, DriveState, FaultCode, counter_for_cycle
@@ -58,19 +59,13 @@ def _counts(value: float) -> int:
     return round(value / TURN * INCREMENTS_PER_TURN)
 
 
-class Cia402Unit:
+class Cia402Unit(AdaptedUnit):
     """A CiA 402 drive seen through the drive rules' interface (DriveUnit's)."""
 
     def __init__(self, drive: Cia402Drive, gear_ratio: float) -> None:
+        super().__init__(drive.node_id, gear_ratio)
         self.drive = drive
-        self.node_id = drive.node_id
-        self.gear_ratio = gear_ratio
-        self.rx_ok = 0
-        self.rx_invalid = 0
-        self.reboots = 0
-        self.saturated = False
         self.watchdog_trips = 0
-        self.watchdog_trip_times_s: list[float] = []
 
     @property
     def state(self) -> DriveState:
@@ -94,10 +89,6 @@ class Cia402Unit:
     def torque_limit_nm(self) -> float:
         return self.gear_ratio * self.drive.get(0x6072) * self.drive.get(0x6076) / 1e6
 
-    @property
-    def watchdog_tripped(self) -> bool:
-        return self.fault_code is FaultCode.WATCHDOG_EXPIRED
-
     def torque_for_step(self, time_s: float) -> float:
         """SYNC at ``time_s``: the FMU's (link-referred) torque over the step, r × the drive's."""
         drive = self.drive
@@ -109,12 +100,6 @@ class Cia402Unit:
         limit = drive.get(0x6072)
         self.saturated = drive.state == OPERATION_ENABLED and abs(drive.get(0x6071)) > limit
         return self.gear_ratio * torque
-
-    def accept_command(self, time_s: float, torque_nm: float, enable: bool) -> None:
-        self.rx_ok += 1  # the drive latched the RPDO itself (canopen's subscription)
-
-    def reject_command(self) -> None:
-        self.rx_invalid += 1
 
     def trip(self, time_s: float, code: FaultCode) -> None:
         self.drive._fault(0x5000, f"emulator: {code.name}")  # CiA 301: device hardware

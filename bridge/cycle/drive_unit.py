@@ -118,3 +118,28 @@ class DriveUnit:
     @property
     def watchdog_tripped(self) -> bool:
         return self.state is DriveState.FAULT and self.fault_code is FaultCode.WATCHDOG_EXPIRED
+
+
+class AdaptedUnit:
+    """Another profile's drive seen through DriveUnit's interface, so that the drive end's records,
+    health and report read it as they read a native drive. Subclasses give ``state``,
+    ``fault_code``, ``applied_nm``, ``torque_limit_nm``, ``watchdog_trips`` and ``torque_for_step``."""
+
+    def __init__(self, node_id: int, gear_ratio: float) -> None:
+        self.node_id = node_id
+        self.gear_ratio = gear_ratio
+        self.rx_ok = 0
+        self.rx_invalid = 0
+        self.reboots = 0
+        self.saturated = False
+        self.watchdog_trip_times_s: list[float] = []
+
+    @property
+    def watchdog_tripped(self) -> bool:
+        return self.fault_code is FaultCode.WATCHDOG_EXPIRED  # type: ignore[attr-defined]
+
+    def accept_command(self, time_s: float, torque_nm: float, enable: bool) -> None:
+        self.rx_ok += 1  # the profile's drive took the command itself, from its frame
+
+    def reject_command(self) -> None:
+        self.rx_invalid += 1

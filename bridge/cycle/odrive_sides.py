@@ -21,6 +21,7 @@ from typing import Any
 
 from bridge.cycle.controller_side import ControllerSide
 from bridge.cycle.drive_side import CommandSlots, DisturbanceTorques, DriveConfig, DriveHealth, DriveSide
+from bridge.cycle.drive_unit import AdaptedUnit
 from bridge.cycle.odrive_axis import OdriveAxis
 from bridge.cycle.plant import FmuPlant
 from bridge.cycle.stats import BOOKKEEPING, CODEC
@@ -41,19 +42,12 @@ def _frame(pair: tuple[int, bytes]) -> Frame:
     return trusted_frame(pair[0], pair[1], False)
 
 
-class OdriveUnit:
-    """An ODrive axis seen through the drive rules' interface (DriveUnit's), so that the drive end's
-    records, health and report read it as they read a native drive."""
+class OdriveUnit(AdaptedUnit):
+    """An ODrive axis seen through the drive rules' interface (DriveUnit's)."""
 
     def __init__(self, axis: OdriveAxis, gear_ratio: float) -> None:
+        super().__init__(axis.node_id, gear_ratio)
         self.axis = axis
-        self.node_id = axis.node_id
-        self.gear_ratio = gear_ratio
-        self.rx_ok = 0
-        self.rx_invalid = 0
-        self.reboots = 0
-        self.saturated = False
-        self.watchdog_trip_times_s: list[float] = []
 
     @property
     def state(self) -> DriveState:
@@ -82,10 +76,6 @@ class OdriveUnit:
     def watchdog_trips(self) -> int:
         return self.axis.watchdog_trips
 
-    @property
-    def watchdog_tripped(self) -> bool:
-        return bool(self.axis.axis_error & self.axis.WATCHDOG_EXPIRED)
-
     def torque_for_step(self, time_s: float) -> float:
         """The FMU's (link-referred) torque over the step from ``time_s``: r × the axis torque."""
         axis = self.axis
@@ -95,12 +85,6 @@ class OdriveUnit:
             self.watchdog_trip_times_s.append(time_s)
         self.saturated = torque != axis.input_torque and axis.state == axis.CLOSED_LOOP
         return self.gear_ratio * torque
-
-    def accept_command(self, time_s: float, torque_nm: float, enable: bool) -> None:
-        self.rx_ok += 1  # the axis took the torque itself (OdriveAxis.on_frame)
-
-    def reject_command(self) -> None:
-        self.rx_invalid += 1
 
     def trip(self, time_s: float, code: FaultCode) -> None:
         """The emulator's own fault (FMU error): the axis disarms with a system-level error."""

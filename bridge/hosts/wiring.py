@@ -29,62 +29,61 @@ def _snake(name: str) -> str:
     return re.sub(r"(?<=[a-z0-9])(?=[A-Z])", "_", name).lower()
 
 
-class DriveKeyMap:
-    """Arbitration id ↔ ``fjr/<robot>/<n<node>|all>/<message>`` for every message of the DBC."""
+class _TableKeyMap:
+    """A key map as a table built once: arbitration id ↔ Zenoh key, both ways."""
 
-    def __init__(self, robot: str) -> None:
-        self.robot = check_segment(robot, "robot name")
-        self._key_by_id: dict[int, str] = {}
-        for spec in layout.MESSAGE_SPECS:
-            for node in layout.node_ids_of(spec):
-                where = "all" if spec.function_code == layout.SYNC_FUNCTION else f"n{node}"
-                self._key_by_id[spec.arbitration_id(node)] = (
-                    f"{KEY_PREFIX}/{self.robot}/{where}/{_snake(spec.name)}"
-                )
-        self._id_by_key = {key: arbitration_id for arbitration_id, key in self._key_by_id.items()}
+    what = "message"  # what an id that is not in the table is not
+
+    def __init__(self, robot: str, key_by_id: dict[int, str]) -> None:
+        self.robot = robot
+        self._key_by_id = key_by_id
+        self._id_by_key = {key: arbitration_id for arbitration_id, key in key_by_id.items()}
 
     def key_for(self, arbitration_id: int) -> str:
         try:
             return self._key_by_id[arbitration_id]
         except KeyError:
-            raise KeyError(f"arbitration id 0x{arbitration_id:03x} is not a drive-protocol message") from None
+            raise KeyError(f"arbitration id 0x{arbitration_id:03x} is not {self.what}") from None
 
     def arbitration_id_for(self, key: str) -> int:
         return self._id_by_key[key]
 
     def __repr__(self) -> str:
-        return f"DriveKeyMap({self.robot!r})"
+        return f"{type(self).__name__}({self.robot!r})"
 
 
-class OdriveKeyMap:
+class DriveKeyMap(_TableKeyMap):
+    """Arbitration id ↔ ``fjr/<robot>/<n<node>|all>/<message>`` for every message of the DBC."""
+
+    what = "a drive-protocol message"
+
+    def __init__(self, robot: str) -> None:
+        robot = check_segment(robot, "robot name")
+        table: dict[int, str] = {}
+        for spec in layout.MESSAGE_SPECS:
+            for node in layout.node_ids_of(spec):
+                where = "all" if spec.function_code == layout.SYNC_FUNCTION else f"n{node}"
+                table[spec.arbitration_id(node)] = f"{KEY_PREFIX}/{robot}/{where}/{_snake(spec.name)}"
+        super().__init__(robot, table)
+
+
+class OdriveKeyMap(_TableKeyMap):
     """The ``odrive`` profile's ids ↔ ``fjr/<robot>/odrive/n<node>/<command>`` (every command of
     ODrive's DBC, nodes 0..62), e.g. ``fjr/arm/odrive/n1/set_input_torque``."""
+
+    what = "an ODrive CANSimple message"
 
     def __init__(self, robot: str) -> None:
         from bridge.protocol.odrive import MAX_NODE, OdriveCodec
 
-        self.robot = check_segment(robot, "robot name")
+        robot = check_segment(robot, "robot name")
         codec = OdriveCodec()
-        self._key_by_id = {
-            codec.arbitration_id(node, name): f"{KEY_PREFIX}/{self.robot}/odrive/n{node}/{name.lower()}"
+        table = {
+            codec.arbitration_id(node, name): f"{KEY_PREFIX}/{robot}/odrive/n{node}/{name.lower()}"
             for node in range(MAX_NODE + 1)
             for name in codec.names
         }
-        self._id_by_key = {key: arbitration_id for arbitration_id, key in self._key_by_id.items()}
-
-    def key_for(self, arbitration_id: int) -> str:
-        try:
-            return self._key_by_id[arbitration_id]
-        except KeyError:
-            raise KeyError(
-                f"arbitration id 0x{arbitration_id:03x} is not an ODrive CANSimple message"
-            ) from None
-
-    def arbitration_id_for(self, key: str) -> int:
-        return self._id_by_key[key]
-
-    def __repr__(self) -> str:
-        return f"OdriveKeyMap({self.robot!r})"
+        super().__init__(robot, table)
 
 
 #: CANopen's COB-IDs by function code, as the cia402 profile's Zenoh keys name them.
@@ -94,32 +93,20 @@ CANOPEN_FUNCTIONS = {
 }  # fmt: skip
 
 
-class Cia402KeyMap:
+class Cia402KeyMap(_TableKeyMap):
     """The ``cia402`` profile's COB-IDs ↔ ``fjr/<robot>/cia402/<n<node>|all>/<object>``, e.g.
     ``fjr/arm/cia402/n1/rpdo1``, ``fjr/arm/cia402/all/sync`` (nodes 1..127)."""
 
+    what = "a CANopen object of the profile"
+
     def __init__(self, robot: str) -> None:
-        self.robot = check_segment(robot, "robot name")
-        prefix = f"{KEY_PREFIX}/{self.robot}/cia402"
-        self._key_by_id = {0x000: f"{prefix}/all/nmt", 0x080: f"{prefix}/all/sync"}
+        robot = check_segment(robot, "robot name")
+        prefix = f"{KEY_PREFIX}/{robot}/cia402"
+        table = {0x000: f"{prefix}/all/nmt", 0x080: f"{prefix}/all/sync"}
         for function, name in CANOPEN_FUNCTIONS.items():
             for node in range(1, 128):
-                self._key_by_id[function + node] = f"{prefix}/n{node}/{name}"
-        self._id_by_key = {key: arbitration_id for arbitration_id, key in self._key_by_id.items()}
-
-    def key_for(self, arbitration_id: int) -> str:
-        try:
-            return self._key_by_id[arbitration_id]
-        except KeyError:
-            raise KeyError(
-                f"arbitration id 0x{arbitration_id:03x} is not a CANopen object of the profile"
-            ) from None
-
-    def arbitration_id_for(self, key: str) -> int:
-        return self._id_by_key[key]
-
-    def __repr__(self) -> str:
-        return f"Cia402KeyMap({self.robot!r})"
+                table[function + node] = f"{prefix}/n{node}/{name}"
+        super().__init__(robot, table)
 
 
 def cia402_receive_ids(role: str, node_ids: list[int]) -> list[int]:

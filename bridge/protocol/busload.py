@@ -222,6 +222,32 @@ def bus_load(
     )
 
 
+def _classic_bus_load(
+    schedule: list[tuple[str, int, float]],
+    n_joints: int,
+    rate_hz: float,
+    bitrate: int,
+    worst_case: bool,
+    name: str,
+) -> BusLoad:
+    """BusLoad of a schedule of (message, payload bytes, frames per cycle) on classic CAN."""
+    if n_joints < 1 or not (rate_hz > 0 and math.isfinite(rate_hz)) or bitrate <= 0:
+        raise ValueError(
+            f"expected n_joints >= 1, rate_hz > 0, bitrate > 0; found {n_joints}, {rate_hz}, {bitrate}"
+        )
+    items = []
+    for message, payload, per_cycle in schedule:
+        bits = classic_frame_bits(payload, worst_case)
+        share = 100.0 * per_cycle * bits / bitrate * rate_hz
+        items.append(FrameLoad(message, payload, float(per_cycle), bits, bits / bitrate, share))
+    time_per_cycle = sum(item.frames_per_cycle * item.time_per_frame_s for item in items)
+    bits_per_cycle = sum(item.frames_per_cycle * item.bits_per_frame for item in items)
+    return BusLoad(
+        n_joints, rate_hz, bitrate, bitrate, False, worst_case, 100.0 * time_per_cycle * rate_hz,
+        bits_per_cycle, time_per_cycle, tuple(items), name,
+    )  # fmt: skip
+
+
 def odrive_bus_load(
     n_joints: int,
     rate_hz: float,
@@ -234,39 +260,13 @@ def odrive_bus_load(
     joint every ``heartbeat_cycles``. The DLCs are those of ODrive's DBC."""
     from .odrive import OdriveCodec
 
-    if n_joints < 1 or not (rate_hz > 0 and math.isfinite(rate_hz)) or bitrate <= 0:
-        raise ValueError(
-            f"expected n_joints >= 1, rate_hz > 0, bitrate > 0; found {n_joints}, {rate_hz}, {bitrate}"
-        )
     codec = OdriveCodec()
     schedule = [
-        ("Get_Encoder_Estimates", 2.0 * n_joints),
-        ("Set_Input_Torque", float(n_joints)),
-        ("Heartbeat", n_joints / heartbeat_cycles if heartbeat_cycles else 0.0),
+        ("Get_Encoder_Estimates", codec.dlc("Get_Encoder_Estimates"), 2.0 * n_joints),
+        ("Set_Input_Torque", codec.dlc("Set_Input_Torque"), float(n_joints)),
+        ("Heartbeat", codec.dlc("Heartbeat"), n_joints / heartbeat_cycles if heartbeat_cycles else 0.0),
     ]
-    items = []
-    for name, per_cycle in schedule:
-        payload = codec.dlc(name)
-        bits = classic_frame_bits(payload, worst_case)
-        items.append(
-            FrameLoad(
-                name, payload, per_cycle, bits, bits / bitrate, 100.0 * per_cycle * bits / bitrate * rate_hz
-            )
-        )
-    time_per_cycle = sum(item.frames_per_cycle * item.time_per_frame_s for item in items)
-    return BusLoad(
-        n_joints,
-        rate_hz,
-        bitrate,
-        bitrate,
-        False,
-        worst_case,
-        100.0 * time_per_cycle * rate_hz,
-        sum(item.frames_per_cycle * item.bits_per_frame for item in items),
-        time_per_cycle,
-        tuple(items),
-        "odrive",
-    )
+    return _classic_bus_load(schedule, n_joints, rate_hz, bitrate, worst_case, "odrive")
 
 
 def cia402_bus_load(
@@ -275,41 +275,11 @@ def cia402_bus_load(
     """Bus load of the ``cia402`` profile (classic CAN) with the EDS's PDO mapping: per cycle and
     drive TPDO1 (statusword, position, mode: 7 bytes), TPDO2 (velocity, torque: 6), TPDO3 (load
     position and velocity: 8) and RPDO1 (controlword, target torque: 4); one SYNC (no data)."""
-    if n_joints < 1 or not (rate_hz > 0 and math.isfinite(rate_hz)) or bitrate <= 0:
-        raise ValueError(
-            f"expected n_joints >= 1, rate_hz > 0, bitrate > 0; found {n_joints}, {rate_hz}, {bitrate}"
-        )
     schedule = [
-        ("TPDO1", 7, n_joints),
-        ("TPDO2", 6, n_joints),
-        ("TPDO3", 8, n_joints),
-        ("RPDO1", 4, n_joints),
-        ("SYNC", 0, 1),
+        ("TPDO1", 7, float(n_joints)),
+        ("TPDO2", 6, float(n_joints)),
+        ("TPDO3", 8, float(n_joints)),
+        ("RPDO1", 4, float(n_joints)),
+        ("SYNC", 0, 1.0),
     ]
-    items = []
-    for name, payload, per_cycle in schedule:
-        bits = classic_frame_bits(payload, worst_case)
-        items.append(
-            FrameLoad(
-                name,
-                payload,
-                float(per_cycle),
-                bits,
-                bits / bitrate,
-                100.0 * per_cycle * bits / bitrate * rate_hz,
-            )
-        )
-    time_per_cycle = sum(item.frames_per_cycle * item.time_per_frame_s for item in items)
-    return BusLoad(
-        n_joints,
-        rate_hz,
-        bitrate,
-        bitrate,
-        False,
-        worst_case,
-        100.0 * time_per_cycle * rate_hz,
-        sum(item.frames_per_cycle * item.bits_per_frame for item in items),
-        time_per_cycle,
-        tuple(items),
-        "cia402",
-    )
+    return _classic_bus_load(schedule, n_joints, rate_hz, bitrate, worst_case, "cia402")
