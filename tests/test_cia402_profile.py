@@ -7,9 +7,11 @@ from __future__ import annotations
 
 import math
 import struct
+import sys
 import threading
 import time
 import uuid
+from pathlib import Path
 from typing import ClassVar
 
 import can
@@ -470,3 +472,95 @@ def test_our_master_configures_and_drives_a_slave_that_is_not_ours() -> None:
     assert [slave.node.sdo[0x6041].raw for slave in slaves.values()] == [0x27, 0x27]  # walked to OE
     u = master.record.column("u[1]")
     assert slaves[1].received_torques == [max(-1000, min(1000, round(v / 50.0 * 1000))) for v in u]
+
+
+# ---- canopen's BaseNode402 against `fjr drive --profile cia402` in realtime --------------------------
+def _basenode402_master(group: str) -> None:
+    """(child, in the netns) canopen's own master on udp_multicast: configure, start, walk to CST,
+    torque, then silence its heartbeat; prints what it saw, and keeps SYNC running until killed."""
+    import json
+
+    network = canopen.Network()
+    network.connect(interface="udp_multicast", channel=group)
+    nodes = [BaseNode402(node, str(eds_path())) for node in (1, 2)]
+    emergencies: list[list[int]] = []
+    for node in nodes:
+        network.add_node(node)
+        node.emcy.add_callback(lambda error, n=node.id: emergencies.append([n, error.code]))
+        node.nmt.state = "PRE-OPERATIONAL"
+        node.sdo[0x1016][1].raw = (0x7F << 16) | 100  # watch the master's heartbeat: 100 ms
+        node.setup_402_state_machine(read_pdos=True)
+        node.nmt.state = "OPERATIONAL"  # the drive host starts following SYNC
+    heartbeat = network.send_periodic(0x77F, [0x05], 0.01)
+    network.sync.start(0.002)
+    for node in nodes:
+        for number in (1, 2):
+            node.rpdo[number].start(0.002)
+    time.sleep(0.1)
+    for node in nodes:
+        node.op_mode = "CYCLIC SYNCHRONOUS TORQUE"
+        node.state = "OPERATION ENABLED"
+    result = {"enabled": [node.state for node in nodes]}
+    nodes[0].rpdo["Target torque"].raw = 100
+    nodes[1].rpdo["Target torque"].raw = -250
+    time.sleep(0.3)
+    result["torque_actual"] = [node.tpdo_values[0x6077] for node in nodes]
+    heartbeat.stop()
+    time.sleep(0.5)
+    result["after_silence"] = [node.state for node in nodes]
+    result["emergencies"] = sorted(emergencies)
+    print(json.dumps(result), flush=True)
+    time.sleep(30)  # SYNC goes on until the test ends this process
+
+
+def test_canopen_basenode402_drives_fjr_drive_in_realtime_following_its_sync(tmp_path: Path) -> None:
+    import json
+
+    from netns_util import NetnsUnavailableError, netns_popen, network_namespace
+
+    scenario = load_scenario(scenario_path("paper")).with_overrides(
+        **{"drive.profile": "cia402", "timing.lockstep_timeout_ms": 50.0}
+    )
+    scenario_file = tmp_path / "scenario.json"
+    scenario_file.write_text(scenario.model_dump_json())
+    try:
+        namespace = network_namespace()
+        name = namespace.__enter__()
+    except NetnsUnavailableError as exc:
+        pytest.skip(str(exc))
+    group = "239.74.163.13"
+    try:
+        drive = netns_popen(
+            name,
+            [
+                "-m", "bridge.cli", "drive", str(scenario_file), "--transport", "udp_multicast",
+                "--channel", group, "--mode", "realtime", "--duration", "2", "--out", str(tmp_path / "drive"),
+            ],
+        )  # fmt: skip
+        master = None
+        try:
+            time.sleep(3.0)  # the drive host is up and waits for its master
+            master = netns_popen(name, [__file__, "basenode402-master", group])
+            assert master.stdout is not None
+            line = master.stdout.readline()
+            assert line, master.communicate(timeout=10)[1][-3000:]
+            result = json.loads(line)
+            _out, drive_err = drive.communicate(timeout=60)
+        finally:
+            for process in (drive, master):
+                if process is not None and process.poll() is None:
+                    process.kill()
+    finally:
+        namespace.__exit__(None, None, None)
+    assert result["enabled"] == ["OPERATION ENABLED"] * 2
+    assert result["torque_actual"] == [100, -250]
+    assert result["after_silence"] == ["FAULT", "FAULT"]
+    assert result["emergencies"] == [[1, 0x8130], [2, 0x8130]]  # heartbeat error
+    report = json.loads((tmp_path / "drive" / "drive.json").read_text())
+    assert report["timing"]["clock"] == "the master's SYNC" and report["cycles"] == 2000
+    # Faulted on purpose: the run says the drives were torque-off after they came up (exit 7).
+    assert drive.returncode == 7 and "torque-off" in drive_err, drive_err[-2000:]
+
+
+if __name__ == "__main__":
+    _basenode402_master(sys.argv[2])

@@ -109,6 +109,7 @@ class Cia402DriveSide(DriveSide):
     """The FMU behind emulated CiA 402 CST drives, one per joint, on one CANopen network."""
 
     values_hand_over = False  # the in-process loop runs the PDOs (their resolutions are the profile's)
+    follows_master_sync = True  # in realtime the master's SYNC is the drives' clock
 
     def __init__(
         self,
@@ -129,6 +130,7 @@ class Cia402DriveSide(DriveSide):
         self.health = DriveHealth(self.units)
         self._boot_ups = _frames(self.network.take())  # power-on: each drive's boot-up message
         self._sync_seen = False
+        self._sync_only = False
 
     def startup_frames(self, now: float) -> list[Frame]:
         """The boot-up messages (once): a CANopen master waits for them, or for a heartbeat."""
@@ -155,9 +157,14 @@ class Cia402DriveSide(DriveSide):
     def occasional_frames(self) -> list[Frame]:
         return []
 
+    def follow_master_sync(self) -> None:
+        """From now on a cycle ends on SYNC alone: a drive acts on the RPDOs it has latched (CiA 301),
+        and an RPDO that did not come before a SYNC is no loss (the value in force holds)."""
+        self._sync_only = True
+
     @property
     def commands_complete(self) -> bool:
-        return self._sync_seen and self.commands.complete
+        return self._sync_seen and (self._sync_only or self.commands.complete)
 
     def on_frame(self, frame: Frame, now: float = 0.0, lockstep: bool = True) -> list[Frame]:
         can_id, data = frame.arbitration_id, frame.data
@@ -192,7 +199,7 @@ class Cia402DriveSide(DriveSide):
         return replies
 
     def finish_cycle(self, now: float = 0.0, lockstep: bool = True) -> None:
-        super().finish_cycle(now, lockstep)
+        super().finish_cycle(now, lockstep and not self._sync_only)
         self._sync_seen = False
 
     def reboot(self, node: int) -> None:
@@ -234,6 +241,10 @@ class Cia402ControllerSide(ControllerSide):
         self._next_cycle = 0
         self.sdo_aborts: list[str] = []
         self.emergencies: dict[int, list[int]] = {}
+        #: Realtime: the SYNC period of the master's clock (None: SYNC follows the RPDOs at once).
+        self.sync_period_s: float | None = None
+        self._clock_origin: float | None = None
+        self.pending_sync: tuple[float, Frame] | None = None
 
     def _configuration(self, node: int, ratio: float) -> list[tuple[int, int, int, int]]:
         """(index, sub, value, size) of every SDO download to ``node``, in order: the PDO mapping
@@ -339,11 +350,23 @@ class Cia402ControllerSide(ControllerSide):
             frames.append(
                 trusted_frame(RPDO1 + node, _RPDO1.pack(self._controlword(self._statusword[i]), permille))
             )
-        frames.append(trusted_frame(SYNC_ID, b"", False))  # SYNC k+1: the drives act on these RPDOs
+        sync = trusted_frame(SYNC_ID, b"", False)  # SYNC k+1: the drives act on these RPDOs
         self.stats.streams["command"].sent += self.n
         self.stats.streams["sync"].sent += 1
         self.budget.lap(CODEC)
+        if self.sync_period_s is None:
+            return [*frames, sync]
+        # Realtime: the master's clock owns the cycle. SYNC k+1 is due one period after SYNC k; the
+        # host sends it then (take_due_sync).
+        if self._clock_origin is None:
+            self._clock_origin = now
+        self.pending_sync = (self._clock_origin + (k + 1) * self.sync_period_s, sync)
         return frames
+
+    def take_due_sync(self) -> tuple[float, Frame] | None:
+        """Realtime: (when it is due, the SYNC frame) of the cycle just answered, once."""
+        pending, self.pending_sync = self.pending_sync, None
+        return pending
 
     def summary(self) -> dict[str, Any]:
         result = super().summary()

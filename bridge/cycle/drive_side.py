@@ -293,6 +293,12 @@ class DriveSide:
     #: The in-process loop may hand values over without frames (WireValues: the fjr codec's rounding);
     #: another profile's side says False, and the loop runs its frames.
     values_hand_over = True
+    #: In realtime, whether the drives' cycle is the master's SYNC (CANopen) rather than this host's
+    #: clock: then the host ends a cycle on each SYNC (:meth:`follow_master_sync`).
+    follows_master_sync = False
+
+    def follow_master_sync(self) -> None:
+        raise NotImplementedError(f"{type(self).__name__} keeps its own clock")
 
     def __init__(
         self,

@@ -109,6 +109,8 @@ def _serve(side: ControllerSide, pacer: Pacer, scenario: Scenario, options: Host
     pacer.budget = side.budget
     timing = scenario.timing
     served = _Served(side, timing.n_steps, timing.step_s)
+    if timing.mode == "realtime" and hasattr(side, "sync_period_s"):
+        side.sync_period_s = timing.step_s  # a CANopen master: its SYNC is the drives' clock
     idle_s = max(5.0, 20 * timing.lockstep_timeout_ms / 1000.0)
     monotonic = time.monotonic
     started = monotonic()
@@ -172,8 +174,20 @@ class _Served:
             if replies:
                 transport.send_many(replies)  # one cycle's commands: one bundle on Zenoh
                 budget.lap(TRANSPORT)
+                due = side.take_due_sync() if hasattr(side, "take_due_sync") else None
+                if due is not None:  # a CANopen master's clock: SYNC at its time, not before
+                    _sleep_until(due[0])
+                    transport.send_many([due[1]])
+                    budget.lap(WAIT)
                 if side.ever_configured:
                     budget.end_cycle()  # a controller cycle ends with its commands sent
+
+
+def _sleep_until(deadline: float) -> None:
+    """Block until ``deadline`` on time.monotonic (a late deadline returns at once)."""
+    remaining = deadline - time.monotonic()
+    if remaining > 0:
+        time.sleep(remaining)
 
 
 def _check_idle(served: _Served, transport: Transport, options: HostOptions, idle_s: float) -> None:

@@ -134,6 +134,15 @@ def run_drive_host(scenario: Scenario, transport: Transport, options: HostOption
                         loop_timing.extra.update(lockstep_info)
                         pacer = _pacer(transport, timing, loop_timing, policy)
                         _drive_lockstep(drive, pacer, abort_cycles, options, timing, loop_timing, faults)
+                elif drive.follows_master_sync:
+                    # CANopen: in realtime the master's SYNC is the clock. Each SYNC ends a cycle (the
+                    # latched RPDOs act, the FMU steps, the TPDOs go), whatever RPDOs came before it.
+                    section = realtime_section(True, timing, "drive", options.fifo_priority, "block")
+                    with section as rt_info:
+                        loop_timing.extra.update(rt_info, clock="the master's SYNC")
+                        pacer = _pacer(transport, timing, loop_timing, "block")
+                        drive.follow_master_sync()
+                        _drive_lockstep(drive, pacer, abort_cycles, options, timing, loop_timing, faults)
                 else:
                     section = realtime_section(True, timing, "drive", options.fifo_priority, policy)
                     with section as rt_info:

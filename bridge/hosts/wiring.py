@@ -110,9 +110,12 @@ class Cia402KeyMap(_TableKeyMap):
 
 
 def cia402_receive_ids(role: str, node_ids: list[int]) -> list[int]:
-    """The drive end hears NMT, SYNC, its RPDOs and SDO requests; the master the rest."""
+    """The drive end hears NMT, SYNC, its RPDOs, SDO requests and any node's heartbeat (its consumer
+    heartbeat, 0x1016, may name any node: the master's); the master the drives' objects."""
     if role == ROLE_DRIVE:
-        return [0x000, 0x080] + [base + node for base in (0x200, 0x300, 0x600) for node in node_ids]
+        heartbeats = [0x700 + node for node in range(1, 128) if node not in node_ids]
+        own = [base + node for base in (0x200, 0x300, 0x600) for node in node_ids]
+        return [0x000, 0x080, *own, *heartbeats]
     return [base + node for base in (0x080, 0x180, 0x280, 0x380, 0x580, 0x700) for node in node_ids]
 
 
