@@ -212,10 +212,16 @@ def test_udp_multicast_two_processes_in_a_network_namespace(netns: str, tmp_path
 @pytest.mark.skipif(
     not Path("/sys/class/net/vcan0").exists(), reason="vcan0 not present (this kernel has no CAN support)"
 )
-def test_socketcan_vcan0_lockstep_equals_in_process(tmp_path: Path) -> None:
-    result = fjr("run", str(SCENARIO_DIR / "paper-vcan.toml"), "--duration", "1.0", "--out", str(tmp_path))
+@pytest.mark.parametrize(("profile", "duration"), [("fjr", 1.0), ("odrive", 0.2), ("cia402", 0.2)])
+def test_socketcan_vcan0_lockstep_equals_in_process(tmp_path: Path, profile: str, duration: float) -> None:
+    # Each drive protocol over the kernel's SocketCAN (the VM's vcan0); shorter for the profiles
+    # that go through cantools / canopen in Python (the VM emulates its CPU).
+    result = fjr(
+        "run", str(SCENARIO_DIR / "paper-vcan.toml"), "--duration", str(duration), "--profile", profile,
+        "--out", str(tmp_path),
+    )  # fmt: skip
     assert result.returncode == 0, result.stderr
-    assert_equals_in_process(tmp_path, paper(1.0))
+    assert_equals_in_process(tmp_path, paper(duration, **{"drive.profile": profile}))
 
 
 def test_bad_scenario_field_exits_2_with_one_line(tmp_path: Path) -> None:

@@ -446,7 +446,7 @@ def test_our_master_configures_and_drives_a_slave_that_is_not_ours() -> None:
         return answers
 
     for can_id, data in deliver(master.startup_frames()):
-        master.on_frame(Frame(can_id, data))
+        deliver(master.on_frame(Frame(can_id, data)))  # the last acknowledgement brings NMT start
     assert master.ever_configured and master.sdo_aborts == []
     for node, slave in slaves.items():
         sdo = slave.node.sdo
@@ -472,6 +472,36 @@ def test_our_master_configures_and_drives_a_slave_that_is_not_ours() -> None:
     assert [slave.node.sdo[0x6041].raw for slave in slaves.values()] == [0x27, 0x27]  # walked to OE
     u = master.record.column("u[1]")
     assert slaves[1].received_torques == [max(-1000, min(1000, round(v / 50.0 * 1000))) for v in u]
+
+
+def test_a_resent_configuration_is_only_what_was_not_answered() -> None:
+    # Seen on vcan0 in the VM: on a slow bus the host resent the whole configuration every 0.5 s,
+    # and the mapping procedure's first step (PDO invalid) reached drives that already cycled.
+    from bridge.cycle.assembly import make_controller_side
+
+    scenario = load_scenario(scenario_path("paper")).with_overrides(**{"drive.profile": "cia402"})
+    master = make_controller_side(scenario)
+    slaves = {node: IndependentSlave(node) for node in (1, 2)}
+    for slave in slaves.values():
+        slave.network.take()  # boot-up
+    first = master.startup_frames()
+    per_node = (len(first) - 1) // 2
+    answered = 0
+    for frame in first[: per_node + 5]:  # node 1 answers everything, node 2 its first five
+        for can_id, data in slaves[frame.arbitration_id & 0x7F].receive(frame.arbitration_id, frame.data):
+            master.on_frame(Frame(can_id, data))
+            answered += 1
+    assert answered == per_node + 5 and not master.ever_configured
+    assert all(frame.arbitration_id != 0x000 for frame in first)  # no NMT start before the acks
+    again = master.startup_frames()
+    assert again == first[per_node + 5 :]  # node 2's unanswered downloads, in order
+    replies = []
+    for frame in again:
+        for can_id, data in slaves[2].receive(frame.arbitration_id, frame.data):
+            replies += master.on_frame(Frame(can_id, data))
+    assert master.ever_configured
+    assert replies == [Frame(0x000, bytes([0x01, 0x00]))]  # the last ack brings NMT start
+    assert master.startup_frames() == replies  # nothing left but the start, should it be lost
 
 
 # ---- canopen's BaseNode402 against `fjr drive --profile cia402` in realtime --------------------------

@@ -28,14 +28,17 @@ REPO = Path(__file__).resolve().parents[1]
 GATED_FILES = ("tests/test_transport_virtual.py", "tests/test_bridge_processes.py", "tests/test_netem.py")
 GATED_TESTS = (
     "tests/test_transport_virtual.py::test_socketcan_vcan0_back_to_back",
-    "tests/test_bridge_processes.py::test_socketcan_vcan0_lockstep_equals_in_process",
+    "tests/test_bridge_processes.py::test_socketcan_vcan0_lockstep_equals_in_process[fjr-1.0]",
+    "tests/test_bridge_processes.py::test_socketcan_vcan0_lockstep_equals_in_process[odrive-0.2]",
+    "tests/test_bridge_processes.py::test_socketcan_vcan0_lockstep_equals_in_process[cia402-0.2]",
     "tests/test_netem.py::test_netem_on_vcan0_without_echo_drops_nothing_local_receivers_see",
     "tests/test_netem.py::test_netem_on_an_echoing_vcan0_loses_what_it_drops",
     "tests/test_netem.py::test_netem_loss_under_udp_multicast_is_counted_exactly_by_the_hosts",
     "tests/test_netem.py::test_zenoh_lockstep_over_a_delayed_veth_equals_the_in_process_loop",
 )
-#: Wall-time bound for boot + tests + power-off (measured here: ~170 s).
-VM_TIMEOUT_S = 480.0
+#: Wall-time bound for boot + tests + power-off (measured here: ~170 s for fjr alone; the profiles
+#: over vcan0 add minutes under TCG, whose emulated CPU runs their Python ~15x slower).
+VM_TIMEOUT_S = 1200.0
 
 
 def _load_vcan_vm() -> ModuleType:

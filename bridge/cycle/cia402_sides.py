@@ -237,7 +237,7 @@ class Cia402ControllerSide(ControllerSide):
         self.gear_ratios = list(gear_ratios)
         self._statusword = [0] * self.n
         self._have = [False] * (3 * self.n)
-        self._sdo_acks: dict[int, int] = {}
+        self._pending: dict[int, list[tuple[int, int, int, int]]] | None = None  # unanswered downloads
         self._next_cycle = 0
         self.sdo_aborts: list[str] = []
         self.emergencies: dict[int, list[int]] = {}
@@ -273,14 +273,31 @@ class Cia402ControllerSide(ControllerSide):
         ]
 
     def startup_frames(self) -> list[Frame]:
-        """SDO downloads of each drive's PDO mapping and configuration, then NMT start of all nodes."""
-        frames = []
-        for node, ratio in zip(self.node_ids, self.gear_ratios, strict=True):
-            for index, sub, value, size in self._configuration(node, ratio):
-                frames.append(_sdo_download(node, index, sub, value, size))
-        frames.append(trusted_frame(NMT, bytes([0x01, 0x00]), False))  # start remote node: all
+        """SDO downloads of each drive's PDO mapping and configuration. The NMT start follows the
+        last acknowledgement (:meth:`on_frame` returns it), as a CANopen master starts its nodes
+        only once they are configured.
+
+        Called again (the host resends while the drives have not all answered), it sends only the
+        downloads not yet acknowledged, in order: a slow bus must not see the mapping procedure
+        begin again, with its PDOs made invalid, on drives that already cycle.
+        """
+        if self._pending is None:
+            self._pending = {
+                node: list(self._configuration(node, ratio))
+                for node, ratio in zip(self.node_ids, self.gear_ratios, strict=True)
+            }
+        frames = [
+            _sdo_download(node, index, sub, value, size)
+            for node, writes in self._pending.items()
+            for index, sub, value, size in writes
+        ]
+        if not frames:  # all answered: the start may not have reached the drives
+            frames = [self._nmt_start()]
         self.stats.streams["config"].sent += len(frames)
         return frames
+
+    def _nmt_start(self) -> Frame:
+        return trusted_frame(NMT, bytes([0x01, 0x00]), False)  # start remote node: all
 
     @property
     def last_sync_cycle(self) -> int | None:
@@ -296,10 +313,19 @@ class Cia402ControllerSide(ControllerSide):
         if function == SDO_TX:
             self.stats.streams["config"].received += 1
             if data[:1] == b"\x60":
-                self._sdo_acks[node] = self._sdo_acks.get(node, 0) + 1
-                if self._sdo_acks[node] >= len(self._configuration(node, 1.0)):
+                # The first pending download of this object is the one answered (SDO is in order).
+                writes = (self._pending or {}).get(node, [])
+                answered = (data[1] | data[2] << 8, data[3])
+                for position, (object_index, sub, _value, _size) in enumerate(writes):
+                    if (object_index, sub) == answered:
+                        del writes[position]
+                        break
+                if self._pending is not None and not writes and node not in self.acknowledged:
                     self.acknowledged[node] = self.torque_limit_nm
-                    self.ever_configured = len(self.acknowledged) == self.n
+                    if len(self.acknowledged) == self.n:  # every drive configured: start them
+                        self.ever_configured = True
+                        self.stats.streams["config"].sent += 1
+                        return [self._nmt_start()]
             elif data[:1] == b"\x80":
                 code = int.from_bytes(data[4:8], "little")
                 self.sdo_aborts.append(f"node {node}: 0x{data[2]:02X}{data[1]:02X} abort 0x{code:08X}")

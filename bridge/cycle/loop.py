@@ -59,7 +59,8 @@ def run_closed_loop(
         if quantize:
             for frame in ctrl.startup_frames():
                 for reply in drive.on_frame(frame):
-                    ctrl.on_frame(reply)
+                    for back in ctrl.on_frame(reply):  # e.g. a CANopen master's NMT start
+                        drive.on_frame(back)
         for k in range(n_steps):
             if quantize:
                 commands = []

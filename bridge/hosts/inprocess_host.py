@@ -159,7 +159,8 @@ def _loop(
     monotonic = time.monotonic
     for frame in ctrl.startup_frames():
         for reply in drive.on_frame(frame):
-            ctrl.on_frame(reply)
+            for back in ctrl.on_frame(reply):  # e.g. a CANopen master's NMT start
+                drive.on_frame(back)
     started = monotonic()
     timing.update(wall_s=0.0, real_time_factor=None, lockstep_timeouts=0, deadline_misses=0, wait="none")
     last_progress = 0.0
