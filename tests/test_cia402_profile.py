@@ -12,7 +12,7 @@ import threading
 import time
 import uuid
 from pathlib import Path
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import can
 import pytest
@@ -24,6 +24,7 @@ from canopen.profiles.p402 import BaseNode402  # noqa: E402
 
 from bridge.cycle.assembly import make_plant, plant_setup  # noqa: E402
 from bridge.cycle.cia402_drive import Cia402Drive, FrameNetwork  # noqa: E402
+from bridge.cycle.cia402_sides import _sdo_download  # noqa: E402
 from bridge.protocol.cia402 import eds_path  # noqa: E402
 from bridge.scenario import load_scenario, scenario_path  # noqa: E402
 from bridge.transport import Frame  # noqa: E402
@@ -445,8 +446,9 @@ def test_our_master_configures_and_drives_a_slave_that_is_not_ours() -> None:
                     answers += slave.receive(frame.arbitration_id, frame.data)
         return answers
 
-    for can_id, data in deliver(master.startup_frames()):
-        deliver(master.on_frame(Frame(can_id, data)))  # the last acknowledgement brings NMT start
+    frames = master.startup_frames()  # each answer brings that drive's next download, the last NMT start
+    while frames:
+        frames = [back for can_id, data in deliver(frames) for back in master.on_frame(Frame(can_id, data))]
     assert master.ever_configured and master.sdo_aborts == []
     for node, slave in slaves.items():
         sdo = slave.node.sdo
@@ -474,34 +476,66 @@ def test_our_master_configures_and_drives_a_slave_that_is_not_ours() -> None:
     assert slaves[1].received_torques == [max(-1000, min(1000, round(v / 50.0 * 1000))) for v in u]
 
 
-def test_a_resent_configuration_is_only_what_was_not_answered() -> None:
-    # Seen on vcan0 in the VM: on a slow bus the host resent the whole configuration every 0.5 s,
-    # and the mapping procedure's first step (PDO invalid) reached drives that already cycled.
+def _master_and_independent_slaves() -> tuple[Any, dict[int, IndependentSlave]]:
     from bridge.cycle.assembly import make_controller_side
 
     scenario = load_scenario(scenario_path("paper")).with_overrides(**{"drive.profile": "cia402"})
-    master = make_controller_side(scenario)
     slaves = {node: IndependentSlave(node) for node in (1, 2)}
     for slave in slaves.values():
         slave.network.take()  # boot-up
+    return make_controller_side(scenario), slaves
+
+
+def test_the_master_keeps_one_sdo_download_outstanding_per_drive_and_resends_only_that() -> None:
+    # Seen on vcan0 in the VM: a master that sent the whole configuration at once, and again every
+    # 0.5 s, overran a slow drive's receive queue; copies of the mapping procedure that came after
+    # its last step left TPDO1 invalid, and the run stalled. Here every download is resent before
+    # its answer comes (a drive slower than the resend timer): both copies reach the slave, both
+    # answers the master.
+    master, slaves = _master_and_independent_slaves()
     first = master.startup_frames()
-    per_node = (len(first) - 1) // 2
-    answered = 0
-    for frame in first[: per_node + 5]:  # node 1 answers everything, node 2 its first five
-        for can_id, data in slaves[frame.arbitration_id & 0x7F].receive(frame.arbitration_id, frame.data):
-            master.on_frame(Frame(can_id, data))
-            answered += 1
-    assert answered == per_node + 5 and not master.ever_configured
-    assert all(frame.arbitration_id != 0x000 for frame in first)  # no NMT start before the acks
-    again = master.startup_frames()
-    assert again == first[per_node + 5 :]  # node 2's unanswered downloads, in order
-    replies = []
-    for frame in again:
-        for can_id, data in slaves[2].receive(frame.arbitration_id, frame.data):
-            replies += master.on_frame(Frame(can_id, data))
-    assert master.ever_configured
-    assert replies == [Frame(0x000, bytes([0x01, 0x00]))]  # the last ack brings NMT start
-    assert master.startup_frames() == replies  # nothing left but the start, should it be lost
+    assert [frame.arbitration_id for frame in first] == [0x601, 0x602]  # one download per drive
+    assert first[0].data[:4] == bytes([0x23, 0x00, 0x14, 0x01])  # 0x1400:01 = RPDO1 invalid: step one
+    seen: dict[int, list[bytes]] = {1: [], 2: []}
+    outstanding, starts = first, 0
+    for _round in range(200):
+        if not outstanding:
+            break
+        resent = [] if master.ever_configured else master.startup_frames()
+        assert resent == [f for f in outstanding if f.arbitration_id != 0x000] or master.ever_configured
+        answers = []
+        for frame in outstanding + resent:
+            if frame.arbitration_id == 0x000:
+                starts += 1
+            for node, slave in slaves.items():
+                if frame.arbitration_id == 0x000 or frame.arbitration_id == 0x600 + node:
+                    if frame.arbitration_id != 0x000:
+                        seen[node].append(frame.data)
+                    answers += slave.receive(frame.arbitration_id, frame.data)
+        outstanding = [back for can_id, data in answers for back in master.on_frame(Frame(can_id, data))]
+        per_node = [f.arbitration_id for f in outstanding if f.arbitration_id != 0x000]
+        assert len(per_node) == len(set(per_node))  # never two downloads of one drive at once
+    assert master.ever_configured and starts == 1 and master.sdo_aborts == []
+    for node, slave in slaves.items():
+        ratio = master.gear_ratios[master.node_ids.index(node)]
+        expected = [_sdo_download(node, *write).data for write in master._configuration(node, ratio)]
+        assert seen[node] == [data for data in expected for _copy in (1, 2)]  # in order, each twice
+        sdo = slave.node.sdo
+        assert [sdo[0x1800 + n][1].raw for n in range(3)] == [0x180 + node, 0x280 + node, 0x380 + node]
+        assert sdo[0x1400][1].raw == 0x200 + node and slave.node.nmt.state == "OPERATIONAL"
+    assert master.startup_frames() == [Frame(0x000, bytes([0x01, 0x00]))]  # only the start, should it be lost
+
+
+def test_a_refused_sdo_download_is_reported_and_stays_outstanding() -> None:
+    master, _slaves = _master_and_independent_slaves()
+    first = master.startup_frames()
+    request = first[0].data
+    abort = bytes([0x80, request[1], request[2], request[3]]) + (0x06090030).to_bytes(4, "little")
+    assert master.on_frame(Frame(0x581, abort)) == []
+    assert master.sdo_aborts == [
+        "node 1 refused the SDO download 0x1400:01 = 0x80000201 (abort code 0x06090030)"
+    ]
+    assert master.startup_frames() == first and not master.ever_configured
 
 
 # ---- canopen's BaseNode402 against `fjr drive --profile cia402` in realtime --------------------------

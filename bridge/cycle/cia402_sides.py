@@ -273,24 +273,22 @@ class Cia402ControllerSide(ControllerSide):
         ]
 
     def startup_frames(self) -> list[Frame]:
-        """SDO downloads of each drive's PDO mapping and configuration. The NMT start follows the
-        last acknowledgement (:meth:`on_frame` returns it), as a CANopen master starts its nodes
-        only once they are configured.
+        """The SDO download each drive has outstanding (the first of its configuration at first),
+        or, once every download is acknowledged, the NMT start (should the first have been lost).
 
-        Called again (the host resends while the drives have not all answered), it sends only the
-        downloads not yet acknowledged, in order: a slow bus must not see the mapping procedure
-        begin again, with its PDOs made invalid, on drives that already cycle.
+        SDO is a confirmed service with one request outstanding per server (CiA 301): each
+        acknowledgement brings that drive's next download (:meth:`on_frame`), and the host calls
+        this again only after ``CONFIG_RESEND_S`` without progress, which resends the outstanding
+        ones. Pipelining the whole configuration overran a slow drive's receive queue on vcan0 in
+        the emulated VM: resent copies of the mapping procedure arrived after its last step and
+        left a PDO invalid.
         """
         if self._pending is None:
             self._pending = {
                 node: list(self._configuration(node, ratio))
                 for node, ratio in zip(self.node_ids, self.gear_ratios, strict=True)
             }
-        frames = [
-            _sdo_download(node, index, sub, value, size)
-            for node, writes in self._pending.items()
-            for index, sub, value, size in writes
-        ]
+        frames = [_sdo_download(node, *writes[0]) for node, writes in self._pending.items() if writes]
         if not frames:  # all answered: the start may not have reached the drives
             frames = [self._nmt_start()]
         self.stats.streams["config"].sent += len(frames)
@@ -312,23 +310,29 @@ class Cia402ControllerSide(ControllerSide):
             return []
         if function == SDO_TX:
             self.stats.streams["config"].received += 1
-            if data[:1] == b"\x60":
-                # The first pending download of this object is the one answered (SDO is in order).
-                writes = (self._pending or {}).get(node, [])
-                answered = (data[1] | data[2] << 8, data[3])
-                for position, (object_index, sub, _value, _size) in enumerate(writes):
-                    if (object_index, sub) == answered:
-                        del writes[position]
-                        break
-                if self._pending is not None and not writes and node not in self.acknowledged:
-                    self.acknowledged[node] = self.torque_limit_nm
-                    if len(self.acknowledged) == self.n:  # every drive configured: start them
-                        self.ever_configured = True
-                        self.stats.streams["config"].sent += 1
-                        return [self._nmt_start()]
-            elif data[:1] == b"\x80":
+            writes = (self._pending or {}).get(node, [])
+            answered = (data[1] | data[2] << 8, data[3])
+            if not writes or answered != writes[0][:2]:
+                return []  # a resent download's second answer, or a download of someone else's
+            if data[:1] == b"\x80":  # refused: stays outstanding (resent; start-up times out)
                 code = int.from_bytes(data[4:8], "little")
-                self.sdo_aborts.append(f"node {node}: 0x{data[2]:02X}{data[1]:02X} abort 0x{code:08X}")
+                what = f"0x{answered[0]:04X}:{answered[1]:02X} = 0x{writes[0][2]:X}"
+                abort = f"node {node} refused the SDO download {what} (abort code 0x{code:08X})"
+                if abort not in self.sdo_aborts:
+                    self.sdo_aborts.append(abort)
+                return []
+            if data[:1] != b"\x60":
+                return []
+            del writes[0]
+            if writes:
+                self.stats.streams["config"].sent += 1
+                return [_sdo_download(node, *writes[0])]
+            if node not in self.acknowledged:
+                self.acknowledged[node] = self.torque_limit_nm
+                if len(self.acknowledged) == self.n:  # every drive configured: start them
+                    self.ever_configured = True
+                    self.stats.streams["config"].sent += 1
+                    return [self._nmt_start()]
             return []
         if function == EMCY:
             self.stats.streams["status"].received += 1

@@ -41,6 +41,16 @@ class LoopResult:
         return merged_tracking(self.drive_record, self.controller_record)
 
 
+def exchange_startup(ctrl: Any, drive: Any) -> None:
+    """Start-up in one process: the controller side's frames to the drives and their answers back,
+    until neither has more to say (a CANopen master sends each drive's next SDO download on the
+    answer to the last, then NMT start)."""
+    to_drive = list(ctrl.startup_frames())
+    while to_drive:
+        answers = [reply for frame in to_drive for reply in drive.on_frame(frame)]
+        to_drive = [back for frame in answers for back in ctrl.on_frame(frame)]
+
+
 def run_closed_loop(
     scenario: Scenario,
     quantize: bool = True,
@@ -57,10 +67,7 @@ def run_closed_loop(
         n_steps = scenario.timing.n_steps
         step_us: list[float] = []
         if quantize:
-            for frame in ctrl.startup_frames():
-                for reply in drive.on_frame(frame):
-                    for back in ctrl.on_frame(reply):  # e.g. a CANopen master's NMT start
-                        drive.on_frame(back)
+            exchange_startup(ctrl, drive)
         for k in range(n_steps):
             if quantize:
                 commands = []

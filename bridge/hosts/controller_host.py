@@ -134,7 +134,8 @@ def _serve(side: ControllerSide, pacer: Pacer, scenario: Scenario, options: Host
                 raise HostAbortError(
                     EXIT_PEER_LOST,
                     f"start-up: {what} within {timing.startup_timeout_s:g} s ({transport.route}; "
-                    f"acknowledged: {sorted(side.acknowledged) or 'none'} of {side.node_ids})",
+                    f"acknowledged: {sorted(side.acknowledged) or 'none'} of {side.node_ids})"
+                    + "".join(f"; {abort}" for abort in getattr(side, "sdo_aborts", [])),
                 )
             transport.send_many(side.startup_frames())
             last_config = now

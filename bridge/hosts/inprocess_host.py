@@ -16,6 +16,7 @@ from bridge.cycle.assembly import make_controller_side, make_drive_side, make_pl
 from bridge.cycle.controller_side import ControllerSide
 from bridge.cycle.drive_side import DriveSide
 from bridge.cycle.faults import FaultConfigError, FaultInjector, check_corruption_detectable
+from bridge.cycle.loop import exchange_startup
 from bridge.cycle.plant import PlantError, PlantStepError
 from bridge.hosts.options import HostOptions
 from bridge.hosts.report import (
@@ -157,10 +158,7 @@ def _loop(
     go through the codec. With ``frames`` (or differing gear ratios) every value is a frame.
     """
     monotonic = time.monotonic
-    for frame in ctrl.startup_frames():
-        for reply in drive.on_frame(frame):
-            for back in ctrl.on_frame(reply):  # e.g. a CANopen master's NMT start
-                drive.on_frame(back)
+    exchange_startup(ctrl, drive)
     started = monotonic()
     timing.update(wall_s=0.0, real_time_factor=None, lockstep_timeouts=0, deadline_misses=0, wait="none")
     last_progress = 0.0
