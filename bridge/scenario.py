@@ -420,11 +420,43 @@ class Scenario(_Strict):
 
     @model_validator(mode="after")
     def _profile_features(self) -> Scenario:
-        if self.drive.profile != "fjr" and (self.faults.active or self.faults.rule or self.faults.event):
-            raise ValueError(
-                f"faults: not yet injected with drive.profile {self.drive.profile!r} (they act on the fjr "
-                "protocol's streams); remove [faults] or use profile 'fjr'"
-            )
+        """The faults a profile without counters, CRCs or a drive-side Sync can have detected: on
+        the commands (the drive knows per cycle which one it got), and a controller stall."""
+        profile = self.drive.profile
+        if profile == "fjr" or not (self.faults.rule or self.faults.event):
+            return self
+        where = f"with drive.profile {profile!r} (docs/faults.md#profiles)"
+        if self.timing.mode != "lockstep":
+            raise ValueError(f"faults: injected in lockstep only {where}; found timing.mode 'realtime'")
+        for index, rule in enumerate(self.faults.rule):
+            if rule.stream != "command" or rule.direction == "to_controller":
+                raise ValueError(
+                    f"faults.rule[{index}].stream: {rule.stream!r} cannot be injected {where}: its "
+                    "frames carry no counter, so the controller could not tell which cycle a loss "
+                    "took; use stream 'command' (the drive knows per cycle which command did not come)"
+                )
+            if rule.corrupt:
+                raise ValueError(
+                    f"faults.rule[{index}].corrupt: the commands carry no CRC {where}, so a corrupted "
+                    "one would be applied as a good one; use loss, gemodel or duplicate"
+                )
+            if rule.delay_ms or rule.jitter_ms or rule.reorder:
+                raise ValueError(
+                    f"faults.rule[{index}]: delay, jitter and reorder cannot be detected {where} (no "
+                    "counter tells a late command from this cycle's); use loss, gemodel or duplicate"
+                )
+        for index, event in enumerate(self.faults.event):
+            if event.kind != "controller_stall":
+                raise ValueError(
+                    f"faults.event[{index}].kind: {event.kind!r} is not injected {where}: "
+                    + (
+                        "a drive reboot is not modelled there"
+                        if event.kind == "drive_reboot"
+                        else "the controller could not tell the cycles it did not see (no counter or "
+                        "time on the wire)"
+                    )
+                    + "; use controller_stall"
+                )
         return self
 
     @model_validator(mode="after")

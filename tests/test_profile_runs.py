@@ -104,8 +104,8 @@ def test_cia402_walks_the_state_machine_then_torques_and_tracks_like_fjr(tmp_pat
     assert np.max(np.abs(plant["q[1]"] - exact.column("q[1]"))) < 0.01
 
 
-def test_faults_and_clashing_link_nodes_are_refused_with_odrive() -> None:
-    with pytest.raises(ScenarioError, match=r"not yet injected with drive\.profile 'odrive'"):
-        paper(0.1, **ODRIVE, faults={"seed": 1, "rule": [{"stream": "command", "loss": 1.0}]})
+def test_undetectable_faults_and_clashing_link_nodes_are_refused_with_odrive() -> None:
+    with pytest.raises(ScenarioError, match=r"'status' cannot be injected with drive\.profile 'odrive'"):
+        paper(0.1, **ODRIVE, faults={"seed": 1, "rule": [{"stream": "status", "loss": 1.0}]})
     with pytest.raises(ScenarioError, match="link_encoder_node_ids"):
         paper(0.1, **ODRIVE, **{"drive.link_encoder_node_ids": [2, 3]})

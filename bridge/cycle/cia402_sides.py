@@ -27,6 +27,7 @@ from bridge.cycle.cia402_drive import Cia402Drive, FrameNetwork
 from bridge.cycle.controller_side import ControllerSide
 from bridge.cycle.drive_side import CommandSlots, DisturbanceTorques, DriveConfig, DriveHealth, DriveSide
 from bridge.cycle.drive_unit import AdaptedUnit
+from bridge.cycle.faults import FeedbackSetView
 from bridge.cycle.plant import FmuPlant
 from bridge.cycle.stats import BOOKKEEPING, CODEC
 from bridge.protocol import DriveCodec, DriveState, FaultCode, counter_for_cycle
@@ -57,6 +58,33 @@ def _frames(pairs: list[tuple[int, bytes, bool]]) -> list[Frame]:
 
 def _counts(value: float) -> int:
     return round(value / TURN * INCREMENTS_PER_TURN)
+
+
+def cia402_stream_and_node(arbitration_id: int) -> tuple[str, int]:
+    """(stream, node) of a CANopen frame of this profile, by its function code (CiA 301)."""
+    function, node = arbitration_id & 0x780, arbitration_id & 0x7F
+    if arbitration_id == SYNC_ID:
+        return "sync", 0
+    stream = _STREAM_OF_FUNCTION.get(function, "unknown")
+    return stream, node
+
+
+_STREAM_OF_FUNCTION = {
+    NMT: "config", EMCY: "status", HEARTBEAT: "status", SDO_TX: "config", SDO_RX: "config",
+    TPDO1: "feedback", TPDO2: "feedback", TPDO3: "feedback", RPDO1: "command",
+}  # fmt: skip
+
+
+class Cia402Slots:
+    """The master's feedback slots: TPDO 1..3 of each drive, 3 per drive in node order."""
+
+    def __init__(self, node_ids: list[int]) -> None:
+        self._index = {node: i for i, node in enumerate(node_ids)}
+
+    def __call__(self, arbitration_id: int) -> int | None:
+        slot = {TPDO1: 0, TPDO2: 1, TPDO3: 2}.get(arbitration_id & 0x780)
+        index = self._index.get(arbitration_id & 0x7F)
+        return None if slot is None or index is None else 3 * index + slot
 
 
 class Cia402Unit(AdaptedUnit):
@@ -197,6 +225,14 @@ class Cia402DriveSide(DriveSide):
         replies = _frames(self.network.take())  # SDO responses
         self.stats.streams["config"].sent += len(replies)
         return replies
+
+    def stream_and_node(self, arbitration_id: int) -> tuple[str, int]:
+        """CANopen's function codes: SYNC, EMCY and heartbeat, TPDOs, RPDO1, SDO and NMT."""
+        return cia402_stream_and_node(arbitration_id)
+
+    def controller_view(self) -> FeedbackSetView:
+        """The master answers each full set of TPDOs with an RPDO per drive and SYNC."""
+        return FeedbackSetView(Cia402Slots(self.node_ids), 3 * self.n, self.n + 1)
 
     def finish_cycle(self, now: float = 0.0, lockstep: bool = True) -> None:
         super().finish_cycle(now, lockstep and not self._sync_only)
@@ -341,7 +377,7 @@ class Cia402ControllerSide(ControllerSide):
         slot = {TPDO1: 0, TPDO2: 1, TPDO3: 2}.get(function)
         if slot is None:
             return []  # boot-up / heartbeat
-        i, r = index, self.gear_ratios[index]
+        i, r = index, self.gear_ratios[index]  # (slot 3·i + slot: Cia402Slots, which the view replays)
         if slot == 0:
             self._statusword[i], position, _mode = _TPDO1.unpack(data)
             self._qm[i] = position * TURN / INCREMENTS_PER_TURN / r

@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from bridge.cycle.drive_unit import DriveUnit
+from bridge.cycle.faults import ControllerView, fjr_stream_and_node
 from bridge.cycle.plant import FmuPlant, PlantStepError
 from bridge.cycle.stats import BOOKKEEPING, CODEC, PHYSICS, RECORDING, CycleBudget, SideStats
 from bridge.protocol import (
@@ -550,6 +551,15 @@ class DriveSide:
         )
         self.stats.streams["config"].sent += 1
         return to_frames([self.codec.encode_torque_limit_ack(ack)])
+
+    def stream_and_node(self, arbitration_id: int) -> tuple[str, int]:
+        """A frame's stream and node, for the fault injector (each profile has its own ids)."""
+        return fjr_stream_and_node(arbitration_id)
+
+    def controller_view(self) -> Any:
+        """What the drive host replays, with faults in lockstep, to know how many frames the
+        controller will answer (bridge.cycle.faults)."""
+        return ControllerView(self.codec, self.node_ids)
 
     def startup_frames(self, now: float) -> list[Frame]:
         """What the drives send by themselves while they wait to be configured (wall clock ``now``):

@@ -19,7 +19,7 @@ frames as it does in netem.
 from __future__ import annotations
 
 import random
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from typing import Any
 
 from bridge.cycle.stats import stream_of_id
@@ -55,8 +55,13 @@ KINDS = (
     "stall_held",
     "drive_off",
 )
-#: The streams a drive sends to the controller (what a stalled controller does not take in).
-_TO_CONTROLLER = frozenset(("feedback", "status", "sync", "config"))
+#: A frame's (stream, node) from its arbitration id: each drive profile has its own ids.
+Classify = Callable[[int], tuple[str, int]]
+
+
+def fjr_stream_and_node(arbitration_id: int) -> tuple[str, int]:
+    """The fjr protocol's ids: the function in the high bits, the node in the low 7."""
+    return stream_of_id(arbitration_id), arbitration_id & 0x7F
 
 
 class FaultConfigError(ValueError):
@@ -148,8 +153,9 @@ class _Rule:
 class FaultInjector:
     """Applies the scenario's fault rules to frames, counting what it injected per stream and kind."""
 
-    def __init__(self, spec: Any) -> None:
+    def __init__(self, spec: Any, classify: Classify = fjr_stream_and_node) -> None:
         self.seed = spec.seed
+        self._classify = classify  # the drive profile's ids (DriveSide.stream_and_node)
         self._rules = [_Rule(rule, spec.seed, index) for index, rule in enumerate(spec.rule)]
         # Link down: every frame, both ways, within [at, at + duration) of simulated time. The
         # bounds are compared in whole microseconds, so k·dt lands on the side it should.
@@ -233,7 +239,7 @@ class FaultInjector:
         if toward is None:
             if not frames:
                 return []
-            toward = "drive" if stream_of_id(frames[0].arbitration_id) == "command" else "controller"
+            toward = "drive" if self._classify(frames[0].arbitration_id)[0] == "command" else "controller"
         out: list[Frame] = []
         now_us = round(time_s * 1e6)
         clock_us = now_us if wall_s is None else round(wall_s * 1e6)  # what delays run on
@@ -255,8 +261,8 @@ class FaultInjector:
         for frame in frames:
             order = self._sent
             self._sent += 1
-            stream, node = stream_of_id(frame.arbitration_id), frame.arbitration_id & 0x7F
-            if stalled and stream in _TO_CONTROLLER:
+            stream, node = self._classify(frame.arbitration_id)
+            if stalled:  # (frames toward the controller only)
                 self._count(stream, "stall_held")
                 self._held.append(frame)
                 continue
@@ -312,8 +318,8 @@ class FaultInjector:
 
     def _arrive(self, frame: Frame, order: int, corrupted: bool, stalled: bool, out: list[Frame]) -> None:
         """A frame reaches its receiver (or, during a stall, the controller's backlog)."""
-        stream = stream_of_id(frame.arbitration_id)
-        if stalled and stream in _TO_CONTROLLER:
+        stream = self._classify(frame.arbitration_id)[0]
+        if stalled:  # (frames toward the controller only)
             self._count(stream, "stall_held")
             self._held.append(frame)
             return
@@ -334,7 +340,7 @@ class FaultInjector:
         can count as reordered), ``delayed_at_end`` those still on their way when the run ended.
         Call once, at the end."""
         for _arrival, _order, _toward, frame, _corrupted in self._delayed:
-            self._count(stream_of_id(frame.arbitration_id), "delayed_at_end")
+            self._count(self._classify(frame.arbitration_id)[0], "delayed_at_end")
         self._delayed = []
         result: dict[str, Any] = {"seed": self.seed}
         for stream, counts in sorted(self.injected.items()):
@@ -415,3 +421,29 @@ class ControllerView:
                 served += 1
                 self._pending = None
         return served
+
+
+class FeedbackSetView:
+    """:class:`ControllerView` for the profiles without counters or a Sync from the drives (odrive,
+    cia402): their controller side answers once it holds one frame of every feedback slot, then
+    starts again (``slot_of``: the id's slot, None for other frames), with ``answer_frames``
+    frames (a command per drive; the cia402 master's SYNC too)."""
+
+    def __init__(self, slot_of: Callable[[int], int | None], slots: int, answer_frames: int) -> None:
+        self._slot_of = slot_of
+        self._slots = slots
+        self._answer_frames = answer_frames
+        self._have = [False] * slots
+
+    def frames_answered(self, frames: Iterable[Frame]) -> int:
+        """How many frames the controller sends back on receiving these (in the order sent)."""
+        served = 0
+        for frame in frames:
+            slot = self._slot_of(frame.arbitration_id)
+            if slot is None:
+                continue
+            self._have[slot] = True
+            if all(self._have):
+                served += 1
+                self._have = [False] * self._slots
+        return served * self._answer_frames

@@ -22,6 +22,7 @@ from typing import Any
 from bridge.cycle.controller_side import ControllerSide
 from bridge.cycle.drive_side import CommandSlots, DisturbanceTorques, DriveConfig, DriveHealth, DriveSide
 from bridge.cycle.drive_unit import AdaptedUnit
+from bridge.cycle.faults import FeedbackSetView
 from bridge.cycle.odrive_axis import OdriveAxis
 from bridge.cycle.plant import FmuPlant
 from bridge.cycle.stats import BOOKKEEPING, CODEC
@@ -40,6 +41,21 @@ STARTUP_HEARTBEAT_S = 0.1
 
 def _frame(pair: tuple[int, bytes]) -> Frame:
     return trusted_frame(pair[0], pair[1], False)
+
+
+class OdriveSlots:
+    """The controller's feedback slots: the link encoder of joint i is slot i, its motor axis n + i."""
+
+    def __init__(self, node_ids: list[int], link_node_ids: list[int], estimates_id: int) -> None:
+        n = len(node_ids)
+        self._slot = {node: n + i for i, node in enumerate(node_ids)}
+        self._slot.update({node: i for i, node in enumerate(link_node_ids)})
+        self._estimates_id = estimates_id
+
+    def __call__(self, arbitration_id: int) -> int | None:
+        if arbitration_id & 0x1F != self._estimates_id or arbitration_id >= 0x800:
+            return None
+        return self._slot.get(arbitration_id >> 5)
 
 
 class OdriveUnit(AdaptedUnit):
@@ -134,6 +150,9 @@ class OdriveDriveSide(DriveSide):
         self.health = DriveHealth(self.units)
         self._axis_index = {axis.node_id: i for i, axis in enumerate(self.axes)}
         self._input_torque_id = self.odrive.command_id("Set_Input_Torque")
+        self._estimates_id = self.odrive.command_id("Get_Encoder_Estimates")
+        self._heartbeat_id = self.odrive.command_id("Heartbeat")
+        self._joint_node = dict(zip(self.link_nodes, self.node_ids, strict=True))
         self._last_startup_heartbeat = -math.inf
 
     def cycle_frames(self, now: float = 0.0) -> list[Frame]:
@@ -210,6 +229,23 @@ class OdriveDriveSide(DriveSide):
                 self.configured.add(node)
         self.budget.lap(BOOKKEEPING)
         return []
+
+    def stream_and_node(self, arbitration_id: int) -> tuple[str, int]:
+        """CANSimple's command ids; a link encoder node's frames count for its joint's motor axis."""
+        node, command = arbitration_id >> 5, arbitration_id & 0x1F
+        if arbitration_id >= 0x800:
+            return "unknown", node
+        node = self._joint_node.get(node, node)
+        if command == self._estimates_id:
+            return "feedback", node
+        if command == self._input_torque_id:
+            return "command", node
+        return ("status" if command == self._heartbeat_id else "config"), node
+
+    def controller_view(self) -> FeedbackSetView:
+        """The controller answers once it holds an estimate of every node, a torque per axis."""
+        slots = OdriveSlots(self.node_ids, self.link_nodes, self._estimates_id)
+        return FeedbackSetView(slots, 2 * self.n, self.n)
 
     def reboot(self, node: int) -> None:
         raise FrameError("drive_reboot is not modelled for the odrive profile")

@@ -18,7 +18,6 @@ from typing import Any
 from bridge.cycle.assembly import make_drive_side, make_plant, plant_setup
 from bridge.cycle.drive_side import DriveSide
 from bridge.cycle.faults import (
-    ControllerView,
     FaultConfigError,
     FaultInjector,
     check_corruption_detectable,
@@ -119,7 +118,7 @@ def run_drive_host(scenario: Scenario, transport: Transport, options: HostOption
             if policy == "callback" and timing.mode == "realtime":
                 # The paced loop wakes at its release times whatever the frames do: it blocks.
                 policy = "block"
-            faults = FaultInjector(scenario.faults) if scenario.faults.active else None
+            faults = FaultInjector(scenario.faults, drive.stream_and_node) if scenario.faults.active else None
             if faults is not None:
                 try:
                     check_corruption_detectable(scenario.faults.rule, scenario.drive.feedback_layout)
@@ -293,7 +292,7 @@ class _LockstepCycles:
         self.n_steps = timing.n_steps
         self.loop_timing = loop_timing
         self.faults = faults
-        self.view = ControllerView(drive.codec, drive.node_ids) if faults is not None else None
+        self.view = drive.controller_view() if faults is not None else None
         self.k = 0
         self.finished = False
         self.deadline = 0.0

@@ -164,7 +164,7 @@ def _loop(
     last_progress = 0.0
     drive_on_frame, ctrl_on_frame = drive.on_frame, ctrl.on_frame
     budget = ctrl.budget = drive.budget  # one loop, one budget
-    faults = FaultInjector(scenario_faults) if scenario_faults is not None else None
+    faults = FaultInjector(scenario_faults, drive.stream_and_node) if scenario_faults is not None else None
     if faults is not None and not faults.active:
         faults = None
     # Faults act on frames: with any, every value goes through the codec as a frame.

@@ -35,14 +35,15 @@ PROFILES: tuple[Profile, ...] = (
         "ODrive CANSimple, firmware 0.6 (torque control)",
         odrive.dbc_path,
         "runs end to end (drive.profile = 'odrive'); odrive-can's ODriveCAN drives the axes in tests; "
-        "no [faults] yet",
+        "[faults]: commands and controller stalls, lockstep",
     ),
     Profile(
         "cia402",
         "CANopen CiA 402, cyclic synchronous torque",
         cia402.eds_path,
         "runs end to end (drive.profile = 'cia402'; the controller host is the CANopen master); "
-        "canopen's BaseNode402 drives the drives in tests; no [faults] yet",
+        "canopen's BaseNode402 drives the drives in tests; "
+        "[faults]: commands and controller stalls, lockstep",
     ),
 )
 
