@@ -427,7 +427,10 @@ class Scenario(_Strict):
             return self
         where = f"with drive.profile {profile!r} (docs/faults.md#profiles)"
         if self.timing.mode != "lockstep":
-            raise ValueError(f"faults: injected in lockstep only {where}; found timing.mode 'realtime'")
+            raise ValueError(
+                f"faults: injected in lockstep only {where}: in realtime a lost command cannot be told "
+                "from a late one without a counter; found timing.mode 'realtime'"
+            )
         for index, rule in enumerate(self.faults.rule):
             if rule.stream != "command" or rule.direction == "to_controller":
                 raise ValueError(
