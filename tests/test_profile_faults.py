@@ -82,17 +82,16 @@ def test_a_burst_longer_than_the_watchdog_trips_it_at_the_exact_cycle_in_the_pro
     assert summary["_exit"] == 7
 
 
+def _stalled(tmp_path: Path, profile: str, duration_ms: float) -> dict:
+    stall = {"kind": "controller_stall", "at_s": 1.0, "duration_ms": duration_ms}
+    return _run(tmp_path, "run", profile, 1.5, {"event": [stall]})
+
+
 @pytest.mark.parametrize("profile", PROFILES)
 def test_a_controller_stall_shorter_than_the_watchdog_costs_its_cycles_and_nothing_else(
     tmp_path: Path, profile: str
 ) -> None:
-    summary = _run(
-        tmp_path,
-        "run",
-        profile,
-        1.5,
-        {"event": [{"kind": "controller_stall", "at_s": 1.0, "duration_ms": 10.0}]},
-    )
+    summary = _stalled(tmp_path, profile, 10.0)
     assert summary["_exit"] == 0 and summary["watchdog_trips"] == 0
     # Cycles 1000..1009 get no command; at cycle 1010 the stalled controller's backlog of ten answers
     # arrives with that cycle's own: the drive takes the last, the other ten per drive are repeats.
@@ -105,13 +104,7 @@ def test_a_controller_stall_shorter_than_the_watchdog_costs_its_cycles_and_nothi
 def test_a_controller_stall_longer_than_the_watchdog_gives_safe_torque_off_in_the_profiles_terms(
     tmp_path: Path, profile: str
 ) -> None:
-    summary = _run(
-        tmp_path,
-        "run",
-        profile,
-        1.5,
-        {"event": [{"kind": "controller_stall", "at_s": 1.0, "duration_ms": 50.0}]},
-    )
+    summary = _stalled(tmp_path, profile, 50.0)
     drive = summary["_drive"]
     # The last command before the stall answered cycle 999: both watchdogs trip 20 ms later.
     assert drive["watchdog_trip_times_s"] == pytest.approx([1.019, 1.019], abs=1e-9)
