@@ -340,12 +340,13 @@ def _independent_cst_od() -> canopen.ObjectDictionary:
     ]:
         od.add_object(variable(name, index, 0, data_type, default))
     for index, name in (
+        (0x1016, "Consumer heartbeat time"),
         (0x60E4, "Additional position actual value"),
         (0x60E5, "Additional velocity actual value"),
     ):
         record = ODRecord(name, index)
         record.add_member(variable("Highest sub-index", index, 0, dt.UNSIGNED8, 1))
-        record.add_member(variable(f"{name} 1", index, 1, dt.INTEGER32))
+        record.add_member(variable(f"{name} 1", index, 1, dt.UNSIGNED32 if index == 0x1016 else dt.INTEGER32))
         od.add_object(record)
     for communication in (0x1400, 0x1800, 0x1801, 0x1802):
         record = ODRecord(f"PDO communication 0x{communication:04X}", communication)

@@ -188,3 +188,30 @@ def test_profile_faults_on_the_command_line(tmp_path: Path) -> None:
                       "--out", str(tmp_path / "refused"))  # fmt: skip
     assert refused.returncode == 2
     assert len(refused.stderr.strip().splitlines()) == 1 and "cannot be injected" in refused.stderr
+
+
+def test_a_stall_longer_than_the_heartbeat_consumer_time_faults_cia402_drives_with_emcy_0x8130(
+    tmp_path: Path,
+) -> None:
+    # The master configures each drive to watch its heartbeat (0x1016: node 0x7F, 300 ms) and sends
+    # one every 100 answers. With the RPDO timeout out of the way (1 s), a 400 ms stall at t = 1 s
+    # leaves the heartbeat of answer 900 (t = 0.9 s) the last: both drives fault at t = 1.2 s.
+    scenario = paper(
+        1.5,
+        **{
+            "drive.profile": "cia402",
+            "drive.watchdog_ms": 1000.0,
+            "transport.kind": "inprocess",
+            "outputs.plots": False,
+            "faults": {"event": [{"kind": "controller_stall", "at_s": 1.0, "duration_ms": 400.0}]},
+        },
+    )
+    outcome = run_scenario(scenario, tmp_path / "run", show_progress=False)
+    drive = json.loads((tmp_path / "run" / "drive.json").read_text())
+    assert drive["emcy"] == {"1": [0x8130], "2": [0x8130]}  # CiA 301: heartbeat error
+    assert drive["watchdog_trip_times_s"] == []  # not the RPDO timeout
+    assert [drive["drive_health"][n]["torque_off_cycles"] for n in ("1", "2")] == [
+        300,
+        300,
+    ]  # 1.2 s to the end
+    assert outcome.exit_code == 7

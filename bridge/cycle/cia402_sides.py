@@ -31,7 +31,15 @@ from bridge.cycle.faults import FeedbackSetView
 from bridge.cycle.plant import FmuPlant
 from bridge.cycle.stats import BOOKKEEPING, CODEC
 from bridge.protocol import DriveCodec, DriveState, FaultCode, counter_for_cycle
-from bridge.protocol.cia402 import EMCY_RPDO_TIMEOUT, FAULT, OPERATION_ENABLED, SYNC_ID
+from bridge.protocol.cia402 import (
+    EMCY_RPDO_TIMEOUT,
+    FAULT,
+    HEARTBEAT_CONSUMER_MS,
+    HEARTBEAT_MS,
+    MASTER_NODE_ID,
+    OPERATION_ENABLED,
+    SYNC_ID,
+)
 from bridge.transport import Frame
 from bridge.transport.frame import trusted_frame
 from controller import Controller, Measurement
@@ -49,6 +57,7 @@ TPDO_MAPPINGS = (
     (0x60E40120, 0x60E50120),  # load position, load velocity (the link encoder)
 )
 _TPDO1, _TPDO2, _TPDO3 = struct.Struct("<HiB"), struct.Struct("<ih"), struct.Struct("<ii")
+_TPDOS = frozenset((TPDO1, TPDO2, TPDO3))
 _RPDO1 = struct.Struct("<Hh")
 
 
@@ -73,6 +82,11 @@ _STREAM_OF_FUNCTION = {
     NMT: "config", EMCY: "status", HEARTBEAT: "status", SDO_TX: "config", SDO_RX: "config",
     TPDO1: "feedback", TPDO2: "feedback", TPDO3: "feedback", RPDO1: "command",
 }  # fmt: skip
+
+
+def master_heartbeat_cycles(dt: float) -> int:
+    """Every how many cycles the master sends its heartbeat (HEARTBEAT_MS at the cycle period)."""
+    return max(1, round(HEARTBEAT_MS / 1000.0 / dt))
 
 
 class Cia402Slots:
@@ -176,7 +190,9 @@ class Cia402DriveSide(DriveSide):
                 _counts(values[n + i]),
             )
         frames = _frames(self.network.take())
-        self.stats.streams["feedback"].sent += sum(1 for f in frames if f.arbitration_id & 0x780 != EMCY)
+        streams = self.stats.streams
+        for frame in frames:  # TPDOs; EMCY and heartbeats (every HEARTBEAT_MS, 0x1017) are status
+            streams["feedback" if frame.arbitration_id & 0x780 in _TPDOS else "status"].sent += 1
         self._sync_sent_at[counter_for_cycle(self.cycle)] = now
         self._released_at[counter_for_cycle(self.cycle)] = now
         self.budget.lap(CODEC)
@@ -218,6 +234,8 @@ class Cia402DriveSide(DriveSide):
             self.commands.accept(index, commanded, True, self.cycle, self.time)
         elif function == SDO_RX or can_id == NMT:
             self.stats.streams["config"].received += 1
+        elif can_id == 0x700 + MASTER_NODE_ID:
+            self.stats.streams["status"].received += 1
         for drive in self.drives:
             if drive.operational:
                 self.configured.add(drive.node_id)
@@ -231,8 +249,12 @@ class Cia402DriveSide(DriveSide):
         return cia402_stream_and_node(arbitration_id)
 
     def controller_view(self) -> FeedbackSetView:
-        """The master answers each full set of TPDOs with an RPDO per drive and SYNC."""
-        return FeedbackSetView(Cia402Slots(self.node_ids), 3 * self.n, self.n + 1)
+        """The master answers each full set of TPDOs with an RPDO per drive and SYNC, and its
+        heartbeat before them every ``master_heartbeat_cycles``."""
+        every, n = master_heartbeat_cycles(self.dt), self.n
+        return FeedbackSetView(
+            Cia402Slots(self.node_ids), 3 * n, lambda answer: n + 1 + (answer % every == 0)
+        )
 
     def finish_cycle(self, now: float = 0.0, lockstep: bool = True) -> None:
         super().finish_cycle(now, lockstep and not self._sync_only)
@@ -275,6 +297,7 @@ class Cia402ControllerSide(ControllerSide):
         self._have = [False] * (3 * self.n)
         self._pending: dict[int, list[tuple[int, int, int, int]]] | None = None  # unanswered downloads
         self._next_cycle = 0
+        self._heartbeat_cycles = master_heartbeat_cycles(dt)
         self.sdo_aborts: list[str] = []
         self.emergencies: dict[int, list[int]] = {}
         #: Realtime: the SYNC period of the master's clock (None: SYNC follows the RPDOs at once).
@@ -302,6 +325,8 @@ class Cia402ControllerSide(ControllerSide):
             writes.append((communication, 2, 1, 1))
             writes.append((communication, 1, cob_id, 4))
         return writes + [
+            (0x1017, 0, HEARTBEAT_MS, 2),  # the drive's heartbeat, every 100 ms
+            (0x1016, 1, MASTER_NODE_ID << 16 | HEARTBEAT_CONSUMER_MS, 4),  # it watches the master's
             (0x6076, 0, rated_mnm, 4),  # rated torque = the limit at the motor: ±1000 ‰ is ±the limit
             (0x6072, 0, 1000, 2),  # max torque: 100 % of that (the torque limit)
             (0x6060, 0, 10, 1),  # modes of operation: cyclic synchronous torque
@@ -376,7 +401,9 @@ class Cia402ControllerSide(ControllerSide):
             return []
         slot = {TPDO1: 0, TPDO2: 1, TPDO3: 2}.get(function)
         if slot is None:
-            return []  # boot-up / heartbeat
+            if function == HEARTBEAT:  # (a boot-up too: state 0)
+                self.stats.streams["status"].received += 1
+            return []
         i, r = index, self.gear_ratios[index]  # (slot 3·i + slot: Cia402Slots, which the view replays)
         if slot == 0:
             self._statusword[i], position, _mode = _TPDO1.unpack(data)
@@ -419,6 +446,9 @@ class Cia402ControllerSide(ControllerSide):
         sync = trusted_frame(SYNC_ID, b"", False)  # SYNC k+1: the drives act on these RPDOs
         self.stats.streams["command"].sent += self.n
         self.stats.streams["sync"].sent += 1
+        if k % self._heartbeat_cycles == 0:  # the master's own heartbeat, on its cycle count
+            frames.insert(0, trusted_frame(0x700 + MASTER_NODE_ID, b"\x05", False))  # OPERATIONAL
+            self.stats.streams["status"].sent += 1
         self.budget.lap(CODEC)
         if self.sync_period_s is None:
             return [*frames, sync]

@@ -426,24 +426,29 @@ class ControllerView:
 class FeedbackSetView:
     """:class:`ControllerView` for the profiles without counters or a Sync from the drives (odrive,
     cia402): their controller side answers once it holds one frame of every feedback slot, then
-    starts again (``slot_of``: the id's slot, None for other frames), with ``answer_frames``
-    frames (a command per drive; the cia402 master's SYNC too)."""
+    starts again (``slot_of``: the id's slot, None for other frames), with ``answer_frames(a)``
+    frames for its answer number ``a`` (a command per drive; the cia402 master's SYNC too, and its
+    heartbeat every so many answers)."""
 
-    def __init__(self, slot_of: Callable[[int], int | None], slots: int, answer_frames: int) -> None:
+    def __init__(
+        self, slot_of: Callable[[int], int | None], slots: int, answer_frames: Callable[[int], int]
+    ) -> None:
         self._slot_of = slot_of
         self._slots = slots
         self._answer_frames = answer_frames
         self._have = [False] * slots
+        self._answers = 0
 
     def frames_answered(self, frames: Iterable[Frame]) -> int:
         """How many frames the controller sends back on receiving these (in the order sent)."""
-        served = 0
+        answered = 0
         for frame in frames:
             slot = self._slot_of(frame.arbitration_id)
             if slot is None:
                 continue
             self._have[slot] = True
             if all(self._have):
-                served += 1
+                answered += self._answer_frames(self._answers)
+                self._answers += 1
                 self._have = [False] * self._slots
-        return served * self._answer_frames
+        return answered

@@ -245,7 +245,8 @@ class OdriveDriveSide(DriveSide):
     def controller_view(self) -> FeedbackSetView:
         """The controller answers once it holds an estimate of every node, a torque per axis."""
         slots = OdriveSlots(self.node_ids, self.link_nodes, self._estimates_id)
-        return FeedbackSetView(slots, 2 * self.n, self.n)
+        n = self.n
+        return FeedbackSetView(slots, 2 * n, lambda _answer: n)
 
     def reboot(self, node: int) -> None:
         raise FrameError("drive_reboot is not modelled for the odrive profile")

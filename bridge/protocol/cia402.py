@@ -11,6 +11,12 @@ from pathlib import Path
 EDS_NAME = "cia402_cst.eds"
 SYNC_ID = 0x80
 MODE_CST = 10
+#: The controller host's node id as a CANopen master (its heartbeat is 0x700 + this: 0x77F).
+MASTER_NODE_ID = 0x7F
+#: Heartbeats the master configures: each drive produces one every HEARTBEAT_MS (0x1017), the master
+#: one too, and a drive declares the master lost after HEARTBEAT_CONSUMER_MS without one (0x1016).
+HEARTBEAT_MS = 100
+HEARTBEAT_CONSUMER_MS = 300
 
 # Statusword values (CiA 402; canopen's State402.SW_MASK reads them back).
 NOT_READY, SWITCH_ON_DISABLED, READY_TO_SWITCH_ON = 0x00, 0x40, 0x21
