@@ -128,6 +128,11 @@ class DriveSpec(_Strict):
     torque_constant_nm_per_a: PositiveFloat = Field(
         0.08, description="odrive: motor torque per ampere; the current limit is torque limit / r / this"
     )
+    sync_window_us: Annotated[float, Field(ge=0, le=1_000_000)] = Field(
+        0.0,
+        description="cia402: the master writes it to 0x1007; a drive in OPERATION ENABLED that gets no "
+        "SYNC within the cycle period + this faults (EMCY 0x8100, the 0x6007 reaction); 0: not checked",
+    )
 
     @property
     def fd(self) -> bool:
@@ -142,6 +147,11 @@ class DriveSpec(_Strict):
 
     @model_validator(mode="after")
     def _profile_runs(self) -> DriveSpec:
+        if self.sync_window_us and self.profile != "cia402":
+            raise ValueError(
+                f"sync_window_us: a CANopen object (0x1007), for profile 'cia402' only; found profile "
+                f"{self.profile!r}"
+            )
         if self.profile == "odrive":
             links = self.link_nodes
             if len(links) != len(self.node_ids):

@@ -325,6 +325,7 @@ def _independent_cst_od() -> canopen.ObjectDictionary:
         (0x1000, "Device type", dt.UNSIGNED32, 0x00020192),
         (0x1001, "Error register", dt.UNSIGNED8, 0),
         (0x1006, "Communication cycle period", dt.UNSIGNED32, 0),
+        (0x1007, "Synchronous window length", dt.UNSIGNED32, 0),
         (0x1017, "Producer heartbeat time", dt.UNSIGNED16, 0),
         (0x6040, "Controlword", dt.UNSIGNED16, 0),
         (0x6041, "Statusword", dt.UNSIGNED16, 0x40),

@@ -215,3 +215,27 @@ def test_a_stall_longer_than_the_heartbeat_consumer_time_faults_cia402_drives_wi
         300,
     ]  # 1.2 s to the end
     assert outcome.exit_code == 7
+
+
+def test_a_cia402_drive_with_a_sync_window_faults_when_sync_stops(tmp_path: Path) -> None:
+    # drive.sync_window_us = 500: the master writes 0x1007, and a drive expects each SYNC within the
+    # 1 ms cycle period + 0.5 ms. The last SYNC before a 10 ms stall at t = 1 s came with the answer
+    # of cycle 999 (t = 0.999 s): at t = 1.001 s, 2 ms later, both drives fault with EMCY 0x8100 -
+    # long before the 20 ms RPDO timeout, which the same stall without a window never reaches.
+    scenario = paper(
+        1.5,
+        **{
+            "drive.profile": "cia402",
+            "drive.sync_window_us": 500.0,
+            "transport.kind": "inprocess",
+            "outputs.plots": False,
+            "faults": {"event": [{"kind": "controller_stall", "at_s": 1.0, "duration_ms": 10.0}]},
+        },
+    )
+    outcome = run_scenario(scenario, tmp_path / "run", show_progress=False)
+    drive = json.loads((tmp_path / "run" / "drive.json").read_text())
+    assert drive["emcy"] == {"1": [0x8100], "2": [0x8100]}
+    assert [drive["drive_health"][n]["torque_off_cycles"] for n in ("1", "2")] == [499, 499]  # 1.001 s on
+    assert outcome.exit_code == 7
+    with pytest.raises(ScenarioError, match="sync_window_us: a CANopen object"):
+        paper(0.1, **{"drive.profile": "odrive", "drive.sync_window_us": 500.0})

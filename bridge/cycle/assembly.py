@@ -197,7 +197,9 @@ def make_controller_side(
         drive.torque_limit_nm,
     )
     if drive.profile == "cia402":
-        return Cia402ControllerSide(*common, list(gear_ratio), record_theta=record_theta)
+        return Cia402ControllerSide(
+            *common, list(gear_ratio), record_theta=record_theta, sync_window_us=drive.sync_window_us
+        )
     if drive.profile == "odrive":
         odrive = (list(gear_ratio), drive.link_nodes, drive.torque_constant_nm_per_a)
         return OdriveControllerSide(*common, *odrive, record_theta=record_theta)

@@ -11,8 +11,9 @@ simulated time:
 * PDOs are packed and unpacked from the mapping records (0x1600.., 0x1A00..) as the master last
   configured them, only in NMT OPERATIONAL;
 * the heartbeat producer (0x1017) runs on simulated time, and the consumer (0x1016) watches the
-  master's heartbeat; a lost master heartbeat, or no RPDO for ``rpdo_timeout_s``, is a fault with
-  the reaction 0x6007 says, and an EMCY.
+  master's heartbeat; a lost master heartbeat, no RPDO for ``rpdo_timeout_s``, or (with a sync
+  window 0x1007 > 0) no SYNC within the cycle period 0x1006 + the window, is a fault with the
+  reaction 0x6007 says, and an EMCY (0x8130, 0x8250, 0x8100).
 
 Frames go in and out through :class:`FrameNetwork` (canopen's ``Network`` with no bus), so a host can
 carry them over any transport.
@@ -27,6 +28,7 @@ from typing import Any
 from bridge.protocol.cia402 import (
     EMCY_HEARTBEAT,
     EMCY_RPDO_TIMEOUT,
+    EMCY_SYNC,
     FAULT,
     MODE_CST,
     OPERATION_ENABLED,
@@ -109,6 +111,7 @@ class Cia402Drive:
         self._latched: dict[tuple[int, int], bytes] = {}  # RPDO values since the last SYNC
         self._last_rpdo_s: float | None = None
         self._last_master_heartbeat_s: float | None = None
+        self._last_sync_s: float | None = None  # simulated time of the last SYNC received
         self.rpdo_timeout_s = 0.0  # 0: off
         self.faults = 0
         self.emcy_sent: list[int] = []
@@ -174,6 +177,10 @@ class Cia402Drive:
             self._latched[(index, sub)] = bytes(data[offset : offset + size])
             offset += size
         self._last_rpdo_s = self._now_s
+
+    def sync_received(self) -> None:
+        """A SYNC frame came (at the time of :meth:`clock`): the sync window is watched from the first."""
+        self._last_sync_s = self._now_s
 
     def _on_master_heartbeat(self, can_id: int, data: bytearray, timestamp: float) -> None:
         self._last_master_heartbeat_s = self._now_s
@@ -257,13 +264,21 @@ class Cia402Drive:
                 task.next_s = now_s + task.period_s
 
     def _watch(self, now_s: float) -> None:
-        """Lost master heartbeat / RPDO timeout in OPERATION ENABLED → the 0x6007 reaction."""
+        """Lost master heartbeat / SYNC outside its window / RPDO timeout in OPERATION ENABLED → the
+        0x6007 reaction."""
         if self.state != OPERATION_ENABLED:
             return
         consumer = self._consumer_entry()
         if consumer is not None and self._last_master_heartbeat_s is not None:
             if now_s - self._last_master_heartbeat_s + _TIME_EPS_S >= consumer[1]:
                 self._abort_connection(EMCY_HEARTBEAT, "master heartbeat lost")
+                return
+        window_us = self.get(0x1007)
+        if window_us and self._last_sync_s is not None:
+            # The next SYNC is due one cycle period (0x1006) after the last; 0x1007 is the tolerance.
+            allowed_s = (self.get(0x1006) + window_us) / 1e6
+            if now_s - self._last_sync_s > allowed_s + _TIME_EPS_S:
+                self._abort_connection(EMCY_SYNC, "no SYNC within the cycle period + sync window")
                 return
         if self.rpdo_timeout_s > 0 and self._last_rpdo_s is not None:
             if now_s - self._last_rpdo_s + _TIME_EPS_S >= self.rpdo_timeout_s:

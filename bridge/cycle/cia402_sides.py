@@ -221,6 +221,8 @@ class Cia402DriveSide(DriveSide):
         if can_id == SYNC_ID:
             self.stats.streams["sync"].received += 1
             self._sync_seen = True
+            for drive in self.drives:
+                drive.sync_received()
         elif function == RPDO1 and index is not None:
             stats = self.stats.streams["command"]
             stats.received += 1
@@ -290,9 +292,11 @@ class Cia402ControllerSide(ControllerSide):
         torque_limit_nm: float,
         gear_ratios: list[float],
         record_theta: bool = False,
+        sync_window_us: float = 0.0,
     ) -> None:
         super().__init__(controller, codec, node_ids, dt, torque_limit_nm, record_theta=record_theta)
         self.gear_ratios = list(gear_ratios)
+        self.sync_window_us = sync_window_us
         self._statusword = [0] * self.n
         self._have = [False] * (3 * self.n)
         self._pending: dict[int, list[tuple[int, int, int, int]]] | None = None  # unanswered downloads
@@ -331,6 +335,7 @@ class Cia402ControllerSide(ControllerSide):
             (0x6072, 0, 1000, 2),  # max torque: 100 % of that (the torque limit)
             (0x6060, 0, 10, 1),  # modes of operation: cyclic synchronous torque
             (0x1006, 0, round(self.dt * 1e6), 4),  # communication cycle period, µs
+            (0x1007, 0, round(self.sync_window_us), 4),  # synchronous window, µs (0: not checked)
         ]
 
     def startup_frames(self) -> list[Frame]:

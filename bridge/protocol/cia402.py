@@ -33,6 +33,7 @@ STATE_NAMES = {
 #: CiA 301 emergency error codes used.
 EMCY_HEARTBEAT = 0x8130  # life guard or heartbeat error
 EMCY_RPDO_TIMEOUT = 0x8250
+EMCY_SYNC = 0x8100  # communication, generic: CANopenNode's code for a SYNC timeout (CO_SYNC.c)
 
 
 def eds_path() -> Path:
