@@ -30,7 +30,13 @@ SAFE_OFF = {
 
 
 def _run(
-    tmp_path: Path, name: str, profile: str, duration_s: float, faults: dict, kind: str = "inprocess"
+    tmp_path: Path,
+    name: str,
+    profile: str,
+    duration_s: float,
+    faults: dict,
+    kind: str = "inprocess",
+    **overrides: object,
 ) -> dict:
     scenario = paper(
         duration_s,
@@ -40,6 +46,7 @@ def _run(
             "outputs.plots": False,
             "outputs.bus_log": False,
             "faults": faults,
+            **overrides,
         },
     )
     outcome = run_scenario(scenario, tmp_path / name, show_progress=False)
@@ -82,9 +89,10 @@ def test_a_burst_longer_than_the_watchdog_trips_it_at_the_exact_cycle_in_the_pro
     assert summary["_exit"] == 7
 
 
-def _stalled(tmp_path: Path, profile: str, duration_ms: float) -> dict:
+def _stalled(tmp_path: Path, profile: str, duration_ms: float, **overrides: object) -> dict:
+    """The paper scenario for 1.5 s with the controller stalled from t = 1 s for ``duration_ms``."""
     stall = {"kind": "controller_stall", "at_s": 1.0, "duration_ms": duration_ms}
-    return _run(tmp_path, "run", profile, 1.5, {"event": [stall]})
+    return _run(tmp_path, "run", profile, 1.5, {"event": [stall]}, **overrides)
 
 
 @pytest.mark.parametrize("profile", PROFILES)
@@ -196,25 +204,13 @@ def test_a_stall_longer_than_the_heartbeat_consumer_time_faults_cia402_drives_wi
     # The master configures each drive to watch its heartbeat (0x1016: node 0x7F, 300 ms) and sends
     # one every 100 answers. With the RPDO timeout out of the way (1 s), a 400 ms stall at t = 1 s
     # leaves the heartbeat of answer 900 (t = 0.9 s) the last: both drives fault at t = 1.2 s.
-    scenario = paper(
-        1.5,
-        **{
-            "drive.profile": "cia402",
-            "drive.watchdog_ms": 1000.0,
-            "transport.kind": "inprocess",
-            "outputs.plots": False,
-            "faults": {"event": [{"kind": "controller_stall", "at_s": 1.0, "duration_ms": 400.0}]},
-        },
-    )
-    outcome = run_scenario(scenario, tmp_path / "run", show_progress=False)
-    drive = json.loads((tmp_path / "run" / "drive.json").read_text())
+    summary = _stalled(tmp_path, "cia402", 400.0, **{"drive.watchdog_ms": 1000.0})
+    drive = summary["_drive"]
     assert drive["emcy"] == {"1": [0x8130], "2": [0x8130]}  # CiA 301: heartbeat error
     assert drive["watchdog_trip_times_s"] == []  # not the RPDO timeout
-    assert [drive["drive_health"][n]["torque_off_cycles"] for n in ("1", "2")] == [
-        300,
-        300,
-    ]  # 1.2 s to the end
-    assert outcome.exit_code == 7
+    torque_off = [drive["drive_health"][n]["torque_off_cycles"] for n in ("1", "2")]
+    assert torque_off == [300, 300]  # from 1.2 s to the end
+    assert summary["_exit"] == 7
 
 
 def test_a_cia402_drive_with_a_sync_window_faults_when_sync_stops(tmp_path: Path) -> None:
@@ -222,20 +218,11 @@ def test_a_cia402_drive_with_a_sync_window_faults_when_sync_stops(tmp_path: Path
     # 1 ms cycle period + 0.5 ms. The last SYNC before a 10 ms stall at t = 1 s came with the answer
     # of cycle 999 (t = 0.999 s): at t = 1.001 s, 2 ms later, both drives fault with EMCY 0x8100 -
     # long before the 20 ms RPDO timeout, which the same stall without a window never reaches.
-    scenario = paper(
-        1.5,
-        **{
-            "drive.profile": "cia402",
-            "drive.sync_window_us": 500.0,
-            "transport.kind": "inprocess",
-            "outputs.plots": False,
-            "faults": {"event": [{"kind": "controller_stall", "at_s": 1.0, "duration_ms": 10.0}]},
-        },
-    )
-    outcome = run_scenario(scenario, tmp_path / "run", show_progress=False)
-    drive = json.loads((tmp_path / "run" / "drive.json").read_text())
+    summary = _stalled(tmp_path, "cia402", 10.0, **{"drive.sync_window_us": 500.0})
+    drive = summary["_drive"]
     assert drive["emcy"] == {"1": [0x8100], "2": [0x8100]}
-    assert [drive["drive_health"][n]["torque_off_cycles"] for n in ("1", "2")] == [499, 499]  # 1.001 s on
-    assert outcome.exit_code == 7
+    torque_off = [drive["drive_health"][n]["torque_off_cycles"] for n in ("1", "2")]
+    assert torque_off == [499, 499]  # from 1.001 s on
+    assert summary["_exit"] == 7
     with pytest.raises(ScenarioError, match="sync_window_us: a CANopen object"):
         paper(0.1, **{"drive.profile": "odrive", "drive.sync_window_us": 500.0})
