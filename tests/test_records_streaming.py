@@ -101,7 +101,6 @@ def test_rows_appended_after_a_read_go_on_after_the_last_row() -> None:
         record.append([1.0, 2.0, 3.0])
 
 
-
 def test_the_candump_log_is_whole_lines_wherever_a_kill_9_cuts_a_write(tmp_path: Path) -> None:
     # Linux stops a write killed by SIGKILL between pages (seen in CI: a torn last line that
     # python-can's LogReader refuses). The spool never writes across a page boundary and keeps
@@ -149,3 +148,48 @@ def test_a_csv_cut_anywhere_reads_back_as_its_whole_rows(tmp_path: Path) -> None
         whole_rows = whole[header_end:cut].count(b"\n")
         expected = np.asarray(rows[:whole_rows]).reshape(-1, 3)
         np.testing.assert_array_equal(data, expected, err_msg=f"cut at {cut}")
+
+
+@pytest.mark.parametrize("channel", ["fjr0", "vcan3", "7", "bus"])
+def test_the_spooled_bus_log_equals_python_cans_writers_given_the_channel_on_every_message(
+    tmp_path: Path, channel: str
+) -> None:
+    # The spool gives the channel to each writer once (BLFWriter's channel2int is a regular
+    # expression per message); the files must be those python-can writes with it on every message.
+    from bridge.results import spool
+
+    records = [
+        (
+            1.0 + 1e-3 * k,
+            0x181 + k % 5,
+            (k % 2) | (spool.FLAG_FD if k % 5 == 3 else 0),
+            16 if k % 5 == 3 else 8,
+        )
+        for k in range(200)
+    ]
+    bus_log = spool._BusLog(str(tmp_path / "spool.log"), str(tmp_path / "spool.blf"), channel)
+    bus_log.frames(b"".join(spool.FRAME_RECORD.pack(t, i, f, n, bytes(range(n))) for t, i, f, n in records))
+    bus_log.close()
+    with open(tmp_path / "ref.log", "w") as text:
+        writers = [can.CanutilsLogWriter(text), can.BLFWriter(str(tmp_path / "ref.blf"))]
+        for t, i, f, n in records:
+            message = can.Message(
+                timestamp=t, arbitration_id=i, is_extended_id=False, is_fd=bool(f & spool.FLAG_FD),
+                data=bytes(range(n)),
+                is_rx=bool(f & spool.FLAG_RX), channel=channel, check=False,
+            )  # fmt: skip
+            for writer in writers:
+                writer.on_message_received(message)
+        for writer in writers:
+            writer.stop()
+    # (the spool pads to page boundaries with blank lines, which candump readers skip)
+    lines = [
+        [line for line in (tmp_path / name).read_text().splitlines() if line.strip()]
+        for name in ("spool.log", "ref.log")
+    ]
+    assert len(lines[0]) == len(records) and lines[0] == lines[1]
+    read = [list(can.BLFReader(str(tmp_path / name))) for name in ("spool.blf", "ref.blf")]
+    assert len(read[0]) == len(records)
+    assert [(m.timestamp, m.arbitration_id, m.channel, m.is_fd, m.is_rx, bytes(m.data)) for m in read[0]] == [
+        (m.timestamp, m.arbitration_id, m.channel, m.is_fd, m.is_rx, bytes(m.data)) for m in read[1]
+    ]

@@ -442,3 +442,51 @@ def test_recv_with_tiny_timeouts_and_signals_never_blocks_for_ever() -> None:
     result = subprocess.run([sys.executable, "-c", _RECV_STRESS], capture_output=True, text=True, timeout=120,
                             check=False)  # fmt: skip
     assert result.returncode == 0 and result.stdout.strip() == "done", result.stderr[-2000:]
+
+
+def test_the_runtime_default_is_one_thread_unless_the_user_set_zenohs_variable() -> None:
+    from bridge.transport.zenoh_config import ONE_THREAD_RUNTIME, RUNTIME_ENV, apply_runtime_default
+
+    unset: dict[str, str] = {}
+    assert apply_runtime_default(unset) == ONE_THREAD_RUNTIME == unset[RUNTIME_ENV]
+    theirs = {RUNTIME_ENV: "(rx: (worker_threads: 2))"}
+    assert apply_runtime_default(theirs) == "(rx: (worker_threads: 2))" == theirs[RUNTIME_ENV]
+    # Every runtime zenoh has, handed over to app with one worker (zenoh panics on an unknown name).
+    for name in ("rx", "tx", "acc", "net"):
+        assert f"{name}: (handover: app)" in ONE_THREAD_RUNTIME
+    assert "app: (worker_threads: 1)" in ONE_THREAD_RUNTIME
+
+
+@pytest.mark.parametrize(
+    ("runtime", "works"),
+    [(None, True), ("()", True), ("(bogus: (worker_threads: 1))", False)],
+)
+def test_a_session_opens_under_the_runtime_in_force_and_a_bad_one_is_one_clear_error(
+    runtime: str | None, works: bool
+) -> None:
+    # zenoh reads its variable once per process: each case in a fresh interpreter.
+    code = (
+        "import os, sys\n"
+        "from bridge.transport import TransportError, open_transport\n"
+        "try:\n"
+        "    with open_transport('zenoh', 'rt', role='probe') as t:\n"
+        "        print('opened', os.environ['ZENOH_RUNTIME'])\n"
+        "except TransportError as exc:\n"
+        "    print('error', exc); sys.exit(2)\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "ZENOH_RUNTIME"}
+    if runtime is not None:
+        env["ZENOH_RUNTIME"] = runtime
+    result = subprocess.run(
+        [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=60, check=False
+    )
+    if works:
+        from bridge.transport.zenoh_config import ONE_THREAD_RUNTIME
+
+        assert result.returncode == 0, result.stderr
+        assert result.stdout.strip() == f"opened {runtime or ONE_THREAD_RUNTIME}"
+    else:
+        assert result.returncode == 2, result.stderr
+        line = result.stdout.strip()
+        assert "\n" not in line and line.startswith("error zenoh could not start its runtime (ZENOH_RUNTIME=")
+        assert "bogus" in line

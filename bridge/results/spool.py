@@ -204,10 +204,14 @@ class _BusLog:
         # python-can's candump writer formats into memory; _WholeLineFile puts the lines on disk.
         self._log_text = io.StringIO()
         self._log_file = _WholeLineFile(log_path)
-        self.writers = [can.CanutilsLogWriter(self._log_text)]
+        # The channel is each writer's default, resolved once, and the messages carry none: a
+        # message's channel string costs BLFWriter a regular expression per frame (channel2int, 3 µs
+        # of the ~7.5 µs a frame cost here). Both files are the same as with the channel on every
+        # message (tested): candump prints the name, BLF numbers it from 1 (python-can's rule).
+        self.writers = [can.CanutilsLogWriter(self._log_text, channel=channel)]
         if blf_path:
-            self.writers.append(can.BLFWriter(blf_path))
-        self.channel = channel
+            number = can.util.channel2int(channel)
+            self.writers.append(can.BLFWriter(blf_path, channel=1 if number is None else number + 1))
         self.heap: list[tuple[float, int, int, int, int, bytes]] = []
         self.sequence = itertools.count()
         self.newest = -float("inf")
@@ -225,7 +229,7 @@ class _BusLog:
             record = message(
                 timestamp=stamp, arbitration_id=arbitration_id, is_extended_id=bool(flags & FLAG_EXTENDED),
                 is_fd=bool(flags & FLAG_FD), data=data[:length], is_rx=bool(flags & FLAG_RX),
-                channel=self.channel, check=False,
+                channel=None, check=False,
             )  # fmt: skip
             for writer in self.writers:
                 writer.on_message_received(record)

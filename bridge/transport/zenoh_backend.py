@@ -53,7 +53,7 @@ from bridge.transport.keymap import (
     check_segment,
     frames_key_expr,
 )
-from bridge.transport.zenoh_config import zenoh_config_inserts
+from bridge.transport.zenoh_config import RUNTIME_ENV, apply_runtime_default, zenoh_config_inserts
 
 FLAG_FD = 0x01
 FLAG_EXTENDED = 0x02
@@ -195,6 +195,9 @@ class ZenohTransport(Transport):
                 config.insert_json5(path, json.dumps(value))
         except Exception as error:
             raise TransportError(f"zenoh config rejected: {error}") from error
+        # zenoh builds its runtimes when the process's first session opens: one thread unless the
+        # user set ZENOH_RUNTIME (zenoh_config.ONE_THREAD_RUNTIME says why).
+        apply_runtime_default()
         try:
             self.session = zenoh.open(config)
         except Exception as error:
@@ -202,6 +205,12 @@ class ZenohTransport(Transport):
                 f"zenoh {mode} session (listen={inserts['listen/endpoints']},"
                 f" connect={inserts['connect/endpoints']}) could not open: {error}"
             ) from error
+        except BaseException as error:  # pyo3's PanicException: zenoh could not build its runtime
+            if type(error).__name__ != "PanicException":
+                raise
+            raise TransportError(
+                f"zenoh could not start its runtime ({RUNTIME_ENV}={os.environ.get(RUNTIME_ENV)!r}): {error}"
+            ) from None
         try:
             # One wildcard subscription with a callback (no pump thread): a frame's only thread
             # hand-off is zenoh's thread → the thread in recv(). The receive filter is applied here.

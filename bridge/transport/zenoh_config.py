@@ -8,7 +8,7 @@ endpoints; by default it listens on loopback only (zenoh's own peer default woul
 from __future__ import annotations
 
 import socket
-from collections.abc import Sequence
+from collections.abc import MutableMapping, Sequence
 from typing import Any
 
 from bridge.transport.errors import TransportError
@@ -18,6 +18,32 @@ DEFAULT_LISTEN = ("tcp/127.0.0.1:0",)
 #: Background reconnect schedule: first retry after 50 ms, doubling up to 500 ms. Zenoh's
 #: default (1 s .. 4 s) makes a connecting side that started before its listener wait seconds.
 DEFAULT_CONNECT_RETRY = {"period_init_ms": 50, "period_max_ms": 500, "period_increase_factor": 2}
+
+
+#: zenoh's own variable for its runtimes (tokio, RON syntax), read once per process when the first
+#: session opens.
+RUNTIME_ENV = "ZENOH_RUNTIME"
+#: The bridge's default: every zenoh runtime of a process handed over to one, with one worker
+#: thread. Why: by default a sample arrives on one of zenoh's rx threads and a put made there
+#: wakes its tx thread, and a thread wake-up costs tens of µs on these machines; with one thread
+#: the put of a receive callback is written by the same thread when the callback returns. Measured
+#: here (docs/performance.md): bare round trip answered in zenoh's thread 137-160 → 106-109 µs,
+#: lockstep RTF of the paper scenario 3.22 → 3.62 (medians of 6 alternated runs).
+ONE_THREAD_RUNTIME = (
+    "(app: (worker_threads: 1), rx: (handover: app), tx: (handover: app),"
+    " acc: (handover: app), net: (handover: app))"
+)
+
+
+def apply_runtime_default(environ: MutableMapping[str, str] | None = None) -> str:
+    """Set :data:`RUNTIME_ENV` to :data:`ONE_THREAD_RUNTIME` unless the user set it (then theirs
+    is kept; ``ZENOH_RUNTIME='()'`` is zenoh's own defaults). Returns the value in force. Must run
+    before the process opens its first zenoh session (bridge.transport.zenoh_backend does, on import).
+    """
+    import os
+
+    target = os.environ if environ is None else environ
+    return target.setdefault(RUNTIME_ENV, ONE_THREAD_RUNTIME)
 
 
 def free_tcp_port(host: str = "127.0.0.1") -> int:
