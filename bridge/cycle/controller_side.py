@@ -34,15 +34,18 @@ from bridge.protocol import (
     TorqueLimitAck,
     TorqueLimitConfig,
     counter_for_cycle,
+    layout,
 )
 from bridge.results.records import ColumnRecorder, joint_columns
 from bridge.transport import Frame
+from bridge.transport.frame import trusted_frame
 from controller import Controller, Measurement
 
 #: Commands are clipped to what the wire can carry (TorqueCommand.Torque range); the drive then
 #: applies its own, smaller, limit and reports saturation. Clipping is counted.
 WIRE_TORQUE_MAX_NM = 524.286
 
+_SYNC_ID = layout.SYNC.arbitration_id(0)
 #: isinstance tuples built once (``A | B`` in a hot isinstance call builds a union object per call).
 _FEEDBACK_TYPES = (FeedbackLink, FeedbackMotor, Feedback)
 _LINK_TYPES = (FeedbackLink, Feedback)
@@ -93,6 +96,22 @@ class ControllerSide:
         self._link_rx = [E2EReceiver(f"FeedbackLink_N{node}") for node in node_ids]
         self._motor_rx = [E2EReceiver(f"FeedbackMotor_N{node}") for node in node_ids]
         self._sync_rx = SyncReceiver(SYNC_MODULUS)
+        # The per-frame path of a feedback frame that carries both halves (compact, fd layouts) and
+        # arrives in sequence: arbitration id -> (joint, unpack, seed, DLC, r); see _take_feedback.
+        self._fast_feedback: dict[int, tuple[int, Any, int, int, float]] = {}
+        # ... and of each joint's command: (arbitration id, pack, seed), or None (encode_*_values).
+        self._fast_commands = [
+            None if packer is None else (command_id, *packer)
+            for command_id, packer in (
+                (command_id, codec.compiled_packer(command_id))
+                for command_id in (layout.TORQUE_COMMAND.arbitration_id(node) for node in node_ids)
+            )
+        ]
+        for index, node in enumerate(node_ids):
+            arbitration_id = codec.feedback_frame_id(node)
+            unpacker = None if arbitration_id is None else codec.compiled_unpacker(arbitration_id)
+            if unpacker is not None:
+                self._fast_feedback[arbitration_id] = (index, *unpacker)
         self._pending_cycle: int | None = None
         self.stale_cycles = 0
         self.clipped_commands = 0
@@ -135,6 +154,15 @@ class ControllerSide:
 
     def on_frame(self, frame: Frame, now: float = 0.0) -> list[Frame]:
         budget = self.budget
+        fast = self._fast_feedback.get(frame.arbitration_id)
+        if fast is not None and self._take_feedback(fast, frame.data, now):
+            budget.lap(BOOKKEEPING)
+            return self._serve_pending(now) if self._pending_cycle is not None else []
+        if frame.arbitration_id == _SYNC_ID and len(frame.data) == layout.SYNC.dlc:
+            budget.lap(CODEC)  # Sync is its one byte (decode would build Sync(data[0]))
+            commands = self._on_sync_counter(frame.data[0], now)
+            budget.lap(BOOKKEEPING)
+            return commands
         try:
             message = self.codec.decode(frame.arbitration_id, frame.data)
         except FrameError as exc:
@@ -179,6 +207,34 @@ class ControllerSide:
                     self.ever_configured = True
         return []
 
+    def _take_feedback(self, fast: tuple[int, Any, int, int, float], data: bytes, now: float) -> bool:
+        """The per-frame path (compiled decode, no message object): a feedback frame of both halves
+        whose counter follows the last of each half. True: taken, exactly as decode + _on_feedback
+        take it; False: nothing changed (anything else: the general path decides)."""
+        index, unpack, seed, dlc, ratio = fast
+        if len(data) != dlc:
+            return False
+        checked = unpack(data, seed)
+        if checked is None:
+            return False
+        counter, values = checked
+        link_rx, motor_rx = self._link_rx[index], self._motor_rx[index]
+        # Both halves must follow on: the link half is counted first, as in _on_feedback.
+        if motor_rx.last_counter != link_rx.last_counter or not link_rx.take_next(counter):
+            return False
+        if not motor_rx.take_next(counter):  # (cannot fail after the link half: same counter, no gap)
+            raise AssertionError("feedback halves out of step")
+        self.stats.streams["feedback"].received += 1
+        self._q[index] = values[0]
+        self._qd[index] = values[1]
+        self._link_counter[index] = counter
+        self._feedback_at[index] = now
+        self._qm[index] = values[2] / ratio
+        self._qmd[index] = values[3] / ratio
+        self._motor_counter[index] = counter
+        self.budget.lap(CODEC)
+        return True
+
     def _on_feedback(self, message: Any, now: float) -> None:
         index = self._index.get(message.node_id)
         if index is None:
@@ -213,10 +269,19 @@ class ControllerSide:
                 self._motor_counter[index] = message.counter
 
     def _on_sync(self, message: Sync, now: float) -> list[Frame]:
+        return self._on_sync_counter(message.cycle % SYNC_MODULUS, now)
+
+    def _on_sync_counter(self, wrapped: int, now: float) -> list[Frame]:
         stats = self.stats.streams["sync"]
         stats.received += 1
         # Sync carries k modulo SYNC_MODULUS (CiA 301-style counter byte): unwrapped against the last.
-        check = self._sync_rx.check(message.cycle % SYNC_MODULUS)
+        cycle = self._sync_rx.take_next(wrapped)
+        if cycle is not None:  # the next one (the per-cycle path): what check() calls OK
+            if self._pending_cycle is not None:
+                self.stale_cycles += 1
+            self._pending_cycle = cycle
+            return self._serve_pending(now)
+        check = self._sync_rx.check(wrapped)
         status = check.status
         if status is E2EStatus.REPEATED:
             stats.duplicated += 1
@@ -252,10 +317,16 @@ class ControllerSide:
         measurement = Measurement.of(self._q[:], self._qd[:], self._qm[:], self._qmd[:])
         torques = self._compute_values(k, measurement, now, age)
         counter = counter_for_cycle(k)
-        encode = self.codec.encode_torque_command_values
-        frames = to_frames(
-            [encode(node, torques[i], self._enable(node), counter) for i, node in enumerate(self.node_ids)]
-        )
+        frames = []
+        reset_faults = self.reset_faults
+        for i, node in enumerate(self.node_ids):
+            torque, enable = torques[i], self._enable(node) if reset_faults else True
+            fast = self._fast_commands[i]  # (the torque is finite and clipped to the wire's range)
+            data = None if fast is None else fast[1](counter, fast[2], (int(enable), torque))
+            if data is not None:
+                frames.append(trusted_frame(fast[0], data))
+            else:
+                frames += to_frames([self.codec.encode_torque_command_values(node, torque, enable, counter)])
         self.stats.streams["command"].sent += self.n
         self.budget.lap(CODEC)
         return frames

@@ -33,6 +33,7 @@ from bridge.cycle.plant import FmuPlant, PlantStepError
 from bridge.cycle.stats import BOOKKEEPING, CODEC, PHYSICS, RECORDING, CycleBudget, SideStats
 from bridge.protocol import (
     COUNTER_MODULUS,
+    SYNC_MODULUS,
     DriveCodec,
     DriveCounters,
     DriveState,
@@ -48,6 +49,7 @@ from bridge.protocol import (
     TorqueLimitConfig,
     WireValues,
     counter_for_cycle,
+    layout,
 )
 from bridge.results.records import ColumnRecorder, joint_columns
 from bridge.transport import Frame
@@ -335,6 +337,26 @@ class DriveSide:
         self.time = plant.time
         # The plant's outputs as one flat list (q, qd, qm, qmd, n each): cheaper than numpy per cycle.
         self._values = plant.output_values()
+        # The per-cycle path of the feedback and the Sync (compiled packing, no message objects):
+        # per joint (arbitration id, pack, seed, r) of its one feedback frame, or None when the layout
+        # or this installation has none (then encode_feedback_values); see cycle_frames.
+        self._fast_feedback: list[tuple[int, Any, int, float] | None] = []
+        for node in self.node_ids:
+            frame_id = codec.feedback_frame_id(node)
+            packer = None if frame_id is None else codec.compiled_packer(frame_id)
+            self._fast_feedback.append(
+                None if packer is None else (frame_id, *packer, codec.gear_ratio(node))
+            )
+        # ... and of each joint's command: arbitration id -> (joint, unpack, seed, DLC); see _take_command.
+        self._fast_commands: dict[int, tuple[int, Any, int, int]] = {}
+        for index, node in enumerate(self.node_ids):
+            command_id = layout.TORQUE_COMMAND.arbitration_id(node)
+            unpacker = codec.compiled_unpacker(command_id)
+            if unpacker is not None:
+                self._fast_commands[command_id] = (index, *unpacker[:3])
+        sync_id = layout.SYNC.arbitration_id(0)
+        self._fast_sync = codec.compiled_packer(sync_id)
+        self._sync_id = sync_id
 
     # ---- what the plant looks like now -------------------------------------------------------
     def measurement(self) -> Measurement:
@@ -353,7 +375,16 @@ class DriveSide:
         counter = counter_for_cycle(self.cycle)
         frames: list[Frame] = []
         encode = self.codec.encode_feedback_values
+        fd = self.config.fd
         for i, node in enumerate(self.node_ids):
+            fast = self._fast_feedback[i]
+            if fast is not None:
+                frame_id, pack, seed, ratio = fast
+                wire = (values[i], values[n + i], values[2 * n + i] * ratio, values[3 * n + i] * ratio)
+                data = pack(counter, seed, wire)  # None: out of range or not finite (encode says which)
+                if data is not None:
+                    frames.append(trusted_frame(frame_id, data, fd and len(data) > 8))
+                    continue
             try:
                 encoded = encode(
                     node, values[i], values[n + i], values[2 * n + i], values[3 * n + i], counter
@@ -363,10 +394,14 @@ class DriveSide:
                 self.units[i].trip(self.time, FaultCode.FEEDBACK_RANGE)
                 self.fault = f"feedback of node {node} not encodable at t={self.time:.6f} s: {exc}"
                 raise
-            frames += to_frames(encoded, self.config.fd)
-            self.stats.streams["feedback"].sent += len(encoded)
+            frames += to_frames(encoded, fd)
+        self.stats.streams["feedback"].sent += len(frames)
         frames += self.occasional_frames()
-        frames += to_frames([self.codec.encode_sync(Sync(self.cycle))])
+        sync = None if self._fast_sync is None else self._fast_sync[0](0, 0, (self.cycle % SYNC_MODULUS,))
+        if sync is not None:
+            frames.append(trusted_frame(self._sync_id, sync))
+        else:
+            frames += to_frames([self.codec.encode_sync(Sync(self.cycle))])
         self.stats.streams["sync"].sent += 1
         self._sync_sent_at[counter] = now  # until sync_sent() says when it really left
         self._released_at[counter] = now
@@ -441,6 +476,10 @@ class DriveSide:
     def on_frame(self, frame: Frame, now: float = 0.0, lockstep: bool = True) -> list[Frame]:
         """Handle one received frame; returns frames to send back (acknowledgements)."""
         budget = self.budget
+        fast = self._fast_commands.get(frame.arbitration_id)
+        if fast is not None and self._take_command(fast, frame.data, now, lockstep):
+            budget.lap(BOOKKEEPING)
+            return []
         try:
             message = self.codec.decode(frame.arbitration_id, frame.data)
         except FrameError as exc:
@@ -459,6 +498,46 @@ class DriveSide:
             return self._on_limit_config(message)
         # Frames of our own kinds (another drive's feedback on a shared bus) are not for us.
         return []
+
+    def _take_command(self, fast: tuple[int, Any, int, int], data: bytes, now: float, lockstep: bool) -> bool:
+        """The per-frame path (compiled decode, no message object): a command whose counter follows
+        the last, to a configured drive, and in lockstep this cycle's first. True: taken, exactly as
+        decode + _on_command take it; False: nothing changed (the general path decides)."""
+        index, unpack, seed, dlc = fast
+        if len(data) != dlc:
+            return False
+        checked = unpack(data, seed)
+        if checked is None:
+            return False
+        counter, values = checked
+        unit, cycle = self.units[index], self.cycle
+        expected = cycle % COUNTER_MODULUS
+        if unit.state is DriveState.NOT_CONFIGURED:
+            return False
+        if lockstep and (counter != expected or self.commands.have[index]):
+            return False
+        if not self._command_rx[index].take_next(counter):
+            return False
+        self.budget.lap(CODEC)
+        stats = self.stats.streams["command"]
+        stats.received += 1
+        age = (expected - counter) % COUNTER_MODULUS  # cycles since the one it answers
+        answers = cycle - age
+        self.commands.mark_arrival(index, answers)
+        if answers < self._latest_answered[index]:
+            stats.reordered += 1
+        else:
+            self._latest_answered[index] = answers
+        self._record_latency(counter, now)
+        if not lockstep:
+            if age > self.config.command_max_age_cycles:
+                stats.stale += 1
+                unit.reject_command()
+                return True
+            if age:
+                stats.late += 1
+        self.commands.accept(index, values[1], values[0] == 1, cycle, self.time)
+        return True
 
     def _on_command(self, message: TorqueCommand, now: float, lockstep: bool) -> None:
         index = self._index.get(message.node_id)

@@ -534,6 +534,38 @@ class DriveCodec:
             return self._encode_feedback(msg)
         return [encoder(self, msg)]
 
+    def feedback_frame_id(self, node_id: int) -> int | None:
+        """The id of ``node_id``'s one feedback frame (compact, fd layouts); None for split (two)."""
+        spec = self._single_feedback_spec
+        return None if spec is None else spec.arbitration_id(node_id)
+
+    def compiled_unpacker(self, arbitration_id: int) -> tuple[Callable[..., Any], int, int, float] | None:
+        """For a per-frame path that decodes without a message object: ``(unpack, seed, dlc, r)`` when
+        the compiled FramePlan decodes this id's frames whole — ``unpack(data, seed)`` gives
+        ``(counter, values)`` in the message's field order, raw values times scale, or None for
+        anything :meth:`decode` must look at (a CRC mismatch) — and no field needs a range check
+        beyond its bits; ``r`` is the node's gear ratio (motor values are ``values[i] / r``). None:
+        use :meth:`decode`. A counter of 15 (4 bits, one more than the alive counter's range) is the
+        caller's to refuse, as :meth:`decode` refuses it."""
+        entry = self._rx.get(arbitration_id)
+        if entry is None:
+            return None
+        _spec, _node, dlc, seed, checks, _build, ratio, plan = entry
+        if plan is None or checks or ratio is None:
+            return None
+        return plan.unpack, -1 if seed is None else seed, dlc, ratio
+
+    def compiled_packer(self, arbitration_id: int) -> tuple[Callable[..., Any], int] | None:
+        """For a per-frame path that encodes without the checks of the ``encode_*`` methods:
+        ``(pack, seed)`` when the compiled FramePlan packs this id's frames — ``pack(counter, seed,
+        values)`` gives the data, or None for anything the ``encode_*`` method must look at (a value
+        out of range); values in the message's field order, finite, wire units (motor values times
+        r), integers as int; the counter 0..14. None: use the ``encode_*`` method."""
+        entry = self._rx.get(arbitration_id)
+        if entry is None or entry[7] is None:
+            return None
+        return entry[7].pack, _CRC_SEEDS.get(arbitration_id, 0)
+
     # ---- decoder -------------------------------------------------------------------------------------
     def decode(self, arbitration_id: int, data: bytes | bytearray | memoryview) -> Message:
         """Check and decode one frame; raises a FrameError subclass for anything malformed."""

@@ -150,6 +150,20 @@ class E2EReceiver:
         self.wrong_sequence += 1
         return E2ECheck(E2EStatus.WRONG_SEQUENCE, lost)
 
+    def take_next(self, counter: int) -> bool:
+        """The per-frame path: if ``counter`` is the one after the last, with no gap pending, count it
+        as :meth:`check` counts an OK frame and return True; otherwise change nothing and return
+        False (then call :meth:`check`). Equal to ``check(counter) is OK`` in every case it takes."""
+        last = self.last_counter
+        if last is None or self._missing or counter != (last + 1) % COUNTER_MODULUS:
+            return False
+        if type(counter) is not int:  # (True == 1: a bool is checked, and refused, by check())
+            return False
+        self.received += 1
+        self.ok += 1
+        self.last_counter = counter
+        return True
+
     def require(self, counter: int) -> E2ECheck:
         """Like ``check`` but raises CounterError unless the frame is usable under max_delta_counter."""
         last = self.last_counter
@@ -189,6 +203,16 @@ class SyncReceiver:
         self.modulus = modulus
         self.last_cycle: int | None = None
         self._missing: set[int] = set()
+
+    def take_next(self, wrapped: int) -> int | None:
+        """The per-cycle path: if ``wrapped`` is the Sync after the last, with no gap pending, take it
+        as :meth:`check` takes an OK one and return its cycle; otherwise change nothing and return
+        None (then call :meth:`check`)."""
+        last = self.last_cycle
+        if last is None or self._missing or (wrapped - last) % self.modulus != 1:
+            return None
+        self.last_cycle = last + 1
+        return last + 1
 
     def check(self, wrapped: int) -> SyncCheck:
         last, modulus = self.last_cycle, self.modulus
