@@ -378,11 +378,18 @@ class ControllerSide:
         t = k * self.dt
         u = self.controller.step_values(t, measurement, self.dt)
         budget.lap(PHYSICS)
-        if not all(map(math.isfinite, u)):
-            raise FloatingPointError(f"controller produced a non-finite torque {u} at t={t:.6f} s")
         high, low = WIRE_TORQUE_MAX_NM, -WIRE_TORQUE_MAX_NM
-        clipped = [high if value > high else (low if value < low else value) for value in u]
-        if clipped != u:
+        for value in u:
+            if not low <= value <= high:  # (NaN too) the rare case: checked and clipped below
+                break
+        else:
+            value = None  # every torque finite and within the wire's range: sent as it is
+        if value is None:
+            clipped = u[:]  # (a copy: the controller may hold on to its list)
+        else:
+            if not all(map(math.isfinite, u)):
+                raise FloatingPointError(f"controller produced a non-finite torque {u} at t={t:.6f} s")
+            clipped = [high if value > high else (low if value < low else value) for value in u]
             self.clipped_commands += sum(1 for a, b in zip(clipped, u, strict=True) if a != b)
         budget.lap(BOOKKEEPING)
         self.record.append([k, t, now, feedback_age_us, *self.controller.log_values(), *clipped])

@@ -56,6 +56,8 @@ from bridge.transport import Frame
 from bridge.transport.frame import trusted_frame
 from controller import Measurement
 
+#: Read per cycle: an enum member off its class costs ~90 ns on Python 3.11, a global ~10 ns.
+_ENABLED, _NOT_CONFIGURED = DriveState.ENABLED, DriveState.NOT_CONFIGURED
 #: DriveCounters every this many cycles (the bus-load figure assumes the same).
 COUNTERS_DIVIDER = 100
 #: Widths of the DriveCounters fields (DBC): the counts are sent modulo these.
@@ -255,7 +257,7 @@ class DriveHealth:
 
     def observe(self, time_s: float) -> None:
         """After the drive rules of the step starting at ``time_s``."""
-        enabled, came_up = DriveState.ENABLED, self.came_up
+        enabled, came_up = _ENABLED, self.came_up
         for i, unit in enumerate(self.units):
             if unit.state is enabled:
                 came_up[i] = True
@@ -512,7 +514,7 @@ class DriveSide:
         counter, values = checked
         unit, cycle = self.units[index], self.cycle
         expected = cycle % COUNTER_MODULUS
-        if unit.state is DriveState.NOT_CONFIGURED:
+        if unit.state is _NOT_CONFIGURED:
             return False
         if lockstep and (counter != expected or self.commands.have[index]):
             return False

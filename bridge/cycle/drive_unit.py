@@ -18,6 +18,16 @@ from dataclasses import dataclass, field
 
 from bridge.protocol.messages import DriveState, FaultCode
 
+# The members the per-cycle rules compare with, as module constants: on Python 3.11 reading an
+# enum member off its class costs ~90 ns, a global ~10 ns (measured), and a cycle reads a dozen.
+_ENABLED, _DISABLED, _FAULT, _NOT_CONFIGURED = (
+    DriveState.ENABLED,
+    DriveState.DISABLED,
+    DriveState.FAULT,
+    DriveState.NOT_CONFIGURED,
+)
+_NO_FAULT, _WATCHDOG_EXPIRED = FaultCode.NONE, FaultCode.WATCHDOG_EXPIRED
+
 # Half a microsecond of slack so that k * dt reaching watchdog_ms exactly counts as expired.
 _TIME_EPS_S = 5e-7
 
@@ -48,8 +58,8 @@ class DriveUnit:
     def reboot(self) -> None:
         """Power lost: every state but the run's counts is gone; the drive waits to be configured."""
         self.reboots += 1
-        self.state = DriveState.NOT_CONFIGURED
-        self.fault_code = FaultCode.NONE
+        self.state = _NOT_CONFIGURED
+        self.fault_code = _NO_FAULT
         self.fault_acknowledged = False
         self.setpoint_nm = 0.0
         self.last_valid_time_s = None
@@ -62,30 +72,30 @@ class DriveUnit:
         self.rx_ok += 1
         self.last_valid_time_s = time_s
         self.setpoint_nm = torque_nm
-        if self.state is DriveState.FAULT:
+        if self.state is _FAULT:
             if not enable:
                 self.fault_acknowledged = True
             elif self.fault_acknowledged:
                 self._clear_fault()
-                self.state = DriveState.ENABLED
+                self.state = _ENABLED
         elif enable:
-            self.state = DriveState.ENABLED
+            self.state = _ENABLED
         else:
-            self.state = DriveState.DISABLED
+            self.state = _DISABLED
 
     def reject_command(self) -> None:
         self.rx_invalid += 1
 
     def _clear_fault(self) -> None:
-        self.fault_code = FaultCode.NONE
+        self.fault_code = _NO_FAULT
         self.fault_acknowledged = False
 
     def trip(self, time_s: float, code: FaultCode) -> None:
-        if self.state is not DriveState.FAULT:
-            self.state = DriveState.FAULT
+        if self.state is not _FAULT:
+            self.state = _FAULT
             self.fault_code = code
             self.fault_acknowledged = False
-            if code is FaultCode.WATCHDOG_EXPIRED:
+            if code is _WATCHDOG_EXPIRED:
                 self.watchdog_trips += 1
                 self.watchdog_trip_times_s.append(time_s)
 
@@ -93,17 +103,17 @@ class DriveUnit:
         """Apply a configured limit; returns (limit in force, whether it was clamped)."""
         clamped = requested_nm > self.max_torque_limit_nm
         self.torque_limit_nm = min(requested_nm, self.max_torque_limit_nm)
-        if self.state is DriveState.NOT_CONFIGURED:
-            self.state = DriveState.DISABLED  # configured again after a reboot
+        if self.state is _NOT_CONFIGURED:
+            self.state = _DISABLED  # configured again after a reboot
         return self.torque_limit_nm, clamped
 
     def torque_for_step(self, time_s: float) -> float:
         """Torque to apply over the step starting at ``time_s`` (after the watchdog check)."""
-        if self.state is DriveState.ENABLED:
+        if self.state is _ENABLED:
             age = time_s - (self.last_valid_time_s if self.last_valid_time_s is not None else 0.0)
             if age + _TIME_EPS_S >= self.watchdog_s:
-                self.trip(time_s, FaultCode.WATCHDOG_EXPIRED)
-        if self.state is not DriveState.ENABLED:
+                self.trip(time_s, _WATCHDOG_EXPIRED)
+        if self.state is not _ENABLED:
             self.saturated = False
             self.applied_nm = 0.0
             return 0.0
@@ -117,7 +127,7 @@ class DriveUnit:
 
     @property
     def watchdog_tripped(self) -> bool:
-        return self.state is DriveState.FAULT and self.fault_code is FaultCode.WATCHDOG_EXPIRED
+        return self.state is _FAULT and self.fault_code is _WATCHDOG_EXPIRED
 
 
 class AdaptedUnit:
@@ -136,7 +146,7 @@ class AdaptedUnit:
 
     @property
     def watchdog_tripped(self) -> bool:
-        return self.fault_code is FaultCode.WATCHDOG_EXPIRED  # type: ignore[attr-defined]
+        return self.fault_code is _WATCHDOG_EXPIRED  # type: ignore[attr-defined]
 
     def accept_command(self, time_s: float, torque_nm: float, enable: bool) -> None:
         self.rx_ok += 1  # the profile's drive took the command itself, from its frame

@@ -122,6 +122,13 @@ class CycleBudget:
         self._mark = now
 
     def end_cycle(self) -> None:
+        if not self._measuring and self._cycle_start is not None:
+            # An unmeasured cycle ended: only count it, unless the next one is measured (then it
+            # starts now, below). Its start and laps were never read.
+            self.cycles += 1
+            if self.cycles % self.stride:
+                return
+            self.cycles -= 1  # (counted again below, as for any cycle)
         now = self._clock()
         if self._cycle_start is not None:
             if self._measuring:
