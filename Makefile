@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed
 setup: $(STAMP)
 
 # C sources too: the editable install compiles them (setup.py), so a change needs a rebuild
-$(STAMP): pyproject.toml setup.py tools/setup.sh $(wildcard controller/*.c bridge/protocol/*.c fmu_plant/*.c)
+$(STAMP): pyproject.toml setup.py tools/setup.sh $(wildcard controller/*.c bridge/protocol/*.c bridge/transport/*.c fmu_plant/*.c)
 	VENV=$(VENV) tools/setup.sh
 
 run: $(STAMP)

@@ -16,5 +16,8 @@ setup(
         Extension(
             "bridge.protocol._native", ["bridge/protocol/_native.c"], extra_compile_args=_FLAGS, optional=True
         ),
+        Extension(
+            "bridge.transport._native", ["bridge/transport/_native.c"], extra_compile_args=_FLAGS, optional=True
+        ),
     ]
 )

@@ -57,6 +57,61 @@ def test_a_malformed_bundle_is_refused_whole(payload: bytes, message: str) -> No
         unpack_bundle(payload)
 
 
+def _frame_fields(frames: list[Frame]) -> list[tuple[object, ...]]:
+    return [
+        (
+            f.arbitration_id,
+            type(f.arbitration_id),
+            f.data,
+            type(f.data),
+            f.is_fd,
+            f.is_extended_id,
+            f.timestamp,
+        )
+        for f in frames
+    ]
+
+
+def test_the_compiled_unpacker_equals_the_python_one_on_every_bundle_valid_or_not() -> None:
+    # bridge/transport/_native.c against bundle.py's own Python path: seeded bundles of every kind
+    # of frame, then every one of them cut short and with single bytes changed.
+    import random
+
+    from bridge.transport import bundle
+
+    if bundle.IMPLEMENTATION != "native":
+        pytest.skip("the compiled unpacker is not built in this installation (the Python path runs)")
+    rng = random.Random(3)
+    lengths = {False: list(range(9)), True: [0, 1, 5, 8, 12, 16, 20, 24, 32, 48, 64]}
+    payloads = [payload for _frames, payload in TABLE]
+    for _ in range(300):
+        frames = []
+        for _ in range(rng.randrange(0, 6)):
+            fd, extended = rng.random() < 0.4, rng.random() < 0.3
+            arbitration_id = rng.randrange(0x2000_0000 if extended else 0x800)
+            data = bytes(rng.randrange(256) for _ in range(rng.choice(lengths[fd])))
+            frames.append(Frame(arbitration_id, data, is_fd=fd, is_extended_id=extended))
+        payloads.append(pack_bundle(frames))
+    for payload in list(payloads):
+        payloads.append(payload[: rng.randrange(len(payload) + 1)])
+        changed = bytearray(payload)
+        changed[rng.randrange(len(changed))] = rng.randrange(256)
+        payloads.append(bytes(changed))
+    refused = 0
+    for payload in payloads:
+        compiled = bundle._COMPILED(payload, 4.25, Frame)
+        try:
+            expected = bundle.unpack_bundle_python(payload, 4.25)
+        except FrameError:
+            assert compiled is None, payload
+            refused += 1
+            continue
+        assert compiled is not None, payload
+        assert _frame_fields(compiled) == _frame_fields(expected)
+        assert _frame_fields(unpack_bundle(payload, 4.25)) == _frame_fields(expected)
+    assert 50 < refused < len(payloads) - 300  # both kinds were met
+
+
 def _spy(endpoint: str, robot: str) -> tuple[zenoh.Session, list[str]]:
     config = zenoh.Config()
     config.insert_json5("scouting/multicast/enabled", "false")

@@ -16,8 +16,9 @@ party, a gateway with ``bundle = false``) still works. Frames keep their order i
 
 from __future__ import annotations
 
+import os
 import struct
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 
 from bridge.transport.errors import FrameError
 from bridge.transport.frame import Frame, checked_frame
@@ -40,12 +41,37 @@ def pack_bundle(frames: Iterable[Frame]) -> bytes:
     return b"".join(parts)
 
 
+def _compiled_unpacker() -> Callable[[bytes, float, type], list[Frame] | None] | None:
+    """bridge/transport/_native.c's unpack_bundle, where built and not turned off by FJR_NATIVE=0."""
+    if os.environ.get("FJR_NATIVE", "1").strip() == "0":
+        return None
+    try:
+        from bridge.transport._native import unpack_bundle as compiled
+    except ImportError:  # not built in this installation (no compiler or headers): Python's path
+        return None
+    return compiled
+
+
+_COMPILED = _compiled_unpacker()
+#: "native" when bundles are taken apart by the compiled path, else "python" (equal frames, tested).
+IMPLEMENTATION = "python" if _COMPILED is None else "native"
+
+
 def unpack_bundle(payload: bytes, timestamp: float = 0.0) -> list[Frame]:
     """The frames of a bundle, each stamped ``timestamp``.
 
     :raises FrameError: a version other than 1, a truncated record, or a frame that is not valid
         (id out of range, bad length); nothing of a bad bundle is returned.
     """
+    if _COMPILED is not None and type(payload) is bytes:
+        frames = _COMPILED(payload, float(timestamp), Frame)
+        if frames is not None:
+            return frames
+    return unpack_bundle_python(payload, timestamp)
+
+
+def unpack_bundle_python(payload: bytes, timestamp: float = 0.0) -> list[Frame]:
+    """:func:`unpack_bundle` in Python: the reference, and what names a bad bundle's fault."""
     if not payload:
         raise FrameError("empty frame bundle")
     if payload[0] != BUNDLE_VERSION:
