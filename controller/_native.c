@@ -552,18 +552,145 @@ static PyTypeObject KernelType = {
     .tp_methods = kernel_methods,
 };
 
+/* HarmonicPlan(plan): HarmonicSignal's order-0 plan (per joint, (gain, omega, phase, shift) per
+   term) as doubles; scaled(t, factors, scale) is HarmonicSignal.scaled_values: per joint
+   factors[i] * (sum of gain * sin(omega * t + phase + shift)) * scale, in the same order of
+   operations (the drive's disturbance each cycle: ~8 sines in Python's loop cost ~2 µs). */
+#define HARMONIC_MAX_TERMS 256
+typedef struct {
+    PyObject_HEAD
+    int n_joint;
+    int *first; /* n_joint + 1 offsets into terms */
+    double (*terms)[4];
+} HarmonicPlan;
+
+static void harmonic_dealloc(HarmonicPlan *self) {
+    PyMem_Free(self->first);
+    PyMem_Free(self->terms);
+    Py_TYPE(self)->tp_free((PyObject *)self);
+}
+
+static int harmonic_init(HarmonicPlan *self, PyObject *args, PyObject *kwds) {
+    (void)kwds;
+    PyObject *plan;
+    if (!PyArg_ParseTuple(args, "O", &plan)) return -1;
+    PyObject *joints = PySequence_Fast(plan, "plan: a sequence of joints");
+    if (joints == NULL) return -1;
+    Py_ssize_t n = PySequence_Fast_GET_SIZE(joints), total = 0;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        Py_ssize_t count = PySequence_Size(PySequence_Fast_GET_ITEM(joints, i));
+        if (count < 0) {
+            Py_DECREF(joints);
+            return -1;
+        }
+        total += count;
+    }
+    if (total > HARMONIC_MAX_TERMS || n > HARMONIC_MAX_TERMS) {
+        Py_DECREF(joints);
+        PyErr_SetString(PyExc_ValueError, "plan: at most 256 joints and terms");
+        return -1;
+    }
+    PyMem_Free(self->first);
+    PyMem_Free(self->terms);
+    self->first = PyMem_Calloc((size_t)n + 1, sizeof(int));
+    self->terms = PyMem_Calloc((size_t)total + 1, sizeof(double[4]));
+    if (self->first == NULL || self->terms == NULL) {
+        Py_DECREF(joints);
+        PyErr_NoMemory();
+        return -1;
+    }
+    self->n_joint = (int)n;
+    int at = 0;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        self->first[i] = at;
+        PyObject *terms = PySequence_Fast(PySequence_Fast_GET_ITEM(joints, i), "plan: terms");
+        if (terms == NULL) {
+            Py_DECREF(joints);
+            return -1;
+        }
+        for (Py_ssize_t j = 0; j < PySequence_Fast_GET_SIZE(terms); j++, at++) {
+            double *t = self->terms[at];
+            if (!PyArg_ParseTuple(PySequence_Fast_GET_ITEM(terms, j), "dddd", &t[0], &t[1], &t[2], &t[3])) {
+                Py_DECREF(terms);
+                Py_DECREF(joints);
+                return -1;
+            }
+        }
+        Py_DECREF(terms);
+    }
+    self->first[n] = at;
+    Py_DECREF(joints);
+    return 0;
+}
+
+static PyObject *harmonic_scaled(HarmonicPlan *self, PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 3) {
+        PyErr_SetString(PyExc_TypeError, "scaled: expected (t, factors, scale)");
+        return NULL;
+    }
+    double t = PyFloat_AsDouble(args[0]), scale = PyFloat_AsDouble(args[2]);
+    if (PyErr_Occurred()) return NULL;
+    PyObject *factors = PySequence_Fast(args[1], "factors");
+    if (factors == NULL) return NULL;
+    if (PySequence_Fast_GET_SIZE(factors) < self->n_joint) {
+        Py_DECREF(factors);
+        PyErr_SetString(PyExc_ValueError, "scaled: a factor per joint");
+        return NULL;
+    }
+    PyObject *out = PyList_New(self->n_joint);
+    for (int i = 0; out != NULL && i < self->n_joint; i++) {
+        double acc = 0.0;
+        for (int k = self->first[i]; k < self->first[i + 1]; k++) {
+            const double *h = self->terms[k];
+            acc += h[0] * sin(h[1] * t + h[2] + h[3]);
+        }
+        double factor = PyFloat_AsDouble(PySequence_Fast_GET_ITEM(factors, i));
+        PyObject *item = (factor == -1.0 && PyErr_Occurred()) ? NULL : PyFloat_FromDouble(factor * acc * scale);
+        if (item == NULL) {
+            Py_CLEAR(out);
+            break;
+        }
+        PyList_SET_ITEM(out, i, item);
+    }
+    Py_DECREF(factors);
+    return out;
+}
+
+static PyMethodDef harmonic_methods[] = {
+    {"scaled", (PyCFunction)(void (*)(void))harmonic_scaled, METH_FASTCALL,
+     "scaled(t, factors, scale) -> HarmonicSignal.scaled_values(t, factors, scale)"},
+    {NULL, NULL, 0, NULL},
+};
+
+static PyTypeObject HarmonicPlanType = {
+    PyVarObject_HEAD_INIT(NULL, 0).tp_name = "controller._native.HarmonicPlan",
+    .tp_basicsize = sizeof(HarmonicPlan),
+    .tp_flags = Py_TPFLAGS_DEFAULT,
+    .tp_doc = "A HarmonicSignal's sums of sines, compiled (see controller/signals.py).",
+    .tp_new = PyType_GenericNew,
+    .tp_init = (initproc)harmonic_init,
+    .tp_dealloc = (destructor)harmonic_dealloc,
+    .tp_methods = harmonic_methods,
+};
+
 static struct PyModuleDef native_module = {
     PyModuleDef_HEAD_INIT, .m_name = "controller._native",
     .m_doc = "Compiled BSS controller step (bit-identical to the Python path).", .m_size = -1,
 };
 
 PyMODINIT_FUNC PyInit__native(void) {
-    if (PyType_Ready(&KernelType) < 0) return NULL;
+    if (PyType_Ready(&KernelType) < 0 || PyType_Ready(&HarmonicPlanType) < 0) return NULL;
     PyObject *module = PyModule_Create(&native_module);
     if (module == NULL) return NULL;
     Py_INCREF(&KernelType);
     if (PyModule_AddObject(module, "BssUnitGainKernel", (PyObject *)&KernelType) < 0) {
         Py_DECREF(&KernelType);
+        Py_DECREF(module);
+        return NULL;
+    }
+    Py_INCREF(&HarmonicPlanType);
+    if (PyModule_AddObject(module, "HarmonicPlan", (PyObject *)&HarmonicPlanType) < 0) {
+        Py_DECREF(&HarmonicPlanType);
         Py_DECREF(module);
         return NULL;
     }

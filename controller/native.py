@@ -21,3 +21,13 @@ def kernel_type() -> tuple[Any | None, str]:
     except ImportError as exc:  # not built (no compiler or headers at install time)
         return None, f"not built in this installation ({exc})"
     return BssUnitGainKernel, ""
+
+
+def harmonic_plan_type() -> Any | None:
+    """The compiled HarmonicPlan class (controller/_native.c), or None (then signals.py's loop)."""
+    kernel, _why = kernel_type()
+    if kernel is None:
+        return None
+    from controller._native import HarmonicPlan
+
+    return HarmonicPlan

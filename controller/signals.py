@@ -28,6 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from controller.errors import ControllerError, UnknownSignalError
+from controller.native import harmonic_plan_type
 
 
 @dataclass(frozen=True)
@@ -60,6 +61,19 @@ class HarmonicSignal:
             )
             for order in (0, 1, 2)
         }
+        self._compile()
+
+    def _compile(self) -> None:
+        plan_type = harmonic_plan_type()
+        self._compiled = None if plan_type is None else plan_type(self._plans[0])
+
+    # Copies and pickles carry the plan, not its compiled form (built again where they land).
+    def __getstate__(self) -> dict[str, object]:
+        return {name: value for name, value in self.__dict__.items() if name != "_compiled"}
+
+    def __setstate__(self, state: dict[str, object]) -> None:
+        self.__dict__.update(state)
+        self._compile()
 
     def _eval(self, t: float, order: int) -> list[float]:
         plan = self._plans.get(order)
@@ -79,6 +93,12 @@ class HarmonicSignal:
 
     def scaled_values(self, t: float, factors: Sequence[float], scale: float) -> list[float]:
         """``factors[i] * value_i(t) * scale`` per joint, in one pass (the drive's per-cycle path)."""
+        if self._compiled is not None:  # the same operations in the same order (tested equal)
+            return self._compiled.scaled(t, factors, scale)
+        return self.scaled_values_python(t, factors, scale)
+
+    def scaled_values_python(self, t: float, factors: Sequence[float], scale: float) -> list[float]:
+        """:meth:`scaled_values` in Python (the reference, and the path without the compiled one)."""
         sin = math.sin
         out = []
         for i, joint in enumerate(self._plans[0]):

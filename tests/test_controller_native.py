@@ -161,3 +161,39 @@ def test_the_quick_measurement_is_an_ordinary_frozen_measurement() -> None:
     assert quick.tau_applied is None
     with pytest.raises(dataclasses.FrozenInstanceError):
         quick.q = [0.0, 0.0]  # type: ignore[misc]
+
+
+def test_the_compiled_harmonic_sums_equal_the_python_loop_bit_for_bit() -> None:
+    # controller/_native.c's HarmonicPlan against HarmonicSignal.scaled_values_python, on seeded
+    # signals (empty joints included), times, factors and scales; and through a copy and a pickle.
+    import pickle
+    import random
+
+    from controller.signals import Harmonic, HarmonicSignal, get_disturbance
+
+    if get_disturbance("paper_disturbance").link._compiled is None:
+        pytest.skip("the compiled controller is not built in this installation (the Python loop runs)")
+    rng = random.Random(13)
+    signals = [get_disturbance("paper_disturbance").link, get_disturbance("paper_disturbance").motor]
+    for _ in range(40):
+        joints = [
+            [
+                Harmonic(rng.uniform(-2, 2), rng.uniform(0, 40), rng.uniform(-4, 4))
+                for _ in range(rng.randrange(5))
+            ]
+            for _ in range(rng.randrange(1, 7))
+        ]
+        signals.append(HarmonicSignal(joints))
+    for signal in signals:
+        for twin in (signal, copy.deepcopy(signal), pickle.loads(pickle.dumps(signal))):
+            for _ in range(300):
+                t = rng.uniform(-100.0, 1e4)
+                factors = [rng.choice([rng.uniform(-5, 5), 1, 0.0]) for _ in range(signal.n_joint)]
+                scale = rng.choice([1.0, -0.5, 3.0])
+                compiled, python = (
+                    twin.scaled_values(t, factors, scale),
+                    signal.scaled_values_python(t, factors, scale),
+                )
+                assert [(v, math.copysign(1.0, v)) for v in compiled] == [
+                    (v, math.copysign(1.0, v)) for v in python
+                ]
