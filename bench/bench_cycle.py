@@ -88,7 +88,10 @@ def can_costs_in(netns: str) -> dict[str, float]:
 
     result = subprocess.run(
         ["ip", "netns", "exec", netns, sys.executable, __file__, "--can-costs"],
-        capture_output=True, text=True, timeout=120, check=True,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=True,
     )
     return json.loads(result.stdout.strip().splitlines()[-1])
 
@@ -222,28 +225,36 @@ def main() -> None:
         figures = f"RTT p50 {rtt['p50']:.1f}, p99 {rtt['p99']:.1f} us"
         print(f"  UDP ping-pong 127.0.0.1, 2 processes, {label}: {figures}")
     zenoh_rtt = bench_zenoh.zenoh_ping(3000)
-    print(f"  Zenoh ping-pong (ZenohTransport, 2 processes) : RTT p50 {zenoh_rtt['p50']:.0f} us, p99 "
-          f"{zenoh_rtt['p99']:.0f} -> lockstep bound RTF {1e3 / zenoh_rtt['p50']:.2f}; per side: send "
-          f"{zenoh_rtt['send_p50']:.1f} us, recv CPU {zenoh_rtt['recv_cpu_p50']:.1f} us")
+    print(
+        f"  Zenoh ping-pong (ZenohTransport, 2 processes) : RTT p50 {zenoh_rtt['p50']:.0f} us, p99 "
+        f"{zenoh_rtt['p99']:.0f} -> lockstep bound RTF {1e3 / zenoh_rtt['p50']:.2f}; per side: send "
+        f"{zenoh_rtt['send_p50']:.1f} us, recv CPU {zenoh_rtt['recv_cpu_p50']:.1f} us"
+    )
     pushed_rtt = bench_zenoh.zenoh_ping_in_receive_thread(3000)
-    print(f"  Zenoh ping-pong, answered in zenoh's thread    : RTT p50 {pushed_rtt['p50']:.0f} us, p99 "
-          f"{pushed_rtt['p99']:.0f} -> lockstep bound RTF {1e3 / pushed_rtt['p50']:.2f} (the callback "
-          f"policy's floor; goal <= 1.2 x this RTT + physics: RTF >= "
-          f"{1e3 / (1.2 * pushed_rtt['p50']):.2f} before physics)")
+    print(
+        f"  Zenoh ping-pong, answered in zenoh's thread    : RTT p50 {pushed_rtt['p50']:.0f} us, p99 "
+        f"{pushed_rtt['p99']:.0f} -> lockstep bound RTF {1e3 / pushed_rtt['p50']:.2f} (the callback "
+        f"policy's floor; goal <= 1.2 x this RTT + physics: RTF >= "
+        f"{1e3 / (1.2 * pushed_rtt['p50']):.2f} before physics)"
+    )
     try:
         with bench_bridge.network_namespace() as netns:
             can_costs = can_costs_in(netns)
         # per cycle: the drive sends 2 feedback + Sync and receives 2 commands; the controller the reverse
         drive_can = 3 * can_costs["send_us"] + 2 * can_costs["recv_us"]
         ctrl_can = 2 * can_costs["send_us"] + 3 * can_costs["recv_us"]
-        print(f"  python-can udp_multicast per frame: send {can_costs['send_us']:.1f} us, recv (frame there) "
-              f"{can_costs['recv_us']:.1f} us -> per cycle drive {drive_can:.0f}, controller "
-              f"{ctrl_can:.0f} us; lockstep RTF bound (python-can alone) {1e3 / (drive_can + ctrl_can):.1f}")
+        print(
+            f"  python-can udp_multicast per frame: send {can_costs['send_us']:.1f} us, recv (frame there) "
+            f"{can_costs['recv_us']:.1f} us -> per cycle drive {drive_can:.0f}, controller "
+            f"{ctrl_can:.0f} us; lockstep RTF bound (python-can alone) {1e3 / (drive_can + ctrl_can):.1f}"
+        )
     except bench_bridge.SkippedError as exc:
         print(f"  python-can udp_multicast per frame: skipped ({exc})")
     physics = physics_only(args.duration)
-    print(f"  physics only (FMU step + BSS step)           : {physics['us_per_cycle']:.1f} us/cycle, "
-          f"RTF bound {physics['real_time_factor']:.1f}")
+    print(
+        f"  physics only (FMU step + BSS step)           : {physics['us_per_cycle']:.1f} us/cycle, "
+        f"RTF bound {physics['real_time_factor']:.1f}"
+    )
     wake = wake_loop()
     print(f"  Python 1 kHz sleep loop wake-up lateness: p50 {wake['p50']:.0f} us, p99 {wake['p99']:.0f} us")
 
@@ -286,6 +297,15 @@ def main() -> None:
         )
     )
     rows.append(("  CPU beyond physics p50 (us)", "<= 25 each", cpu_beyond_physics(zenoh)))
+    floor = sorted(skeletons, key=lambda run: run["real_time_factor"])[1]
+    rows.append(
+        (
+            "    the skeleton's, no protocol (floor)",
+            "(floor)",
+            f"drive {floor['drive_beyond_physics_p50_us']:.0f}, "
+            f"controller {floor['controller_beyond_physics_p50_us']:.0f}",
+        )
+    )
     try:
         with bench_bridge.network_namespace() as netns:
             udp = bench_bridge.run_transported(

@@ -20,6 +20,8 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import json
+import math
 import os
 import subprocess
 import sys
@@ -166,21 +168,28 @@ def skeleton_controller_child(port: int, cycles: int) -> None:
             sys.exit("skeleton drive did not come up")
         done = threading.Event()
         cycle = [0]
+        beyond_physics: list[float] = []  # per cycle: the callback's time but the BSS step's (s)
+        clock = time.perf_counter
 
         def answer(frames: list[Frame]) -> None:
+            entered = clock()
             one, two = (struct.unpack("<dddd", frame.data) for frame in frames[:2])  # q, qd, qm, qmd
             measurement = Measurement.of(*([one[i], two[i]] for i in range(4)))
+            physics = clock()
             torques = controller.step_values(cycle[0] * 0.001, measurement, 0.001)
+            physics = clock() - physics
             cycle[0] += 1
             transport.send_many(
                 [Frame(SKELETON_COMMAND + i, struct.pack("<f", torques[i]) + bytes(4)) for i in (0, 1)]
             )
+            beyond_physics.append(clock() - entered - physics)
             if cycle[0] >= cycles:
                 done.set()
 
         transport.deliver_in_receive_thread(answer)
         done.wait(120.0)
         time.sleep(0.3)
+        print(json.dumps({"beyond_physics_p50_us": percentiles_us(beyond_physics[300:])["p50"]}), flush=True)
 
 
 def zenoh_lockstep_skeleton(cycles: int = 3000) -> dict[str, float]:
@@ -198,8 +207,12 @@ def zenoh_lockstep_skeleton(cycles: int = 3000) -> dict[str, float]:
     setup = plant_setup(scenario)
     port = free_tcp_port()
     child = subprocess.Popen(
-        [sys.executable, str(Path(__file__).resolve()), "--skeleton-child", str(port), str(cycles)]
+        [sys.executable, str(Path(__file__).resolve()), "--skeleton-child", str(port), str(cycles)],
+        stdout=subprocess.PIPE,
+        text=True,
     )
+    beyond_physics: list[float] = []  # the drive's callback per cycle, but the FMU step (s)
+    clock = time.perf_counter
     try:
         with (
             make_plant(scenario, setup) as plant,
@@ -220,21 +233,26 @@ def zenoh_lockstep_skeleton(cycles: int = 3000) -> dict[str, float]:
 
             def send_feedback() -> None:
                 v = plant.output_values()  # q, qd, qm, qmd of joint 1 and of joint 2: one frame each
-                joints = (struct.pack("<dddd", *v[i : 8 : 2]) for i in (0, 1))
+                joints = (struct.pack("<dddd", *v[i:8:2]) for i in (0, 1))
                 frames = [Frame(SKELETON_FEEDBACK + i, data, is_fd=True) for i, data in enumerate(joints)]
                 transport.send_many([*frames, Frame(SKELETON_SYNC, bytes([cycle[0] & 0xFF]))])
 
             def step(frames: list[Frame]) -> None:
+                entered = clock()
                 waiting.extend(frames)
                 if len(waiting) < 2:
                     return
-                plant.step(0.001, [struct.unpack("<f", frame.data[:4])[0] for frame in waiting[:2]])
+                torques = [struct.unpack("<f", frame.data[:4])[0] for frame in waiting[:2]]
+                physics = clock()
+                plant.step(0.001, torques)
+                physics = clock() - physics
                 del waiting[:]
                 cycle[0] += 1
                 if cycle[0] >= cycles:
                     done.set()
                     return
                 send_feedback()
+                beyond_physics.append(clock() - entered - physics)
 
             transport.deliver_in_receive_thread(step)
             started = time.perf_counter()
@@ -243,9 +261,18 @@ def zenoh_lockstep_skeleton(cycles: int = 3000) -> dict[str, float]:
                 raise RuntimeError(f"skeleton stopped after {cycle[0]} cycles")
             wall = time.perf_counter() - started
     finally:
-        child.wait(timeout=30)
+        out, _ = child.communicate(timeout=30)
     rtf = cycle[0] * 1e-3 / wall
-    return {"cycles": cycle[0], "us_per_cycle": wall / cycle[0] * 1e6, "real_time_factor": rtf}
+    controller_side = json.loads(out.strip().splitlines()[-1]) if out.strip() else {}
+    return {
+        "cycles": cycle[0],
+        "us_per_cycle": wall / cycle[0] * 1e6,
+        "real_time_factor": rtf,
+        # The floor of the product's "CPU beyond physics": the receiving callback's time but the
+        # physics, with no protocol at all (struct packing, Frames, zenoh's put).
+        "drive_beyond_physics_p50_us": percentiles_us(beyond_physics[300:])["p50"],
+        "controller_beyond_physics_p50_us": controller_side.get("beyond_physics_p50_us", math.nan),
+    }
 
 
 def main() -> None:
