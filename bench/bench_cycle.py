@@ -297,13 +297,13 @@ def main() -> None:
         )
     )
     rows.append(("  CPU beyond physics p50 (us)", "<= 25 each", cpu_beyond_physics(zenoh)))
-    floor = sorted(skeletons, key=lambda run: run["real_time_factor"])[1]
+    # The skeleton's own figure is bimodal between runs here (~25 or ~50 µs): the least of its runs.
     rows.append(
         (
-            "    the skeleton's, no protocol (floor)",
+            "    the skeleton's, no protocol (floor, least of 3)",
             "(floor)",
-            f"drive {floor['drive_beyond_physics_p50_us']:.0f}, "
-            f"controller {floor['controller_beyond_physics_p50_us']:.0f}",
+            f"drive {min(run['drive_beyond_physics_p50_us'] for run in skeletons):.0f}, "
+            f"controller {min(run['controller_beyond_physics_p50_us'] for run in skeletons):.0f}",
         )
     )
     try:

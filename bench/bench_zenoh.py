@@ -34,6 +34,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import bench_bridge  # sibling script: the shared run helpers
 
 from bridge.transport import Frame, Transport, free_tcp_port, open_transport
+from bridge.transport.zenoh_config import apply_runtime_default
+
+# Every process these benchmarks start runs zenoh as the product does: the children inherit the
+# runtime the bridge sets (a child started before this process's first session would not).
+apply_runtime_default()
 
 ROBOT = "bench"
 PING_ID, PONG_ID = 0x101, 0x181
