@@ -97,8 +97,8 @@ class ControllerSide:
         self._motor_rx = [E2EReceiver(f"FeedbackMotor_N{node}") for node in node_ids]
         self._sync_rx = SyncReceiver(SYNC_MODULUS)
         # The per-frame path of a feedback frame that carries both halves (compact, fd layouts) and
-        # arrives in sequence: arbitration id -> (joint, unpack, seed, DLC, r); see _take_feedback.
-        self._fast_feedback: dict[int, tuple[int, Any, int, int, float]] = {}
+        # arrives in sequence: arbitration id -> (joint, decode, r); see _take_feedback.
+        self._fast_feedback: dict[int, tuple[int, Any, float]] = {}
         # ... and of each joint's command: (arbitration id, pack, seed), or None (encode_*_values).
         self._fast_commands = [
             None if packer is None else (command_id, *packer)
@@ -207,14 +207,12 @@ class ControllerSide:
                     self.ever_configured = True
         return []
 
-    def _take_feedback(self, fast: tuple[int, Any, int, int, float], data: bytes, now: float) -> bool:
+    def _take_feedback(self, fast: tuple[int, Any, float], data: bytes, now: float) -> bool:
         """The per-frame path (compiled decode, no message object): a feedback frame of both halves
         whose counter follows the last of each half. True: taken, exactly as decode + _on_feedback
         take it; False: nothing changed (anything else: the general path decides)."""
-        index, unpack, seed, dlc, ratio = fast
-        if len(data) != dlc:
-            return False
-        checked = unpack(data, seed)
+        index, decode, ratio = fast
+        checked = decode(data)
         if checked is None:
             return False
         counter, values = checked

@@ -349,13 +349,13 @@ class DriveSide:
             self._fast_feedback.append(
                 None if packer is None else (frame_id, *packer, codec.gear_ratio(node))
             )
-        # ... and of each joint's command: arbitration id -> (joint, unpack, seed, DLC); see _take_command.
-        self._fast_commands: dict[int, tuple[int, Any, int, int]] = {}
+        # ... and of each joint's command: arbitration id -> (joint, decode); see _take_command.
+        self._fast_commands: dict[int, tuple[int, Any]] = {}
         for index, node in enumerate(self.node_ids):
             command_id = layout.TORQUE_COMMAND.arbitration_id(node)
             unpacker = codec.compiled_unpacker(command_id)
             if unpacker is not None:
-                self._fast_commands[command_id] = (index, *unpacker[:3])
+                self._fast_commands[command_id] = (index, unpacker[0])
         sync_id = layout.SYNC.arbitration_id(0)
         self._fast_sync = codec.compiled_packer(sync_id)
         self._sync_id = sync_id
@@ -501,14 +501,12 @@ class DriveSide:
         # Frames of our own kinds (another drive's feedback on a shared bus) are not for us.
         return []
 
-    def _take_command(self, fast: tuple[int, Any, int, int], data: bytes, now: float, lockstep: bool) -> bool:
+    def _take_command(self, fast: tuple[int, Any], data: bytes, now: float, lockstep: bool) -> bool:
         """The per-frame path (compiled decode, no message object): a command whose counter follows
         the last, to a configured drive, and in lockstep this cycle's first. True: taken, exactly as
         decode + _on_command take it; False: nothing changed (the general path decides)."""
-        index, unpack, seed, dlc = fast
-        if len(data) != dlc:
-            return False
-        checked = unpack(data, seed)
+        index, decode = fast
+        checked = decode(data)
         if checked is None:
             return False
         counter, values = checked

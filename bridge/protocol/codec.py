@@ -539,13 +539,15 @@ class DriveCodec:
         spec = self._single_feedback_spec
         return None if spec is None else spec.arbitration_id(node_id)
 
-    def compiled_unpacker(self, arbitration_id: int) -> tuple[Callable[..., Any], int, int, float] | None:
-        """For a per-frame path that decodes without a message object: ``(unpack, seed, dlc, r)`` when
-        the compiled FramePlan decodes this id's frames whole — ``unpack(data, seed)`` gives
-        ``(counter, values)`` in the message's field order, raw values times scale, or None for
-        anything :meth:`decode` must look at (a CRC mismatch) — and no field needs a range check
-        beyond its bits; ``r`` is the node's gear ratio (motor values are ``values[i] / r``). None:
-        use :meth:`decode`. A counter of 15 (4 bits, one more than the alive counter's range) is the
+    def compiled_unpacker(
+        self, arbitration_id: int
+    ) -> tuple[Callable[[bytes], tuple[int, list[Any]] | None], float] | None:
+        """For a per-frame path that decodes without a message object: ``(decode, r)`` when the
+        compiled FramePlan decodes this id's frames whole and no field needs a range check beyond
+        its bits. ``decode(data)`` gives ``(counter, values)`` in the message's field order, raw
+        values times scale, or None for anything :meth:`decode` must look at (another DLC, a CRC
+        mismatch); ``r`` is the node's gear ratio (motor values are ``values[i] / r``). None: use
+        :meth:`decode`. A counter of 15 (4 bits, one more than the alive counter's range) is the
         caller's to refuse, as :meth:`decode` refuses it."""
         entry = self._rx.get(arbitration_id)
         if entry is None:
@@ -553,7 +555,12 @@ class DriveCodec:
         _spec, _node, dlc, seed, checks, _build, ratio, plan = entry
         if plan is None or checks or ratio is None:
             return None
-        return plan.unpack, -1 if seed is None else seed, dlc, ratio
+        unpack, seed_argument = plan.unpack, -1 if seed is None else seed
+
+        def decode(data: bytes) -> tuple[int, list[Any]] | None:
+            return unpack(data, seed_argument) if len(data) == dlc else None
+
+        return decode, ratio
 
     def compiled_packer(self, arbitration_id: int) -> tuple[Callable[..., Any], int] | None:
         """For a per-frame path that encodes without the checks of the ``encode_*`` methods:
