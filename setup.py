@@ -17,7 +17,10 @@ setup(
             "bridge.protocol._native", ["bridge/protocol/_native.c"], extra_compile_args=_FLAGS, optional=True
         ),
         Extension(
-            "bridge.transport._native", ["bridge/transport/_native.c"], extra_compile_args=_FLAGS, optional=True
+            "bridge.transport._native",
+            ["bridge/transport/_native.c"],
+            extra_compile_args=_FLAGS,
+            optional=True,
         ),
     ]
 )
