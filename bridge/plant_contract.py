@@ -10,8 +10,9 @@ against a scenario before anything runs, and docs/plant-contract.md is this tabl
 Units: the bridge works in SI (rad, rad/s, N.m). A variable's declared unit is looked up in the
 FMU's ``UnitDefinitions`` (base-unit exponents, factor, offset: SI value = factor · value + offset)
 and converted when it measures the same quantity (deg, deg/s, rpm, kN.m ...), rejected when it
-does not (an angle declared in m); a unit the FMU does not define is accepted only under its SI name
-or a few well-known names (deg, deg/s, rpm). Pure data and arithmetic: no FMU is read here.
+does not (an angle declared in m); a unit the FMU does not define, or defines without a
+``<BaseUnit>`` (FMI 2.0 makes it optional), is accepted only under its SI name or a few well-known
+names (deg, deg/s, rpm). Pure data and arithmetic: no FMU is read here.
 """
 
 from __future__ import annotations
@@ -216,9 +217,13 @@ STATE_ROLES = ("q", "qd", "qm", "qmd")
 
 @dataclass(frozen=True)
 class UnitDefinition:
-    """One ``<Unit>`` of an FMU's ``UnitDefinitions``: SI value = factor · value + offset."""
+    """One ``<Unit>`` of an FMU's ``UnitDefinitions``: SI value = factor · value + offset.
 
-    base: tuple[int, ...]
+    ``base`` None: the unit is defined without a ``<BaseUnit>`` — a name only, which says nothing
+    about SI, so it resolves by its name as a unit the FMU does not define.
+    """
+
+    base: tuple[int, ...] | None
     factor: float = 1.0
     offset: float = 0.0
 
@@ -259,7 +264,7 @@ def resolve_unit(
             return UnitResolution("ok")
         return UnitResolution("warning", note=f"declares no unit: taken as {quantity.unit}")
     definition = definitions.get(declared)
-    if definition is not None:
+    if definition is not None and definition.base is not None:
         if not _same_quantity(definition.base, quantity):
             base = (
                 ".".join(
@@ -286,6 +291,8 @@ def resolve_unit(
         )
     if declared == quantity.unit or declared in quantity.aliases:
         return UnitResolution("ok")
+    # Only a name to go by: the FMU does not define the unit, or defines it without a BaseUnit.
+    bare = definition is not None
     known = WELL_KNOWN_UNITS.get(declared)
     if known is not None and known[0] is quantity:
         return UnitResolution(
@@ -293,12 +300,12 @@ def resolve_unit(
             known[1],
             0.0,
             f"converted {declared} -> {quantity.unit} (x {known[1]:.9g}; by its name: the FMU defines "
-            "no such unit)",
+            + ("it without a BaseUnit)" if bare else "no such unit)"),
         )
     return UnitResolution(
         "error",
         note=f"declares unit {declared!r}, which is not {quantity.unit} and which its UnitDefinitions "
-        f"do not define",
+        + ("define without a BaseUnit" if bare else "do not define"),
     )
 
 

@@ -3,9 +3,13 @@
 Each FMU is a chain of decoupled single-link flexible joints (the built-in plant's equations with
 ``coupling = 0``, without the Coulomb term), integrated by fixed-step RK4 inside ``do_step``.
 Variable names, the angle unit (rad or deg), which roles exist, and a failure at a given time are
-chosen per build. PythonFMU writes no units; :func:`declare_units` then edits the model description
-the way a Modelica tool writes it (``unit`` attributes and ``<UnitDefinitions>`` with base units),
-so the bridge reads units exactly as it would from such a tool.
+chosen per build. Units come two ways. ``ForeignPlant.units``: the FMU's own PythonFMU model declares
+them at build time, each ``<Unit name=...>`` without a ``<BaseUnit>`` (FMI 2.0 makes it optional).
+PythonFMU 0.7 has no unit attribute of its own (upstream issue 33), so the model adds it through
+PythonFMU's extension points: a ``Real`` whose ``to_xml`` carries the unit, and the slave's
+``to_xml`` adding the ``<UnitDefinitions>``; PythonFMU's builder writes the result. Or :func:`declare_units`
+edits a built FMU's model description the way a Modelica tool writes it (``unit`` attributes and
+``<UnitDefinitions>`` with base units), so the bridge reads units exactly as it would from such a tool.
 
 The FMUs run only inside a Python process (PythonFMU embeds the interpreter that loads them): the
 drive host is one.
@@ -35,10 +39,13 @@ CONTRACT_NAMES = {role.name: role.builtin for role in ROLES if role.name != "tau
 
 _SCRIPT = """
 import math
+from xml.etree.ElementTree import Element, SubElement
+
 from pythonfmu import Boolean, Fmi2Causality, Fmi2Slave, Fmi2Variability, Real
 
 N = {n}
 NAMES = {names!r}
+UNITS = {units!r}  # role -> the unit its variables declare (defined without a BaseUnit)
 SCALE = {scale!r}  # FMU angle unit per rad (1 for rad, 180/pi for deg)
 FAIL_AT = {fail_at!r}
 P = {joint!r}
@@ -47,7 +54,30 @@ SUB = {substeps!r}
 RATIOS = {ratios!r}
 
 
+class UnitReal(Real):  # a Real with a unit attribute (PythonFMU 0.7's Real has none)
+    def __init__(self, name, unit=None, **kwargs):
+        super().__init__(name, **kwargs)
+        self.unit = unit
+
+    def to_xml(self):
+        element = super().to_xml()
+        if self.unit is not None:
+            element.find("Real").set("unit", self.unit)
+        return element
+
+
 class {cls}(Fmi2Slave):
+    def to_xml(self, model_options=dict()):
+        root = super().to_xml(model_options)
+        units = sorted({{v.unit for v in self.vars.values() if getattr(v, "unit", None)}})
+        if units:
+            definitions = Element("UnitDefinitions")
+            for unit in units:
+                SubElement(definitions, "Unit", name=unit)  # name only: no BaseUnit
+            # FMI 2.0 order: ModelExchange?, CoSimulation?, UnitDefinitions?, TypeDefinitions? ...
+            root.insert(list(root).index(root.find("CoSimulation")) + 1, definitions)
+        return root
+
     def __init__(self, **kwargs):
         super().__init__(**kwargs)
         self.v = {{}}
@@ -73,8 +103,9 @@ class {cls}(Fmi2Slave):
         name = NAMES[role].format(i=i)
         self.v[name] = start
         setter = None if causality == Fmi2Causality.output else (lambda x: self.v.__setitem__(name, x))
-        self.register_variable(Real(name, causality=causality, variability=variability,
-                                    getter=lambda: self.v[name], setter=setter))
+        self.register_variable(UnitReal(name, unit=UNITS.get(role), causality=causality,
+                                        variability=variability, getter=lambda: self.v[name],
+                                        setter=setter))
 
     def _get(self, role, i, default=0.0):
         return self.v[NAMES[role].format(i=i)] if role in NAMES else default
@@ -140,6 +171,7 @@ class ForeignPlant:
     fail_at_s: float | None = None
     gear_ratios: tuple[float, ...] | None = None
     substeps: int = RK4_SUBSTEPS  # RK4 steps per communication step
+    units: dict[str, str] = field(default_factory=dict)  # role -> unit the model declares (no BaseUnit)
 
     def ratios(self) -> list[float]:
         return list(self.gear_ratios) if self.gear_ratios else [GEAR_RATIO] * self.n_joint
@@ -159,6 +191,7 @@ def build(plant: ForeignPlant, folder: Path, class_name: str) -> Path:
             gravity=GRAVITY,
             substeps=plant.substeps,
             ratios=plant.ratios(),
+            units=plant.units,
             cls=class_name,
         )
     )
@@ -215,24 +248,27 @@ def _with_units(xml: bytes, units: dict[str, str], define: bool) -> bytes:
     return ElementTree.tostring(root, encoding="utf-8", xml_declaration=True)
 
 
-def si_units(plant: ForeignPlant) -> dict[str, str]:
-    """Every variable of ``plant`` with the unit it really has (rad or deg, per role)."""
-    angle = plant.angle_unit
-    rate = f"{angle}/s"
-    per_role = {
+def role_units(angle_unit: str) -> dict[str, str]:
+    """The unit each role of the chain really has with angles in ``angle_unit`` (rad or deg)."""
+    rate = f"{angle_unit}/s"
+    return {
         "torque": "N.m",
         "d_link": "N.m",
         "d_motor": "N.m",
-        "q": angle,
+        "q": angle_unit,
         "qd": rate,
-        "qm": angle,
+        "qm": angle_unit,
         "qmd": rate,
-        "q0": angle,
+        "q0": angle_unit,
         "qd0": rate,
         "qmd0": rate,
     }
+
+
+def si_units(plant: ForeignPlant) -> dict[str, str]:
+    """Every variable of ``plant`` with the unit it really has (rad or deg, per role)."""
     units = {}
-    for role, unit in per_role.items():
+    for role, unit in role_units(plant.angle_unit).items():
         if role in plant.names:
             for i in range(1, plant.n_joint + 1):
                 units[plant.names[role].format(i=i)] = unit

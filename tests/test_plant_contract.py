@@ -12,7 +12,9 @@ import json
 import math
 import subprocess
 import sys
+import zipfile
 from pathlib import Path
+from xml.etree import ElementTree
 
 import foreign_fmus as ff
 import numpy as np
@@ -134,6 +136,13 @@ DEG = UnitDefinition((0, 0, 0, 0, 0, 0, 0, 1), math.pi / 180)
         (TORQUE, "N", {"N": UnitDefinition((1, 1, -2, 0, 0, 0, 0, 0))}, "error", 1.0),
         (RATIO, "", {}, "ok", 1.0),
         (RATIO, "1", {}, "ok", 1.0),
+        # defined without a BaseUnit (FMI 2.0 makes it optional): a name only, resolved by it
+        (TORQUE, "N.m", {"N.m": UnitDefinition(None)}, "ok", 1.0),
+        (ANGULAR_VELOCITY, "rad/s", {"rad/s": UnitDefinition(None)}, "ok", 1.0),
+        (ANGLE, "deg", {"deg": UnitDefinition(None)}, "converted", math.pi / 180),
+        (ANGULAR_VELOCITY, "rpm", {"rpm": UnitDefinition(None)}, "converted", 2 * math.pi / 60),
+        (TORQUE, "rad", {"rad": UnitDefinition(None)}, "error", 1.0),
+        (ANGLE, "furlong", {"furlong": UnitDefinition(None)}, "error", 1.0),
     ],
 )
 def test_unit_resolution(quantity, declared, definitions, level, factor) -> None:
@@ -292,6 +301,109 @@ def test_no_declared_unit_is_a_warning_in_the_table(fmus: dict[str, Path], capsy
     assert any("'q[1]' (role q) declares no unit: taken as rad" in w for w in check.warnings)
     assert fjr_main(["fmu", "check", str(fmus["no_units"])]) == 0
     assert "warning: declares no unit: taken as rad" in capsys.readouterr().out
+
+
+# ---- units defined without a BaseUnit (issue 21 §2) -----------------------------------------------
+@pytest.fixture(scope="module")
+def bare_units(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """FMUs whose PythonFMU model declares its units, each a ``<Unit name=...>`` with no BaseUnit."""
+    folder = tmp_path_factory.mktemp("bare_units")
+    plants = {
+        "rad": ff.ForeignPlant(2, units=ff.role_units("rad")),
+        "deg": ff.ForeignPlant(2, angle_unit="deg", units=ff.role_units("deg")),
+        "furlong": ff.ForeignPlant(1, units={**ff.role_units("rad"), "q": "furlong"}),
+    }
+    return {key: ff.build(plant, folder / key, f"Bare{key.title()}") for key, plant in plants.items()}
+
+
+def _built_units(fmu: Path) -> tuple[dict[str, bool], dict[str, str]]:
+    """The built modelDescription.xml's units (name -> has a BaseUnit) and variables' units."""
+    with zipfile.ZipFile(fmu) as archive:
+        root = ElementTree.fromstring(archive.read("modelDescription.xml"))
+    defined = {unit.get("name", ""): unit.find("BaseUnit") is not None for unit in root.iter("Unit")}
+    declared = {
+        variable.get("name", ""): real.get("unit", "")
+        for variable in root.iter("ScalarVariable")
+        if (real := variable.find("Real")) is not None and real.get("unit")
+    }
+    return defined, declared
+
+
+def test_si_units_defined_without_a_base_unit_run_as_si(
+    bare_units: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    fmu = bare_units["rad"]
+    defined, declared = _built_units(fmu)
+    assert defined == {"N.m": False, "rad": False, "rad/s": False}, defined
+    assert (declared["tau[1]"], declared["q[2]"], declared["qmd[1]"]) == ("N.m", "rad", "rad/s")
+    check = check_fmu(fmu)
+    assert check.ok and not check.warnings, check.table()
+    assert {row.level for row in check.binding.rows} == {"ok", "absent"}  # absent: tau_applied
+    assert fjr_main(["fmu", "check", str(fmu)]) == 0
+    assert "error" not in capsys.readouterr().out
+    code, message = run_child(scenario_for(fmu, 2, timing={"duration_s": 0.2}), tmp_path)
+    assert code == 0, message
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["plant_check"]["ok"] and not summary["plant_check"]["conversions"]
+
+
+def test_degrees_defined_without_a_base_unit_are_converted_by_name(
+    bare_units: dict[str, Path], tmp_path: Path
+) -> None:
+    defined, declared = _built_units(bare_units["deg"])
+    assert defined == {"N.m": False, "deg": False, "deg/s": False}, defined
+    assert (declared["q[1]"], declared["qd0[2]"]) == ("deg", "deg/s")
+    rad, deg = (scenario_for(bare_units[key], 2, timing={"duration_s": 0.3}) for key in ("rad", "deg"))
+    check = check_plant(deg)
+    assert check.ok, check.errors
+    converted = check.binding.conversions()
+    assert (
+        "q[1] (q): converted deg -> rad (x 0.0174532925; by its name: the FMU defines it without a "
+        "BaseUnit)" in converted
+    ), converted
+    assert any(c.startswith("qd0[2] (qd0): converted deg/s -> rad/s") for c in converted), converted
+    for key, scenario in (("rad", rad), ("deg", deg)):
+        code, message = run_child(scenario, tmp_path / key)
+        assert code == 0, message
+    summary = json.loads((tmp_path / "deg" / "summary.json").read_text())
+    assert any("deg -> rad" in c for c in summary["plant_check"]["conversions"])
+    a, b = (load_record(tmp_path / key / "plant.csv") for key in ("rad", "deg"))
+    assert a.column("q[1]")[0] == pytest.approx(0.3, abs=1e-12)  # q0 set from the reference, in rad
+    for name in ("q[1]", "q[2]"):
+        np.testing.assert_allclose(b.column(name), a.column(name), atol=1e-9, rtol=0)
+
+
+def test_an_unknown_unit_without_a_base_unit_is_one_line_naming_variable_and_unit(
+    bare_units: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    fmu = bare_units["furlong"]
+    defined, declared = _built_units(fmu)
+    assert defined["furlong"] is False and declared["q[1]"] == "furlong"
+    expected = (
+        f"{fmu.name}: 'q[1]' (role q) declares unit 'furlong', which is not rad and which its "
+        "UnitDefinitions define without a BaseUnit"
+    )
+    assert check_fmu(fmu).errors == [expected]
+    assert fjr_main(["fmu", "check", str(fmu)]) == 2
+    out = capsys.readouterr().out
+    assert [line for line in out.splitlines() if line.startswith("error:")] == [f"error: {expected}"], out
+    # fjr run in a child: were the check to pass, the PythonFMU would load (one per process).
+    scenario = tmp_path / "furlong.toml"
+    scenario.write_text(
+        f'name = "furlong"\n[plant]\nfmu = {json.dumps(str(fmu))}\n[drive]\nnode_ids = [1]\n'
+        '[controller]\nreference = "paper_q_d_per_joint"\n[transport]\nkind = "inprocess"\n'
+        "[timing]\nduration_s = 0.1\n[outputs]\nplots = false\nbus_log = false\n"
+    )
+    result = subprocess.run(
+        [sys.executable, "-m", "bridge.cli", "run", str(scenario), "--out", str(tmp_path / "run")],
+        capture_output=True,
+        text=True,
+        check=False,
+        cwd=ROOT,
+        timeout=120,
+    )
+    assert result.returncode == 2, result.stderr
+    assert result.stderr.splitlines() == [f"fjr run: plant check: {expected} (exit 2)"], result.stderr
 
 
 # ---- no silent fallbacks --------------------------------------------------------------------------

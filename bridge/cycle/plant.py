@@ -110,7 +110,9 @@ def unit_definitions(description: Any) -> dict[str, UnitDefinition]:
     for unit in description.unitDefinitions or ():
         base = unit.baseUnit
         if base is None:
-            definitions[unit.name] = UnitDefinition((0,) * len(BASE_UNITS))
+            # FMI 2.0 makes <BaseUnit> optional: a bare <Unit name="N.m"/> says nothing about SI
+            # (not "dimensionless"), so it resolves by its name (base None).
+            definitions[unit.name] = UnitDefinition(None)
             continue
         definitions[unit.name] = UnitDefinition(
             tuple(int(getattr(base, name)) for name in BASE_UNITS), float(base.factor), float(base.offset)
