@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Sequence
+from typing import Any
 
 from fmu_plant import cli as fmu_cli
 
@@ -143,13 +144,29 @@ def _register_run(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
+
+    from bridge.run import StopRequests
+
+    # From here on a Ctrl-C (or SIGTERM) is a stop request the run answers with its files and a
+    # summary, never a KeyboardInterrupt that could leave a host running (bridge.run.StopRequests).
+    # Kept until the process exits: a late second signal must not turn the exit code into a death.
+    stops = StopRequests()
+    stops.install()
+    return _run(args, stops)
+
+
+def _run(args: argparse.Namespace, stops: Any) -> int:
     from pathlib import Path
 
     from bridge.hosts.main import apply_cli_overrides
     from bridge.run import run_scenario
-    from bridge.scenario import load_scenario
+    from bridge.scenario import load_scenario, unworkable_defaults
 
-    scenario = apply_cli_overrides(load_scenario(args.scenario), args)
+    scenario = load_scenario(args.scenario)
+    pitfall = unworkable_defaults(scenario)  # read before overrides: they re-set every field
+    if pitfall:
+        print(f"fjr run: warning: {pitfall}", file=sys.stderr)  # the first line a user sees
+    scenario = apply_cli_overrides(scenario, args)
     if args.controller:
         scenario = scenario.with_overrides(**{"controller.approximator": args.controller})
     if args.expect:
@@ -162,7 +179,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         scenario = scenario.with_overrides(faults=faults)
     out_dir = Path(args.out) if args.out else Path("runs") / scenario.name
     show = not args.no_progress and sys.stderr.isatty()
-    outcome = run_scenario(scenario, out_dir, show_progress=show)
+    outcome = run_scenario(scenario, out_dir, show_progress=show, stops=stops)
     from bridge.expectations import Outcome, junit_xml
 
     outcomes = [Outcome(**item) for item in outcome.summary.get("expectations") or []]

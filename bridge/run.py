@@ -67,37 +67,72 @@ RUN_FILES = (
     "controller.csv",
     "timeseries.csv",
     "plant_check.json",
+    "tracking.png",
+    "torque.png",
+    "bus.log",
+    "bus.blf",
 )
 
 
-class _Terminated(KeyboardInterrupt):
-    """SIGTERM to ``fjr run``, raised in the main thread: handled as Ctrl-C is, with its own code."""
+#: After a second SIGINT / SIGTERM, how long a host still gets to write its files before it is killed.
+HURRY_S = 1.0
 
 
-def _stop_signal_of(exc: KeyboardInterrupt) -> signal.Signals:
-    return signal.SIGTERM if isinstance(exc, _Terminated) else signal.SIGINT
+class StopRequests:
+    """SIGINT and SIGTERM to ``fjr run`` while it runs, as flags the loops read (never an exception).
 
+    The first signal asks the hosts to stop: it is forwarded, they flush their files, and its code
+    (130 SIGINT, 143 SIGTERM) is the run's. Any later one (a terminal's second Ctrl-C, ``timeout``'s
+    follow-up, a CI runner's SIGTERM) only hurries the end: a host still running after
+    :data:`HURRY_S` is killed and the plots are skipped, but the orchestrator still reaps every
+    host, merges what was written and says in summary.json what was not. An exception would have
+    left the hosts running and the summary unwritten (issue 21, defect 5).
+    """
 
-@contextlib.contextmanager
-def _sigterm_as_interrupt() -> Any:
-    """While the hosts run, SIGTERM interrupts like SIGINT (forwarded, files flushed, exit 143)."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    raised = False
+    def __init__(self) -> None:
+        self.signals: list[str] = []
+        self.requested = threading.Event()
+        self.hurry = threading.Event()
+        self._listeners: list[Any] = []
 
-    def on_sigterm(_signum: int, _frame: Any) -> None:
-        nonlocal raised
-        if not raised:  # a second SIGTERM while the children wind down changes nothing
-            raised = True
-            raise _Terminated()
+    @property
+    def first(self) -> signal.Signals | None:
+        return signal.Signals[self.signals[0]] if self.signals else None
 
-    previous = signal.signal(signal.SIGTERM, on_sigterm)
-    try:
-        yield
-    finally:
-        # Until the run folder is merged, a late SIGTERM must not cut the merge short.
-        signal.signal(signal.SIGTERM, signal.SIG_IGN if raised else previous)
+    def on_first(self, listener: Any) -> None:
+        """Call ``listener(signum)`` on the first request (now, if there was one already)."""
+        self._listeners.append(listener)
+        if self.first is not None:
+            listener(self.first)
+
+    def _handle(self, signum: int, _frame: Any) -> None:
+        self.signals.append(signal.Signals(signum).name)
+        if len(self.signals) == 1:
+            self.requested.set()
+            for listener in self._listeners:
+                listener(signal.Signals(signum))
+        else:
+            self.hurry.set()
+
+    def install(self) -> dict[int, Any]:
+        """Handle both signals from now on, in the main thread (elsewhere a no-op); returns the
+        handlers they had."""
+        if threading.current_thread() is not threading.main_thread():
+            return {}
+        return {s: signal.signal(s, self._handle) for s in (signal.SIGINT, signal.SIGTERM)}
+
+    @contextlib.contextmanager
+    def installed(self) -> Any:
+        """:meth:`install` for a block, the previous handlers restored after it."""
+        previous = self.install()
+        try:
+            yield self
+        finally:
+            for signum, handler in previous.items():
+                signal.signal(signum, handler)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"signals": list(self.signals), "hurried": self.hurry.is_set()}
 
 
 @dataclass
@@ -155,22 +190,31 @@ class _Progress:
             self._bar = None
 
 
-def _run_threads(scenario: Scenario, out_dir: Path, progress: _Progress) -> dict[str, Any]:
+def _run_threads(
+    scenario: Scenario, out_dir: Path, progress: _Progress, stops: StopRequests
+) -> dict[str, Any]:
     """Both hosts in this process (python-can ``virtual`` is an in-process bus)."""
     stop = threading.Event()
     codes: dict[str, int] = {}
     drive_transport = open_for_role(scenario, ROLE_DRIVE)
     controller_transport = open_for_role(scenario, ROLE_CONTROLLER)
+    options = {
+        ROLE_DRIVE: HostOptions(out_dir, stop, lambda k, n: progress.update(k), scenario.outputs.bus_log),
+        ROLE_CONTROLLER: HostOptions(out_dir, stop),
+    }
+
+    def on_stop(signum: signal.Signals) -> None:
+        for host_options in options.values():
+            host_options.stop_signal = signum  # the hosts' exit code: 130 / 143
+        stop.set()
+
+    stops.on_first(on_stop)
 
     def host(role: str) -> None:
         try:
-            if role == ROLE_DRIVE:
-                options = HostOptions(
-                    out_dir, stop, lambda k, n: progress.update(k), scenario.outputs.bus_log
-                )
-                codes[role] = run_drive_host(scenario, drive_transport, options)
-            else:
-                codes[role] = run_controller_host(scenario, controller_transport, HostOptions(out_dir, stop))
+            runner = run_drive_host if role == ROLE_DRIVE else run_controller_host
+            transport = drive_transport if role == ROLE_DRIVE else controller_transport
+            codes[role] = runner(scenario, transport, options[role])
         except Exception:
             traceback.print_exc()
             codes[role] = EXIT_INTERNAL
@@ -180,18 +224,12 @@ def _run_threads(scenario: Scenario, out_dir: Path, progress: _Progress) -> dict
     threads = [
         threading.Thread(target=host, args=(role,), name=role) for role in (ROLE_DRIVE, ROLE_CONTROLLER)
     ]
-    interrupted: str | None = None
     try:
         for thread in threads:
             thread.start()
         while any(t.is_alive() for t in threads):
             for thread in threads:
                 thread.join(0.1)
-    except KeyboardInterrupt as exc:
-        interrupted = _stop_signal_of(exc).name
-        stop.set()
-        for thread in threads:
-            thread.join()
     finally:
         drive_transport.close()
         controller_transport.close()
@@ -200,32 +238,26 @@ def _run_threads(scenario: Scenario, out_dir: Path, progress: _Progress) -> dict
         "drive_emulator": {"pid": pid, "exit_code": codes.get(ROLE_DRIVE), "thread": True},
         "controller": {"pid": pid, "exit_code": codes.get(ROLE_CONTROLLER), "thread": True},
     }
-    if interrupted:
-        result["interrupted"] = interrupted
+    if stops.first is not None:
+        result["interrupted"] = stops.first.name
     return result
 
 
-def _run_inprocess(scenario: Scenario, out_dir: Path, progress: _Progress) -> dict[str, Any]:
+def _run_inprocess(
+    scenario: Scenario, out_dir: Path, progress: _Progress, stops: StopRequests
+) -> dict[str, Any]:
     """Both sides in one loop of this process (``--transport inprocess``)."""
     options = HostOptions(out_dir, threading.Event(), lambda k, n: progress.update(k), False)
-    previous: dict[int, Any] = {}
 
-    def on_signal(signum: int, _frame: Any) -> None:
+    def on_stop(signum: signal.Signals) -> None:
         # The loop ends at the next cycle with the files written (as a host does).
-        if options.stop_signal is None:
-            options.stop_signal = signum
+        options.stop_signal = signum
         options.stop.set()  # type: ignore[union-attr]
 
-    if threading.current_thread() is threading.main_thread():
-        for signum in (signal.SIGINT, signal.SIGTERM):
-            previous[signum] = signal.signal(signum, on_signal)
-    try:
-        processes = run_inprocess(scenario, options)
-    finally:
-        for signum, handler in previous.items():
-            signal.signal(signum, handler)
-    if options.stop_signal is not None:
-        processes["interrupted"] = signal.Signals(options.stop_signal).name
+    stops.on_first(on_stop)
+    processes = run_inprocess(scenario, options)
+    if stops.first is not None:
+        processes["interrupted"] = stops.first.name
     return processes
 
 
@@ -235,8 +267,56 @@ def _reader(stream: Any, lines: queue.Queue) -> None:
     lines.put(None)
 
 
+class _Child:
+    """One host process and the moment it ended (a waiter thread reaps it as soon as it does)."""
+
+    def __init__(self, name: str, process: subprocess.Popen) -> None:
+        self.name = name
+        self.process = process
+        self.ended_at: float | None = None
+        #: The signal fjr run sent it and why (None: it ended on its own).
+        self.stopped_by_run: str | None = None
+        self.killed_by_run = False
+        self._waiter = threading.Thread(target=self._wait, name=f"wait-{name}", daemon=True)
+        self._waiter.start()
+
+    def _wait(self) -> None:
+        self.process.wait()
+        self.ended_at = time.monotonic()
+
+    @property
+    def running(self) -> bool:
+        return self.ended_at is None
+
+    @property
+    def failed(self) -> bool:
+        return self.ended_at is not None and self.process.returncode != 0
+
+    def stop(self, signum: signal.Signals, why: str) -> None:
+        if self.running:
+            self.stopped_by_run = self.stopped_by_run or f"{signum.name} ({why})"
+            with contextlib.suppress(ProcessLookupError):
+                self.process.send_signal(signum)
+
+    def kill(self, why: str) -> None:
+        if self.running:
+            self.stopped_by_run = f"SIGKILL ({why})"
+            self.killed_by_run = True
+            with contextlib.suppress(ProcessLookupError):
+                self.process.kill()
+
+    def reap(self) -> None:
+        self._waiter.join()
+
+    def as_dict(self) -> dict[str, Any]:
+        info: dict[str, Any] = {"pid": self.process.pid, "exit_code": self.process.returncode}
+        if self.stopped_by_run:
+            info["stopped_by_run"] = self.stopped_by_run
+        return info
+
+
 def _run_processes(
-    scenario: Scenario, scenario_file: Path, out_dir: Path, progress: _Progress
+    scenario: Scenario, scenario_file: Path, out_dir: Path, progress: _Progress, stops: StopRequests
 ) -> dict[str, Any]:
     # One BLAS thread per host: the 2-joint numerics gain nothing from more, and an idle OpenBLAS
     # worker spinning beside the loop cost ~60 µs of CPU per cycle (results are unchanged).
@@ -255,126 +335,193 @@ def _run_processes(
             *extra,
         ]
 
-    drive = subprocess.Popen(
+    drive_process = subprocess.Popen(
         command("drive_emulator", "--progress"), stdout=subprocess.PIPE, text=True, env=env
     )
-    controller = subprocess.Popen(command("controller"), env=env)
+    drive = _Child("drive_emulator", drive_process)
+    controller = _Child("controller", subprocess.Popen(command("controller"), env=env))
     children = {"drive_emulator": drive, "controller": controller}
     lines: queue.Queue = queue.Queue()
-    threading.Thread(target=_reader, args=(drive.stdout, lines), daemon=True).start()
-    interrupted: str | None = None
+    threading.Thread(target=_reader, args=(drive_process.stdout, lines), daemon=True).start()
     drive_cycling = False
     first_failure_at: float | None = None
     terminated = killed = False
+    # After a stop request: when the hosts still running are killed (a second request brings it near).
+    stop_deadline: float | None = None
+    hurried = False
     # A drive that lost its controller ends by itself once its watchdog and abort time have passed
     # in lockstep time; give it that long (plus start-up slack) before stopping it from outside.
     timing = scenario.timing
     abort_cycles = timing.abort_after_lost_ms / 1000.0 / timing.step_s
     grace_s = min(60.0, GRACE_S + abort_cycles * timing.lockstep_timeout_ms / 1000.0)
-    try:
-        while any(p.poll() is None for p in children.values()):
+    while any(child.running for child in children.values()):
+        try:
+            line = lines.get(timeout=0.05)
+        except queue.Empty:
+            line = None
+        if line:
             try:
-                line = lines.get(timeout=0.1)
-            except queue.Empty:
-                line = None
-            if line:
-                try:
-                    progress.update(int(json.loads(line)["progress"]))
-                    drive_cycling = True
-                except (ValueError, KeyError, TypeError):
-                    print(line, end="")
-            failed = [p for p in children.values() if p.poll() not in (None, 0)]
-            if failed and first_failure_at is None:
-                first_failure_at = time.monotonic()
-                # The drives notice a dead controller themselves (watchdog → safe torque off, then
-                # the abort time); a controller whose drives died is stopped at once, and so are
-                # drives still waiting at start-up for a controller that failed.
-                if controller.poll() is None:
-                    controller.send_signal(signal.SIGTERM)
-                elif not drive_cycling and drive.poll() is None:
-                    drive.send_signal(signal.SIGTERM)
-            elapsed = time.monotonic() - first_failure_at if first_failure_at is not None else 0.0
-            if first_failure_at is not None and elapsed > grace_s and not terminated:
-                terminated = True
-                for p in children.values():
-                    if p.poll() is None:
-                        p.send_signal(signal.SIGTERM)
-            if first_failure_at is not None and elapsed > grace_s + GRACE_S and not killed:
-                killed = True
-                for p in children.values():
-                    if p.poll() is None:
-                        p.kill()
-    except KeyboardInterrupt as exc:
-        stop_signal = _stop_signal_of(exc)
-        interrupted = stop_signal.name
-        for p in children.values():
-            if p.poll() is None:
-                p.send_signal(stop_signal)
-        deadline = time.monotonic() + GRACE_S
-        for p in children.values():
-            try:
-                p.wait(max(0.1, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                p.kill()
-    for p in children.values():
-        p.wait()
-    result: dict[str, Any] = {name: {"pid": p.pid, "exit_code": p.returncode} for name, p in children.items()}
-    if interrupted:
-        result["interrupted"] = interrupted
+                progress.update(int(json.loads(line)["progress"]))
+                drive_cycling = True
+            except (ValueError, KeyError, TypeError):
+                print(line, end="")
+        now = time.monotonic()
+        if stops.requested.is_set() and stop_deadline is None:
+            first = stops.first
+            assert first is not None
+            for child in children.values():
+                child.stop(first, "stop request")
+            stop_deadline = now + GRACE_S
+        if stops.hurry.is_set() and not hurried and stop_deadline is not None:
+            hurried = True
+            stop_deadline = min(stop_deadline, now + HURRY_S)
+        if stop_deadline is not None and now > stop_deadline:
+            for child in children.values():
+                child.kill("did not stop in time after the stop request")
+        failed = [child for child in children.values() if child.failed]
+        if failed and first_failure_at is None and stop_deadline is None:
+            first_failure_at = now
+            first = min(failed, key=lambda child: child.ended_at or now).name.replace("_", " ")
+            # The drives notice a dead controller themselves (watchdog → safe torque off, then
+            # the abort time); a controller whose drives died is stopped at once, and so are
+            # drives still waiting at start-up for a controller that failed.
+            if controller.running:
+                controller.stop(signal.SIGTERM, f"the {first} had failed")
+            elif not drive_cycling and drive.running:
+                drive.stop(signal.SIGTERM, f"the {first} had failed")
+        elapsed = now - first_failure_at if first_failure_at is not None else 0.0
+        if first_failure_at is not None and elapsed > grace_s and not terminated:
+            terminated = True
+            for child in children.values():
+                child.stop(signal.SIGTERM, f"still running {grace_s:g} s after the {first} had failed")
+        if first_failure_at is not None and elapsed > grace_s + GRACE_S and not killed:
+            killed = True
+            for child in children.values():
+                child.kill(f"still running {grace_s + GRACE_S:g} s after the {first} had failed")
+    for child in children.values():
+        child.reap()
+    result: dict[str, Any] = {name: child.as_dict() for name, child in children.items()}
+    # Who failed first decides the verdict: the order in which the hosts ended non-zero.
+    ended = sorted((c for c in children.values() if c.failed), key=lambda c: c.ended_at or 0.0)
+    result["failure_order"] = [child.name for child in ended]
+    if stops.first is not None:
+        result["interrupted"] = stops.first.name
     return result
+
+
+def _signal_name(code: int) -> str:
+    try:
+        return signal.Signals(-code).name
+    except ValueError:
+        return f"signal {-code}"
+
+
+def _host_line(name: str, info: dict[str, Any]) -> str:
+    """How one host ended, as a clause of the run's line."""
+    code, reason = info.get("exit_code"), info.get("reason", "")
+    label = name.replace("_", " ")
+    if code is None:
+        return f"{label} ended without an exit code ({reason})"
+    if code < 0:
+        return f"{label} was killed by signal {-code} ({_signal_name(code)})"
+    return f"{label} exited with {code} ({EXIT_MEANINGS.get(code, 'error')}): {reason}"
 
 
 def verdict(processes: dict[str, Any]) -> tuple[int, str]:
     """The run's exit code and its one line, from the hosts' recorded exit codes and reasons.
 
-    The drive's account comes first (it says what happened to the plant); a host stopped by the
-    orchestrator after the other failed (130) is not the cause. No exit code is a failure.
+    The cause is the host that failed first (``failure_order``, the order the hosts ended non-zero),
+    never one that ``fjr run`` itself stopped afterwards (``stopped_by_run``). Without that record
+    (threads, an older summary) the drive's account comes first (it says what happened to the
+    plant) and a host that ended 130 is taken for one the run stopped. A host killed by a signal is
+    exit 1; no exit code is a failure.
     """
     hosts = {name: info for name, info in processes.items() if isinstance(info, dict)}
     codes = {name: info.get("exit_code") for name, info in hosts.items()}
     stopped_by = processes.get("interrupted")
     if stopped_by:
         code = EXIT_TERMINATED if stopped_by == "SIGTERM" else EXIT_INTERRUPTED
-        killed = [name for name, c in codes.items() if c is not None and c < 0]
+        killed = [n for n, info in hosts.items() if str(info.get("stopped_by_run", "")).startswith("SIGKILL")]
+        if not killed and "failure_order" not in processes:  # an older record: a signal death was ours
+            killed = [name for name, c in codes.items() if c is not None and c < 0]
         if killed:
-            names = ", ".join(f"{n.replace('_', ' ')} ({signal.Signals(-codes[n]).name})" for n in killed)
+            names = ", ".join(f"{n.replace('_', ' ')} ({_signal_name(codes[n] or -9)})" for n in killed)
             return (
                 code,
-                f"{stopped_by}: {names} did not stop within {GRACE_S:g} s and was killed; "
-                "its files may be incomplete",
+                f"{stopped_by}: {names} did not stop in time and was killed; its files may be incomplete",
             )
+        died = [name for name, c in codes.items() if c is not None and c < 0]
+        if died:
+            names = ", ".join(f"{n.replace('_', ' ')} ({_signal_name(codes[n] or -2)})" for n in died)
+            return code, f"{stopped_by}: {names} ended by the signal before writing its files"
         return (
             code,
             f"{'terminated' if stopped_by == 'SIGTERM' else 'interrupted'} ({stopped_by}); files flushed",
         )
     if all(code == 0 for code in codes.values()):
         return 0, "completed"
-
-    def line(name: str) -> str:
-        code, reason = codes[name], hosts[name].get("reason", "")
-        label = name.replace("_", " ")
-        if code is None:
-            return f"{label} ended without an exit code ({reason})"
-        if code < 0:
-            return f"{label} was killed by {signal.Signals(-code).name}"
-        return f"{label} exited with {code} ({EXIT_MEANINGS.get(code, 'error')}): {reason}"
-
-    failed = [name for name in ("drive_emulator", "controller") if codes.get(name) != 0]
-    causes = [name for name in failed if codes[name] not in (EXIT_INTERRUPTED, None) and codes[name] > 0]
+    order = list(processes.get("failure_order") or ())
+    for name in ("drive_emulator", "controller", *hosts):
+        if name in hosts and name not in order:
+            order.append(name)
+    failed = [name for name in order if codes.get(name) != 0]
+    recorded = "failure_order" in processes
+    causes = [
+        name
+        for name in failed
+        if not hosts[name].get("stopped_by_run") and (recorded or codes[name] not in (EXIT_INTERRUPTED, None))
+    ]
     name = (causes or failed)[0]
     code = codes[name]
-    return (code if code is not None and code > 0 else EXIT_INTERNAL), line(name)
+    line = _host_line(name, hosts[name])
+    others = [other for other in failed if other != name]
+    for other in others:
+        if hosts[other].get("stopped_by_run"):
+            line += f"; the {other.replace('_', ' ')} was then stopped by fjr run"
+        else:
+            line += f"; then {_host_line(other, hosts[other])}"
+    return (code if code is not None and code > 0 else EXIT_INTERNAL), line
 
 
-def run_scenario(scenario: Scenario, out_dir: Path, show_progress: bool = True) -> RunOutcome:
+def run_scenario(
+    scenario: Scenario, out_dir: Path, show_progress: bool = True, stops: StopRequests | None = None
+) -> RunOutcome:
     """Run ``scenario`` end to end into ``out_dir``; never raises for a failed run (see exit_code).
 
     Raises :class:`~bridge.results.folder.RunFolderError` before anything runs when the folder
-    cannot take the run, and the scenario's own load errors.
+    cannot take the run, and the scenario's own load errors. SIGINT and SIGTERM are handled as
+    :class:`StopRequests` for the whole run (``stops``: ones the caller installed earlier, e.g.
+    ``fjr run`` before it loads the scenario): the summary is always written and no host is left
+    running.
     """
+    if stops is not None:
+        return _run_scenario(scenario, out_dir, show_progress, stops)
+    with StopRequests().installed() as own:
+        return _run_scenario(scenario, out_dir, show_progress, own)
+
+
+def _interrupted_before_start(out_dir: Path, stops: StopRequests, where: str) -> RunOutcome:
+    first = stops.first
+    assert first is not None
+    code = EXIT_TERMINATED if first == signal.SIGTERM else EXIT_INTERRUPTED
+    message = f"{'terminated' if code == EXIT_TERMINATED else 'interrupted'} ({first.name}) {where}"
+    summary = {
+        "exit_code": code,
+        "cycles_completed": 0,
+        "processes": {"interrupted": first.name},
+        "interruption": stops.as_dict(),
+        "verdict": {"exit_code": code, "message": message},
+    }
+    write_json(out_dir / "summary.json", summary)
+    return RunOutcome(code, out_dir, summary, message)
+
+
+def _run_scenario(scenario: Scenario, out_dir: Path, show_progress: bool, stops: StopRequests) -> RunOutcome:
     check_run_folder(out_dir, estimated_run_bytes(scenario))
     for stale in RUN_FILES:
         (out_dir / stale).unlink(missing_ok=True)
+    if stops.requested.is_set():
+        return _interrupted_before_start(out_dir, stops, "before the run started; no host started")
     # The plant check before any process starts: the table goes into the run folder either way.
     check = check_plant(scenario)
     write_json(out_dir / "plant_check.json", check.as_dict())
@@ -387,35 +534,39 @@ def run_scenario(scenario: Scenario, out_dir: Path, show_progress: bool = True) 
         else:
             message = f"plant check: {len(check.errors)} mismatches:\n  " + "\n  ".join(check.errors)
         return RunOutcome(EXIT_CONFIG, out_dir, summary, message)
+    if stops.requested.is_set():
+        return _interrupted_before_start(out_dir, stops, "during the plant check; no host started")
     scenario = resolve(scenario)
     scenario_file = out_dir / "scenario.json"
     data = scenario.model_dump(mode="json")
     data["source"] = scenario.source
     scenario_file.write_text(json.dumps(data, indent=2) + "\n")
+    if stops.requested.is_set():
+        return _interrupted_before_start(out_dir, stops, "while the plant was built; no host started")
     progress = _Progress(
         show_progress, scenario.timing.n_steps, f"{scenario.name} [{scenario.transport.kind}]"
     )
     started = time.monotonic()
-    previous_sigterm = signal.getsignal(signal.SIGTERM)
     try:
-        with _sigterm_as_interrupt():
-            if scenario.transport.kind == INPROCESS:
-                processes = _run_inprocess(scenario, out_dir, progress)
-            elif scenario.transport.kind == "virtual":
-                processes = _run_threads(scenario, out_dir, progress)
-            else:
-                processes = _run_processes(scenario, scenario_file, out_dir, progress)
-        progress.close()
-        try:
-            summary = merge_results(scenario, out_dir, processes, time.monotonic() - started)
-        except OSError as exc:  # the folder filled up or went away during the run
-            summary = {"processes": processes, "cycles_completed": 0}
-            message = f"the run folder could not be written: {exc}"
-            return RunOutcome(EXIT_RECORDS, out_dir, summary, message)
+        if scenario.transport.kind == INPROCESS:
+            processes = _run_inprocess(scenario, out_dir, progress, stops)
+        elif scenario.transport.kind == "virtual":
+            processes = _run_threads(scenario, out_dir, progress, stops)
+        else:
+            processes = _run_processes(scenario, scenario_file, out_dir, progress, stops)
     finally:
         progress.close()
-        if threading.current_thread() is threading.main_thread():
-            signal.signal(signal.SIGTERM, previous_sigterm)
+
+    def skip_plots() -> str | None:
+        # A second stop request hurries the end: the plots are what can wait.
+        return "a second stop request (SIGINT/SIGTERM) hurried the end" if stops.hurry.is_set() else None
+
+    try:
+        summary = merge_results(scenario, out_dir, processes, time.monotonic() - started, skip_plots)
+    except OSError as exc:  # the folder filled up or went away during the run
+        summary = {"processes": processes, "cycles_completed": 0}
+        message = f"the run folder could not be written: {exc}"
+        return RunOutcome(EXIT_RECORDS, out_dir, summary, message)
     code, message = verdict(summary["processes"])
     problems = summary.get("drive_problems") or []
     if problems and code not in (0, 7):
@@ -423,8 +574,22 @@ def run_scenario(scenario: Scenario, out_dir: Path, show_progress: bool = True) 
         message += f"; before that, {problems[0]}" + (
             f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""
         )
+    if stops.signals:
+        summary["interruption"] = stops.as_dict()
+        first = stops.first
+        assert first is not None
+        if "interrupted" not in processes:  # after the hosts had ended: during the merge
+            code = EXIT_TERMINATED if first == signal.SIGTERM else EXIT_INTERRUPTED
+            message = f"{first.name} during the merge, after the hosts had ended ({message})"
+        missing = [name for name, info in (summary.get("files") or {}).items() if not info["written"]]
+        if missing:
+            message += f"; not written: {', '.join(missing)} (summary.json: files)"
+    summary["verdict"] = {"exit_code": code, "message": message}
     if scenario.expect:
         code, message = _judge(scenario, out_dir, summary, code, message)
+        summary["verdict"] = {"exit_code": code, "message": message}
+    with contextlib.suppress(OSError):  # merge_results wrote it already: this adds the verdict
+        write_json(out_dir / "summary.json", summary)
     return RunOutcome(code, out_dir, summary, message)
 
 

@@ -188,8 +188,13 @@ def test_fjr_run_ends_non_zero_when_a_child_dies(tmp_path: Path) -> None:
     finally:
         if process.poll() is None:
             process.kill()
-    assert process.returncode == 3, stderr
-    assert "drive emulator exited with 3" in stderr
+    # The host that failed first is the verdict (exit 1: killed by a signal); what the drives did
+    # about it (their watchdog, then "controller lost") follows in the same line.
+    assert process.returncode == 1, stderr
+    last = stderr.strip().splitlines()[-1]
+    assert last.startswith(
+        "fjr run: controller was killed by signal 9 (SIGKILL); then drive emulator exited with 3"
+    ), last
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["processes"]["controller"]["exit_code"] == -signal.SIGKILL
     assert summary["watchdog_trips"] == 2

@@ -89,7 +89,7 @@ def test_a_transport_failure_mid_run_is_not_success(tmp_path: Path, monkeypatch:
         (
             {"drive_emulator": {"exit_code": 0}, "controller": {"exit_code": -9}},
             EXIT_INTERNAL,
-            "killed by SIGKILL",
+            "killed by signal 9 (SIGKILL)",
         ),
     ],
 )

@@ -119,7 +119,8 @@ def _say(role: str, text: str) -> None:
     print(f"fjr {role}: {text}", file=sys.stderr, flush=True)
 
 
-def host_main(role: str, args: argparse.Namespace) -> int:
+def host_main(role: str, args: argparse.Namespace, early_signals: Sequence[int] = ()) -> int:
+    """Run one host; ``early_signals``: SIGINT / SIGTERM received before this was called."""
     options = HostOptions(out_dir=Path(args.out), stop=threading.Event())
 
     def on_signal(signum: int, _frame: Any) -> None:
@@ -131,6 +132,8 @@ def host_main(role: str, args: argparse.Namespace) -> int:
 
     for signum in (signal.SIGINT, signal.SIGTERM):
         signal.signal(signum, on_signal)
+    if early_signals:
+        on_signal(early_signals[0], None)
     source = args.scenario or args.scenario_option
     if not source:
         _say(role, f"error: a scenario file is required (exit {EXIT_CONFIG})")
@@ -169,7 +172,7 @@ def host_main(role: str, args: argparse.Namespace) -> int:
     return code
 
 
-def main(role: str, argv: Sequence[str] | None = None) -> int:
+def main(role: str, argv: Sequence[str] | None = None, early_signals: Sequence[int] = ()) -> int:
     parser = argparse.ArgumentParser(
         prog=f"python -m bridge.hosts.{role}_process",
         description="fjr-hil drive emulator (plant side)"
@@ -177,4 +180,4 @@ def main(role: str, argv: Sequence[str] | None = None) -> int:
         else "fjr-hil controller process",
     )
     add_host_arguments(parser)
-    return host_main(role, parser.parse_args(argv))
+    return host_main(role, parser.parse_args(argv), early_signals)

@@ -6,6 +6,7 @@ controller.csv); :func:`merge_results` joins them on the cycle number k (docs/re
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -97,9 +98,17 @@ def trip_after_first_event_ms(scenario: Scenario, trip_times_s: list[float]) -> 
 
 
 def merge_results(
-    scenario: Scenario, out_dir: Path, processes: dict[str, Any], wall_s: float
+    scenario: Scenario,
+    out_dir: Path,
+    processes: dict[str, Any],
+    wall_s: float,
+    skip_plots: Callable[[], str | None] | None = None,
 ) -> dict[str, Any]:
-    """Join both hosts' files on the cycle number and write summary.json, timeseries.csv, plots."""
+    """Join both hosts' files on the cycle number and write summary.json, timeseries.csv, plots.
+
+    ``skip_plots`` says why the plots are not to be drawn (a second stop request), or None.
+    summary.json's ``files`` says which of the run's files were written and which were not.
+    """
     reports = {
         "drive": read_json(out_dir / "drive.json"),
         "controller": read_json(out_dir / "controller.json"),
@@ -108,11 +117,18 @@ def merge_results(
     drive_record = load_record(out_dir / "plant.csv")
     ctrl_record = load_record(out_dir / "controller.csv")
     tracking: dict[str, Any] = {}
+    not_written: dict[str, str] = {}
     if drive_record is not None and ctrl_record is not None and drive_record.rows and ctrl_record.rows:
         tracking = merged_tracking(drive_record, ctrl_record)
         write_timeseries(out_dir / "timeseries.csv", drive_record, ctrl_record)
-        if scenario.outputs.plots:
+        skipped = skip_plots() if skip_plots is not None and scenario.outputs.plots else None
+        if skipped:
+            not_written.update({name: f"skipped: {skipped}" for name in PLOT_FILES})
+        elif scenario.outputs.plots:
             write_plots(scenario, out_dir, drive_record, ctrl_record)
+    else:
+        why = "no cycle recorded by both hosts"
+        not_written.update({name: why for name in ("timeseries.csv", *PLOT_FILES)})
     streams: dict[str, Any] = {}
     for name, (sender, receiver) in STREAM_DIRECTION.items():
         sent = reports[sender].get("streams", {}).get(name, {})
@@ -211,8 +227,54 @@ def merge_results(
         summary["bus_load"] = load
     except ValueError as exc:  # a layout/bitrate combination the bus cannot carry at all
         summary["bus_load"] = {"error": str(exc)}
+    summary["files"] = run_files(scenario, out_dir, not_written, processes)
     write_json(out_dir / "summary.json", summary)
     return summary
+
+
+#: The plots of a run folder (bridge.results.plots), by file name.
+PLOT_FILES = ("tracking.png", "torque.png")
+
+
+#: Which host writes which file of the run folder (the rest are the merge's).
+_WRITER = {
+    "drive.json": "drive_emulator",
+    "plant.csv": "drive_emulator",
+    "bus.log": "drive_emulator",
+    "bus.blf": "drive_emulator",
+    "controller.json": "controller",
+    "controller.csv": "controller",
+}
+
+
+def _why_missing(name: str, processes: dict[str, Any]) -> str:
+    host = _WRITER.get(name)
+    info = processes.get(host) if host else None
+    if not isinstance(info, dict):
+        return "not written"
+    label, code = host.replace("_", " "), info.get("exit_code")  # type: ignore[union-attr]
+    if isinstance(code, int) and code < 0:
+        return f"the {label} was killed by signal {-code} before writing it"
+    return f"the {label} did not write it (exit {code})"
+
+
+def run_files(
+    scenario: Scenario, out_dir: Path, not_written: dict[str, str], processes: dict[str, Any]
+) -> dict[str, Any]:
+    """Each file a run of ``scenario`` should leave: its size in bytes, or why it is not there."""
+    expected = ["drive.json", "controller.json", "plant.csv", "controller.csv", "timeseries.csv"]
+    if scenario.outputs.bus_log and scenario.transport.kind != "inprocess":
+        expected += ["bus.log", "bus.blf"]
+    if scenario.outputs.plots:
+        expected += list(PLOT_FILES)
+    files: dict[str, Any] = {}
+    for name in expected:
+        path = out_dir / name
+        if path.is_file():
+            files[name] = {"written": True, "bytes": path.stat().st_size}
+        else:
+            files[name] = {"written": False, "why": not_written.get(name) or _why_missing(name, processes)}
+    return files
 
 
 def write_timeseries(path: Path, drive_record: ColumnRecorder, ctrl_record: ColumnRecorder) -> Path:
