@@ -215,7 +215,11 @@ def test_command_latency_runs_from_the_sync_sent_and_from_the_release() -> None:
         drive.sync_sent(10.00015)
         for frame in commands:
             drive.on_frame(frame, 10.0004, True)
-        assert list(drive.stats.latency_us) == pytest.approx([250.0, 250.0], abs=1e-6)
-        assert list(drive.stats.release_to_command_us) == pytest.approx([400.0, 400.0], abs=1e-6)
+        # Two samples each; min and max are kept exact (the percentiles within the stated bound).
+        for series, expected in ((drive.stats.latency_us, 250.0), (drive.stats.release_to_command_us, 400.0)):
+            figures = series.figures()
+            assert figures["count"] == 2
+            assert figures["min"] == pytest.approx(expected, abs=1e-6)
+            assert figures["max"] == pytest.approx(expected, abs=1e-6)
     finally:
         plant.close()

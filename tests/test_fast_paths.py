@@ -163,7 +163,8 @@ def test_the_sides_with_their_per_frame_paths_equal_the_general_path_frame_for_f
         np.testing.assert_array_equal(fast_ctrl.record.data, general_ctrl.record.data)
         assert fast_drive.stats.streams_dict() == general_drive.stats.streams_dict()
         assert fast_ctrl.stats.streams_dict() == general_ctrl.stats.streams_dict()
-        assert list(fast_drive.stats.latency_us) == list(general_drive.stats.latency_us)
+        every = (0.0, 50.0, 99.0, 100.0)  # the same latencies: equal figures, exact mean, min, max
+        assert fast_drive.stats.latency_us.figures(every) == general_drive.stats.latency_us.figures(every)
         assert fast_drive.summary() == general_drive.summary()
         assert fast_ctrl.summary() == general_ctrl.summary()
         for fast_rx, general_rx in zip(

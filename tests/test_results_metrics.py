@@ -37,5 +37,5 @@ def test_percentile_is_an_observed_sample() -> None:
 
 
 def test_percentiles_of_nothing_are_null() -> None:
-    assert percentiles([]) == {"p50": None, "p99": None, "max": None, "count": 0}
-    assert percentiles([2.0, 1.0]) == {"p50": 1.0, "p99": 2.0, "max": 2.0, "count": 2}
+    assert percentiles([]) == {"p50": None, "p99": None, "p99.9": None, "max": None, "count": 0}
+    assert percentiles([2.0, 1.0]) == {"p50": 1.0, "p99": 2.0, "p99.9": 2.0, "max": 2.0, "count": 2}

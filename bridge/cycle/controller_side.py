@@ -9,7 +9,6 @@ it needs is each joint's gear ratio, for the wire's link-referred motor values.
 from __future__ import annotations
 
 import math
-from array import array
 from typing import Any
 
 import numpy as np
@@ -36,6 +35,7 @@ from bridge.protocol import (
     counter_for_cycle,
     layout,
 )
+from bridge.results.metrics import SampleHistogram
 from bridge.results.records import ColumnRecorder, joint_columns
 from bridge.transport import Frame
 from bridge.transport.frame import trusted_frame
@@ -115,7 +115,7 @@ class ControllerSide:
         self._pending_cycle: int | None = None
         self.stale_cycles = 0
         self.clipped_commands = 0
-        self.feedback_age_us = array("d")  # 8 bytes a cycle
+        self.feedback_age_us = SampleHistogram()  # bounded: a buffer folded into a histogram
         self.cycles_done = 0
         self.last_cycle: int | None = None
         self.record_theta = record_theta

@@ -3,13 +3,15 @@ and the cycle budget (where a host's cycle time goes)."""
 
 from __future__ import annotations
 
-import math
 import time
 from array import array
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
+
 from bridge.protocol import layout
+from bridge.results.metrics import FOLD_SAMPLES, SampleHistogram
 
 STREAMS = ("command", "feedback", "status", "sync", "config")
 
@@ -66,9 +68,12 @@ class SideStats:
     """Everything one side counts: its streams, command latencies and decode errors by type."""
 
     streams: dict[str, StreamStats] = field(default_factory=lambda: {s: StreamStats() for s in STREAMS})
-    # 8 bytes a sample (a list costs 32): the one per-frame series a host keeps in memory.
-    latency_us: array = field(default_factory=lambda: array("d"))
-    release_to_command_us: array = field(default_factory=lambda: array("d"))
+    # Per command frame, in bounded memory (a buffer of samples folded into a histogram). Appended
+    # together: the second folds half a buffer apart from the first, never in the same call.
+    latency_us: SampleHistogram = field(default_factory=SampleHistogram)
+    release_to_command_us: SampleHistogram = field(
+        default_factory=lambda: SampleHistogram(first_fold_at=FOLD_SAMPLES // 2)
+    )
     errors: dict[str, int] = field(default_factory=dict)
 
     def count_corrupted(self, arbitration_id: int, exc: Exception) -> str:
@@ -89,6 +94,11 @@ BUDGET_PARTS = ("physics", "codec", "transport", "bookkeeping", "recording", "wa
 PHYSICS, CODEC, TRANSPORT, BOOKKEEPING, RECORDING, WAIT = range(len(BUDGET_PARTS))
 
 
+#: What CycleBudget reports per sampled cycle: the parts, then the figures derived from them.
+BUDGET_SERIES = (*BUDGET_PARTS, "cpu", "cpu_beyond_physics", "wall", "unattributed")
+_ROW = len(BUDGET_PARTS) + 1  # a sampled cycle's row: each part's seconds, then its wall seconds
+
+
 class CycleBudget:
     """Where one host's cycles go: wall time per part, every ``stride``-th cycle kept for percentiles.
 
@@ -100,9 +110,16 @@ class CycleBudget:
     the others :meth:`lap` is a no-op function (the ~10 laps of a measured cycle cost ≈ 1-3 µs). The
     stride is 7, prime to the status divider (20) and the counters' 100: a stride of 10 measured the
     status frames' cycles in every other sample and put them into the p50.
+
+    Memory is bounded however long the run: a measured cycle appends one row (its parts and its
+    wall time) to a buffer of ``fold_rows`` rows. A full buffer becomes one column per series in
+    one numpy batch, each cycle's CPU sum, CPU beyond physics and unattributed time computed from
+    its own row (as they were per cycle before); the next measured cycles then fold one column
+    each into its :class:`~bridge.results.metrics.SampleHistogram` (≈ 50 µs a cycle, not the
+    ≈ 0.5 ms of all ten at once inside one cycle).
     """
 
-    def __init__(self, stride: int = 7) -> None:
+    def __init__(self, stride: int = 7, fold_rows: int = 1024) -> None:
         self.stride = stride
         self._clock = time.perf_counter
         self._acc = [0.0] * len(BUDGET_PARTS)
@@ -110,9 +127,10 @@ class CycleBudget:
         self._cycle_start: float | None = None
         self._measuring = True
         self.cycles = 0
-        # 8 bytes per part per kept cycle: ~5 bytes a cycle at stride 10.
-        self.samples = [array("d") for _ in BUDGET_PARTS]
-        self.wall_us = array("d")
+        self._rows = array("d")  # 56 bytes a measured cycle, at most fold_rows (+ 10) of them
+        self._fold_at = fold_rows * _ROW
+        self._columns: list[tuple[str, np.ndarray]] = []  # taken from the rows, not folded yet
+        self.series = {name: SampleHistogram() for name in BUDGET_SERIES}
         self.lap = self._lap
 
     def _lap(self, part: int) -> None:
@@ -132,9 +150,14 @@ class CycleBudget:
         now = self._clock()
         if self._cycle_start is not None:
             if self._measuring:
-                for samples, seconds in zip(self.samples, self._acc, strict=True):
-                    samples.append(seconds * 1e6)
-                self.wall_us.append((now - self._cycle_start) * 1e6)
+                rows = self._rows
+                rows.extend(self._acc)
+                rows.append(now - self._cycle_start)
+                if self._columns:
+                    name, values = self._columns.pop()
+                    self.series[name].record_block(values)
+                elif len(rows) >= self._fold_at:
+                    self._take_columns()
             self.cycles += 1
         self._measuring = self.cycles % self.stride == 0
         if self._measuring:
@@ -145,28 +168,59 @@ class CycleBudget:
         self._cycle_start = now
         self._mark = now
 
+    def _take_columns(self) -> None:
+        """The buffered rows as one column per series, queued for folding."""
+        rows = self._rows
+        block = np.array(rows, dtype=np.float64).reshape(-1, _ROW) * 1e6
+        del rows[:]
+        parts = [block[:, i] for i in range(len(BUDGET_PARTS))]
+        wall = block[:, len(BUDGET_PARTS)]
+        # Summed in the parts' order, as sum() over one cycle's parts did: the same floats.
+        cpu = parts[PHYSICS].copy()
+        for i in range(len(BUDGET_PARTS)):
+            if i not in (PHYSICS, WAIT):
+                cpu += parts[i]
+        self._columns += [
+            *zip(BUDGET_PARTS, parts, strict=True),
+            ("cpu", cpu),
+            ("cpu_beyond_physics", cpu - parts[PHYSICS]),
+            ("wall", wall),
+            ("unattributed", wall - (cpu + parts[WAIT])),
+        ]
+
+    def fold(self) -> None:
+        """Every row and column not folded yet into the series (:meth:`as_dict` does it first)."""
+        if self._rows:
+            self._take_columns()
+        while self._columns:
+            name, values = self._columns.pop()
+            self.series[name].record_block(values)
+
+    @property
+    def cycles_sampled(self) -> int:
+        pending = sum(len(values) for name, values in self._columns if name == "wall")
+        return len(self.series["wall"]) + pending + len(self._rows) // _ROW
+
     def as_dict(self) -> dict[str, Any]:
-        """Per part p50 / p99 / mean / min (µs), the CPU total (all parts but the wait), the wall time."""
+        """Per part p50 / p99 / mean / min (µs), the CPU total (all parts but the wait), the wall time.
 
-        def figures(values: Any) -> dict[str, float | None]:
-            if not len(values):
-                return {"p50": None, "p99": None, "mean": None, "min": None}
-            ordered = sorted(values)
-            pick = lambda q: ordered[min(len(ordered) - 1, max(0, math.ceil(q * len(ordered)) - 1))]  # noqa: E731
-            mean = math.fsum(ordered) / len(ordered)
-            return {"p50": pick(0.50), "p99": pick(0.99), "mean": mean, "min": ordered[0]}
+        p50 and p99 within the bound of :class:`~bridge.results.metrics.SampleHistogram`; mean and
+        min exact.
+        """
+        self.fold()
 
-        n = len(self.wall_us)
-        cpu = [sum(self.samples[p][i] for p in range(len(BUDGET_PARTS)) if p != WAIT) for i in range(n)]
-        attributed = [cpu[i] + self.samples[WAIT][i] for i in range(n)]
+        def figures(name: str) -> dict[str, float | None]:
+            every = self.series[name].figures()
+            return {"p50": every["p50"], "p99": every["p99"], "mean": every["mean"], "min": every["min"]}
+
         return {
             "stride": self.stride,
-            "cycles_sampled": n,
-            "parts_us": {name: figures(self.samples[i]) for i, name in enumerate(BUDGET_PARTS)},
-            "cpu_us": figures(cpu),
-            "cpu_beyond_physics_us": figures([cpu[i] - self.samples[PHYSICS][i] for i in range(n)]),
-            "wall_us": figures(self.wall_us),
-            "unattributed_us": figures([self.wall_us[i] - attributed[i] for i in range(n)]),
+            "cycles_sampled": self.cycles_sampled,
+            "parts_us": {name: figures(name) for name in BUDGET_PARTS},
+            "cpu_us": figures("cpu"),
+            "cpu_beyond_physics_us": figures("cpu_beyond_physics"),
+            "wall_us": figures("wall"),
+            "unattributed_us": figures("unattributed"),
         }
 
 

@@ -43,7 +43,7 @@ from bridge.hosts.report import EXIT_CONFIG, EXIT_INTERRUPTED, EXIT_OK, EXIT_PEE
 from bridge.hosts.wiring import ROLE_CONTROLLER, ROLE_DRIVE, key_map_for, profile_receive_ids
 from bridge.protocol import layout
 from bridge.results.jsonio import read_json, write_json
-from bridge.results.metrics import percentiles
+from bridge.results.metrics import SampleHistogram, percentiles
 from bridge.scenario import Scenario, ScenarioError
 from bridge.transport import Transport, TransportError, free_tcp_port, open_transport
 
@@ -59,8 +59,6 @@ MAX_CONSECUTIVE_ERRORS = 10
 #: (a drive's frames of one cycle follow each other within tens of µs).
 MAX_BATCH = 64
 BUNDLE_WINDOW_S = 0.0003
-#: Residence-time samples kept per direction (about 20 s of a 2-joint 1 kHz run).
-MAX_RESIDENCE_SAMPLES = 200_000
 
 
 class GatewayError(TransportError):
@@ -81,7 +79,7 @@ class DirectionStats:
     send_failed: int = 0
     errors: int = 0
     last_error: str | None = None
-    residence_us: list[float] = field(default_factory=list)
+    residence_us: SampleHistogram = field(default_factory=SampleHistogram)  # bounded memory
 
     def as_dict(self, overflow: int, source_unmapped: int) -> dict[str, Any]:
         unmapped = self.unmapped + source_unmapped
@@ -351,9 +349,8 @@ class Gateway:
                     break
                 continue
             stats.forwarded += len(batch)
-            if len(residence) < MAX_RESIDENCE_SAMPLES:
-                sent_at = monotonic()
-                residence.extend((sent_at - (f.timestamp or arrival)) * 1e6 for f in batch)
+            sent_at = monotonic()
+            residence.extend((sent_at - (f.timestamp or arrival)) * 1e6 for f in batch)
 
 
 # ---- run_gateway ---------------------------------------------------------------------------
