@@ -466,17 +466,18 @@ def verdict(processes: dict[str, Any]) -> tuple[int, str]:
             order.append(name)
     failed = [name for name in order if codes.get(name) != 0]
     recorded = "failure_order" in processes
-    causes = [
-        name
-        for name in failed
-        if not hosts[name].get("stopped_by_run") and (recorded or codes[name] not in (EXIT_INTERRUPTED, None))
-    ]
+
+    def stopped(name: str) -> bool:
+        # Without the processes' record (one process: threads, in-process), 130 is the stop event.
+        return bool(hosts[name].get("stopped_by_run")) or (not recorded and codes[name] == EXIT_INTERRUPTED)
+
+    causes = [name for name in failed if not stopped(name) and codes[name] is not None]
     name = (causes or failed)[0]
     code = codes[name]
     line = _host_line(name, hosts[name])
     others = [other for other in failed if other != name]
     for other in others:
-        if hosts[other].get("stopped_by_run"):
+        if stopped(other):
             line += f"; the {other.replace('_', ' ')} was then stopped by fjr run"
         else:
             line += f"; then {_host_line(other, hosts[other])}"

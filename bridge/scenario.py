@@ -45,10 +45,6 @@ class ScenarioError(ValueError):
     """A scenario file that cannot be read or does not validate."""
 
 
-#: The longest run a scenario may ask for (one day of simulated time); longer is almost surely a typo.
-MAX_DURATION_S = 86_400.0
-
-
 class _Strict(BaseModel):
     # strict: "0.001" or true is not a number, 1.0 is not a node id (ints are still accepted as floats)
     model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
@@ -206,7 +202,9 @@ class TransportSpec(_Strict):
 class TimingSpec(_Strict):
     mode: Literal["lockstep", "realtime"] = "lockstep"
     step_s: PositiveFloat = 0.001
-    duration_s: Annotated[float, Field(gt=0, le=MAX_DURATION_S)] = 20.0
+    # No upper bound (endurance runs last days: every series a host keeps is bounded in memory);
+    # what bounds a run is the disk, checked before it starts (bridge.results.folder).
+    duration_s: Annotated[float, Field(gt=0, allow_inf_nan=False)] = 20.0
     lockstep_timeout_ms: PositiveFloat = Field(
         200.0, description="wall time the drive waits for command k before counting it lost"
     )
@@ -614,6 +612,45 @@ def load_scenario(path: str | Path) -> Scenario:
     if scenario.plant.preset is not None:
         load_preset(scenario.plant.preset)  # fail at load time, not mid-run
     return scenario
+
+
+def unworkable_defaults(scenario: Scenario) -> str | None:
+    """What to tell a user whose scenario leaves the plant and the controller design at defaults
+    that do not make a working controller together, and what to set; None when they do not.
+
+    The defaults are each part's own: the built-in FMU's arm (no preset: its stiff coupled planar
+    arm, r = 1) and the paper's gains as printed (``input_gain_scaling = "none"``, which assumes a
+    link-side input gain D⁻¹·r·K near 1). On that arm the printed design saturates the torque from
+    the first cycle and runs away (docs/reproduction.md §3): with every other field default the
+    motor of joint 2 passes the compact feedback's 10.24 rad/s at 22 ms and its drive trips. Read
+    on the scenario as loaded (before command-line overrides), which knows what the file set.
+    """
+    plant, controller = scenario.plant, scenario.controller
+    if plant.fmu != "builtin" or plant.preset not in (None, "planar-arm"):
+        return None
+    if controller.input_gain_scaling != "none":
+        return None
+    if set(plant.parameters) & set(load_preset("planar-arm")):
+        return None  # the file chose its own arm: what it does with it is its own
+    unset = [
+        name
+        for name, set_by_file in (
+            ("plant.preset", "preset" in plant.model_fields_set),
+            ("controller.input_gain_scaling", "input_gain_scaling" in controller.model_fields_set),
+        )
+        if not set_by_file
+    ]
+    if not unset:
+        return None  # both chosen (scenarios/planar-arm.toml: expected to fail, and says so)
+    left = " and ".join(unset) + (" are left at their defaults" if unset[1:] else " is left at its default")
+    return (
+        f"{left}, which do not make a working controller together: the built-in FMU's own stiff arm "
+        "(no preset: K = 200 / 150 N·m/rad, r = 1, link-side input gain D⁻¹·r·K ≈ 240–6700 s⁻²) under "
+        'the paper\'s gains as printed (input_gain_scaling "none" assumes D⁻¹·r·K ≈ 1) saturates the '
+        "torque from the first cycle and runs away (docs/reproduction.md §3); set plant.preset = "
+        '"paper-normalised" for the paper\'s study, or keep this arm with controller.input_gain_scaling '
+        '= "nominal_model" and the nominal_* values and gains of scenarios/planar-arm-scaled.toml'
+    )
 
 
 def plant_parameters(scenario: Scenario) -> dict[str, float | int | bool]:

@@ -260,8 +260,13 @@ def test_diverging_plant_stops_cleanly_with_files_flushed(tmp_path: Path) -> Non
         pytest.fail(
             f"expected the printed design to fail on the stiff planar arm; summary: {summary['tracking']}"
         )
-    assert result.returncode in (4, 5), result.stderr
-    assert len(result.stderr.strip().splitlines()) == 1
+    # The motor runs away until its feedback frame cannot carry the velocity: the drive trips (exit
+    # 7), as a real drive does; the plant did not fail. The first line said why, and what to set.
+    assert result.returncode == 7, result.stderr
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 2, result.stderr
+    assert lines[0].startswith("fjr run: warning: plant.preset and controller.input_gain_scaling")
+    assert "beyond the" in lines[1] and "FaultCode FEEDBACK_RANGE" in lines[1]
     plant = plant_columns(tmp_path / "run" / "plant.csv")
     assert 0 < len(plant["k"]) < 3000
     assert summary["cycles_completed"] == len(plant["k"])

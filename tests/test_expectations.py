@@ -112,16 +112,16 @@ def test_fjr_run_passes_fails_and_writes_junit(tmp_path: Path) -> None:
 
 
 def test_an_expected_failure_passes_and_an_unexpected_one_keeps_its_code(tmp_path: Path) -> None:
-    # A gear ratio so large that r * qm leaves the wire's range: the drive faults, exit 4.
+    # A gear ratio so large that r * qm leaves the wire's range: the drive trips, exit 7.
     broken = {"drive.gear_ratio": [5000.0, 5000.0], "timing.duration_s": 0.2}
-    expected = run_scenario(_paper_inprocess(**broken, expect={"exit_code": 4}), tmp_path / "a", False)
-    assert expected.exit_code == 0 and "completed as expected: exit 4" in expected.message
+    expected = run_scenario(_paper_inprocess(**broken, expect={"exit_code": 7}), tmp_path / "a", False)
+    assert expected.exit_code == 0 and "completed as expected: exit 7" in expected.message
     unexpected = run_scenario(
         _paper_inprocess(**broken, expect={"watchdog_trips_max": 0}), tmp_path / "b", False
     )
-    assert unexpected.exit_code == 4
+    assert unexpected.exit_code == 7
     summary = json.loads((tmp_path / "b" / "summary.json").read_text())
-    assert summary["run_exit_code"] == 4 and summary["expectations"][0]["passed"] is True
+    assert summary["run_exit_code"] == 7 and summary["expectations"][0]["passed"] is True
 
 
 def test_outcome_line_is_value_relation_bound_verdict() -> None:

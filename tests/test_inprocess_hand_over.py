@@ -78,5 +78,5 @@ def test_a_feedback_the_encoder_refuses_faults_the_same_way(tmp_path: Path) -> N
     # A gear ratio so large that r * qm leaves the compact layout's range at the first cycle.
     scenario = paper(0.2, **{"drive.gear_ratio": [5000.0, 5000.0]})
     handed = _assert_same_runs(scenario, tmp_path)
-    assert handed["exit"]["drive_emulator"] != 0
-    assert "not encodable" in (handed["drive"]["fault"] or "")
+    assert handed["exit"]["drive_emulator"] == 7  # the drive tripped: a drive fault, not a plant error
+    assert "the feedback frame carries" in (handed["drive"]["fault"] or "")

@@ -181,8 +181,9 @@ PAPER = (SCENARIO_DIR / "paper.toml").read_text()
             "timing.duration_s: Input should be a valid number (found True)",
         ),
         (
-            PAPER.replace("duration_s = 20.0", "duration_s = 1e9"),
-            "timing.duration_s: Input should be less than or equal to 86400",
+            # No upper bound (what bounds a run is the disk: tests/test_sample_histogram.py), but finite.
+            PAPER.replace("duration_s = 20.0", "duration_s = inf"),
+            "timing.duration_s: Input should be a finite number (found inf)",
         ),
         (
             PAPER.replace("watchdog_ms = 20.0", "watchdog_ms = -1"),

@@ -29,6 +29,8 @@ from bridge.protocol.cia402 import (
     EMCY_HEARTBEAT,
     EMCY_RPDO_TIMEOUT,
     EMCY_SYNC,
+    ERROR_REGISTER_GENERIC,
+    ERROR_REGISTER_PROFILE,
     FAULT,
     MODE_CST,
     OPERATION_ENABLED,
@@ -293,14 +295,24 @@ class Cia402Drive:
         elif option == 3:
             self.state = QUICK_STOP_ACTIVE
 
-    def _fault(self, code: int, reason: str) -> None:
+    def _fault(self, code: int, reason: str, register: int = 0x11) -> None:
+        """FAULT with EMCY ``code`` (0x603F) and ``register`` (0x1001; default generic +
+        communication, the connection faults'); no torque from now on."""
         self.state = FAULT
         self.error_code = code
         self.fault_reason = reason
         self.faults += 1
+        self.applied_nm = 0.0
         self.set(0x603F, code)
-        self.node.emcy.send(code, 0x11)  # error register: generic + communication
+        self.set(0x1001, register)
+        self.node.emcy.send(code, register)
         self.emcy_sent.append(code)
+
+    def measured_fault(self, code: int, reason: str) -> None:
+        """A measured value beyond what the drive reports (a velocity, a position its INTEGER32
+        object cannot hold): FAULT with EMCY ``code`` (device profile specific), the fault reaction
+        disable drive (the torque is removed at once; 0x605E is not modelled)."""
+        self._fault(code, reason, ERROR_REGISTER_GENERIC | ERROR_REGISTER_PROFILE)
 
     def _state_machine(self, controlword: int) -> None:
         """The CiA 402 transition a new controlword asks for (fault reset on the rising edge of
@@ -315,6 +327,7 @@ class Cia402Drive:
                 self.state = SWITCH_ON_DISABLED
                 self.error_code = 0
                 self.set(0x603F, 0)
+                self.set(0x1001, 0)
             return
         if controlword & 0x80:
             return

@@ -25,14 +25,25 @@ from typing import Any
 
 from bridge.cycle.cia402_drive import Cia402Drive, FrameNetwork
 from bridge.cycle.controller_side import ControllerSide
-from bridge.cycle.drive_side import CommandSlots, DisturbanceTorques, DriveConfig, DriveHealth, DriveSide
+from bridge.cycle.drive_side import (
+    CommandSlots,
+    DisturbanceTorques,
+    DriveConfig,
+    DriveHealth,
+    DriveSide,
+    DriveTrip,
+    candump,
+)
 from bridge.cycle.drive_unit import AdaptedUnit
 from bridge.cycle.faults import FeedbackSetView
-from bridge.cycle.plant import FmuPlant
+from bridge.cycle.plant import FmuPlant, PlantStepError
 from bridge.cycle.stats import BOOKKEEPING, CODEC
 from bridge.protocol import DriveCodec, DriveState, FaultCode, counter_for_cycle
 from bridge.protocol.cia402 import (
+    EMCY_DESCRIPTIONS,
+    EMCY_POSITION,
     EMCY_RPDO_TIMEOUT,
+    EMCY_VELOCITY,
     FAULT,
     HEARTBEAT_CONSUMER_MS,
     HEARTBEAT_MS,
@@ -45,6 +56,7 @@ from bridge.transport.frame import trusted_frame
 from controller import Controller, Measurement
 
 INCREMENTS_PER_TURN = 65536  # the EDS's 0x608F
+INT32_MIN, INT32_MAX = -(1 << 31), (1 << 31) - 1  # the positions' and velocities' objects (INTEGER32)
 TURN = 2.0 * math.pi
 NMT, EMCY, TPDO1, TPDO2, TPDO3, RPDO1, SDO_TX, SDO_RX, HEARTBEAT = (
     0x000, 0x080, 0x180, 0x280, 0x380, 0x200, 0x580, 0x600, 0x700,
@@ -119,9 +131,10 @@ class Cia402Unit(AdaptedUnit):
     def fault_code(self) -> FaultCode:
         if self.drive.state != FAULT:
             return FaultCode.NONE
-        return (
-            FaultCode.WATCHDOG_EXPIRED if self.drive.error_code == EMCY_RPDO_TIMEOUT else FaultCode.INTERNAL
-        )
+        code = self.drive.error_code
+        if code == EMCY_RPDO_TIMEOUT:
+            return FaultCode.WATCHDOG_EXPIRED
+        return FaultCode.FEEDBACK_RANGE if code in (EMCY_VELOCITY, EMCY_POSITION) else FaultCode.INTERNAL
 
     @property
     def applied_nm(self) -> float:
@@ -180,15 +193,26 @@ class Cia402DriveSide(DriveSide):
         return frames
 
     def cycle_frames(self, now: float = 0.0) -> list[Frame]:
-        """The TPDOs of every drive: its state and encoders at the start of cycle k."""
+        """The TPDOs of every drive: its state and encoders at the start of cycle k.
+
+        A count its INTEGER32 object cannot hold (canopen refuses to encode it) faults the drive
+        with EMCY 0x8400 (a velocity) or 0x8500 (a position), sent at once, and the run ends
+        (DriveTripError): found where the encoding fails, nothing is checked per value.
+        """
         values, n = self._values, self.n
+        failed = []
         for i, (drive, r) in enumerate(zip(self.drives, self.gear_ratios, strict=True)):
-            drive.transmit(
-                _counts(r * values[2 * n + i]),
-                _counts(r * values[3 * n + i]),
-                _counts(values[i]),
-                _counts(values[n + i]),
-            )
+            try:
+                drive.transmit(
+                    _counts(r * values[2 * n + i]),
+                    _counts(r * values[3 * n + i]),
+                    _counts(values[i]),
+                    _counts(values[n + i]),
+                )
+            except (ValueError, OverflowError):  # canopen: "does not fit"; round(): not finite
+                failed.append(i)
+        if failed:
+            self._range_trips(failed)
         frames = _frames(self.network.take())
         streams = self.stats.streams
         for frame in frames:  # TPDOs; EMCY and heartbeats (every HEARTBEAT_MS, 0x1017) are status
@@ -200,6 +224,55 @@ class Cia402DriveSide(DriveSide):
 
     def occasional_frames(self) -> list[Frame]:
         return []
+
+    def _range_trips(self, failed: list[int]) -> None:
+        """The drives of joints ``failed`` measured a count their object cannot hold: each faults
+        with its EMCY (in the outbox: sent at once); raises DriveTripError with those EMCYs. A
+        value that is not finite is the plant's failure, raised as such."""
+        values, n = self._values, self.n
+        trips = []
+        for i in failed:
+            drive, r = self.drives[i], self.gear_ratios[i]
+            measured = (
+                ("motor position", 0x6064, 0, "position actual value", r * values[2 * n + i]),
+                ("motor velocity", 0x606C, 0, "velocity actual value", r * values[3 * n + i]),
+                ("link position", 0x60E4, 1, "additional position actual value", values[i]),
+                ("link velocity", 0x60E5, 1, "additional velocity actual value", values[n + i]),
+            )
+            if not all(math.isfinite(value) for *_rest, value in measured):
+                raise PlantStepError(f"plant state not finite at t={self.time:.6f} s: {values}")
+            for quantity, index, sub, name, value in measured:
+                count = _counts(value)
+                if INT32_MIN <= count <= INT32_MAX:
+                    continue
+                velocity = quantity.endswith("velocity")
+                code = EMCY_VELOCITY if velocity else EMCY_POSITION
+                drive.measured_fault(code, f"{quantity} {count} beyond INTEGER32")
+                emcy = [f for f in _frames(self.network.outbox) if f.arbitration_id == EMCY + drive.node_id]
+                trips.append(
+                    DriveTrip(
+                        node=drive.node_id,
+                        joint=i + 1,
+                        cycle=self.cycle,
+                        time_s=self.time,
+                        quantity=quantity,
+                        value=float(count),
+                        bound=float(INT32_MAX if count > 0 else INT32_MIN),
+                        unit="increments/s" if velocity else "increments",
+                        where=f"0x{index:04X}{f'.{sub}' if sub else ''} {name}, INTEGER32, "
+                        f"{INCREMENTS_PER_TURN} increments per turn",
+                        beyond="the feedback frame carries",
+                        fault=f"EMCY 0x{code:04X} ({EMCY_DESCRIPTIONS[code]}), statusword FAULT",
+                        wire=tuple(candump(frame) for frame in emcy[-1:]),
+                    )
+                )
+                break
+            else:
+                raise AssertionError(f"node {drive.node_id}: a TPDO object refused a count that fits")
+        # What the drives send now: their EMCYs (the TPDOs of this cycle are not sent: it ends here).
+        reports = [f for f in _frames(self.network.take()) if f.arbitration_id - EMCY in self._index]
+        self.stats.streams["status"].sent += len(reports)
+        raise self.tripped(trips, reports)
 
     def follow_master_sync(self) -> None:
         """From now on a cycle ends on SYNC alone: a drive acts on the RPDOs it has latched (CiA 301),

@@ -11,6 +11,11 @@ takes the torque commands that come back, and steps the FMU. Its parts each do o
 * :class:`DriveHealth`: when a drive was torque-off after it first came up (the run's verdict);
 * :class:`~bridge.cycle.stats.SideStats`: frame accounting; the plant adaptor steps the FMU.
 
+A drive that measures a value its feedback frame cannot carry trips (safe torque off) and reports
+it in its profile's own frame, instead of sending a wrong value: :class:`DriveTripError`, found on
+the encoder's exception path (nothing is checked per value in the per-cycle path); the run ends
+there with a drive fault (exit 7).
+
 Hosts (bridge.hosts) move the frames over a transport, in lockstep or paced by the wall clock; the
 in-process loop (bridge.cycle.loop) hands them over directly. Because every run goes through these
 same objects, a lockstep run over any transport reproduces the in-process loop bit for bit.
@@ -22,7 +27,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
@@ -43,6 +48,7 @@ from bridge.protocol import (
     FaultCode,
     FrameError,
     LimitResult,
+    RangeViolation,
     Sync,
     TorqueCommand,
     TorqueLimitAck,
@@ -64,6 +70,77 @@ COUNTERS_DIVIDER = 100
 RX_OK_MODULUS = 1 << 24
 RX_INVALID_MODULUS = 1 << 12
 LOST_MODULUS = 1 << 12
+
+
+def _number(value: float, other: float) -> str:
+    """``value`` with as few digits as tell it from ``other`` (at least 4); a count in full."""
+    if float(value).is_integer() and abs(value) < 1e15:
+        return str(int(value))
+    for digits in range(4, 17):
+        text = f"{value:.{digits}g}"
+        if text != f"{other:.{digits}g}":
+            return text
+    return repr(value)
+
+
+@dataclass(frozen=True)
+class DriveTrip:
+    """One drive that tripped on a measured value: it went to safe torque off and said why.
+
+    ``value`` beyond ``bound`` (both in ``unit``), ``beyond`` says what the bound is ("the feedback
+    frame carries", or a drive's own limit), ``where`` the signal or object and its type, ``fault``
+    the profile's own report of it (a DriveStatus FaultCode, an ODrive axis error, a CiA 402 EMCY)
+    and ``wire`` the frames that carry that report (candump ``ID#DATA``).
+    """
+
+    node: int
+    joint: int  # 1-based
+    cycle: int
+    time_s: float
+    quantity: str  # "motor velocity"
+    value: float
+    bound: float
+    unit: str
+    where: str
+    beyond: str
+    fault: str
+    wire: tuple[str, ...]
+
+    def line(self) -> str:
+        return (
+            f"joint {self.joint} {self.quantity} {_number(self.value, self.bound)} {self.unit} beyond "
+            f"the {_number(self.bound, self.value)} {self.unit} {self.beyond} ({self.where}): node "
+            f"{self.node} tripped to safe torque off at t={self.time_s:.6g} s, {self.fault}"
+        )
+
+    def as_dict(self) -> dict[str, Any]:
+        return {**asdict(self), "wire": list(self.wire), "reason": self.line()}
+
+
+class DriveTripError(FrameError):
+    """Drives tripped on measured values their frames cannot carry (or their limits do not allow):
+    the run ends as a drive fault (exit 7), never as a plant error, for the plant did not fail.
+
+    ``trips``: one :class:`DriveTrip` per drive; ``frames``: what the drives send now, their fault
+    reports (the host sends them, then ends). A FrameError still, so that whatever reads a value
+    the wire refused as a divergence (``fjr compare``) reads this one so too.
+    """
+
+    def __init__(self, trips: list[DriveTrip], frames: list[Frame]) -> None:
+        more = ""
+        if len(trips) > 1:
+            more = f" (and {len(trips) - 1} more drive(s): drive.json over_range_faults)"
+        super().__init__(trips[0].line() + more)
+        self.trips = trips
+        self.frames = frames
+
+
+def candump(frame: Frame) -> str:
+    """``ID#DATA`` as candump and cansend write a frame (``##`` and a flags nibble for CAN FD)."""
+    data = bytes(frame.data).hex().upper()
+    if frame.is_fd:
+        return f"{frame.arbitration_id:03X}##1{data}"  # flags: BRS
+    return f"{frame.arbitration_id:03X}#{data}"
 
 
 def to_frames(codec_frames: list[tuple[int, bytes]], fd: bool = False) -> list[Frame]:
@@ -335,6 +412,8 @@ class DriveSide:
         self.budget = CycleBudget()  # where the cycle time goes (measurement only)
         self.configured: set[int] = set()
         self.fault: str | None = None
+        #: The drives that tripped on a measured value (DriveTrip), in the order they did.
+        self.trips: list[DriveTrip] = []
         self.cycle = 0
         self.time = plant.time
         # The plant's outputs as one flat list (q, qd, qm, qmd, n each): cheaper than numpy per cycle.
@@ -392,8 +471,11 @@ class DriveSide:
                     node, values[i], values[n + i], values[2 * n + i], values[3 * n + i], counter
                 )
             except FrameError as exc:
-                # The plant left the encodable range: the drive faults rather than lie about it.
-                self.units[i].trip(self.time, FaultCode.FEEDBACK_RANGE)
+                # A value the frame cannot carry: the drive trips rather than lie about it.
+                trip = self._feedback_range_trip()
+                if trip is not None:
+                    raise trip from None
+                self.units[i].trip(self.time, FaultCode.FEEDBACK_RANGE)  # not finite: the plant's
                 self.fault = f"feedback of node {node} not encodable at t={self.time:.6f} s: {exc}"
                 raise
             frames += to_frames(encoded, fd)
@@ -443,21 +525,68 @@ class DriveSide:
         self.budget.lap(BOOKKEEPING)
 
     def status_frames(self, counter: int) -> list[Frame]:
-        frames = []
-        for unit in self.units:
-            status = DriveStatus(
-                unit.node_id,
-                unit.state,
-                unit.fault_code,
-                unit.saturated,
-                unit.watchdog_tripped,
-                float(unit.applied_nm),
-                float(unit.torque_limit_nm),
-                counter,
-            )
-            frames += to_frames([self.codec.encode_drive_status(status)])
-            self.stats.streams["status"].sent += 1
-        return frames
+        return [self._status_frame(unit, counter) for unit in self.units]
+
+    def _status_frame(self, unit: DriveUnit, counter: int) -> Frame:
+        status = DriveStatus(
+            unit.node_id,
+            unit.state,
+            unit.fault_code,
+            unit.saturated,
+            unit.watchdog_tripped,
+            float(unit.applied_nm),
+            float(unit.torque_limit_nm),
+            counter,
+        )
+        self.stats.streams["status"].sent += 1
+        return to_frames([self.codec.encode_drive_status(status)])[0]
+
+    # ---- a measured value the wire cannot carry ------------------------------------------------
+    def _joint_values(self, index: int) -> tuple[float, float, float, float]:
+        """Joint ``index``'s plant state now: q, qd, qm, qmd (FMU units, motor values unreferred)."""
+        values, n = self._values, self.n
+        return values[index], values[n + index], values[2 * n + index], values[3 * n + index]
+
+    def tripped(self, trips: list[DriveTrip], frames: list[Frame]) -> DriveTripError:
+        """Record ``trips`` (the drives are in their fault already) and the error that ends the run."""
+        self.trips += trips
+        self.fault = trips[0].line()
+        return DriveTripError(trips, frames)
+
+    def _feedback_range_trip(self) -> DriveTripError | None:
+        """Every drive whose feedback its frame cannot carry trips with FaultCode FEEDBACK_RANGE and
+        reports it at once in a DriveStatus (State FAULT), as a drive reports a fault the moment it
+        has one; None: no value is out of range (a non-finite one: the plant failed)."""
+        trips, frames = [], []
+        # The status stream's next alive counter: the one after the last periodic status sent.
+        counter = counter_for_cycle(-(-self.cycle // self.config.status_divider))
+        for i, (node, unit) in enumerate(zip(self.node_ids, self.units, strict=True)):
+            found = self.codec.feedback_range_violations(node, *self._joint_values(i))
+            if not found:
+                continue
+            unit.trip(self.time, FaultCode.FEEDBACK_RANGE)
+            unit.applied_nm, unit.saturated = 0.0, False  # safe torque off from now on
+            frame = self._status_frame(unit, counter)
+            frames.append(frame)
+            fault = "DriveStatus State FAULT, FaultCode FEEDBACK_RANGE"
+            trips.append(self._range_trip(i, found[0], fault, frame))
+        return self.tripped(trips, frames) if trips else None
+
+    def _range_trip(self, index: int, found: RangeViolation, fault: str, *frames: Frame) -> DriveTrip:
+        return DriveTrip(
+            node=self.node_ids[index],
+            joint=index + 1,
+            cycle=self.cycle,
+            time_s=self.time,
+            quantity=found.quantity,
+            value=found.value,
+            bound=found.bound,
+            unit=found.unit,
+            where=f"{found.message}.{found.signal}, {found.minimum:g} … {found.maximum:g} {found.unit}",
+            beyond="the feedback frame carries",
+            fault=fault,
+            wire=tuple(candump(frame) for frame in frames),
+        )
 
     def counter_frames(self, counter: int) -> list[Frame]:
         lost = self.stats.streams["command"].lost
@@ -734,5 +863,8 @@ class DriveSide:
             "last_command_cycle": {
                 str(node): self.commands.last_arrival(i) for i, node in enumerate(self.node_ids)
             },
-            "drive_problems": self.health.problems(),
+            "drive_problems": [trip.line() for trip in self.trips] + self.health.problems(),
+            # The drives that tripped on a measured value beyond what their frame carries (or their
+            # own limit allows), each with its profile's report on the wire (docs/faults.md).
+            "over_range_faults": [trip.as_dict() for trip in self.trips],
         }

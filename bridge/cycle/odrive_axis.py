@@ -20,6 +20,10 @@ import math
 from bridge.protocol.odrive import OdriveCodec, OdriveMessage
 
 Frame = tuple[int, bytes]
+#: ODrive's default ``controller.config.vel_limit_tolerance``. With ``enable_overspeed_error`` (on by
+#: default) an axis in closed loop whose speed passes vel_limit × this disarms with axis error
+#: VELOCITY_LIMIT_VIOLATION (firmware 0.5 called it CONTROLLER_ERROR_OVERSPEED).
+VEL_LIMIT_TOLERANCE = 1.2
 #: Half a microsecond of slack, so that k·dt reaching the timeout exactly counts as expired (as the
 #: fjr drive's watchdog does).
 _TIME_EPS_S = 5e-7
@@ -45,12 +49,16 @@ class OdriveAxis:
         states, errors = codec.state_codes, codec.error_bits
         self.IDLE, self.CLOSED_LOOP = states["IDLE"], states["CLOSED_LOOP_CONTROL"]
         self.WATCHDOG_EXPIRED, self.ESTOP = errors["WATCHDOG_TIMER_EXPIRED"], errors["ESTOP_REQUESTED"]
+        self.VELOCITY_LIMIT_VIOLATION = errors["VELOCITY_LIMIT_VIOLATION"]
+        self.POSITION_LIMIT_VIOLATION = errors["POSITION_LIMIT_VIOLATION"]
         self.TORQUE_CONTROL = codec.control_modes["TORQUE_CONTROL"]
         self.PASSTHROUGH = codec.input_modes["PASSTHROUGH"]
         self.torque_limit_nm = torque_limit_nm
         self.torque_constant = torque_constant_nm_per_a
         self.current_limit_a = current_limit_a
         self.velocity_limit = velocity_limit_turns_s
+        #: Faster than this (turns/s) in closed loop: VELOCITY_LIMIT_VIOLATION (see :meth:`overspeed`).
+        self.overspeed_turns_s = velocity_limit_turns_s * VEL_LIMIT_TOLERANCE
         self.watchdog_timeout_s = watchdog_timeout_s  # 0: off (ODrive's enable_watchdog = False)
         self.heartbeat_period_s = heartbeat_period_s
         self.encoder_period_s = encoder_period_s
@@ -105,6 +113,7 @@ class OdriveAxis:
             self.commands_applied += 1
         elif name == "Set_Limits":
             self.velocity_limit = float(values["Velocity_Limit"])
+            self.overspeed_turns_s = self.velocity_limit * VEL_LIMIT_TOLERANCE
             self.current_limit_a = float(values["Current_Limit"])
         elif name == "Estop":
             self.axis_error |= self.ESTOP
@@ -152,6 +161,20 @@ class OdriveAxis:
             torque = max(-limit, min(limit, self.input_torque))
         self.applied_torque = torque
         return torque
+
+    def overspeed(self, vel_turns_s: float) -> bool:
+        """ODrive's overspeed check (``enable_overspeed_error``): in closed loop, a speed beyond
+        vel_limit × vel_limit_tolerance disarms the axis with VELOCITY_LIMIT_VIOLATION. True: it did."""
+        if self.state != self.CLOSED_LOOP or abs(vel_turns_s) <= self.overspeed_turns_s:
+            return False
+        self.disarm(self.VELOCITY_LIMIT_VIOLATION)
+        return True
+
+    def disarm(self, error: int) -> None:
+        """An error disarms the axis: IDLE, no torque, the error in its Heartbeat until Clear_Errors."""
+        self.axis_error |= error
+        self.state = self.IDLE
+        self.applied_torque = 0.0
 
     def measured(self, pos_turns: float, vel_turns_s: float) -> None:
         """The motor encoder's estimates after the step (turns, turns/s)."""

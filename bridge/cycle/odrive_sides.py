@@ -20,10 +20,18 @@ import math
 from typing import Any
 
 from bridge.cycle.controller_side import ControllerSide
-from bridge.cycle.drive_side import CommandSlots, DisturbanceTorques, DriveConfig, DriveHealth, DriveSide
+from bridge.cycle.drive_side import (
+    CommandSlots,
+    DisturbanceTorques,
+    DriveConfig,
+    DriveHealth,
+    DriveSide,
+    DriveTrip,
+    candump,
+)
 from bridge.cycle.drive_unit import AdaptedUnit
 from bridge.cycle.faults import FeedbackSetView
-from bridge.cycle.odrive_axis import OdriveAxis
+from bridge.cycle.odrive_axis import VEL_LIMIT_TOLERANCE, OdriveAxis
 from bridge.cycle.plant import FmuPlant
 from bridge.cycle.stats import BOOKKEEPING, CODEC
 from bridge.protocol import DriveCodec, DriveState, FaultCode, FrameError, counter_for_cycle
@@ -37,6 +45,8 @@ TWO_PI = 2.0 * math.pi
 HEARTBEAT_CYCLES = 100
 #: The Heartbeat period while the axes wait to be configured (ODrive's default rate).
 STARTUP_HEARTBEAT_S = 0.1
+#: The largest finite float32: the estimates travel as float32, which cantools would send as ±inf.
+_FLOAT32_MAX = 3.4028234663852886e38
 
 
 def _frame(pair: tuple[int, bytes]) -> Frame:
@@ -76,9 +86,12 @@ class OdriveUnit(AdaptedUnit):
 
     @property
     def fault_code(self) -> FaultCode:
-        if self.axis.axis_error & self.axis.WATCHDOG_EXPIRED:
+        axis = self.axis
+        if axis.axis_error & axis.WATCHDOG_EXPIRED:
             return FaultCode.WATCHDOG_EXPIRED
-        return FaultCode.INTERNAL if self.axis.axis_error else FaultCode.NONE
+        if axis.axis_error & (axis.VELOCITY_LIMIT_VIOLATION | axis.POSITION_LIMIT_VIOLATION):
+            return FaultCode.FEEDBACK_RANGE  # a measured value beyond what the axis allows or reports
+        return FaultCode.INTERNAL if axis.axis_error else FaultCode.NONE
 
     @property
     def applied_nm(self) -> float:
@@ -156,30 +169,114 @@ class OdriveDriveSide(DriveSide):
         self._last_startup_heartbeat = -math.inf
 
     def cycle_frames(self, now: float = 0.0) -> list[Frame]:
-        """Encoder estimates of every motor axis and link encoder node; Heartbeats when due."""
+        """Encoder estimates of every motor axis and link encoder node; Heartbeats when due.
+
+        An axis in closed loop faster than its velocity limit allows disarms (ODrive's overspeed
+        error), and a value beyond float32 (which cantools would send as ±inf) trips the joint's
+        axis too: each reports it in a Heartbeat sent at once, and the run ends (DriveTripError).
+        """
         values, n, encode = self._values, self.n, self.odrive.encode
         frames = []
+        trips: list[DriveTrip] = []
         for i, (node, link_node, ratio) in enumerate(
             zip(self.node_ids, self.link_nodes, self.gear_ratios, strict=True)
         ):
-            motor = {
-                "Pos_Estimate": ratio * values[2 * n + i] / TWO_PI,
-                "Vel_Estimate": ratio * values[3 * n + i] / TWO_PI,
-            }
-            link = {"Pos_Estimate": values[i] / TWO_PI, "Vel_Estimate": values[n + i] / TWO_PI}
-            try:
-                frames.append(_frame(encode(node, "Get_Encoder_Estimates", motor)))
-                frames.append(_frame(encode(link_node, "Get_Encoder_Estimates", link)))
-            except FrameError as exc:
-                self.units[i].trip(self.time, FaultCode.FEEDBACK_RANGE)
-                self.fault = f"feedback of node {node} not encodable at t={self.time:.6f} s: {exc}"
-                raise
+            pos, vel = ratio * values[2 * n + i] / TWO_PI, ratio * values[3 * n + i] / TWO_PI
+            link_pos, link_vel = values[i] / TWO_PI, values[n + i] / TWO_PI
+            # One guard for the rare case, its diagnosis apart (_trip_joint): not a check per value.
+            if abs(vel) > self.axes[i].overspeed_turns_s or not (
+                abs(pos) + abs(vel) + abs(link_pos) + abs(link_vel) < _FLOAT32_MAX
+            ):
+                trip = self._trip_joint(i, {"Pos_Estimate": pos, "Vel_Estimate": vel}, link_pos, link_vel)
+                if trip is not None:
+                    trips.append(trip)
+                    continue
+            motor = {"Pos_Estimate": pos, "Vel_Estimate": vel}
+            link = {"Pos_Estimate": link_pos, "Vel_Estimate": link_vel}
+            frames.append(_frame(encode(node, "Get_Encoder_Estimates", motor)))
+            frames.append(_frame(encode(link_node, "Get_Encoder_Estimates", link)))
+        if trips:
+            raise self.tripped(trips, [self._heartbeat_of(trip.joint - 1) for trip in trips])
         self.stats.streams["feedback"].sent += 2 * n
         frames += self.occasional_frames()
         self._sync_sent_at[counter_for_cycle(self.cycle)] = now
         self._released_at[counter_for_cycle(self.cycle)] = now
         self.budget.lap(CODEC)
         return frames
+
+    def _trip_joint(
+        self, index: int, motor: dict[str, float], link_pos: float, link_vel: float
+    ) -> DriveTrip | None:
+        """Joint ``index``'s motor axis faster than it allows (it disarms, VELOCITY_LIMIT_VIOLATION),
+        or one of its estimates beyond float32 (the link encoder's count for its joint's axis, as a
+        load encoder's would: VELOCITY_ or POSITION_LIMIT_VIOLATION); None: neither (a sum's guard)."""
+        axis, node = self.axes[index], self.node_ids[index]
+        vel = motor["Vel_Estimate"]
+        if axis.overspeed(vel):
+            return self._axis_trip(
+                index,
+                "motor velocity",
+                vel,
+                math.copysign(axis.overspeed_turns_s, vel),
+                "turns/s",
+                f"Get_Encoder_Estimates.Vel_Estimate of axis {node}; vel_limit {axis.velocity_limit:g} "
+                f"turns/s × vel_limit_tolerance {VEL_LIMIT_TOLERANCE:g}",
+                "the axis allows",
+                axis.VELOCITY_LIMIT_VIOLATION,
+            )
+        estimates = (
+            ("motor", node, "Pos_Estimate", motor["Pos_Estimate"]),
+            ("motor", node, "Vel_Estimate", vel),
+            ("link", self.link_nodes[index], "Pos_Estimate", link_pos),
+            ("link", self.link_nodes[index], "Vel_Estimate", link_vel),
+        )
+        for side, estimate_node, signal, value in estimates:
+            if math.isfinite(value) and abs(value) > _FLOAT32_MAX:
+                velocity = signal == "Vel_Estimate"
+                return self._axis_trip(
+                    index,
+                    f"{side} {'velocity' if velocity else 'position'}",
+                    value,
+                    math.copysign(_FLOAT32_MAX, value),
+                    "turns/s" if velocity else "turns",
+                    f"Get_Encoder_Estimates.{signal} of node {estimate_node}, float32",
+                    "the feedback frame carries",
+                    axis.VELOCITY_LIMIT_VIOLATION if velocity else axis.POSITION_LIMIT_VIOLATION,
+                )
+        return None
+
+    def _axis_trip(
+        self,
+        index: int,
+        quantity: str,
+        value: float,
+        bound: float,
+        unit: str,
+        where: str,
+        beyond: str,
+        error: int,
+    ) -> DriveTrip:
+        axis = self.axes[index]
+        axis.disarm(error)
+        name = next((k for k, v in self.odrive.error_bits.items() if v == error), hex(error))
+        return DriveTrip(
+            node=axis.node_id,
+            joint=index + 1,
+            cycle=self.cycle,
+            time_s=self.time,
+            quantity=quantity,
+            value=value,
+            bound=bound,
+            unit=unit,
+            where=where,
+            beyond=beyond,
+            fault=f"axis error {name} (0x{error:08X}) in its Heartbeat, axis IDLE",
+            wire=(candump(_frame(axis._heartbeat())),),
+        )
+
+    def _heartbeat_of(self, index: int) -> Frame:
+        self.stats.streams["status"].sent += 1
+        return _frame(self.axes[index]._heartbeat())
 
     def startup_frames(self, now: float) -> list[Frame]:
         """An ODrive sends its Heartbeat from power-on, configured or not (a client such as

@@ -8,15 +8,15 @@ and the report: bridge.hosts.report.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import threading
 import time
-from array import array
 from typing import Any
 
 from bridge.cycle.assembly import make_drive_side, make_plant, plant_setup
-from bridge.cycle.drive_side import DriveSide
+from bridge.cycle.drive_side import DriveSide, DriveTripError
 from bridge.cycle.faults import (
     FaultConfigError,
     FaultInjector,
@@ -43,10 +43,10 @@ from bridge.hosts.report import (
     recorded_ending,
 )
 from bridge.protocol import FrameError
-from bridge.results.metrics import percentiles
+from bridge.results.metrics import FOLD_SAMPLES, SampleHistogram, percentiles
 from bridge.results.spool import Spool
 from bridge.scenario import Scenario, ScenarioError
-from bridge.transport import Frame, Transport
+from bridge.transport import Frame, Transport, TransportError
 
 
 class LoopTiming:
@@ -60,9 +60,9 @@ class LoopTiming:
         self.cycles = 0
         self.lockstep_timeouts = 0
         self.deadline_misses = 0
-        # 8 bytes a cycle each (realtime only): the figures below are percentiles of every cycle.
-        self.release_lateness_us = array("d")
-        self.cycle_work_us = array("d")
+        # Realtime only: percentiles of every cycle, in bounded memory (bridge.results.metrics).
+        self.release_lateness_us = SampleHistogram()
+        self.cycle_work_us = SampleHistogram(first_fold_at=FOLD_SAMPLES // 2)  # (not in one cycle)
         self.extra: dict[str, Any] = {}
 
     def as_dict(self) -> dict[str, Any]:
@@ -151,7 +151,10 @@ def run_drive_host(scenario: Scenario, transport: Transport, options: HostOption
                         _drive_realtime(
                             drive, pacer, abort_cycles, options, loop_timing, timing.n_steps, faults
                         )
-            except (PlantStepError, FrameError) as exc:  # the FMU failed, or left the wire's range
+            except DriveTripError as exc:  # a measured value beyond its frame: the drive tripped
+                _send_fault_reports(transport, exc.frames)
+                raise HostAbortError(EXIT_DRIVE_FAULT, str(exc)) from None
+            except (PlantStepError, FrameError) as exc:  # the FMU failed (a step, a non-finite state)
                 raise HostAbortError(EXIT_PLANT, str(exc)) from None
             finally:
                 if pacer is not None:
@@ -185,6 +188,13 @@ def run_drive_host(scenario: Scenario, transport: Transport, options: HostOption
         result["timing"] = loop_timing.as_dict()
         finish_report(out_dir / "drive.json", result, transport, ending)
     return ending.code
+
+
+def _send_fault_reports(transport: Transport, frames: list[Frame]) -> None:
+    """The tripped drives' reports (their status, EMCY or Heartbeat), sent before the host ends; a
+    transport that fails now does not change the verdict (the drive fault is what ended the run)."""
+    with contextlib.suppress(TransportError):
+        transport.send_many(frames)
 
 
 def _pacer(transport: Transport, timing: Any, loop_timing: LoopTiming, policy: str) -> Pacer:

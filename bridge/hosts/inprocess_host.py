@@ -14,7 +14,7 @@ from typing import Any
 
 from bridge.cycle.assembly import make_controller_side, make_drive_side, make_plant, plant_setup
 from bridge.cycle.controller_side import ControllerSide
-from bridge.cycle.drive_side import DriveSide
+from bridge.cycle.drive_side import DriveSide, DriveTripError
 from bridge.cycle.faults import FaultConfigError, FaultInjector, check_corruption_detectable
 from bridge.cycle.loop import exchange_startup
 from bridge.cycle.plant import PlantError, PlantStepError
@@ -76,7 +76,11 @@ def run_inprocess(scenario: Scenario, options: HostOptions, frames: bool = False
                 _loop(
                     drive, ctrl, options, timing.n_steps, loop_timing, frames, scenario.faults, faults_report
                 )
-            except (PlantStepError, FrameError) as exc:
+            except DriveTripError as exc:  # a measured value beyond its frame: the drive tripped
+                for frame in exc.frames:  # its report reaches the controller, as on a wire
+                    ctrl.on_frame(frame)
+                raise HostAbortError(EXIT_DRIVE_FAULT, str(exc)) from None
+            except (PlantStepError, FrameError) as exc:  # the FMU failed (a step, a non-finite state)
                 raise HostAbortError(EXIT_PLANT, str(exc)) from None
             except (FloatingPointError, ControllerInputError) as exc:
                 # The controller failed: its account is the cause; the drives were stopped by it.

@@ -13,7 +13,7 @@ TorqueCommand(node_id=1, torque_nm=-1.0, enable=True, counter=3)
 
 from __future__ import annotations
 
-from .codec import BACKENDS, DriveCodec, FeedbackLayout, Frame, join_feedback
+from .codec import BACKENDS, DriveCodec, FeedbackLayout, Frame, RangeViolation, join_feedback
 from .dbc import DBC_NAME, dbc_path, load_database
 from .e2e import (
     E2ECheck,
@@ -88,6 +88,7 @@ __all__ = [
     "NonFiniteError",
     "OutOfRangeError",
     "ProtocolDefinitionError",
+    "RangeViolation",
     "Sync",
     "SyncCheck",
     "SyncReceiver",

@@ -34,6 +34,20 @@ STATE_NAMES = {
 EMCY_HEARTBEAT = 0x8130  # life guard or heartbeat error
 EMCY_RPDO_TIMEOUT = 0x8250
 EMCY_SYNC = 0x8100  # communication, generic: CANopenNode's code for a SYNC timeout (CO_SYNC.c)
+#: CiA 402 emergency codes of a drive that measures what its PDO objects cannot carry: a velocity
+#: (motor 0x606C or load 0x60E5) and a position (0x6064, 0x60E4). CiA 402 names them "velocity speed
+#: controller" and "position controller", the classes drives use for overspeed and position faults.
+EMCY_VELOCITY = 0x8400
+EMCY_POSITION = 0x8500
+EMCY_DESCRIPTIONS = {
+    EMCY_HEARTBEAT: "heartbeat error",
+    EMCY_RPDO_TIMEOUT: "RPDO timeout",
+    EMCY_SYNC: "communication",
+    EMCY_VELOCITY: "velocity speed controller",
+    EMCY_POSITION: "position controller",
+}
+#: Error register (0x1001) bits with the EMCY: generic, communication, device profile specific.
+ERROR_REGISTER_GENERIC, ERROR_REGISTER_COMMUNICATION, ERROR_REGISTER_PROFILE = 0x01, 0x10, 0x20
 
 
 def eds_path() -> Path:

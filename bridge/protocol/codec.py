@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
 from typing import Any, Literal
 
 import cantools
@@ -70,6 +71,33 @@ _IDS: dict[int, dict[int, int]] = {
 _CRC_SEEDS: dict[int, int] = {
     arbitration_id: e2e_p01_seed(arbitration_id) for ids in _IDS.values() for arbitration_id in ids.values()
 }
+
+
+#: What each feedback signal measures, in words (a drive's trip names it: docs/protocol.md).
+FEEDBACK_QUANTITIES = {
+    "LinkPosition": "link position",
+    "LinkVelocity": "link velocity",
+    "MotorPositionLink": "motor position",
+    "MotorVelocityLink": "motor velocity",
+}
+
+
+@dataclass(frozen=True)
+class RangeViolation:
+    """A feedback value its frame cannot carry: ``value`` (as the wire carries it: motor values
+    link-referred, r·q_m) beyond ``bound``, the end of the signal's range [minimum, maximum]."""
+
+    message: str  # the frame, as the DBC names it: FeedbackCompact_N2
+    signal: str  # MotorVelocityLink
+    value: float
+    bound: float
+    minimum: float
+    maximum: float
+    unit: str
+
+    @property
+    def quantity(self) -> str:
+        return FEEDBACK_QUANTITIES.get(self.signal, self.signal)
 
 
 def _where(spec: MessageSpec, node_id: int, field: str) -> str:
@@ -464,6 +492,44 @@ class DriveCodec:
         if spec is None:
             return self._split_feedback(Feedback(node, q, qd, qm, qmd, counter))
         return [self._feedback_values_frame(spec, node, q, qd, qm, qmd, counter)]
+
+    def feedback_range_violations(
+        self, node: int, q: float, qd: float, qm: float, qmd: float
+    ) -> list[RangeViolation]:
+        """The values of ``node``'s feedback that its frame (this codec's layout) cannot carry: each
+        finite one outside its signal's range by the encoder's own rule, in the frame's order.
+
+        The diagnosis of a feedback the encoder refused (the exception path, never per cycle): a
+        drive that measures what its frame cannot carry trips instead of sending it. Non-finite
+        values are not range violations (the plant failed); empty: every value fits.
+        """
+        ratio = self.gear_ratio(node)
+        wire = {"LinkPosition": q, "LinkVelocity": qd, "MotorPositionLink": qm * ratio}
+        wire["MotorVelocityLink"] = qmd * ratio
+        single = self._single_feedback_spec
+        specs = (layout.FEEDBACK_LINK, layout.FEEDBACK_MOTOR) if single is None else (single,)
+        found = []
+        for spec in specs:
+            for field in spec.fields:
+                value = wire.get(field.signal)
+                if value is None or not math.isfinite(value):
+                    continue
+                tolerance = field.scale * 1e-6  # cantools' excess allowance, as the encoder's
+                if field.minimum - tolerance <= value <= field.maximum + tolerance:
+                    continue
+                bound = field.minimum if value < field.minimum else field.maximum
+                found.append(
+                    RangeViolation(
+                        spec.dbc_name(node),
+                        field.signal,
+                        value,
+                        bound,
+                        field.minimum,
+                        field.maximum,
+                        _UNITS.get(field.signal, ""),
+                    )
+                )
+        return found
 
     def encode_drive_status(self, msg: DriveStatus) -> Frame:
         """Encode a DriveStatus (DLC 8)."""

@@ -206,6 +206,10 @@ def merge_results(
         ),
         "drive_health": drive.get("drive_health", {}),
         "watchdog_trips": drive.get("watchdog_trips", 0),
+        # Drives that tripped on a measured value beyond what their frame carries (or their limit
+        # allows): how many, and each with its reason and its profile's report on the wire.
+        "over_range_trips": len(drive.get("over_range_faults") or []),
+        "over_range_faults": drive.get("over_range_faults") or [],
         "watchdog_trip_times_s": drive.get("watchdog_trip_times_s", []),
         "watchdog_trip_after_event_ms": trip_after_first_event_ms(
             scenario, drive.get("watchdog_trip_times_s", [])
