@@ -3,7 +3,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: run test lint bench setup
+.PHONY: run test check lint bench setup
 setup: $(STAMP)
 
 # C sources too: the editable install compiles them (setup.py), so a change needs a rebuild
@@ -17,6 +17,13 @@ test: $(STAMP)
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/lint-imports
 	$(PY) -m pytest
+
+# The inner loop: ruff, the layering, and every test that needs no VM, no network namespace (root)
+# and no long run (markers vcan / netns / netem / slow; tests/conftest.py marks the netns users).
+check: $(STAMP)
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/lint-imports
+	$(PY) -m pytest -q -m "not slow and not netns and not vcan and not netem"
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .

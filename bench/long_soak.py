@@ -4,7 +4,7 @@ Starts ``fjr run scenarios/paper.toml --mode realtime`` in its own process group
 ``--minutes``, samples the resident memory (VmRSS) of the orchestrator and of both hosts once a
 second, sends SIGINT to the group after ``--minutes`` (as a terminal's Ctrl-C does) and checks that
 every file is complete. Prints the growth of each process after the first minute (goal: flat
-within 50 MB) beside its RSS at one minute, the baseline measured in the same run.
+within 5 MB, issue 21) beside its RSS at one minute, the baseline measured in the same run.
 
 Run: ``.venv/bin/python bench/long_soak.py [--minutes 10]``.
 """
@@ -23,7 +23,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-GOAL_MB = 50.0
+GOAL_MB = 5.0  # issue 21: a host grows at most 5 MB in 10 min (19 MB before the histograms)
 
 
 def rss_mb(pid: int) -> float | None:

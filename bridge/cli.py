@@ -9,6 +9,7 @@ bug, printed with its traceback, exit code 1.
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 from collections.abc import Sequence
 from typing import Any
@@ -149,10 +150,20 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
     # From here on a Ctrl-C (or SIGTERM) is a stop request the run answers with its files and a
     # summary, never a KeyboardInterrupt that could leave a host running (bridge.run.StopRequests).
-    # Kept until the process exits: a late second signal must not turn the exit code into a death.
     stops = StopRequests()
-    stops.install()
-    return _run(args, stops)
+    previous = stops.install()
+    try:
+        return _run(args, stops)
+    finally:
+        if stops.signals:
+            # Stopped: all that is left is to exit. A further request is ignored from now on; left to
+            # Python, whose shutdown restores the default action, it would kill the process mid-exit
+            # and turn the run's exit code (130 / 143) into a death by signal.
+            for signum in previous:
+                signal.signal(signum, signal.SIG_IGN)
+        else:
+            for signum, handler in previous.items():
+                signal.signal(signum, handler)
 
 
 def _run(args: argparse.Namespace, stops: Any) -> int:

@@ -21,3 +21,16 @@ def netns() -> Iterator[str]:
 
 
 # ==== END transport fixtures ====
+
+
+# ==== BEGIN tiers (make check / make test) ====
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """A test that takes the ``netns`` fixture needs root and a network namespace: mark it so, so
+    that ``make check`` (``-m "not slow and not netns and not vcan and not netem"``) leaves it out
+    by its marker, as it does the tests marked by hand."""
+    for item in items:
+        if "netns" in getattr(item, "fixturenames", ()):
+            item.add_marker(pytest.mark.netns)
+
+
+# ==== END tiers ====

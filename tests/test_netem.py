@@ -56,7 +56,8 @@ def _netem_missing() -> str | None:
         return "iproute2 'tc' not found"
     try:
         with network_namespace(multicast_route=False) as ns:
-            _sh("modprobe", "sch_netem", check=False)
+            if shutil.which("modprobe") is not None:  # (no kmod on a fresh machine: then tc says)
+                _sh("modprobe", "sch_netem", check=False)
             added = _sh(*_in(ns), "tc", "qdisc", "add", "dev", "lo", "root", "netem", check=False)
             if added.returncode != 0:
                 return f"this kernel has no netem qdisc ({added.stderr.strip()})"

@@ -206,13 +206,15 @@ def test_a_second_stop_request_still_ends_with_a_summary_and_no_host(
     assert took < 15, took
     assert summary["verdict"]["exit_code"] == EXIT_INTERRUPTED
     assert summary["interruption"]["signals"][0] == "SIGINT"
-    assert len(summary["interruption"]["signals"]) >= 2
     assert summary["processes"]["interrupted"] == "SIGINT"
     files = summary["files"]
     assert set(files) >= {"drive.json", "controller.json", "timeseries.csv", "tracking.png"}
     for name, info in files.items():
         assert info["written"] or info["why"], name
     if after_s > 1:  # mid-run: the hosts had time to flush their records
+        # (At start-up the run may be over before the second signal comes: then fjr run, already
+        # exiting, ignores it; its exit code stays the interruption's, as asserted above.)
+        assert summary["interruption"]["signals"][1] == second.name
         assert files["drive.json"]["written"] and files["controller.json"]["written"]
         assert files["timeseries.csv"]["written"]
         assert summary["cycles_completed"] > 1000
