@@ -119,6 +119,15 @@ def _register_run(subparsers: argparse._SubParsersAction) -> None:
         choices=("fjr", "odrive", "cia402"),
         help="drive protocol both ends speak (overrides drive.profile; docs/profiles.md)",
     )
+    run.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="set any scenario field by its dotted path, VALUE parsed as TOML (a bare word is a "
+        "string): --set drive.watchdog_ms=50 --set plant.parameters.K=[80,80] (repeatable; applied "
+        "after the file, before the other options)",
+    )
     run.add_argument("--out", help="run folder (default: runs/<scenario name>)")
     run.add_argument("--no-progress", action="store_true", help="no progress bar")
     run.add_argument(

@@ -12,8 +12,11 @@ Errors name the file, the field and what was expected, on one line::
 
 from __future__ import annotations
 
+import difflib
 import tomllib
-from collections.abc import Callable
+import types
+import typing
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -660,3 +663,103 @@ def plant_parameters(scenario: Scenario) -> dict[str, float | int | bool]:
         params.update(load_preset(scenario.plant.preset))
     params.update(scenario.plant.parameters)
     return params
+
+
+# ---- --set KEY=VALUE: one override path for the command line and campaigns ------------------------
+
+
+def parse_assignment(text: str) -> tuple[str, Any]:
+    """``KEY=VALUE`` of ``--set``: a dotted key and a TOML value (a bare word is a string).
+
+    ``drive.watchdog_ms=50`` → ("drive.watchdog_ms", 50); ``plant.parameters.K=[80,80]`` → a list;
+    ``controller.approximator=fuzzy`` → "fuzzy". The key is checked against the scenario's model
+    (:func:`check_key`); the value is validated with the whole scenario, as a file's would be.
+    """
+    key, sep, raw = text.partition("=")
+    key, raw = ".".join(_key_parts(key.strip())), raw.strip()
+    if not sep or not key:
+        raise ScenarioError(f"--set: expected KEY=VALUE (e.g. drive.watchdog_ms=50), found {text!r}")
+    check_key(key)
+    try:
+        value = tomllib.loads(f"value = {raw}")["value"]
+    except tomllib.TOMLDecodeError:
+        # Not a TOML value: a bare word is a string (controller.approximator=fuzzy); anything else
+        # that does not parse (an unclosed list) is an error, not silently a string.
+        if raw and all(ch.isalnum() or ch in "-_./:+@" for ch in raw):
+            value = raw
+        else:
+            raise ScenarioError(f"--set {key}: {raw!r} is not a TOML value (quote a string)") from None
+    return key, value
+
+
+def _key_parts(key: str) -> list[str]:
+    """A dotted key's parts, read as TOML reads one (``plant.parameters."K[1]"``); a key TOML cannot
+    read (``plant.parameters.K[1]``: brackets are not bare-key characters) is split on its dots."""
+    try:
+        node: Any = tomllib.loads(f"{key} = 0")
+    except tomllib.TOMLDecodeError:
+        return key.split(".") if key else []
+    parts = []
+    while isinstance(node, dict) and len(node) == 1:
+        (part, node), = node.items()
+        parts.append(part)
+    return parts
+
+
+def _model_of(annotation: Any) -> Any:
+    """The model, dict or leaf type behind a field's annotation (Optional / Annotated unwrapped)."""
+    origin = typing.get_origin(annotation)
+    if origin is typing.Annotated:
+        return _model_of(typing.get_args(annotation)[0])
+    if origin in (typing.Union, types.UnionType):
+        members = [a for a in typing.get_args(annotation) if a is not type(None)]
+        models = [m for m in map(_model_of, members) if m is dict or _is_model(m)]
+        return models[0] if models else annotation
+    if origin is dict or annotation is dict:
+        return dict
+    return annotation
+
+
+def _is_model(kind: Any) -> bool:
+    return isinstance(kind, type) and issubclass(kind, BaseModel)
+
+
+def check_key(key: str) -> None:
+    """A dotted scenario key names a field (or an entry of a free table such as plant.parameters);
+    otherwise one line naming the nearest valid keys."""
+    model: Any = Scenario
+    walked: list[str] = []
+    for part in key.split("."):
+        if model is dict:  # a free table (plant.parameters, transport.options, expect): any name
+            model = None
+        elif _is_model(model):
+            fields = {name: f for name, f in model.model_fields.items() if not f.exclude}
+            if part not in fields:
+                prefix = ".".join(walked)
+                names = [f"{prefix}.{name}" if prefix else name for name in fields]
+                near = difflib.get_close_matches(".".join([*walked, part]), names, n=3, cutoff=0.5)
+                hint = f"; nearest: {', '.join(near)}" if near else f"; valid here: {', '.join(names)}"
+                raise ScenarioError(f"--set: unknown key {key!r}{hint}")
+            model = _model_of(fields[part].annotation)
+        else:
+            raise ScenarioError(
+                f"--set: unknown key {key!r}: {'.'.join(walked)} is a value, not a table"
+            )
+        walked.append(part)
+
+
+def with_assignments(scenario: Scenario, assignments: Sequence[str]) -> Scenario:
+    """``scenario`` with each ``--set KEY=VALUE`` applied in order, validated by the same model as a
+    file (a bad value is the scenario's own one-line error)."""
+    if not assignments:
+        return scenario
+    overrides: dict[str, Any] = {}
+    for text in assignments:
+        key, value = parse_assignment(text)
+        if key.startswith("plant.parameters.") and isinstance(value, list):
+            # An FMU's array is its elements by name: K=[80,80] sets "K[1]" and "K[2]" (FMI's
+            # structured naming), as a scenario file writes them.
+            overrides.update({f"{key}[{i}]": element for i, element in enumerate(value, start=1)})
+        else:
+            overrides[key] = value
+    return scenario.with_overrides(**overrides)

@@ -29,7 +29,7 @@ from bridge.hosts.report import EXIT_CONFIG
 from bridge.hosts.wiring import ROLE_DRIVE, open_for_role, zenoh_endpoints
 from bridge.results.folder import RunFolderError, check_run_folder, estimated_run_bytes
 from bridge.results.jsonio import read_json
-from bridge.scenario import Scenario, ScenarioError, load_scenario
+from bridge.scenario import Scenario, ScenarioError, load_scenario, with_assignments
 from bridge.transport import Transport, TransportError
 
 
@@ -51,6 +51,8 @@ def load_any(path: str | Path) -> Scenario:
 
 
 def apply_cli_overrides(scenario: Scenario, args: argparse.Namespace) -> Scenario:
+    """``--set KEY=VALUE`` (in order), then the named options (``--transport``, ``--mode`` …)."""
+    scenario = with_assignments(scenario, getattr(args, "set", None) or ())
     overrides: dict[str, Any] = {}
     if getattr(args, "transport", None):
         overrides["transport.kind"] = args.transport
@@ -91,6 +93,10 @@ def add_host_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--connect", action="append", metavar="ENDPOINT",
         help="Zenoh endpoint the controller connects to (default: the drive's listen endpoint)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE",
+        help="set any scenario field by its dotted path, VALUE parsed as TOML (repeatable)",
     )  # fmt: skip
     parser.add_argument("--no-bus-log", action="store_true", help="do not write bus.log/bus.blf")
     parser.add_argument("--progress", action="store_true", help="print progress as JSON lines on stdout")
