@@ -25,6 +25,7 @@ from bridge.scenario import Scenario
 from bridge.transport import Frame, open_transport
 
 
+@pytest.mark.slow
 def test_virtual_lockstep_equals_in_process_loop_bit_for_bit(tmp_path: Path) -> None:
     scenario = paper(1.5, **{"transport.kind": "virtual"})
     outcome = run_scenario(scenario, tmp_path, show_progress=False)
@@ -53,6 +54,7 @@ def test_virtual_lockstep_equals_in_process_loop_bit_for_bit(tmp_path: Path) -> 
     assert summary["tracking"]["steps"] == 1500
 
 
+@pytest.mark.slow
 def test_lockstep_runs_are_deterministic(tmp_path: Path) -> None:
     scenario = paper(0.5, **{"transport.kind": "virtual"})
     first = run_scenario(scenario, tmp_path / "a", show_progress=False)
@@ -155,6 +157,7 @@ def test_malformed_commands_are_counted_and_never_applied() -> None:
         plant.close()
 
 
+@pytest.mark.slow
 def test_malformed_frames_injected_on_the_bus_during_a_run(tmp_path: Path) -> None:
     """A third bus participant injects corrupt commands; the run counts them and is unchanged."""
     channel = f"inject-{time.monotonic_ns()}"

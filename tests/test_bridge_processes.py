@@ -34,6 +34,7 @@ def fjr(*args: str, timeout: float = 240, cwd: Path | None = None) -> subprocess
     )
 
 
+@pytest.mark.slow
 def test_zenoh_two_processes_lockstep_equals_in_process(tmp_path: Path) -> None:
     result = fjr("run", str(SCENARIO_DIR / "paper.toml"), "--duration", "1.0", "--out", str(tmp_path))
     assert result.returncode == 0, result.stderr
@@ -54,6 +55,7 @@ def test_zenoh_two_processes_lockstep_equals_in_process(tmp_path: Path) -> None:
     assert_equals_in_process(tmp_path, paper(1.0))
 
 
+@pytest.mark.slow
 def test_bus_log_holds_every_frame_the_drive_saw(tmp_path: Path) -> None:
     import can
 
@@ -75,6 +77,7 @@ def test_bus_log_holds_every_frame_the_drive_saw(tmp_path: Path) -> None:
         ), log
 
 
+@pytest.mark.slow
 def test_realtime_run_reports_latency_and_deadlines(tmp_path: Path) -> None:
     result = fjr("run", str(SCENARIO_DIR / "paper.toml"), "--duration", "2.0", "--mode", "realtime",
                  "--out", str(tmp_path))  # fmt: skip
@@ -126,6 +129,7 @@ def _wait_for_progress(process: subprocess.Popen[str], cycles: int, timeout: flo
 
 
 @pytest.mark.parametrize("profile", ["fjr", "odrive", "cia402"])
+@pytest.mark.slow
 def test_killed_controller_trips_watchdog_and_ends_the_run_cleanly(tmp_path: Path, profile: str) -> None:
     # Safe torque off in each profile's own terms: a fjr drive's watchdog, an ODrive axis's watchdog
     # (IDLE with WATCHDOG_TIMER_EXPIRED), a CiA 402 drive's RPDO timeout (FAULT with EMCY 0x8250).
@@ -179,6 +183,7 @@ def test_killed_controller_trips_watchdog_and_ends_the_run_cleanly(tmp_path: Pat
         assert report["emcy"] == {"1": [0x8250], "2": [0x8250]}  # CiA 301: RPDO timeout
 
 
+@pytest.mark.slow
 def test_fjr_run_ends_non_zero_when_a_child_dies(tmp_path: Path) -> None:
     run_dir = tmp_path / "crash-run"
     process, pids = start_long_run(run_dir)
@@ -221,11 +226,16 @@ def test_udp_multicast_two_processes_in_a_network_namespace(netns: str, tmp_path
 def test_socketcan_vcan0_lockstep_equals_in_process(tmp_path: Path, profile: str, duration: float) -> None:
     # Each drive protocol over the kernel's SocketCAN (the VM's vcan0); shorter for the profiles
     # that go through cantools / canopen in Python (the VM emulates its CPU).
+    # The VM emulates its CPU (TCG): a cycle of the Python-heavy profiles can take longer than the
+    # default 200 ms lockstep wait, and a command that misses it is held (a different run, not a
+    # wrong one). Equality is what is tested here, so the wait is long and a timeout is named.
     result = fjr(
         "run", str(SCENARIO_DIR / "paper-vcan.toml"), "--duration", str(duration), "--profile", profile,
-        "--out", str(tmp_path),
+        "--set", "timing.lockstep_timeout_ms=5000", "--out", str(tmp_path),
     )  # fmt: skip
     assert result.returncode == 0, result.stderr
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["timing"]["lockstep_timeouts"] == 0, summary["timing"]
     assert_equals_in_process(tmp_path, paper(duration, **{"drive.profile": profile}))
 
 
@@ -249,6 +259,7 @@ def test_wrong_fmu_exits_2_naming_the_file(tmp_path: Path) -> None:
     assert "plant.fmu" in result.stderr and "not a readable FMU" in result.stderr
 
 
+@pytest.mark.slow
 def test_diverging_plant_stops_cleanly_with_files_flushed(tmp_path: Path) -> None:
     # The FMU's default planar arm (stiff joints, D⁻¹rK ≫ 1) with the printed design diverges
     # (paper-math §3.3): the drive must stop with a reason, not crash, and keep what it recorded.
@@ -272,6 +283,7 @@ def test_diverging_plant_stops_cleanly_with_files_flushed(tmp_path: Path) -> Non
     assert summary["cycles_completed"] == len(plant["k"])
 
 
+@pytest.mark.slow
 def test_ctrl_c_stops_both_processes_and_flushes_everything(tmp_path: Path) -> None:
     run_dir = tmp_path / "interrupted"
     # A terminal's Ctrl-C sends SIGINT to the whole foreground process group: do the same.

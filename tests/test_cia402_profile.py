@@ -250,6 +250,7 @@ class EmulatedCia402:
         self.free.close()
 
 
+@pytest.mark.slow
 def test_canopen_basenode402_brings_the_emulated_drives_to_cst_and_torques_the_plant() -> None:
     channel = f"cia402-{uuid.uuid4().hex[:8]}"
     with EmulatedCia402(channel) as emulated:
@@ -579,6 +580,7 @@ def _basenode402_master(group: str) -> None:
     time.sleep(30)  # SYNC goes on until the test ends this process
 
 
+@pytest.mark.slow
 def test_canopen_basenode402_drives_fjr_drive_in_realtime_following_its_sync(tmp_path: Path) -> None:
     import json
 

@@ -39,6 +39,7 @@ def _late(result: LoopResult) -> np.ndarray:
     return result.drive_record.column("t") >= SETTLE_S
 
 
+@pytest.mark.slow
 def test_tracking_error_after_5s(exact_run: tuple[str, LoopResult]) -> None:
     name, result = exact_run
     # Recompute e = q − q_d from the plant's own q and the analytic reference, independent of the
@@ -83,6 +84,7 @@ def test_adaptive_weights_bounded(exact_run: tuple[str, LoopResult]) -> None:
     assert norms1[-1].min() > 0.1 and norms2.max() > 1.0
 
 
+@pytest.mark.slow
 def test_bss_and_fuzzy_differ_but_little() -> None:
     """Identical gains, only Φ swapped: both track; the difference is small (paper-math §6.4)."""
     errors = {}
@@ -94,6 +96,7 @@ def test_bss_and_fuzzy_differ_but_little() -> None:
     assert 1e-6 < difference < MAX_ERROR_RAD
 
 
+@pytest.mark.slow
 def test_quantize_changes_tracking_only_slightly() -> None:
     scenario = _scenario("bss")
     exact = run_closed_loop(scenario, quantize=False)
@@ -107,6 +110,7 @@ def test_quantize_changes_tracking_only_slightly() -> None:
     assert max(late_wire) <= MAX_ERROR_RAD
 
 
+@pytest.mark.slow
 def test_two_runs_bit_identical() -> None:
     scenario = _scenario("bss").with_overrides(**{"timing.duration_s": 3.0})
     first = run_closed_loop(scenario, quantize=True, record_theta=True)

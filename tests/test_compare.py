@@ -32,6 +32,7 @@ def _column_block(header: list[str], data: np.ndarray, prefix: str) -> np.ndarra
     return data[:, [i for i, name in enumerate(header) if name.startswith(prefix + "[")]]
 
 
+@pytest.mark.slow
 def test_metrics_json_shape(paper_compare: tuple[Path, dict]) -> None:
     out, _ = paper_compare
     document = json.loads((out / "metrics.json").read_text())
@@ -89,6 +90,7 @@ def test_metrics_agree_with_the_written_timeseries(paper_compare: tuple[Path, di
     assert entry["step_us_median"] > 0
 
 
+@pytest.mark.slow
 def test_markdown_table_and_figures(paper_compare: tuple[Path, dict]) -> None:
     out, document = paper_compare
     table = (out / "metrics.md").read_text()
@@ -104,6 +106,7 @@ def test_markdown_table_and_figures(paper_compare: tuple[Path, dict]) -> None:
         assert len(np.unique(image.reshape(-1, image.shape[2]), axis=0)) > 50, png
 
 
+@pytest.mark.slow
 def test_diverging_run_is_reported_not_raised(tmp_path: Path) -> None:
     """The stiff planar arm with the nominal scaling diverges within ≈1 s (docs/reproduction.md)."""
     document = compare(
@@ -159,6 +162,7 @@ def test_bad_scenario_path_raises_typed_error(tmp_path: Path) -> None:
         compare(tmp_path / "missing.toml", tmp_path / "out")
 
 
+@pytest.mark.slow
 def test_cli_writes_metrics(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     code = cli.main(
         ["compare", str(SCENARIO_DIR / "paper.toml"), "--duration", "0.5", "--out", str(tmp_path)]

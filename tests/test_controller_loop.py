@@ -79,6 +79,7 @@ def run_loop(params: ControllerParams, t_end: float, dt: float = 1e-3, substeps:
 
 
 @pytest.mark.parametrize("approximator", ["bss", "fuzzy"])
+@pytest.mark.slow
 def test_tracking_on_normalised_plant_meets_acceptance(approximator):
     """paper-math.md §6.4: max|e| <= 0.05 rad after 5 s, |u| < 50 after the transient, bounded Theta."""
     e, u, theta = run_loop(ControllerParams(approximator=approximator), t_end=15.0)
@@ -228,6 +229,7 @@ def _chain_loop_error(dt: float, t_end: float) -> float:
     return worst
 
 
+@pytest.mark.slow
 def test_without_adaptation_the_loop_is_the_linear_backstepping_loop():
     """The sampled loop converges to the continuous linear v-dynamics at first order in dt."""
     coarse = _chain_loop_error(2e-5, 0.1)

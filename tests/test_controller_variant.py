@@ -257,6 +257,7 @@ def test_motor_damping_defaults_to_zero():
     np.testing.assert_allclose(controller.link_spring_reaction, LINK_SPRING, rtol=1e-12)
 
 
+@pytest.mark.slow
 def test_stiff_planar_arm_meets_the_acceptance_with_the_real_fmu():
     """scenarios/planar-arm-scaled.toml (K = 200 / 150 N·m/rad, r = 1, coupled) with the plant FMU, 8 s.
 

@@ -157,6 +157,7 @@ def test_a_cia402_velocity_beyond_integer32_faults_the_drive_with_emcy_8400(tmp_
     assert controller["emergencies"] == {"2": [0x8400]}  # the master received it
 
 
+@pytest.mark.slow
 def test_two_processes_end_with_the_drive_fault_and_its_status_on_the_bus(tmp_path: Path) -> None:
     path = _scenario_file(tmp_path, DEFAULTS_ONLY + "[timing]\nduration_s = 0.1\n[outputs]\nplots = false\n")
     result = run_fjr("run", str(path), "--out", str(tmp_path / "run"), "--no-progress")  # Zenoh, lockstep
@@ -173,6 +174,7 @@ def test_two_processes_end_with_the_drive_fault_and_its_status_on_the_bus(tmp_pa
     assert decoded["State"] == 2 and decoded["FaultCode"] == 4
 
 
+@pytest.mark.slow
 def test_in_realtime_the_drive_trips_the_same_way(tmp_path: Path) -> None:
     # Paced by the wall clock the cycle of the trip may differ (a command that came late is held: the
     # motor is a few cycles further on, -10.25 or -10.34 rad/s), but it is the same drive fault,

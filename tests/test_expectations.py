@@ -89,6 +89,7 @@ def _paper_inprocess(**overrides: object):
     )
 
 
+@pytest.mark.slow
 def test_fjr_run_passes_fails_and_writes_junit(tmp_path: Path) -> None:
     scenario = tmp_path / "s.toml"
     scenario.write_text(

@@ -63,6 +63,7 @@ def test_bernoulli_loss_rate_within_four_sigma(percent: float) -> None:
     assert inj.injected["command"]["loss"] == n - kept
 
 
+@pytest.mark.slow
 def test_gilbert_elliott_loss_rate_and_bursts_match_the_chain() -> None:
     p, r, one_minus_h, one_minus_k = 0.02, 0.25, 1.0, 0.0
     n = 200_000
@@ -144,6 +145,7 @@ def test_seeded_loss_is_detected_exactly(tmp_path: Path, stream: str, percent: f
         assert 0 <= frames_["in_flight"] <= 4
 
 
+@pytest.mark.slow
 def test_a_faulty_run_is_reproducible_and_the_seed_matters(tmp_path: Path) -> None:
     rule = {"stream": "feedback", "gemodel": [1, 20, 50, 0]}
     _run(tmp_path, "a", 1.0, rule)
@@ -192,6 +194,7 @@ def test_a_burst_longer_than_the_watchdog_trips_it_at_the_exact_cycle(tmp_path: 
 
 
 # ---- the command line -----------------------------------------------------------------------------
+@pytest.mark.slow
 def test_fault_options_on_the_command_line(tmp_path: Path) -> None:
     out = tmp_path / "run"
     result = run_fjr("run", "paper", "--transport", "inprocess", "--duration", "0.5", "--no-progress",
@@ -205,6 +208,7 @@ def test_fault_options_on_the_command_line(tmp_path: Path) -> None:
     assert bad.returncode == 2 and "--fault: expected numbers as in command:loss=1" in bad.stderr
 
 
+@pytest.mark.slow
 def test_realtime_faults_are_counted_exactly_as_in_lockstep(tmp_path: Path) -> None:
     rules = [{"stream": "command", "loss": 5.0, "duplicate": 2.0, "corrupt": 1.0}]
     common = {"transport.kind": "zenoh", "timing.mode": "realtime", "outputs.plots": False}
@@ -222,6 +226,7 @@ def test_realtime_faults_are_counted_exactly_as_in_lockstep(tmp_path: Path) -> N
     assert command["lost"] >= injected["loss"] - 2  # at most the last cycle's still on their way
 
 
+@pytest.mark.slow
 def test_a_realtime_delay_is_wall_time(tmp_path: Path) -> None:
     common = {"transport.kind": "zenoh", "timing.mode": "realtime", "outputs.plots": False}
     rules = [{"stream": "command", "delay_ms": 0.6}]
@@ -234,6 +239,7 @@ def test_a_realtime_delay_is_wall_time(tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize("kind", ["virtual", "zenoh"])
+@pytest.mark.slow
 def test_faults_over_a_transport_equal_the_in_process_loop_bit_for_bit(tmp_path: Path, kind: str) -> None:
     rules = [
         {"stream": "command", "loss": 2, "duplicate": 1},
@@ -286,6 +292,7 @@ def test_a_link_down_shorter_than_the_watchdog_loses_its_cycles_and_nothing_else
     assert summary["_drive"]["missing_command_cycles"]["1"] == [[1000, 1010]]
 
 
+@pytest.mark.slow
 def test_a_link_down_longer_than_the_watchdog_trips_it_exactly_and_over_zenoh_alike(tmp_path: Path) -> None:
     summary = _link_down(tmp_path, "long", 30.0)
     assert summary["_exit"] == 7  # torque off from the trip on (a latched fault)
@@ -299,6 +306,7 @@ def test_a_link_down_longer_than_the_watchdog_trips_it_exactly_and_over_zenoh_al
     assert zenoh["faults"] == summary["faults"]
 
 
+@pytest.mark.slow
 def test_a_controller_stall_longer_than_the_watchdog_gives_safe_torque_off_then_recovery(
     tmp_path: Path,
 ) -> None:
@@ -411,6 +419,7 @@ def test_a_delay_rule_does_not_change_another_rules_losses() -> None:
 
 
 @pytest.mark.parametrize("kind", ["inprocess", "zenoh"])
+@pytest.mark.slow
 def test_delayed_commands_arrive_late_overtaken_ones_count_as_reordered_none_is_applied(
     tmp_path: Path, kind: str
 ) -> None:
@@ -454,6 +463,7 @@ def test_delayed_and_jittered_feedback_and_sync_are_told_from_losses(tmp_path: P
         assert frames_["sent"] == frames_["received"] + frames_["lost"] + frames_["in_flight"], stream
 
 
+@pytest.mark.slow
 def test_delay_and_reorder_from_the_command_line(tmp_path: Path) -> None:
     run = run_fjr(
         "run", "paper", "--transport", "inprocess", "--duration", "0.3", "--no-progress",
@@ -470,6 +480,7 @@ def test_delay_and_reorder_from_the_command_line(tmp_path: Path) -> None:
 
 # ---- drive reboot ------------------------------------------------------------------------------
 @pytest.mark.parametrize("kind", ["inprocess", "zenoh"])
+@pytest.mark.slow
 def test_a_drive_reboot_mid_run_loses_its_state_and_re_handshakes(tmp_path: Path, kind: str) -> None:
     event = {"kind": "drive_reboot", "node": 1, "at_s": 1.0, "duration_ms": 10.0}
     common = {"outputs.plots": False, "faults": {"seed": 1, "event": [event]}}
@@ -502,6 +513,7 @@ def test_a_drive_reboot_mid_run_loses_its_state_and_re_handshakes(tmp_path: Path
     assert drive["commands_rejected"] == 9
 
 
+@pytest.mark.slow
 def test_the_reboot_in_process_and_over_zenoh_are_the_same_run(tmp_path: Path) -> None:
     event = {"kind": "drive_reboot", "at_s": 0.5, "duration_ms": 5.0}  # every drive
     common = {"outputs.plots": False, "outputs.bus_log": False, "faults": {"seed": 2, "event": [event]}}
@@ -525,6 +537,7 @@ def test_only_a_reboot_names_a_drive_and_it_must_be_one_of_the_scenarios() -> No
 
 
 @pytest.mark.parametrize("kind", ["inprocess", "zenoh"])
+@pytest.mark.slow
 def test_a_lost_reconfiguration_is_sent_again_at_the_next_status(tmp_path: Path, kind: str) -> None:
     # The first configuration after the reboot is lost: the drive stays NOT_CONFIGURED, says so in
     # its next status (20 cycles on), and the second one brings it back.

@@ -141,6 +141,7 @@ def run_fmu(parameters: dict, segments, dt: float) -> tuple[np.ndarray, np.ndarr
 
 
 @pytest.mark.parametrize("coupling", [1, 0])
+@pytest.mark.slow
 def test_fmu_matches_scipy_reference(coupling: int) -> None:
     stop_time, dt = 10.0, 1e-3
     rng = np.random.default_rng(20240 + coupling)

@@ -144,6 +144,7 @@ def test_fmu_reports_the_declared_start_values(fmu_path: Path) -> None:
         plant.fmu.freeInstance()
 
 
+@pytest.mark.slow
 def test_build_is_cached_and_rebuilt_when_sources_change(tmp_path: Path,
                                                          monkeypatch: pytest.MonkeyPatch) -> None:
     sources = tmp_path / "src"
@@ -199,6 +200,7 @@ def test_cli_info_lists_every_variable(fmu_path: Path) -> None:
         assert re.search(rf"^{re.escape(name)}\s", done.stdout, re.M), name
 
 
+@pytest.mark.slow
 def test_cli_simulate_writes_csv_and_png(tmp_path: Path) -> None:
     import numpy as np
 

@@ -16,6 +16,7 @@ LOSSLESS = {"B[1]": 0.0, "B[2]": 0.0, "fv[1]": 0.0, "fv[2]": 0.0, "fc[1]": 0.0, 
 
 
 @pytest.mark.parametrize("coupling", [1, 0])
+@pytest.mark.slow
 def test_energy_is_conserved_without_losses(coupling: int) -> None:
     # springs relaxed at t = 0 (qm0 = q0) and no input: the arm falls and swings for 10 s
     q0 = DEFAULTS["q0"]

@@ -316,6 +316,7 @@ GATEWAY_FAULTS = {
 
 
 @pytest.mark.parametrize("case", ["clean", "faults", "odrive", "cia402"])
+@pytest.mark.slow
 def test_controller_over_zenoh_gateway_virtual_bus_drive_threads_equals_in_process(
     tmp_path: Path, case: str
 ) -> None:
@@ -483,6 +484,7 @@ def test_cli_rejects_bad_input_with_one_line(tmp_path: Path, capsys: pytest.Capt
     assert report["exit_code"] == 2 and "no_such_can" in report["reason"]
 
 
+@pytest.mark.slow
 def test_cli_without_traffic_ends_after_idle_timeout_with_exit_3(tmp_path: Path) -> None:
     started = time.monotonic()
     channel = f"gw-idle-{uuid.uuid4().hex[:6]}"

@@ -19,6 +19,7 @@ from bridge.run import run_scenario
 from controller import Controller
 
 
+@pytest.mark.slow
 def test_inprocess_equals_the_two_process_zenoh_lockstep_run_bit_for_bit(tmp_path: Path) -> None:
     two = run_scenario(paper(1.0), tmp_path / "zenoh", show_progress=False)
     one = run_scenario(paper(1.0, **{"transport.kind": "inprocess"}), tmp_path / "one", show_progress=False)
@@ -43,6 +44,7 @@ def test_realtime_inprocess_is_refused_at_load_with_exit_2(tmp_path: Path) -> No
     assert "timing.mode = 'lockstep' with transport 'inprocess'" in result.stderr.strip().splitlines()[-1]
 
 
+@pytest.mark.slow
 def test_a_controller_failure_is_exit_5_with_the_files_written(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -64,6 +66,7 @@ def test_a_controller_failure_is_exit_5_with_the_files_written(
 @pytest.mark.parametrize(
     ("signum", "code"), [(signal.SIGINT, EXIT_INTERRUPTED), (signal.SIGTERM, EXIT_TERMINATED)]
 )
+@pytest.mark.slow
 def test_a_signal_ends_the_run_with_its_code_and_every_file_written(
     signum: int, code: int, tmp_path: Path
 ) -> None:

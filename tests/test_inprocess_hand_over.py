@@ -57,6 +57,7 @@ def _assert_same_runs(scenario: Scenario, tmp_path: Path) -> dict[str, Any]:
 
 
 @pytest.mark.parametrize("layout", ["compact", "split", "fd"])
+@pytest.mark.slow
 def test_values_equal_frames_for_every_feedback_layout(layout: str, tmp_path: Path) -> None:
     handed = _assert_same_runs(paper(0.6, **{"drive.feedback_layout": layout}), tmp_path)
     assert handed["exit"] == {"drive_emulator": 0, "controller": 0}

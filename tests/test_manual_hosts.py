@@ -52,6 +52,7 @@ def _run_pair(drive_cmd: list[str], controller_cmd: list[str], controller_env: d
     return (drive.returncode, *drive_out), (controller.returncode, *controller_out)
 
 
+@pytest.mark.slow
 def test_drive_and_controller_started_by_hand_meet_on_the_default(tmp_path: Path) -> None:
     port = int(DEFAULT_ZENOH_ENDPOINT.rsplit(":", 1)[1])
     if not _port_free(port):
@@ -68,6 +69,7 @@ def test_drive_and_controller_started_by_hand_meet_on_the_default(tmp_path: Path
     assert_equals_in_process(tmp_path / "drive", paper(float(DURATION_S)))
 
 
+@pytest.mark.slow
 def test_controller_needs_neither_the_fmu_nor_a_compiler(tmp_path: Path) -> None:
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     controller_scenario = tmp_path / "controller.toml"

@@ -181,6 +181,7 @@ def check_client_result(
     assert watchdog_trips == [1, 1]
 
 
+@pytest.mark.slow
 def test_odrive_can_client_over_udp_multicast_between_two_processes_in_a_netns() -> None:
     # Each side in a process of its own inside a namespace made here (python-can's udp_multicast
     # loops frames back: the axes ignore their own, ODriveCAN filters by command).
@@ -249,6 +250,7 @@ def drive_fjr_drive_with_odrive_can(group: str) -> dict:
     return asyncio.run(asyncio.wait_for(client(), 60))
 
 
+@pytest.mark.slow
 def test_odrive_can_client_drives_fjr_drive_over_udp_multicast_in_a_netns(tmp_path: Path) -> None:
     # The product this time: `fjr drive --profile odrive` in realtime, the plant FMU behind its axes,
     # and ODriveCAN in another process, both inside a namespace made here.

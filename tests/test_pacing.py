@@ -20,6 +20,7 @@ from bridge.transport import Frame, open_transport
 
 
 @pytest.mark.parametrize("wait", ["block", "spin", "hybrid", "callback"])
+@pytest.mark.slow
 def test_each_wait_policy_gives_the_in_process_result_over_zenoh_processes(wait: str, tmp_path: Path) -> None:
     scenario = paper(0.5, **{"timing.wait": wait, "timing.spin_margin_us": 200.0})
     outcome = run_scenario(scenario, tmp_path, show_progress=False)
@@ -29,6 +30,7 @@ def test_each_wait_policy_gives_the_in_process_result_over_zenoh_processes(wait:
     assert outcome.summary["controller_timing"]["wait"] == wait
 
 
+@pytest.mark.slow
 def test_hybrid_over_a_virtual_bus_in_threads_equals_the_in_process_loop(tmp_path: Path) -> None:
     overrides = {"transport.kind": "virtual", "timing.wait": "hybrid", "timing.spin_margin_us": 100.0}
     scenario = paper(0.3, **overrides)
@@ -56,6 +58,7 @@ def test_the_callback_policy_on_a_can_bus_is_refused_in_one_line(tmp_path: Path)
     assert "timing.wait = 'callback' needs a transport with a receiving thread" in outcome.message
 
 
+@pytest.mark.slow
 def test_the_realtime_drive_blocks_and_its_controller_answers_in_zenohs_thread(tmp_path: Path) -> None:
     scenario = paper(0.3, **{"timing.mode": "realtime"})
     outcome = run_scenario(scenario, tmp_path, show_progress=False)
@@ -128,6 +131,7 @@ def _timer_slack_ns() -> int:
 
 
 @pytest.mark.parametrize("kind", ["zenoh", "inprocess"])
+@pytest.mark.slow
 def test_the_cycle_budget_is_in_summary_json_and_its_parts_add_up(kind: str, tmp_path: Path) -> None:
     outcome = run_scenario(paper(0.5, **{"transport.kind": kind}), tmp_path, show_progress=False)
     assert outcome.exit_code == 0, outcome.message

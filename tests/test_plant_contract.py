@@ -190,6 +190,7 @@ def _one_link_rhs(tau: float, r: float):
     return rhs
 
 
+@pytest.mark.slow
 def test_one_joint_run_equals_a_one_link_reference_integration(fmus: dict[str, Path], tmp_path: Path) -> None:
     code, message = run_child(scenario_for(fmus["one"], 1), tmp_path)
     assert code == 0, message
@@ -216,6 +217,7 @@ def test_one_joint_run_equals_a_one_link_reference_integration(fmus: dict[str, P
     assert summary["plant_check"]["ok"] and summary["plant_check"]["n_joint"] == 1
 
 
+@pytest.mark.slow
 def test_three_joints_end_to_end_over_zenoh_equal_the_in_process_loop(
     fmus: dict[str, Path], tmp_path: Path
 ) -> None:
@@ -235,6 +237,7 @@ def test_three_joints_end_to_end_over_zenoh_equal_the_in_process_loop(
     assert (tmp_path / "inprocess" / "tracking.png").is_file()
 
 
+@pytest.mark.slow
 def test_two_joint_foreign_chain_tracks_as_the_builtin_plant_does(
     fmus: dict[str, Path], tmp_path: Path
 ) -> None:
@@ -253,6 +256,7 @@ def test_two_joint_foreign_chain_tracks_as_the_builtin_plant_does(
 
 
 # ---- names, units ---------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_renamed_variables_run_once_mapped_and_equal_the_contract_names(
     fmus: dict[str, Path], tmp_path: Path
 ) -> None:
@@ -269,6 +273,7 @@ def test_renamed_variables_run_once_mapped_and_equal_the_contract_names(
         np.testing.assert_array_equal(a.column(name), b.column(name))
 
 
+@pytest.mark.slow
 def test_degrees_are_converted_and_track_as_the_radian_fmu(fmus: dict[str, Path], tmp_path: Path) -> None:
     rad, deg = scenario_for(fmus["two"], 2), scenario_for(fmus["deg"], 2)
     check = check_plant(deg)
@@ -329,6 +334,7 @@ def _built_units(fmu: Path) -> tuple[dict[str, bool], dict[str, str]]:
     return defined, declared
 
 
+@pytest.mark.slow
 def test_si_units_defined_without_a_base_unit_run_as_si(
     bare_units: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -347,6 +353,7 @@ def test_si_units_defined_without_a_base_unit_run_as_si(
     assert summary["plant_check"]["ok"] and not summary["plant_check"]["conversions"]
 
 
+@pytest.mark.slow
 def test_degrees_defined_without_a_base_unit_are_converted_by_name(
     bare_units: dict[str, Path], tmp_path: Path
 ) -> None:
@@ -373,6 +380,7 @@ def test_degrees_defined_without_a_base_unit_are_converted_by_name(
         np.testing.assert_allclose(b.column(name), a.column(name), atol=1e-9, rtol=0)
 
 
+@pytest.mark.slow
 def test_an_unknown_unit_without_a_base_unit_is_one_line_naming_variable_and_unit(
     bare_units: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -472,6 +480,7 @@ def test_one_node_id_is_enough_to_make_a_one_joint_scenario(fmus: dict[str, Path
 
 
 # ---- the FMU's own log ----------------------------------------------------------------------------
+@pytest.mark.slow
 def test_an_fmu_raising_in_do_step_shows_its_message_exit_4_files_flushed(
     fmus: dict[str, Path], tmp_path: Path
 ) -> None:

@@ -57,6 +57,7 @@ def _run(
 
 
 @pytest.mark.parametrize("profile", PROFILES)
+@pytest.mark.slow
 def test_lost_and_duplicated_commands_are_detected_exactly(tmp_path: Path, profile: str) -> None:
     summary = _run(
         tmp_path, "run", profile, 2.0, {"seed": 3, "rule": [{"stream": "command", "loss": 3, "duplicate": 2}]}
@@ -72,6 +73,7 @@ def test_lost_and_duplicated_commands_are_detected_exactly(tmp_path: Path, profi
 
 
 @pytest.mark.parametrize("profile", PROFILES)
+@pytest.mark.slow
 def test_a_burst_longer_than_the_watchdog_trips_it_at_the_exact_cycle_in_the_profiles_terms(
     tmp_path: Path, profile: str
 ) -> None:
@@ -96,6 +98,7 @@ def _stalled(tmp_path: Path, profile: str, duration_ms: float, **overrides: obje
 
 
 @pytest.mark.parametrize("profile", PROFILES)
+@pytest.mark.slow
 def test_a_controller_stall_shorter_than_the_watchdog_costs_its_cycles_and_nothing_else(
     tmp_path: Path, profile: str
 ) -> None:
@@ -122,6 +125,7 @@ def test_a_controller_stall_longer_than_the_watchdog_gives_safe_torque_off_in_th
 
 
 @pytest.mark.parametrize("profile", PROFILES)
+@pytest.mark.slow
 def test_profile_faults_over_zenoh_equal_the_in_process_loop_bit_for_bit(
     tmp_path: Path, profile: str
 ) -> None:
@@ -183,6 +187,7 @@ def test_faults_a_profile_could_not_detect_are_refused_in_one_line(
     assert says in str(error.value) and f"drive.profile {profile!r}" in str(error.value)
 
 
+@pytest.mark.slow
 def test_profile_faults_on_the_command_line(tmp_path: Path) -> None:
     out = tmp_path / "run"
     result = run_fjr("run", "paper", "--transport", "inprocess", "--profile", "cia402", "--duration", "0.5",
@@ -198,6 +203,7 @@ def test_profile_faults_on_the_command_line(tmp_path: Path) -> None:
     assert len(refused.stderr.strip().splitlines()) == 1 and "cannot be injected" in refused.stderr
 
 
+@pytest.mark.slow
 def test_a_stall_longer_than_the_heartbeat_consumer_time_faults_cia402_drives_with_emcy_0x8130(
     tmp_path: Path,
 ) -> None:

@@ -24,6 +24,7 @@ ODRIVE = {"drive.profile": "odrive"}
     ("profile", "transport", "feedback_frames"),
     [("odrive", "zenoh", 4), ("odrive", "virtual", 4), ("cia402", "zenoh", 6), ("cia402", "virtual", 6)],
 )
+@pytest.mark.slow
 def test_lockstep_over_a_transport_equals_the_in_process_run_bit_for_bit(
     tmp_path: Path, profile: str, transport: str, feedback_frames: int
 ) -> None:
@@ -45,6 +46,7 @@ def test_lockstep_over_a_transport_equals_the_in_process_run_bit_for_bit(
     assert two.summary["tracking"] == one.summary["tracking"]
 
 
+@pytest.mark.slow
 def test_odrive_run_is_closer_to_the_exact_loop_than_the_fixed_point_wire(tmp_path: Path) -> None:
     # Independent of the profile's code: the loop with no wire at all (quantize=False). CANSimple
     # carries float32 turns and N·m, far finer than the fjr protocol's fixed point (compact layout):
@@ -74,6 +76,7 @@ def test_cia402_bus_load_is_its_pdos_and_sync(tmp_path: Path) -> None:
     assert outcome.summary["bus_load_percent"] == pytest.approx(100.0 * bits / 1e6 * 1000, rel=1e-12)
 
 
+@pytest.mark.slow
 def test_odrive_bus_load_is_the_frames_of_a_cycle(tmp_path: Path) -> None:
     outcome = run_scenario(
         paper(0.2, **ODRIVE, **{"transport.kind": "inprocess"}), tmp_path, show_progress=False
@@ -86,6 +89,7 @@ def test_odrive_bus_load_is_the_frames_of_a_cycle(tmp_path: Path) -> None:
     assert outcome.summary["bus_load"]["profile"] == "odrive"
 
 
+@pytest.mark.slow
 def test_cia402_walks_the_state_machine_then_torques_and_tracks_like_fjr(tmp_path: Path) -> None:
     outcome = run_scenario(
         paper(1.0, **{"drive.profile": "cia402", "transport.kind": "inprocess"}),

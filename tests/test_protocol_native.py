@@ -50,6 +50,7 @@ def messages(draw: st.DrawFn) -> tuple[layout.MessageSpec, int, int, int | None,
 
 @settings(max_examples=3000, deadline=None)
 @given(messages())
+@pytest.mark.slow
 def test_pack_and_unpack_are_byte_identical(message: tuple) -> None:
     spec, node, arbitration_id, counter, values = message
     data = COMPILED.pack(spec, node, arbitration_id, counter, values)
@@ -146,6 +147,7 @@ _FEEDBACK_VALUE = st.one_of(
     st.lists(_FEEDBACK_VALUE, min_size=8, max_size=8),
     st.sampled_from([1.0, 100.0, 37.5]),
 )
+@pytest.mark.slow
 def test_handed_over_feedback_equals_encode_then_decode(layout: str, values: list, ratio: float) -> None:
     from bridge.protocol import WireValues
 

@@ -11,6 +11,7 @@ pytest_plugins = ["pytester"]
 EXAMPLE = Path(__file__).resolve().parents[1] / "docs" / "examples" / "test_my_robot.py"
 
 
+@pytest.mark.slow
 def test_the_documented_example_runs_as_a_users_test(pytester: pytest.Pytester) -> None:
     pytester.makepyfile(test_my_robot=EXAMPLE.read_text())
     result = pytester.runpytest_subprocess("-p", "no:cacheprovider", "-rs")
@@ -21,6 +22,7 @@ def test_the_documented_example_runs_as_a_users_test(pytester: pytest.Pytester) 
         result.stdout.fnmatch_lines(["*fjr_vcan: vcan0 not present*"])
 
 
+@pytest.mark.slow
 def test_a_failing_expectation_fails_the_users_test(pytester: pytest.Pytester) -> None:
     pytester.makepyfile(
         test_strict="""

@@ -56,6 +56,7 @@ def test_a_streamed_recorder_reaches_the_disk_within_the_flush_period(
     assert len(read_csv(path)[1]) == 256
 
 
+@pytest.mark.slow
 def test_bus_log_is_in_time_order(tmp_path: Path) -> None:
     outcome = run.run_scenario(paper(1.0, **{"transport.kind": "virtual"}), tmp_path, show_progress=False)
     assert outcome.exit_code == 0, outcome.message
@@ -66,6 +67,7 @@ def test_bus_log_is_in_time_order(tmp_path: Path) -> None:
     assert len(blf) == len(stamps)
 
 
+@pytest.mark.slow
 def test_kill_9_mid_run_leaves_every_file_readable(tmp_path: Path) -> None:
     run_dir = tmp_path / "run"
     process, pids = start_long_run(run_dir, new_session=True)
@@ -101,6 +103,7 @@ def test_rows_appended_after_a_read_go_on_after_the_last_row() -> None:
         record.append([1.0, 2.0, 3.0])
 
 
+@pytest.mark.slow
 def test_the_candump_log_is_whole_lines_wherever_a_kill_9_cuts_a_write(tmp_path: Path) -> None:
     # Linux stops a write killed by SIGKILL between pages (seen in CI: a torn last line that
     # python-can's LogReader refuses). The spool never writes across a page boundary and keeps

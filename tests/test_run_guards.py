@@ -61,6 +61,7 @@ def _lossy_controller_bus(monkeypatch: pytest.MonkeyPatch, first: int, last: int
     monkeypatch.setattr(run, "open_for_role", open_lossy)
 
 
+@pytest.mark.slow
 def test_a_run_whose_drives_faulted_is_not_completed(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     # Cycles 100..129 get no command: 30 ms > watchdog 20 ms (FAULT, latched: the controller never
     # acknowledges it), < abort 100 ms (the run goes on to its end with the arm unpowered).
@@ -94,6 +95,7 @@ def test_a_run_whose_drives_faulted_is_not_completed(tmp_path: Path, monkeypatch
     assert "drive fault" in outcome.message and "torque-off" in outcome.message
 
 
+@pytest.mark.slow
 def test_a_clean_run_has_no_drive_problems(tmp_path: Path) -> None:
     outcome = run.run_scenario(paper(0.3, **{"transport.kind": "virtual"}), tmp_path, show_progress=False)
     assert outcome.exit_code == 0, outcome.message
@@ -145,6 +147,7 @@ def test_realtime_applies_only_fresh_commands(realtime_pair: tuple, age: int, ap
     assert stats.late - late_before == (1 if applied and age else 0)
 
 
+@pytest.mark.slow
 def test_sigterm_to_fjr_run_flushes_and_exits_143(tmp_path: Path) -> None:
     run_dir = tmp_path / "run"
     process, _pids = start_long_run(run_dir)
@@ -245,6 +248,7 @@ def _fjr_run(out: Path, *extra: str) -> subprocess.CompletedProcess[str]:
     return run_fjr("run", "paper", "--out", str(out), "--no-progress", *extra, timeout=120)
 
 
+@pytest.mark.slow
 def test_a_read_only_run_folder_fails_before_the_run(small_mount) -> None:
     read_only = small_mount("ro,size=1m")
     started = time.monotonic()
@@ -255,6 +259,7 @@ def test_a_read_only_run_folder_fails_before_the_run(small_mount) -> None:
     assert time.monotonic() - started < 30
 
 
+@pytest.mark.slow
 def test_a_full_disk_fails_before_the_run(small_mount) -> None:
     tiny = small_mount("size=4m")
     result = _fjr_run(tiny / "run")  # 20 s of the paper scenario writes ~31 MB
@@ -270,6 +275,7 @@ def test_a_full_disk_fails_before_the_run(small_mount) -> None:
     assert os.path.getsize(tiny / "run" / "summary.json") > 0
 
 
+@pytest.mark.slow
 def test_a_disk_that_fills_up_during_the_run_is_exit_8_not_success(small_mount) -> None:
     tiny = small_mount("size=8m")
     process = subprocess.Popen(

@@ -40,6 +40,7 @@ def _failing_drive_bus(monkeypatch: pytest.MonkeyPatch, after_frames: int) -> No
     monkeypatch.setattr(run, "open_for_role", open_and_arm)
 
 
+@pytest.mark.slow
 def test_a_transport_failure_mid_run_is_not_success(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     _failing_drive_bus(monkeypatch, after_frames=600)
     scenario = paper(2.0, **{"transport.kind": "virtual"})
@@ -120,6 +121,7 @@ def test_a_validation_error_is_one_line_and_exit_2(tmp_path: Path) -> None:
     assert len(lines) == 1 and "drive.torque_limit_nm" in lines[0], result.stderr
 
 
+@pytest.mark.slow
 def test_a_drive_load_error_prints_one_true_line(tmp_path: Path) -> None:
     scenario = tmp_path / "unknown-parameter.toml"
     scenario.write_text((SCENARIO_DIR / "paper.toml").read_text() + "\n[plant.parameters]\nstiffness = 3.0\n")

@@ -203,6 +203,7 @@ BUDGET_KEYS = [
 ]  # fmt: skip
 
 
+@pytest.mark.slow
 def test_a_runs_summary_json_has_the_same_keys(tmp_path: Path) -> None:
     # Over Zenoh: both hosts' series; realtime: the drive's release lateness and work too.
     run = ("run", "paper", "--mode", "realtime", "--duration", "0.5", "--out", str(tmp_path), "--no-progress")

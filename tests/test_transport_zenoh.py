@@ -310,6 +310,7 @@ def test_liveliness_in_process_close_is_seen(pair: tuple[Transport, Transport]) 
 
 # ---- across processes --------------------------------------------------------------------
 @pytest.mark.parametrize("window", [1, 32], ids=["pingpong", "window32"])
+@pytest.mark.slow
 def test_two_processes_connecting_side_starts_first(window: int) -> None:
     port = free_tcp_port()
     count = 150

@@ -132,6 +132,7 @@ def test_killed_controller_is_noticed_by_a_drive_session(
         assert noticed_s < NOTICE_KILLED_S, f"noticed after {noticed_s:.3f} s"
 
 
+@pytest.mark.slow
 def test_drive_host_that_gives_up_withdraws_its_token(
     tmp_path: Path, children: list[subprocess.Popen[str]]
 ) -> None:
@@ -148,6 +149,7 @@ def test_drive_host_that_gives_up_withdraws_its_token(
 # ---- hosts using liveliness: a vanished peer ends the wait at once ----------------------
 
 
+@pytest.mark.slow
 def test_controller_host_ends_early_when_the_drive_process_vanishes(
     tmp_path: Path, children: list[subprocess.Popen[str]]
 ) -> None:
@@ -171,6 +173,7 @@ def test_controller_host_ends_early_when_the_drive_process_vanishes(
     assert ended_s < 2.0, f"controller ended {ended_s:.2f} s after the drive was killed"
 
 
+@pytest.mark.slow
 def test_drive_host_ends_early_when_the_controller_process_vanishes(
     tmp_path: Path, children: list[subprocess.Popen[str]]
 ) -> None:
@@ -195,6 +198,7 @@ def test_drive_host_ends_early_when_the_controller_process_vanishes(
     assert ended_s < 3.0, f"drive host ended {ended_s:.2f} s after the controller was killed"
 
 
+@pytest.mark.slow
 def test_controller_behind_a_gateway_ends_early_when_the_drives_go_silent(
     tmp_path: Path, children: list[subprocess.Popen[str]]
 ) -> None:

@@ -194,6 +194,85 @@ class DisturbanceTorques:
         return (d_link * self.scale).tolist(), (d_motor * self.scale).tolist()
 
 
+class ArrivalRecord:
+    """How many commands answering each cycle arrived, for one joint (applied, late or stale;
+    saturating at 255): the run's accounting reconciles it with what the controller sent.
+
+    A byte a cycle for the recent cycles only: once ``chunk`` cycles are older than the newest one
+    by another ``chunk`` (long settled: a command is never more than 14 cycles late, the 4-bit alive
+    counter could not place it), they are folded into the [first, last] ranges of cycles for which
+    none arrived and the latest cycle one did. So a run of days keeps about two chunks and its gaps,
+    not a byte a cycle (~170 MB a day at 1 kHz with two joints).
+    """
+
+    chunk = 1 << 16
+
+    def __init__(self) -> None:
+        self.counts = bytearray(1024)  # cycles offset .. offset + len - 1
+        self.offset = 0
+        self._missing: list[list[int]] = []  # of the folded cycles (< offset)
+        self._last_folded = -1
+
+    def mark(self, cycle: int) -> None:
+        pos = cycle - self.offset
+        if pos < 0:
+            return  # older than the record (impossible: see above); it would change nothing now
+        while pos >= 2 * self.chunk:  # the oldest chunk is long settled: fold it
+            self._fold_chunk()
+            pos = cycle - self.offset
+        counts = self.counts
+        if pos >= len(counts):
+            counts.extend(bytes(max(len(counts), pos + 1 - len(counts))))
+        if counts[pos] < 255:
+            counts[pos] += 1
+
+    def _fold_chunk(self) -> None:
+        chunk, counts = self.chunk, self.counts
+        if len(counts) < chunk:
+            counts.extend(bytes(chunk - len(counts)))  # cycles never reached by a command
+        flags = np.frombuffer(bytes(counts[:chunk]), dtype=np.uint8)
+        arrived = np.flatnonzero(flags)
+        if arrived.size:
+            self._last_folded = self.offset + int(arrived[-1])
+        self._missing = _join_ranges(self._missing, _zero_ranges(flags, self.offset))
+        del counts[:chunk]
+        self.offset += chunk
+
+    def last_arrival(self) -> int:
+        """The latest cycle a command arrived for (-1: none ever did)."""
+        nonzero = np.flatnonzero(np.frombuffer(self.counts, dtype=np.uint8))
+        return self.offset + int(nonzero[-1]) if len(nonzero) else self._last_folded
+
+    def missing_ranges(self, cycles: int) -> list[list[int]]:
+        """Cycles 0..cycles-1 for which no command arrived, as [first, last] ranges."""
+        folded = [list(r) for r in self._missing if r[0] < cycles]
+        if folded and folded[-1][1] >= cycles:
+            folded[-1][1] = cycles - 1
+        recent = max(0, cycles - self.offset)
+        flags = np.zeros(recent, dtype=np.uint8)
+        known = min(recent, len(self.counts))
+        flags[:known] = np.frombuffer(self.counts, dtype=np.uint8, count=known)
+        return _join_ranges(folded, _zero_ranges(flags, self.offset))
+
+
+def _zero_ranges(flags: np.ndarray, first: int) -> list[list[int]]:
+    """[first, last] ranges (cycle numbers from ``first``) where ``flags`` is 0."""
+    missing = np.flatnonzero(flags == 0)
+    if len(missing) == 0:
+        return []
+    breaks = np.flatnonzero(np.diff(missing) > 1)
+    starts = np.concatenate(([missing[0]], missing[breaks + 1])) + first
+    ends = np.concatenate((missing[breaks], [missing[-1]])) + first
+    return [[int(a), int(b)] for a, b in zip(starts, ends, strict=True)]
+
+
+def _join_ranges(earlier: list[list[int]], later: list[list[int]]) -> list[list[int]]:
+    """Two sorted range lists, the second after the first; a range that crosses the seam is one."""
+    if earlier and later and later[0][0] == earlier[-1][1] + 1:
+        return [*earlier[:-1], [earlier[-1][0], later[0][1]], *later[1:]]
+    return [*earlier, *later]
+
+
 class CommandSlots:
     """The commands of the current cycle: which joint has one, what it asked for, when one last came.
 
@@ -207,38 +286,22 @@ class CommandSlots:
         self.have = [False] * n
         self.torque_nm = [math.nan] * n
         self.last_valid_cycle = -1
-        # Per joint, one byte per cycle: how many commands answering that cycle arrived (applied,
-        # late or stale; saturating at 255). The run's accounting reconciles it with what the
-        # controller sent. The cycle comes from the 4-bit alive counter, so a command more than 14
-        # cycles late is put on the wrong cycle.
-        self.arrived = [bytearray(1024) for _ in range(n)]
+        # Per joint: how many commands answering each cycle arrived, in bounded memory. The cycle
+        # comes from the 4-bit alive counter, so a command more than 14 cycles late is put on the
+        # wrong cycle.
+        self.arrived = [ArrivalRecord() for _ in range(n)]
 
     def mark_arrival(self, index: int, cycle: int) -> None:
-        arrived = self.arrived[index]
-        if cycle >= len(arrived):
-            arrived.extend(bytes(max(len(arrived), cycle + 1 - len(arrived))))
-        if cycle >= 0 and arrived[cycle] < 255:
-            arrived[cycle] += 1
+        if cycle >= 0:
+            self.arrived[index].mark(cycle)
 
     def last_arrival(self, index: int) -> int:
         """The latest cycle a command of joint ``index`` arrived for (-1: none ever did)."""
-        arrived = self.arrived[index]
-        nonzero = np.flatnonzero(np.frombuffer(arrived, dtype=np.uint8))
-        return int(nonzero[-1]) if len(nonzero) else -1
+        return self.arrived[index].last_arrival()
 
     def missing_ranges(self, index: int, cycles: int) -> list[list[int]]:
-        """Cycles 0..cycles-1 for which no command arrived, as [first, last] ranges."""
-        arrived = self.arrived[index]
-        flags = np.zeros(cycles, dtype=np.uint8)
-        known = min(cycles, len(arrived))
-        flags[:known] = np.frombuffer(arrived, dtype=np.uint8, count=known)
-        missing = np.flatnonzero(flags == 0)
-        if len(missing) == 0:
-            return []
-        breaks = np.flatnonzero(np.diff(missing) > 1)
-        starts = np.concatenate(([missing[0]], missing[breaks + 1]))
-        ends = np.concatenate((missing[breaks], [missing[-1]]))
-        return [[int(a), int(b)] for a, b in zip(starts, ends, strict=True)]
+        """Cycles 0..cycles-1 for which no command of joint ``index`` arrived, as [first, last] ranges."""
+        return self.arrived[index].missing_ranges(cycles)
 
     def accept(self, index: int, torque_nm: float, enable: bool, cycle: int, time_s: float) -> None:
         self.units[index].accept_command(time_s, torque_nm, enable)
@@ -250,11 +313,12 @@ class CommandSlots:
         """:meth:`mark_arrival` and :meth:`accept` (enable = 1) of every joint's command for ``cycle``
         at once: the in-process hand-over's per-cycle path, one loop instead of two calls a joint."""
         have, torque = self.have, self.torque_nm
-        for i, (unit, arrived) in enumerate(zip(self.units, self.arrived, strict=True)):
-            if cycle >= len(arrived) or arrived[cycle] == 255:
-                self.mark_arrival(i, cycle)  # grows the record (or stays saturated)
+        for i, (unit, record) in enumerate(zip(self.units, self.arrived, strict=True)):
+            counts, pos = record.counts, cycle - record.offset
+            if 0 <= pos < len(counts) and counts[pos] != 255:
+                counts[pos] += 1
             else:
-                arrived[cycle] += 1
+                record.mark(cycle)  # grows or folds the record (or stays saturated)
             value = torques_nm[i]
             unit.accept_command(time_s, value, True)
             have[i] = True
