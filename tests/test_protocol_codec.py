@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+import os
+import time
 from pathlib import Path
 
 import pytest
@@ -480,3 +482,17 @@ def test_dbc_ids_follow_the_scheme() -> None:
             assert message.frame_id == 0x080
         else:
             assert message.name.endswith(f"_N{node}") and node in NODE_IDS
+
+
+def test_the_dbc_is_parsed_once_per_file_version(tmp_path: Path) -> None:
+    from bridge.protocol import dbc
+
+    assert dbc.load_database() is dbc.load_database()  # shared: ~0.14 s a parse, twice a run
+    copy = tmp_path / "copy.dbc"
+    copy.write_text(dbc.dbc_path().read_text())
+    first = dbc.load_database(copy)
+    assert dbc.load_database(copy) is first
+    copy.write_text(dbc.dbc_path().read_text().replace("BO_ ", "BO_  ", 1))  # a new version of the file
+    os.utime(copy, ns=(time.time_ns() + 10**9, time.time_ns() + 10**9))
+    again = dbc.load_database(copy)
+    assert again is not first and [m.name for m in again.messages] == [m.name for m in first.messages]
