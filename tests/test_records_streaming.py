@@ -10,11 +10,14 @@ from __future__ import annotations
 import itertools
 import os
 import signal
+import subprocess
+import sys
 import time
 from pathlib import Path
 
 import can
 import numpy as np
+import psutil
 import pytest
 from bridge_util import paper, start_long_run
 
@@ -196,3 +199,45 @@ def test_the_spooled_bus_log_equals_python_cans_writers_given_the_channel_on_eve
     assert [(m.timestamp, m.arbitration_id, m.channel, m.is_fd, m.is_rx, bytes(m.data)) for m in read[0]] == [
         (m.timestamp, m.arbitration_id, m.channel, m.is_fd, m.is_rx, bytes(m.data)) for m in read[1]
     ]
+
+
+_SPOOLED_RUN = """
+import sys
+from pathlib import Path
+from bridge.run import run_scenario
+from bridge.scenario import load_scenario, with_assignments
+scenario = with_assignments(load_scenario("paper"), ['transport.kind="inprocess"', "outputs.plots=false",
+                                                     f"timing.duration_s={sys.argv[2]}"])
+sys.exit(run_scenario(scenario, Path(sys.argv[1]), show_progress=False).exit_code)
+"""
+
+
+@pytest.mark.slow
+def test_a_forked_spool_writes_what_a_fresh_one_does_and_survives_a_kill_9(tmp_path: Path) -> None:
+    # One BLAS thread: the in-process host is then single-threaded and forks its spool
+    # (bridge/results/spool.py); FJR_SPOOL_FORK=0 makes it start a fresh interpreter as before.
+    fork = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "FJR_SPOOL_FORK": "1"}
+    fresh = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "FJR_SPOOL_FORK": "0"}
+    for name, env in (("fork", fork), ("fresh", fresh)):
+        subprocess.run([sys.executable, "-c", _SPOOLED_RUN, str(tmp_path / name), "1.0"], env=env, check=True)
+    for file in ("plant.csv", "controller.csv", "timeseries.csv"):
+        assert (tmp_path / "fork" / file).read_bytes() == (tmp_path / "fresh" / file).read_bytes(), file
+    assert len(read_csv(tmp_path / "fork" / "timeseries.csv")[1]) == 1000
+    # kill -9 of the host: the forked spool (the host's cmdline, not `-m bridge.results.spool`) sees
+    # its pipe close and writes everything it has.
+    run_dir = tmp_path / "killed"
+    host = subprocess.Popen([sys.executable, "-c", _SPOOLED_RUN, str(run_dir), "600"], env=fork)
+    spools: list[psutil.Process] = []
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and not (run_dir / "plant.csv").is_file():
+        time.sleep(0.05)
+    spools = psutil.Process(host.pid).children()
+    assert spools and all("bridge.results.spool" not in " ".join(p.cmdline()) for p in spools)
+    time.sleep(1.5)
+    host.send_signal(signal.SIGKILL)
+    host.wait(timeout=30)
+    psutil.wait_procs(spools, timeout=30)
+    _header, plant = read_csv(run_dir / "plant.csv")
+    assert len(plant) > 1000
+    np.testing.assert_array_equal(plant[:, 0], np.arange(len(plant)))
+    assert len(read_csv(run_dir / "controller.csv")[1]) > 1000

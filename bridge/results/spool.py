@@ -50,6 +50,88 @@ BUS_HAND_OVER_S = 0.1
 F_SETPIPE_SZ = 1031  # Linux fcntl: set a pipe's capacity
 
 
+#: The spool does no linear algebra: OpenBLAS's thread pool would only cost its start-up (~0.08 s CPU).
+_SINGLE_THREAD_BLAS = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+
+def _may_fork() -> bool:
+    """Whether the spool can be a fork of this process: only when the kernel says it has one thread
+    (a fork with other threads could copy a lock one of them holds). ``FJR_SPOOL_FORK=0`` never.
+
+    A fork starts in a few ms; a fresh interpreter importing numpy and python-can costs ~0.2 s of
+    CPU per host, which was a fifth of a 5 s in-process run and kept a campaign's two workers off
+    two cores' worth of points (docs/campaigns.md)."""
+    if os.environ.get("FJR_SPOOL_FORK", "1") == "0":
+        return False
+    try:
+        with open("/proc/self/status", encoding="ascii") as status:
+            for line in status:
+                if line.startswith("Threads:"):
+                    return int(line.split()[1]) == 1
+    except (OSError, ValueError):
+        pass
+    return False
+
+
+class _ForkedSpool:
+    """The spool as a fork of its host: the shape of the ``subprocess.Popen`` it replaces."""
+
+    def __init__(self, idle: bool) -> None:
+        import traceback
+
+        read_fd, write_fd = os.pipe()
+        error_read, error_write = os.pipe()
+        self.args = ["fork", "bridge.results.spool", *(["--idle"] if idle else [])]
+        pid = os.fork()
+        if pid == 0:  # the spool: the host's pipe on stdin, errors on the error pipe, nothing else open
+            code = 1
+            try:
+                os.dup2(read_fd, 0)
+                devnull = os.open(os.devnull, os.O_WRONLY)
+                os.dup2(devnull, 1)
+                os.dup2(error_write, 2)
+                os.closerange(3, os.sysconf("SC_OPEN_MAX"))  # the write end too: EOF when the host dies
+                code = main(idle)
+            except BaseException:
+                with contextlib.suppress(Exception):
+                    os.write(2, traceback.format_exc().encode())
+            finally:
+                os._exit(code)
+        os.close(read_fd)
+        os.close(error_write)
+        self.pid = pid
+        self.stdin: BinaryIO = os.fdopen(write_fd, "wb")
+        self.stderr: BinaryIO = os.fdopen(error_read, "rb")
+        self.returncode: int | None = None
+
+    def poll(self) -> int | None:
+        if self.returncode is None:
+            done, status = os.waitpid(self.pid, os.WNOHANG)
+            if done:
+                self.returncode = os.waitstatus_to_exitcode(status)
+        return self.returncode
+
+    def wait(self, timeout: float | None = None) -> int:
+        if self.returncode is None:
+            if timeout is not None:
+                import select
+
+                pidfd = os.pidfd_open(self.pid)
+                try:
+                    if not select.select([pidfd], [], [], timeout)[0]:
+                        raise subprocess.TimeoutExpired(self.args, timeout)
+                finally:
+                    os.close(pidfd)
+            _, status = os.waitpid(self.pid, 0)
+            self.returncode = os.waitstatus_to_exitcode(status)
+        return self.returncode
+
+    def kill(self) -> None:
+        if self.returncode is None:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(self.pid, 9)
+
+
 class SpoolError(OSError):
     """The spool process failed (it could not write a file, or it died)."""
 
@@ -59,14 +141,18 @@ class Spool:
 
     def __init__(self, idle: bool = False) -> None:
         """``idle``: run the writer under SCHED_IDLE (for a realtime host; see :func:`main`)."""
-        self._process = subprocess.Popen(
-            [sys.executable, "-m", "bridge.results.spool", *(["--idle"] if idle else [])],
-            stdin=subprocess.PIPE,
-            stdout=subprocess.DEVNULL,  # never the host's stdout (fjr run reads progress from it)
-            stderr=subprocess.PIPE,
-            # The spool ignores SIGINT/SIGTERM itself: it ends when its host closes the pipe.
-            env={**os.environ, "PYTHONUNBUFFERED": "1"},
-        )
+        self._process: subprocess.Popen | _ForkedSpool
+        if _may_fork():
+            self._process = _ForkedSpool(idle)
+        else:
+            self._process = subprocess.Popen(
+                [sys.executable, "-m", "bridge.results.spool", *(["--idle"] if idle else [])],
+                stdin=subprocess.PIPE,
+                stdout=subprocess.DEVNULL,  # never the host's stdout (fjr run reads progress from it)
+                stderr=subprocess.PIPE,
+                # The spool ignores SIGINT/SIGTERM itself: it ends when its host closes the pipe.
+                env={**os.environ, "PYTHONUNBUFFERED": "1", **_SINGLE_THREAD_BLAS},
+            )
         self._pipe: BinaryIO = self._process.stdin  # type: ignore[assignment]
         with contextlib.suppress(OSError):  # a 1 MiB pipe: a second of records never waits on it
             fcntl.fcntl(self._pipe.fileno(), F_SETPIPE_SZ, 1 << 20)
@@ -107,12 +193,29 @@ class Spool:
             with contextlib.suppress(BrokenPipeError):
                 self._pipe.close()
         try:
-            code = self._process.wait(timeout=timeout)
+            code = _wait(self._process, timeout)
         except subprocess.TimeoutExpired:
             self._process.kill()
             raise SpoolError(f"the record writer did not finish within {timeout:g} s") from None
         if code != 0:
             raise SpoolError(f"the record writer failed: {self._error()}")
+
+
+def _wait(process: subprocess.Popen | _ForkedSpool, timeout: float) -> int:
+    """``process.wait(timeout)`` without its polling (sleeps of up to 50 ms: ~0.1 s a run, idle):
+    a pidfd wakes the moment the process ends."""
+    try:
+        pidfd = os.pidfd_open(process.pid)
+    except (AttributeError, OSError):  # no pidfd (old kernel) or already reaped
+        return process.wait(timeout=timeout)
+    try:
+        import select
+
+        if not select.select([pidfd], [], [], timeout)[0]:
+            raise subprocess.TimeoutExpired(process.args, timeout)
+    finally:
+        os.close(pidfd)
+    return process.wait()
 
 
 class SpooledBusLog:
@@ -359,7 +462,8 @@ def serve(fd: int) -> None:
             csv_file.close()
 
 
-def main() -> int:
+def main(idle: bool | None = None) -> int:
+    """The spool process: ``python -m bridge.results.spool [--idle]``, or a fork of its host."""
     import signal
 
     # Ctrl-C reaches the whole process group; the spool must outlive its host's last writes.
@@ -372,7 +476,7 @@ def main() -> int:
     # The pipe holds seconds of records; the spool catches up in the gaps.
     with contextlib.suppress(OSError):
         os.nice(19)
-    if "--idle" in sys.argv[1:]:
+    if idle if idle is not None else "--idle" in sys.argv[1:]:
         with contextlib.suppress(OSError, AttributeError):
             os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
     serve(sys.stdin.fileno())
