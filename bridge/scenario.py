@@ -17,6 +17,7 @@ import tomllib
 import types
 import typing
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -492,9 +493,31 @@ class Scenario(_Strict):
             node = data
             *parents, leaf = dotted.split(".")
             for key in parents:
-                node = node.setdefault(key, {})
-            node[leaf] = value
+                node = _step_into(node, key, dotted)
+            if isinstance(node, list):
+                node[_element(node, leaf, dotted, extend=True)] = value
+            else:
+                node[leaf] = value
         return _validate(data, self.source or "<overrides>")
+
+
+def _element(items: list, part: str, dotted: str, extend: bool) -> int:
+    """The index of element ``part`` (counted from 1, as the table's per-joint columns are) of a
+    list; one past the end appends an element."""
+    if not part.isdigit() or int(part) < 1:
+        raise ScenarioError(f"--set {dotted}: {part!r} is not an element number (1, 2, …) of a list")
+    index = int(part) - 1
+    if index == len(items) and extend:
+        items.append({})
+    if index >= len(items):
+        raise ScenarioError(f"--set {dotted}: element {part} of a list of {len(items)}")
+    return index
+
+
+def _step_into(node: Any, key: str, dotted: str) -> Any:
+    if isinstance(node, list):
+        return node[_element(node, key, dotted, extend=True)]
+    return node.setdefault(key, {})
 
 
 def _found(value: Any) -> str:
@@ -717,7 +740,16 @@ def _model_of(annotation: Any) -> Any:
         return models[0] if models else annotation
     if origin is dict or annotation is dict:
         return dict
+    if origin is list:
+        return _ListOf(_model_of(typing.get_args(annotation)[0]))
     return annotation
+
+
+@dataclass(frozen=True)
+class _ListOf:
+    """A list field in a dotted key: the next part is an element number (``faults.rule.1.loss``)."""
+
+    item: Any
 
 
 def _is_model(kind: Any) -> bool:
@@ -730,7 +762,14 @@ def check_key(key: str) -> None:
     model: Any = Scenario
     walked: list[str] = []
     for part in key.split("."):
-        if model is dict:  # a free table (plant.parameters, transport.options, expect): any name
+        if isinstance(model, _ListOf):
+            if not part.isdigit() or int(part) < 1:
+                raise ScenarioError(
+                    f"--set: unknown key {key!r}: {'.'.join(walked)} is a list; expected an element "
+                    f"number (1, 2, …), found {part!r}"
+                )
+            model = model.item
+        elif model is dict:  # a free table (plant.parameters, transport.options, expect): any name
             model = None
         elif _is_model(model):
             fields = {name: f for name, f in model.model_fields.items() if not f.exclude}

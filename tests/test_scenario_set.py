@@ -107,3 +107,40 @@ def test_later_sets_win_and_named_options_come_after(tmp_path: Path) -> None:
         "fjr run: error: --set: unknown key 'drive.watchdg_ms'; nearest: drive.watchdog_ms, "
         "drive.node_ids, drive.status_divider"
     ]
+
+
+@pytest.mark.parametrize(
+    ("assignments", "as_toml"),
+    [
+        # an element of a list of tables, counted from 1 (as the results table's per-joint columns)
+        (
+            ['faults.rule=[{stream = "command", loss = 1.0}]', "faults.rule.1.loss=7.5"],
+            '[[faults.rule]]\nstream = "command"\nloss = 7.5\n',
+        ),
+        # one past the end appends an element
+        (
+            ['faults.rule=[{stream = "command", loss = 1.0}]', 'faults.rule.2.stream="feedback"',
+             "faults.rule.2.delay_ms=2"],
+            '[[faults.rule]]\nstream = "command"\nloss = 1.0\n'
+            '[[faults.rule]]\nstream = "feedback"\ndelay_ms = 2\n',
+        ),
+    ],
+)
+def test_set_reaches_into_a_list_by_element_number(assignments: list[str], as_toml: str) -> None:
+    via_set = with_assignments(load_scenario(PAPER), assignments)
+    assert via_set.model_dump() == _as_a_file_would_give(as_toml).model_dump()
+
+
+@pytest.mark.parametrize(
+    ("assignment", "message"),
+    [
+        ("faults.rule.x.loss=1", "faults.rule is a list; expected an element number (1, 2, …), found 'x'"),
+        ("faults.rule.0.loss=1", "found '0'"),
+        ("faults.rule.1.lossy=1", "nearest: faults.rule.1.loss"),
+        ("faults.rule.3.loss=1", "element 3 of a list of 0"),
+    ],
+)
+def test_a_bad_element_number_is_one_line(assignment: str, message: str) -> None:
+    with pytest.raises(ScenarioError) as error:
+        with_assignments(load_scenario(PAPER), [assignment])
+    assert message in str(error.value) and "\n" not in str(error.value)
