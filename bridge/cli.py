@@ -34,6 +34,7 @@ def build_parser() -> argparse.ArgumentParser:
     _register_run(subparsers)
     _register_hosts(subparsers)
     _register_compare(subparsers)
+    _register_sweep(subparsers)
     _register_gateway(subparsers)
     profiles = subparsers.add_parser(
         "profiles",
@@ -328,6 +329,12 @@ def _register_compare(subparsers: argparse._SubParsersAction) -> None:
     compare.register(subparsers)
 
 
+def _register_sweep(subparsers: argparse._SubParsersAction) -> None:
+    from bridge.campaign import command
+
+    command.register(subparsers)
+
+
 def _register_gateway(subparsers: argparse._SubParsersAction) -> None:
     from bridge.hosts import gateway
 
@@ -356,7 +363,18 @@ def user_errors() -> tuple[type[BaseException], ...]:
     )
 
 
+#: One BLAS thread for fjr sweep, as Dask's nannies set it for their workers: set before numpy is
+#: imported, so the client stays single-threaded until the engine starts and can fork the point
+#: runners (bridge.campaign.guard.start_zygotes); the campaign does no linear algebra worth threads.
+_SINGLE_THREAD_BLAS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    if list(sys.argv[1:] if argv is None else argv)[:1] == ["sweep"]:
+        import os
+
+        for name in _SINGLE_THREAD_BLAS:
+            os.environ.setdefault(name, "1")
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

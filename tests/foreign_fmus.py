@@ -41,13 +41,14 @@ _SCRIPT = """
 import math
 from xml.etree.ElementTree import Element, SubElement
 
-from pythonfmu import Boolean, Fmi2Causality, Fmi2Slave, Fmi2Variability, Real
+from pythonfmu import Boolean, Fmi2Causality, Fmi2Slave, Fmi2Variability, Integer, Real
 
 N = {n}
 NAMES = {names!r}
 UNITS = {units!r}  # role -> the unit its variables declare (defined without a BaseUnit)
 SCALE = {scale!r}  # FMU angle unit per rad (1 for rad, 180/pi for deg)
 FAIL_AT = {fail_at!r}
+MISBEHAVE_AT = {misbehave_at!r}  # from then on, parameter `misbehaviour`: 1 raise, 2 hang, 3 SIGKILL
 P = {joint!r}
 G = {gravity!r}
 SUB = {substeps!r}
@@ -95,6 +96,10 @@ class {cls}(Fmi2Slave):
                                            variability=Fmi2Variability.tunable,
                                            getter=lambda: self.v[name],
                                            setter=lambda value: self.v.__setitem__(name, value)))
+        if MISBEHAVE_AT is not None:
+            self.misbehaviour = 0
+            self.register_variable(Integer("misbehaviour", causality=Fmi2Causality.parameter,
+                                           variability=Fmi2Variability.tunable))
         self.x = [0.0] * (4 * N)
 
     def _var(self, role, i, start, causality, variability):
@@ -145,6 +150,14 @@ class {cls}(Fmi2Slave):
     def do_step(self, current_time, step_size):
         if FAIL_AT is not None and current_time >= FAIL_AT:
             raise RuntimeError(f"joint 1 left its travel at t={{current_time:.3f}} s (test FMU)")
+        if MISBEHAVE_AT is not None and current_time >= MISBEHAVE_AT and self.misbehaviour:
+            import os, signal, time
+            if self.misbehaviour == 1:
+                raise RuntimeError(f"the test FMU raises at t={{current_time:.3f}} s")
+            if self.misbehaviour == 2:
+                time.sleep(3600)  # a hang that releases the GIL, like an FMU stuck in its C code
+            if self.misbehaviour == 3:
+                os.kill(os.getpid(), signal.SIGKILL)
         u = [(self._get("torque", i), self._get("d_link", i), self._get("d_motor", i),
               self._get("gear_ratio", i, RATIOS[i - 1])) for i in range(1, N + 1)]
         h = step_size / SUB
@@ -169,6 +182,7 @@ class ForeignPlant:
     names: dict[str, str] = field(default_factory=lambda: dict(CONTRACT_NAMES))
     angle_unit: str = "rad"  # "rad" or "deg" (then rates are deg/s)
     fail_at_s: float | None = None
+    misbehave_at_s: float | None = None  # then the `misbehaviour` parameter: 1 raise, 2 hang, 3 SIGKILL
     gear_ratios: tuple[float, ...] | None = None
     substeps: int = RK4_SUBSTEPS  # RK4 steps per communication step
     units: dict[str, str] = field(default_factory=dict)  # role -> unit the model declares (no BaseUnit)
@@ -187,6 +201,7 @@ def build(plant: ForeignPlant, folder: Path, class_name: str) -> Path:
             names=plant.names,
             scale=180.0 / math.pi if plant.angle_unit == "deg" else 1.0,
             fail_at=plant.fail_at_s,
+            misbehave_at=plant.misbehave_at_s,
             joint=JOINT,
             gravity=GRAVITY,
             substeps=plant.substeps,

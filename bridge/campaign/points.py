@@ -15,6 +15,7 @@ import itertools
 import json
 import math
 import shlex
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -137,6 +138,11 @@ def point_id(scenario: Scenario) -> str:
 
 def campaign_points(campaign: Campaign) -> list[Point]:
     """Every point, validated: a bad key or value is one line naming the point, before any runs."""
+    return list(iter_points(campaign))
+
+
+def iter_points(campaign: Campaign) -> Iterator[Point]:
+    """The points one by one (a campaign of 10 000 points need not hold 10 000 scenarios)."""
     try:
         base = load_scenario(campaign.scenario)
     except ScenarioError as exc:
@@ -149,11 +155,21 @@ def campaign_points(campaign: Campaign) -> list[Point]:
             "cannot keep a 1 kHz deadline (run realtime points one by one with fjr run)"
         )
     common = [_assignment(key, value) for key, value in campaign.set.items()]
+    if "outputs.plots" not in campaign.set and not any(axis.key == "outputs.plots" for axis in campaign.axis):
+        # Two PNGs per point cost ~0.5 s of CPU (more than a 5 s point's own run) and are rarely
+        # looked at; a kept folder is rerun by its `rerun` line with plots on.
+        common.append("outputs.plots=false")
     if campaign.expect:
         common += [_assignment(f"expect.{key}", value) for key, value in campaign.expect.items()]
     if campaign.run.transport != base.transport.kind:
         common.append(_assignment("transport.kind", campaign.run.transport))
-    points: list[Point] = []
+    kinds = {campaign.run.transport, campaign.set.get("transport.kind")}
+    kinds |= {value for axis in campaign.axis if axis.key == "transport.kind" for value in axis.values or ()}
+    if "zenoh" in kinds and "timing.sched_fifo_lockstep" not in campaign.set:
+        # Two-process lockstep hosts take SCHED_FIFO by default (~25 % faster alone); on a shared
+        # worker a point that spins at realtime priority would starve the others and Dask itself.
+        common.append("timing.sched_fifo_lockstep=false")
+    count = 0
     seen: set[str] = set()
     for values in axis_values(campaign):
         for repeat in range(campaign.repeat):
@@ -166,17 +182,15 @@ def campaign_points(campaign: Campaign) -> list[Point]:
                     scenario = with_assignments(base, assignments)
             except ScenarioError as exc:
                 where = ", ".join(f"{k}={toml_value(v)}" for k, v in values.items()) or "every point"
-                raise CampaignError(f"{campaign.source}: point {len(points) + 1} ({where}): {exc}") from None
+                raise CampaignError(f"{campaign.source}: point {count + 1} ({where}): {exc}") from None
             pid = point_id(scenario)
             if pid in seen:
                 raise CampaignError(
-                    f"{campaign.source}: point {len(points) + 1} ({values}) is the same run as an "
+                    f"{campaign.source}: point {count + 1} ({values}) is the same run as an "
                     "earlier one (two axis values that resolve alike)"
                 )
             seen.add(pid)
             sets = (f"--set {shlex.quote(a)}" for a in assignments)
             rerun = " ".join(["fjr run", shlex.quote(campaign.scenario), *sets])
-            points.append(
-                Point(len(points), dict(values), repeat, seed, tuple(assignments), scenario, pid, rerun)
-            )
-    return points
+            yield Point(count, dict(values), repeat, seed, tuple(assignments), scenario, pid, rerun)
+            count += 1

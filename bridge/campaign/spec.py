@@ -30,7 +30,10 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from bridge.scenario import ScenarioError, _format_error
+from bridge.scenario import SCENARIO_DIR, ScenarioError, _format_error
+
+#: The campaigns shipped with the package (the repository's scenarios/campaigns/ links here).
+CAMPAIGN_DIR = SCENARIO_DIR / "campaigns"
 
 
 class CampaignError(ScenarioError):
@@ -85,6 +88,11 @@ class RunSpec(_Strict):
     timeout_factor: Annotated[float, Field(gt=0)] = Field(
         10.0, description="a point still running after this × its simulated duration is killed"
     )
+    timeout_min_s: Annotated[float, Field(gt=0)] = Field(
+        30.0,
+        description="the timeout is never shorter than this: a point's fixed cost (process, plant "
+        "load, files, plots) is about a second whatever its duration",
+    )
 
 
 class Campaign(_Strict):
@@ -122,9 +130,22 @@ def _grid_size(axis: Axis) -> int:
     return len(axis.values) if axis.values is not None else int(axis.steps or 0)
 
 
+def campaign_path(name: str | Path) -> Path:
+    """A campaign file, or the name of a shipped one (``loss-tolerance``: scenarios/campaigns/)."""
+    path = Path(name)
+    shipped = CAMPAIGN_DIR / f"{name}.toml"
+    if not path.exists() and path.suffix != ".toml" and shipped.is_file():
+        return shipped
+    return path
+
+
+def shipped_campaigns() -> list[str]:
+    return sorted(p.stem for p in CAMPAIGN_DIR.glob("*.toml"))
+
+
 def load_campaign(path: str | Path) -> Campaign:
     """Read and validate a campaign TOML file; errors are one line naming the file and the field."""
-    path = Path(path)
+    path = campaign_path(path)
     try:
         data = tomllib.loads(path.read_text())
     except OSError as exc:
