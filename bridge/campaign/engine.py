@@ -290,7 +290,6 @@ def _sweep(
     try:
         with open_engine(workers, scheduler, scratch, zygotes) as engine:
             timeline["engine_up_s"] = time.monotonic() - started
-            import pyarrow.parquet  # noqa: F401  (now, while the first points run, not at the end)
 
             engine_info = {
                 "kind": engine.kind,
@@ -318,7 +317,12 @@ def _sweep(
         shutil.rmtree(scratch, ignore_errors=True)
         (out_dir / TOKEN_FILE).unlink(missing_ok=True)
     wall_s = time.monotonic() - started
-    by_verdict, total = _table_counts(out_dir)
+    if done:  # resumed: the table holds earlier rows too
+        by_verdict, total = _table_counts(out_dir)
+    else:
+        by_verdict = {verdict: n for verdict, n in counts.items() if n}
+        total = sum(by_verdict.values())
+    timeline["table_written_s"] = time.monotonic() - started
     summary = {
         "format": "fjr-hil/campaign/1",
         "campaign": plan.campaign.source,
@@ -420,6 +424,8 @@ def _run_points(
     try:
         while len(in_flight) < WINDOW and submit_next():
             pass
+        import pyarrow.parquet  # noqa: F401  (now, while the first points run, not at the end)
+
         while in_flight:
             if stops.requested.is_set():
                 break

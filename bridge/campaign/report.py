@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import math
+import warnings
 from pathlib import Path
 from typing import Any
 from xml.etree import ElementTree
@@ -64,8 +65,9 @@ def figure_values(columns: dict[str, list[Any]], figure: str | None) -> tuple[st
         joints = sorted(k for k in columns if k.startswith(name + ".") and k[len(name) + 1 :].isdigit())
         if joints:
             stacked = np.vstack([_floats(columns[k]) for k in joints])
-            with np.errstate(all="ignore"):
-                worst = np.where(np.all(np.isnan(stacked), axis=0), np.nan, np.nanmax(stacked, axis=0))
+            with warnings.catch_warnings():  # a point with no value at all: NaN, said nowhere else
+                warnings.simplefilter("ignore", RuntimeWarning)
+                worst = np.nanmax(stacked, axis=0)
             if figure or not np.all(np.isnan(worst)):
                 return f"{name} (worst joint)", worst
     if figure:
@@ -82,10 +84,25 @@ def _floats(values: list[Any]) -> np.ndarray:
 
 def _axis_values(values: list[Any]) -> tuple[np.ndarray | None, list[str]]:
     """Numbers when every value is one (else None) and the values as labels."""
-    labels = [json.dumps(v) if isinstance(v, list | dict) else str(v) for v in values]
+    labels = [_label(v) for v in values]
     if all(isinstance(v, int | float) and not isinstance(v, bool) for v in values):
         return np.array(values, float), labels
     return None, labels
+
+
+def _label(value: Any, width: int = 28) -> str:
+    """A short label: tables without their empty fields, cut at ``width`` characters."""
+
+    def compact(v: Any) -> Any:
+        if isinstance(v, dict):
+            return {k: compact(x) for k, x in v.items() if x is not None}
+        if isinstance(v, list | tuple) or hasattr(v, "tolist"):
+            return [compact(x) for x in (v.tolist() if hasattr(v, "tolist") else v)]
+        return v
+
+    table = isinstance(value, list | dict) or hasattr(value, "tolist")
+    text = json.dumps(compact(value)) if table else str(value)
+    return text if len(text) <= width else text[: width - 1] + "…"
 
 
 def write_report(
@@ -126,12 +143,20 @@ def plot(
         _two_axes(fig, ax, columns, axes, values, failed, name)
     else:
         count = 1 + len(axes)
-        fig, grid = plt.subplots(1, count, figsize=(4 * count, 4), squeeze=False)
-        _distribution(grid[0][0], values, failed, name)
-        for ax, axis in zip(grid[0][1:], axes, strict=True):
+        ncols = min(4, count)
+        nrows = math.ceil(count / ncols)
+        fig, grid = plt.subplots(
+            nrows, ncols, figsize=(4.2 * ncols, 3.8 * nrows), squeeze=False, layout="constrained"
+        )
+        panels = [ax for row in grid for ax in row]
+        _distribution(panels[0], values, failed, name)
+        for ax, axis in zip(panels[1:count], axes, strict=True):
             _one_axis(ax, columns[axis["key"]], axis, values, failed, tripped, name, band=False)
+        for ax in panels[count:]:
+            ax.set_visible(False)
     fig.suptitle(title)
-    fig.tight_layout()
+    if fig.get_layout_engine() is None:
+        fig.tight_layout()
     target = out_dir / PLOT
     fig.savefig(target, dpi=110)
     plt.close(fig)
@@ -152,7 +177,8 @@ def _one_axis(
     if numbers is None:  # categories, in first-seen order
         order = list(dict.fromkeys(labels))
         x = np.array([order.index(label) for label in labels], float)
-        ax.set_xticks(range(len(order)), order, rotation=30, ha="right")
+        ax.set_xticks(range(len(order)), order, rotation=20, ha="right", fontsize="small")
+        ax.margins(x=0.15)
     else:
         x = numbers
         if axis.get("scale") == "log":
