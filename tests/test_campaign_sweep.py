@@ -329,6 +329,7 @@ def test_a_bad_campaign_is_one_line_before_anything_runs(
     assert expected in str(error.value) and "\n" not in str(error.value)
 
 
+@pytest.mark.slow
 def test_fjr_sweep_of_a_bad_campaign_exits_2_with_one_line_and_writes_nothing(tmp_path: Path) -> None:
     text = 'scenario = "paper"\n[[axis]]\nkey = "drive.watchdog_ms"\nvalues = [-5]\n'
     campaign = _write(tmp_path / "bad.toml", text)
