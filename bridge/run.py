@@ -40,6 +40,7 @@ from bridge.hosts.report import (
     EXIT_INTERNAL,
     EXIT_INTERRUPTED,
     EXIT_MEANINGS,
+    EXIT_PEER_LOST,
     EXIT_RECORDS,
     EXIT_TERMINATED,
 )
@@ -122,14 +123,21 @@ class StopRequests:
         return {s: signal.signal(s, self._handle) for s in (signal.SIGINT, signal.SIGTERM)}
 
     @contextlib.contextmanager
-    def installed(self) -> Any:
-        """:meth:`install` for a block, the previous handlers restored after it."""
+    def installed(self, for_a_command: bool = False) -> Any:
+        """:meth:`install` for a block, the previous handlers restored after it.
+
+        ``for_a_command`` (``fjr run``, ``fjr sweep``: the block is the whole command): when a stop
+        was requested, all that is left after the block is to exit, so a further request is ignored
+        from then on — left to Python, whose shutdown restores the default action, it would kill
+        the process mid-exit and turn the command's exit code (130 / 143) into a death by signal.
+        """
         previous = self.install()
         try:
             yield self
         finally:
             for signum, handler in previous.items():
-                signal.signal(signum, handler)
+                stopped = for_a_command and self.signals
+                signal.signal(signum, signal.SIG_IGN if stopped else handler)
 
     def as_dict(self) -> dict[str, Any]:
         return {"signals": list(self.signals), "hurried": self.hurry.is_set()}
@@ -431,7 +439,8 @@ def verdict(processes: dict[str, Any]) -> tuple[int, str]:
     """The run's exit code and its one line, from the hosts' recorded exit codes and reasons.
 
     The cause is the host that failed first (``failure_order``, the order the hosts ended non-zero),
-    never one that ``fjr run`` itself stopped afterwards (``stopped_by_run``). Without that record
+    never one that ``fjr run`` itself stopped afterwards (``stopped_by_run``), nor one that only lost
+    its peer (exit 3) when the peer failed on its own. Without that record
     (threads, an older summary) the drive's account comes first (it says what happened to the
     plant) and a host that ended 130 is taken for one the run stopped. A host killed by a signal is
     exit 1; no exit code is a failure.
@@ -472,7 +481,11 @@ def verdict(processes: dict[str, Any]) -> tuple[int, str]:
         return bool(hosts[name].get("stopped_by_run")) or (not recorded and codes[name] == EXIT_INTERRUPTED)
 
     causes = [name for name in failed if not stopped(name) and codes[name] is not None]
-    name = (causes or failed)[0]
+    # A host that lost its peer (exit 3) is the cause only when no other host failed on its own:
+    # the peer's failure is why it was lost, and it can be reaped first (the peer's session, and
+    # with it its liveliness, closes before that process has written its files and ended).
+    own = [name for name in causes if codes[name] != EXIT_PEER_LOST and (recorded or codes[name] > 0)]
+    name = (own or causes or failed)[0]
     code = codes[name]
     line = _host_line(name, hosts[name])
     others = [other for other in failed if other != name]

@@ -92,6 +92,18 @@ def test_a_transport_failure_mid_run_is_not_success(tmp_path: Path, monkeypatch:
             EXIT_INTERNAL,
             "killed by signal 9 (SIGKILL)",
         ),
+        # A host that lost its peer is not the cause when the peer failed on its own, even when it
+        # ended first (the drive's session closes before the drive has written its files).
+        (
+            {
+                "drive_emulator": {"exit_code": 4, "reason": "injected plant failure"},
+                "controller": {"exit_code": EXIT_PEER_LOST, "reason": "drive vanished"},
+                "failure_order": ["controller", "drive_emulator"],
+            },
+            4,
+            "drive emulator exited with 4 (plant error): injected plant failure; then controller exited"
+            " with 3",
+        ),
     ],
 )
 def test_verdict_from_recorded_codes(processes: dict, code: int, words: str) -> None:
