@@ -9,7 +9,6 @@ bug, printed with its traceback, exit code 1.
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
 from collections.abc import Sequence
 from typing import Any
@@ -160,20 +159,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
     # From here on a Ctrl-C (or SIGTERM) is a stop request the run answers with its files and a
     # summary, never a KeyboardInterrupt that could leave a host running (bridge.run.StopRequests).
-    stops = StopRequests()
-    previous = stops.install()
-    try:
+    with StopRequests().installed(for_a_command=True) as stops:
         return _run(args, stops)
-    finally:
-        if stops.signals:
-            # Stopped: all that is left is to exit. A further request is ignored from now on; left to
-            # Python, whose shutdown restores the default action, it would kill the process mid-exit
-            # and turn the run's exit code (130 / 143) into a death by signal.
-            for signum in previous:
-                signal.signal(signum, signal.SIG_IGN)
-        else:
-            for signum, handler in previous.items():
-                signal.signal(signum, handler)
 
 
 def _run(args: argparse.Namespace, stops: Any) -> int:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
 from pathlib import Path
 
@@ -73,17 +72,10 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
         raise CampaignError("fjr sweep: expected CAMPAIGN.toml (or --report DIR)")
     from bridge.run import StopRequests
 
-    stops = StopRequests()
-    previous = stops.install()
-    try:
+    # A Ctrl-C or SIGTERM is a stop request: no new points, the running ones stopped, the table
+    # flushed (bridge.campaign.engine), never a KeyboardInterrupt that leaves workers running.
+    with StopRequests().installed(for_a_command=True) as stops:
         return _sweep(args, stops)
-    finally:
-        if stops.signals:  # stopped: only the exit is left; a further Ctrl-C must not kill it mid-exit
-            for signum in previous:
-                signal.signal(signum, signal.SIG_IGN)
-        else:
-            for signum, handler in previous.items():
-                signal.signal(signum, handler)
 
 
 def _sweep(args: argparse.Namespace, stops: object) -> int:
