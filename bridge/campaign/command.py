@@ -22,7 +22,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         epilog=SWEEP_EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    sweep.add_argument("campaign", nargs="?", help="campaign TOML file (docs/campaigns.md)")
+    sweep.add_argument(
+        "campaign",
+        nargs="?",
+        help="campaign TOML file, or the name of a shipped one (loss-tolerance, plant-tolerance, "
+        "ci-matrix; docs/campaigns.md)",
+    )
     sweep.add_argument("--out", metavar="DIR", help="campaign folder (default: runs/campaigns/<file name>)")
     sweep.add_argument(
         "--workers", type=int, metavar="N", help="embedded cluster: worker processes (default: one per core)"
