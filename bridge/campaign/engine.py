@@ -131,8 +131,8 @@ def open_engine(
     try:
         yield Engine(client, "embedded", str(cluster.scheduler_address), count, _dashboard(client, True))
     finally:
-        client.close()
-        cluster.close(timeout=10)
+        _bounded(lambda: client.close(timeout=STOP_STEP_S), 2 * STOP_STEP_S)
+        _bounded(lambda: cluster.close(timeout=10), 15.0)
 
 
 def _has_bokeh() -> bool:
@@ -198,6 +198,24 @@ def _row(point: PlannedPoint, result: dict[str, Any], axis_keys: list[str]) -> d
     for key, value in result.items():
         row.setdefault(key, value)
     return row
+
+
+#: How long each step of a stop may take (cancel, stop the running points, close the client).
+STOP_STEP_S = 5.0
+
+
+def _bounded(step: Any, timeout_s: float) -> None:
+    """Run ``step`` in a thread and wait for it at most ``timeout_s`` (errors ignored): a stop
+    must end even when a worker no longer answers."""
+    import threading
+
+    def run() -> None:
+        with contextlib.suppress(Exception):
+            step()
+
+    thread = threading.Thread(target=run, daemon=True)
+    thread.start()
+    thread.join(timeout_s)
 
 
 def _task_failed(future: Any) -> dict[str, Any]:
@@ -465,9 +483,10 @@ def _run_points(
         bar.close()
     if stops.requested.is_set():
         futures = [future for future, _ in in_flight.values()]
-        client.cancel(futures, force=True)
-        with contextlib.suppress(Exception):
-            client.run(stop_points)  # the points already running, on every worker
+        _bounded(lambda: client.cancel(futures, force=True), STOP_STEP_S)
+        # The points already running, on every worker. Bounded: a terminal's Ctrl-C reaches an
+        # embedded cluster's worker processes too, and Client.run waits for every worker it knows.
+        _bounded(lambda: client.run(stop_points, on_error="ignore"), STOP_STEP_S)
         first = stops.first
         return first.name if first is not None else signal.SIGINT.name
     return None
