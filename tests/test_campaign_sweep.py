@@ -140,15 +140,22 @@ def _descendants(pid: int) -> list[psutil.Process]:
         return []
 
 
-def _alive(pids: set[int]) -> list[int]:
-    alive = []
-    for pid in pids:
-        try:
-            if psutil.Process(pid).status() != psutil.STATUS_ZOMBIE:
-                alive.append(pid)
-        except psutil.NoSuchProcess:
-            pass
-    return alive
+def _alive(pids: set[int], within_s: float = 15.0) -> list[str]:
+    """The processes of ``pids`` still running after ``within_s`` (a point's record writer may
+    take a moment to flush after its host is gone; an orphan never ends)."""
+    deadline = time.monotonic() + within_s
+    while True:
+        alive = []
+        for pid in pids:
+            try:
+                process = psutil.Process(pid)
+                if process.status() != psutil.STATUS_ZOMBIE:
+                    alive.append(f"{pid} {' '.join(process.cmdline())[:120]}")
+            except psutil.NoSuchProcess:
+                pass
+        if not alive or time.monotonic() > deadline:
+            return alive
+        time.sleep(0.1)
 
 
 @pytest.mark.slow
@@ -192,8 +199,8 @@ def test_a_real_cluster_with_a_worker_killed_mid_campaign_gives_every_point_once
         victim.send_signal(signal.SIGKILL)
         _, err = sweep.communicate(timeout=300)
         assert sweep.returncode == 0, err
-        time.sleep(0.5)
-        assert not _alive(doomed), "the killed worker's runner or point is still running"
+        left = _alive(doomed)
+        assert not left, f"the killed worker's runner or point is still running: {left}"
     finally:
         for process in [*workers, scheduler]:
             process.terminate()
@@ -232,11 +239,18 @@ def test_ctrl_c_stops_the_campaign_and_resume_runs_only_the_missing_points(tmp_p
         time.sleep(0.05)
     seen |= {p.pid for p in _descendants(sweep.pid)}
     os.killpg(sweep.pid, signal.SIGINT)  # a terminal's Ctrl-C: the whole foreground group
-    _, err = sweep.communicate(timeout=60)
+    stopped = time.monotonic()
+    try:
+        _, err = sweep.communicate(timeout=120)
+    except subprocess.TimeoutExpired:
+        tree = [f"{p.pid} {' '.join(p.cmdline())[:120]}" for p in _descendants(sweep.pid)]
+        sweep.kill()
+        raise AssertionError(f"fjr sweep still running 120 s after Ctrl-C; its processes: {tree}") from None
     assert sweep.returncode == 130, err
     assert "interrupted (SIGINT)" in err and "--resume" in err
-    time.sleep(0.5)
-    assert not _alive(seen), "processes left after Ctrl-C"
+    assert time.monotonic() - stopped < 60, "the stop took more than a minute"
+    left = _alive(seen)
+    assert not left, f"processes left after Ctrl-C: {left}"
     first = _table(out)
     assert 3 <= len(first) < 12 and first["point_id"].is_unique
     resumed = _sweep(str(campaign), "--out", str(out), "--workers", "2", "--resume", "--keep", "none")

@@ -177,17 +177,21 @@ def test_two_processes_end_with_the_drive_fault_and_its_status_on_the_bus(tmp_pa
 @pytest.mark.slow
 def test_in_realtime_the_drive_trips_the_same_way(tmp_path: Path) -> None:
     # Paced by the wall clock the cycle of the trip may differ (a command that came late is held: the
-    # motor is a few cycles further on, -10.25 or -10.34 rad/s), but it is the same drive fault,
-    # named the same way.
+    # motor is a few cycles further on, -10.25 or -10.34 rad/s, or past the other end), but it is
+    # the same drive fault, named the same way.
     path = _scenario_file(tmp_path, DEFAULTS_ONLY + "[timing]\nduration_s = 0.2\n[outputs]\nplots = false\n")
     result = run_fjr("run", str(path), "--mode", "realtime", "--out", str(tmp_path / "run"), "--no-progress")
     last = result.stderr.strip().splitlines()[-1]
     assert result.returncode == 7, result.stderr
-    assert re.match(
-        r"fjr run: drive emulator exited with 7 \(drive fault\): joint 2 motor velocity -1\d\.\d+ rad/s ",
+    # Either way out of the range: a fresh clone's realtime run once tripped at +11.02 rad/s
+    # (t = 0.038 s), beyond the +10.22 rad/s end.
+    found = re.match(
+        r"fjr run: drive emulator exited with 7 \(drive fault\): joint 2 motor velocity (-?)1\d\.\d+ rad/s ",
         last,
-    ), last
-    assert "rad/s beyond the -10.24 rad/s the feedback frame carries" in last
+    )
+    assert found, last
+    bound = "-10.24" if found.group(1) else "10.22"
+    assert f"rad/s beyond the {bound} rad/s the feedback frame carries" in last
     assert "FaultCode FEEDBACK_RANGE" in last
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert summary["over_range_trips"] == 1 and summary["mode"] == "realtime"

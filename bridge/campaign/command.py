@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 from pathlib import Path
 
@@ -111,4 +112,25 @@ def _sweep(args: argparse.Namespace, stops: object) -> int:
     stream = sys.stdout if outcome.exit_code == 0 else sys.stderr
     code = f" (exit {outcome.exit_code})" if outcome.exit_code else ""
     print(f"fjr sweep: {outcome.message}{code}", file=stream)
+    if outcome.exit_code >= 130:
+        _exit_now(outcome.exit_code)
     return outcome.exit_code
+
+
+def _exit_now(code: int) -> None:
+    """After a stop, with the table and campaign.json written: end every process left below this
+    one and exit at once. Python's own shutdown would close a half-stopped embedded cluster again
+    (Dask's atexit hook, multiprocessing joining its workers) and could wait far longer than a
+    user's Ctrl-C should (measured on fresh clones: over 60 s)."""
+    import os
+
+    import psutil
+
+    sys.stdout.flush()
+    sys.stderr.flush()
+    children = psutil.Process().children(recursive=True)
+    for child in children:
+        with contextlib.suppress(psutil.Error):
+            child.kill()
+    psutil.wait_procs(children, timeout=5)
+    os._exit(code)

@@ -218,6 +218,20 @@ def _bounded(step: Any, timeout_s: float) -> None:
     thread.join(timeout_s)
 
 
+def _fetch(future: Any, stops: StopRequests) -> dict[str, Any] | None:
+    """A finished point's row, fetched from its worker; None when a stop comes first. A result lost
+    with its worker is computed again by Dask (the wait then lasts a point), and a Ctrl-C that has
+    just killed the embedded cluster's workers must not wait for it (it waited forever)."""
+    while True:
+        try:
+            return future.result(timeout=1.0)
+        except TimeoutError:
+            if stops.requested.is_set():
+                return None
+        except Exception:  # the task failed after all: its row says so
+            return _task_failed(future)
+
+
 def _task_failed(future: Any) -> dict[str, Any]:
     """The row of a point whose Dask task itself failed (e.g. it killed its worker every time)."""
     try:
@@ -457,10 +471,10 @@ def _run_points(
                 continue
             _, point = entry
             if future.status == "finished":
-                try:
-                    result = future.result()
-                except Exception:
-                    result = _task_failed(future)
+                result = _fetch(future, stops)
+                if result is None:  # stopped while its result was on its way: not recorded
+                    in_flight[future.key] = entry
+                    break
             else:
                 result = _task_failed(future)
             future.release()
