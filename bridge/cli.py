@@ -116,8 +116,9 @@ def _register_run(subparsers: argparse._SubParsersAction) -> None:
     run.add_argument("--controller", choices=("bss", "fuzzy"), help="approximator (overrides the scenario)")
     run.add_argument(
         "--profile",
-        choices=("fjr", "odrive", "cia402"),
-        help="drive protocol both ends speak (overrides drive.profile; docs/profiles.md)",
+        metavar="PROFILE",
+        help="drive protocol both ends speak, an installed profile (`fjr profiles`; overrides "
+        "drive.profile; docs/profiles.md)",
     )
     run.add_argument(
         "--set",

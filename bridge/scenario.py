@@ -12,6 +12,7 @@ Errors name the file, the field and what was expected, on one line::
 
 from __future__ import annotations
 
+import contextlib
 import difflib
 import tomllib
 import types
@@ -35,6 +36,7 @@ from pydantic import (
 from bridge.expectations import CHECK_BY_KEY
 from bridge.plant_contract import ALWAYS, ROLES, Role
 from bridge.protocol.layout import NODE_IDS
+from bridge.protocol.profiles import DriveProfile, ProfileError, get_profile, profile_names
 from controller import ControllerParams
 
 #: The scenarios and plant presets shipped with the package (the repository's scenarios/ links here),
@@ -91,7 +93,7 @@ class PlantSpec(_Strict):
     )
 
 
-class DriveSpec(_Strict):
+class _DriveSpec(_Strict):
     node_ids: list[int] = Field(default_factory=lambda: [1, 2])
     torque_limit_nm: PositiveFloat = 50.0
     watchdog_ms: PositiveFloat = 20.0
@@ -115,56 +117,60 @@ class DriveSpec(_Strict):
     gear_ratio: list[PositiveFloat] | None = Field(
         None, description="r per joint for the wire's link-referred motor values; default: the plant's r[i]"
     )
-    profile: Literal["fjr", "odrive", "cia402"] = Field(
+    profile: str = Field(
         "fjr",
-        description="the drive protocol both ends speak: fjr (bridge/protocol/fjr_drive.dbc), odrive "
-        "(ODrive CANSimple: a motor axis and a link encoder node per joint), cia402 (CANopen CiA 402 "
-        "cyclic synchronous torque, bridge/protocol/cia402_cst.eds) (docs/profiles.md)",
-    )
-    link_encoder_node_ids: list[int] | None = Field(
-        None,
-        description="odrive: the node per joint whose encoder gives the link angle; default node id + 16",
-    )
-    torque_constant_nm_per_a: PositiveFloat = Field(
-        0.08, description="odrive: motor torque per ampere; the current limit is torque limit / r / this"
-    )
-    sync_window_us: Annotated[float, Field(ge=0, le=1_000_000)] = Field(
-        0.0,
-        description="cia402: the master writes it to 0x1007; a drive in OPERATION ENABLED that gets no "
-        "SYNC within the cycle period + this faults (EMCY 0x8100, the 0x6007 reaction); 0: not checked",
+        description="the drive protocol both ends speak, one of the installed profiles (`fjr profiles`): "
+        "fjr (bridge/protocol/fjr_drive.dbc), odrive (ODrive CANSimple: a motor axis and a link encoder "
+        "node per joint), cia402 (CANopen CiA 402 cyclic synchronous torque), mit (MIT mode: CubeMars "
+        "AK, T-Motor, Mini Cheetah) or one a plug-in package registers; its options are the table "
+        "[drive.<profile>] (docs/profiles.md)",
     )
 
     @property
     def fd(self) -> bool:
         return self.feedback_layout == "fd"
 
-    @property
-    def link_nodes(self) -> list[int]:
-        """odrive: the link encoder node of each joint."""
-        if self.link_encoder_node_ids is not None:
-            return list(self.link_encoder_node_ids)
-        return [node + 16 for node in self.node_ids]
+    @field_validator("profile")
+    @classmethod
+    def _installed(cls, name: str) -> str:
+        get_profile(name)  # raises with the installed profiles' names
+        return name
+
+    @model_validator(mode="before")
+    @classmethod
+    def _older_spellings(cls, data: Any) -> Any:
+        """A profile's options given in [drive] itself (their place before [drive.<profile>])."""
+        if not isinstance(data, dict):
+            return data
+        chosen = data.get("profile", "fjr")
+        for profile in _OPTION_PROFILES:
+            for key, option in profile.drive_keys.items():
+                if key not in data:
+                    continue
+                if chosen != profile.name:
+                    what = profile.options.model_fields[option].description if profile.options else None
+                    raise ValueError(
+                        f"{key}: {what or 'an option'}; for profile {profile.name!r} only, found profile "
+                        f"{chosen!r}"
+                    )
+                data = dict(data)
+                table = dict(data.get(profile.name) or {})
+                if option in table:
+                    raise ValueError(f"{key}: given twice, in [drive] and in [drive.{profile.name}]")
+                table[option] = data.pop(key)
+                data[profile.name] = table
+        return data
 
     @model_validator(mode="after")
-    def _profile_runs(self) -> DriveSpec:
-        if self.sync_window_us and self.profile != "cia402":
-            raise ValueError(
-                f"sync_window_us: a CANopen object (0x1007), for profile 'cia402' only; found profile "
-                f"{self.profile!r}"
-            )
-        if self.profile == "odrive":
-            links = self.link_nodes
-            if len(links) != len(self.node_ids):
+    def _profile_options(self) -> DriveSpec:
+        for other in _OPTION_PROFILES:
+            if other.name != self.profile and getattr(self, other.name, None) is not None:
                 raise ValueError(
-                    f"link_encoder_node_ids: expected one per joint ({len(self.node_ids)}), "
-                    f"found {len(links)}"
+                    f"{other.name}: the options of profile {other.name!r}; found drive.profile "
+                    f"{self.profile!r}"
                 )
-            clash = sorted(set(links) & set(self.node_ids))
-            if clash or len(set(links)) != len(links) or not all(0 <= node <= 62 for node in links):
-                raise ValueError(
-                    f"link_encoder_node_ids: expected distinct ODrive node ids 0..62 apart from node_ids, "
-                    f"found {links}"
-                )
+        profile = get_profile(self.profile)
+        profile.check(self, profile.options_of(self))
         return self
 
     @field_validator("node_ids")
@@ -181,6 +187,34 @@ class DriveSpec(_Strict):
                 f"found {outside}"
             )
         return ids
+
+
+def _loadable_profiles() -> list[DriveProfile]:
+    # A plug-in that does not load breaks only the scenarios that choose it (get_profile says why).
+    loaded = []
+    for name in profile_names():
+        with contextlib.suppress(ProfileError):
+            loaded.append(get_profile(name))
+    return loaded
+
+
+#: The installed profiles that take options, each a table [drive.<name>] of DriveSpec.
+_OPTION_PROFILES: list[DriveProfile] = [p for p in _loadable_profiles() if p.options is not None]
+
+DriveSpec = create_model(
+    "DriveSpec",
+    __base__=_DriveSpec,
+    __module__=__name__,
+    __doc__="[drive]: the drives' nodes, limits and protocol; [drive.<profile>] that profile's options.",
+    **{
+        p.name: (
+            p.options | None,
+            Field(None, description=f"the options of profile {p.name!r} (used with drive.profile = "
+                  f"{p.name!r}; {p.docs})"),
+        )
+        for p in _OPTION_PROFILES
+    },
+)  # fmt: skip
 
 
 class ZenohSpec(_Strict):
@@ -435,7 +469,7 @@ class Scenario(_Strict):
         """The faults a profile without counters, CRCs or a drive-side Sync can have detected: on
         the commands (the drive knows per cycle which one it got), and a controller stall."""
         profile = self.drive.profile
-        if profile == "fjr" or not (self.faults.rule or self.faults.event):
+        if get_profile(profile).fault_detection == "counters" or not (self.faults.rule or self.faults.event):
             return self
         where = f"with drive.profile {profile!r} (docs/faults.md#profiles)"
         if self.timing.mode != "lockstep":
@@ -517,7 +551,9 @@ def _element(items: list, part: str, dotted: str, extend: bool) -> int:
 def _step_into(node: Any, key: str, dotted: str) -> Any:
     if isinstance(node, list):
         return node[_element(node, key, dotted, extend=True)]
-    return node.setdefault(key, {})
+    if node.get(key) is None:
+        node[key] = {}  # an optional table the scenario leaves out ([drive.<profile>])
+    return node[key]
 
 
 def _found(value: Any) -> str:
@@ -792,6 +828,11 @@ def with_assignments(scenario: Scenario, assignments: Sequence[str]) -> Scenario
     file (a bad value is the scenario's own one-line error)."""
     if not assignments:
         return scenario
+    return scenario.with_overrides(**assignment_overrides(assignments))
+
+
+def assignment_overrides(assignments: Sequence[str]) -> dict[str, Any]:
+    """The dotted-path overrides of ``--set KEY=VALUE`` assignments, each key checked (in order)."""
     overrides: dict[str, Any] = {}
     for text in assignments:
         key, value = parse_assignment(text)
@@ -801,4 +842,4 @@ def with_assignments(scenario: Scenario, assignments: Sequence[str]) -> Scenario
             overrides.update({f"{key}[{i}]": element for i, element in enumerate(value, start=1)})
         else:
             overrides[key] = value
-    return scenario.with_overrides(**overrides)
+    return overrides

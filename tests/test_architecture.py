@@ -44,3 +44,18 @@ def test_an_upward_import_breaks_the_layering(tmp_path: Path) -> None:
     result = _lint(tmp_path, tmp_path)
     assert result.returncode != 0
     assert "bridge.protocol.crc -> bridge.hosts.report" in result.stdout, result.stdout
+
+
+def test_the_core_naming_a_profile_breaks_the_plug_in_contract(tmp_path: Path) -> None:
+    """The core reaches a profile only through the registry (entry points): an import of one of the
+    bundled profiles from a host breaks the contract, as one from a third-party package could not
+    even be written."""
+    for package in ("bridge", "controller", "fmu_plant"):
+        shutil.copytree(REPO / package, tmp_path / package, ignore=shutil.ignore_patterns("__pycache__"))
+    shutil.copy(REPO / "pyproject.toml", tmp_path / "pyproject.toml")
+    wiring = tmp_path / "bridge" / "hosts" / "wiring.py"
+    wiring.write_text(wiring.read_text() + "\nfrom bridge.profiles.odrive import keys  # noqa: E402,F401\n")
+    result = _lint(tmp_path, tmp_path)
+    assert result.returncode != 0
+    assert "the core imports no drive profile" in result.stdout, result.stdout
+    assert "bridge.hosts.wiring -> bridge.profiles.odrive.keys" in result.stdout, result.stdout

@@ -23,9 +23,9 @@ from canopen.objectdictionary import datatypes as dt  # noqa: E402
 from canopen.profiles.p402 import BaseNode402  # noqa: E402
 
 from bridge.cycle.assembly import make_plant, plant_setup  # noqa: E402
-from bridge.cycle.cia402_drive import Cia402Drive, FrameNetwork  # noqa: E402
-from bridge.cycle.cia402_sides import _sdo_download  # noqa: E402
-from bridge.protocol.cia402 import eds_path  # noqa: E402
+from bridge.profiles.cia402.drive import Cia402Drive, FrameNetwork  # noqa: E402
+from bridge.profiles.cia402.objects import eds_path  # noqa: E402
+from bridge.profiles.cia402.sides import _sdo_download  # noqa: E402
 from bridge.scenario import load_scenario, scenario_path  # noqa: E402
 from bridge.transport import Frame  # noqa: E402
 
@@ -311,7 +311,7 @@ def test_canopen_basenode402_brings_the_emulated_drives_to_cst_and_torques_the_p
 # ---- our master against a slave that is not ours ----------------------------------------------------
 def _independent_cst_od() -> canopen.ObjectDictionary:
     """A CST drive's object dictionary written here from the CiA 402 / CiA 301 object lists, not from
-    bridge/protocol/cia402_cst.eds, and unlike it: every PDO invalid and unmapped by default, so
+    bridge/profiles/cia402/cia402_cst.eds, and unlike it: every PDO invalid and unmapped by default, so
     nothing works unless the master configures it."""
     from canopen.objectdictionary import ODRecord, ODVariable
 

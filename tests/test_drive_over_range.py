@@ -31,10 +31,10 @@ from bridge_util import run_fjr
 
 from bridge.cycle.assembly import make_drive_side, make_plant, plant_setup
 from bridge.cycle.drive_side import DriveTripError
-from bridge.cycle.odrive_axis import OdriveAxis
+from bridge.profiles.odrive.axis import OdriveAxis
+from bridge.profiles.odrive.codec import OdriveCodec
+from bridge.profiles.odrive.codec import dbc_path as odrive_dbc_path
 from bridge.protocol import DriveCodec, dbc_path
-from bridge.protocol.odrive import OdriveCodec
-from bridge.protocol.odrive import dbc_path as odrive_dbc_path
 from bridge.run import run_scenario
 from bridge.scenario import SCENARIO_DIR, bundled_scenarios, load_scenario, unworkable_defaults
 

@@ -34,7 +34,8 @@ from bridge.hosts.gateway import (
     run_gateway,
 )
 from bridge.hosts.options import HostOptions
-from bridge.hosts.wiring import ROLE_CONTROLLER, ROLE_DRIVE, DriveKeyMap, open_for_role, receive_ids
+from bridge.hosts.wiring import ROLE_CONTROLLER, ROLE_DRIVE, open_for_role
+from bridge.profiles.fjr.keys import DriveKeyMap, receive_ids
 from bridge.protocol import layout
 from bridge.results.records import read_csv
 from bridge.run import run_scenario

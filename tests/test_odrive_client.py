@@ -28,8 +28,8 @@ odrive_can = pytest.importorskip("odrive_can")
 from netns_util import NetnsUnavailableError, netns_popen, network_namespace  # noqa: E402
 
 from bridge.cycle.assembly import make_plant, plant_setup  # noqa: E402
-from bridge.cycle.odrive_axis import OdriveAxis  # noqa: E402
-from bridge.protocol.odrive import OdriveCodec  # noqa: E402
+from bridge.profiles.odrive.axis import OdriveAxis  # noqa: E402
+from bridge.profiles.odrive.codec import OdriveCodec  # noqa: E402
 from bridge.scenario import load_scenario, scenario_path  # noqa: E402
 
 DT = 0.001

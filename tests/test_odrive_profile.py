@@ -10,9 +10,9 @@ import struct
 
 import pytest
 
-from bridge.cycle.odrive_axis import OdriveAxis
+from bridge.profiles.odrive.axis import OdriveAxis
+from bridge.profiles.odrive.codec import OdriveCodec, dbc_path
 from bridge.protocol import FrameError, OutOfRangeError, UnknownFrameError, WrongDlcError
-from bridge.protocol.odrive import OdriveCodec, dbc_path
 
 CODEC = OdriveCodec()
 

@@ -23,7 +23,8 @@ import pytest
 from bridge.hosts.drive_host import run_drive_host
 from bridge.hosts.gateway import run_gateway
 from bridge.hosts.options import HostOptions
-from bridge.hosts.wiring import ROLE_CONTROLLER, ROLE_DRIVE, DriveKeyMap, open_for_role, receive_ids
+from bridge.hosts.wiring import ROLE_CONTROLLER, ROLE_DRIVE, open_for_role
+from bridge.profiles.fjr.keys import DriveKeyMap, receive_ids
 from bridge.scenario import SCENARIO_DIR, Scenario, load_scenario
 from bridge.transport import Transport, free_tcp_port, open_transport
 

@@ -14,12 +14,11 @@ from typing import Any
 
 import numpy as np
 
-from bridge.cycle.cia402_sides import Cia402ControllerSide, Cia402DriveSide
 from bridge.cycle.controller_side import ControllerSide
 from bridge.cycle.drive_side import DisturbanceTorques, DriveConfig, DriveSide, make_codec
-from bridge.cycle.odrive_sides import OdriveControllerSide, OdriveDriveSide
 from bridge.cycle.plant import FmuPlant, PlantError
 from bridge.cycle.plant_check import PlantCheck, check_plant
+from bridge.protocol.profiles import get_profile
 from bridge.scenario import Scenario, ScenarioError, plant_parameters
 from controller import get_disturbance, get_reference, make_controller
 from fmu_plant.nominal import default_parameters, inertia_matrix
@@ -168,19 +167,9 @@ def make_drive_side(scenario: Scenario, plant: FmuPlant, setup: PlantSetup) -> D
             scenario.disturbance.scale,
         )
     codec = make_codec(drive.node_ids, setup.gear_ratio, drive.feedback_layout)
-    if drive.profile == "cia402":
-        return Cia402DriveSide(plant, codec, config, list(setup.gear_ratio), disturbance)
-    if drive.profile == "odrive":
-        return OdriveDriveSide(
-            plant,
-            codec,
-            config,
-            list(setup.gear_ratio),
-            drive.link_nodes,
-            drive.torque_constant_nm_per_a,
-            disturbance,
-        )
-    return DriveSide(plant, codec, config, disturbance)
+    profile = get_profile(drive.profile)
+    side: DriveSide = profile.drive_side(scenario, plant, setup, config, codec, disturbance)
+    return side
 
 
 def make_controller_side(
@@ -189,18 +178,8 @@ def make_controller_side(
     """The controller side; its gear ratios come from the scenario unless given (no FMU is read)."""
     drive = scenario.drive
     gear_ratio = wire_gear_ratios(scenario) if gear_ratio is None else gear_ratio
-    common = (
-        make_controller(scenario.controller),
-        make_codec(drive.node_ids, gear_ratio, drive.feedback_layout),
-        drive.node_ids,
-        scenario.timing.step_s,
-        drive.torque_limit_nm,
+    codec = make_codec(drive.node_ids, gear_ratio, drive.feedback_layout)
+    side: ControllerSide = get_profile(drive.profile).controller_side(
+        scenario, make_controller(scenario.controller), codec, list(gear_ratio), record_theta
     )
-    if drive.profile == "cia402":
-        return Cia402ControllerSide(
-            *common, list(gear_ratio), record_theta=record_theta, sync_window_us=drive.sync_window_us
-        )
-    if drive.profile == "odrive":
-        odrive = (list(gear_ratio), drive.link_nodes, drive.torque_constant_nm_per_a)
-        return OdriveControllerSide(*common, *odrive, record_theta=record_theta)
-    return ControllerSide(*common, record_theta=record_theta, reset_faults=drive.reset_faults)
+    return side

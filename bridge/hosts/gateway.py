@@ -41,7 +41,7 @@ from typing import Any
 from bridge.hosts.main import load_any
 from bridge.hosts.report import EXIT_CONFIG, EXIT_INTERRUPTED, EXIT_OK, EXIT_PEER_LOST
 from bridge.hosts.wiring import ROLE_CONTROLLER, ROLE_DRIVE, key_map_for, profile_receive_ids
-from bridge.protocol import layout
+from bridge.protocol.profiles import get_profile
 from bridge.results.jsonio import read_json, write_json
 from bridge.results.metrics import SampleHistogram, percentiles
 from bridge.scenario import Scenario, ScenarioError
@@ -360,16 +360,8 @@ def gateway_ids(scenario: Scenario) -> tuple[list[int], list[int]]:
 
 
 def _closing_ids(scenario: Scenario) -> list[int]:
-    """The frame that ends a drive cycle on CAN: the Sync; with the odrive profile (no Sync) the
-    encoder estimate of the last joint's link node; with cia402 (the master sends SYNC) the last
-    drive's TPDO3."""
-    if scenario.drive.profile == "odrive":
-        from bridge.protocol.odrive import OdriveCodec
-
-        return [OdriveCodec().arbitration_id(scenario.drive.link_nodes[-1], "Get_Encoder_Estimates")]
-    if scenario.drive.profile == "cia402":
-        return [0x380 + scenario.drive.node_ids[-1]]  # the last drive's TPDO3 ends its cycle
-    return [layout.SYNC.arbitration_id(0)]
+    """The frames that end a drive cycle on CAN (the fjr protocol's Sync; the profile says)."""
+    return list(get_profile(scenario.drive.profile).closing_ids(scenario))
 
 
 def _endpoints(value: Sequence[str] | str | None) -> list[str]:

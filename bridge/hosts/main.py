@@ -29,7 +29,7 @@ from bridge.hosts.report import EXIT_CONFIG
 from bridge.hosts.wiring import ROLE_DRIVE, open_for_role, zenoh_endpoints
 from bridge.results.folder import RunFolderError, check_run_folder, estimated_run_bytes
 from bridge.results.jsonio import read_json
-from bridge.scenario import Scenario, ScenarioError, load_scenario, with_assignments
+from bridge.scenario import Scenario, ScenarioError, assignment_overrides, load_scenario
 from bridge.transport import Transport, TransportError
 
 
@@ -51,9 +51,9 @@ def load_any(path: str | Path) -> Scenario:
 
 
 def apply_cli_overrides(scenario: Scenario, args: argparse.Namespace) -> Scenario:
-    """``--set KEY=VALUE`` (in order), then the named options (``--transport``, ``--mode`` …)."""
-    scenario = with_assignments(scenario, getattr(args, "set", None) or ())
-    overrides: dict[str, Any] = {}
+    """``--set KEY=VALUE`` (in order), then the named options (``--transport``, ``--mode`` …), validated
+    together (``--set drive.odrive.… --profile odrive`` is one scenario, not two)."""
+    overrides: dict[str, Any] = assignment_overrides(getattr(args, "set", None) or ())
     if getattr(args, "transport", None):
         overrides["transport.kind"] = args.transport
     if getattr(args, "channel", None):
@@ -83,8 +83,9 @@ def add_host_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--duration", type=float, help="simulated seconds (overrides the scenario)")
     parser.add_argument(
         "--profile",
-        choices=("fjr", "odrive", "cia402"),
-        help="drive protocol both ends speak (overrides drive.profile; docs/profiles.md)",
+        metavar="PROFILE",
+        help="drive protocol both ends speak, an installed profile (`fjr profiles`; overrides "
+        "drive.profile; docs/profiles.md)",
     )
     parser.add_argument(
         "--listen", action="append", metavar="ENDPOINT",

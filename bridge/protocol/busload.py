@@ -222,7 +222,7 @@ def bus_load(
     )
 
 
-def _classic_bus_load(
+def classic_bus_load(
     schedule: list[tuple[str, int, float]],
     n_joints: int,
     rate_hz: float,
@@ -246,40 +246,3 @@ def _classic_bus_load(
         n_joints, rate_hz, bitrate, bitrate, False, worst_case, 100.0 * time_per_cycle * rate_hz,
         bits_per_cycle, time_per_cycle, tuple(items), name,
     )  # fmt: skip
-
-
-def odrive_bus_load(
-    n_joints: int,
-    rate_hz: float,
-    bitrate: int = 1_000_000,
-    heartbeat_cycles: int = 100,
-    worst_case: bool = True,
-) -> BusLoad:
-    """Bus load of the ``odrive`` profile (classic CAN): per cycle Get_Encoder_Estimates of the motor
-    axis and of the link encoder node of each joint and one Set_Input_Torque per joint; a Heartbeat per
-    joint every ``heartbeat_cycles``. The DLCs are those of ODrive's DBC."""
-    from .odrive import OdriveCodec
-
-    codec = OdriveCodec()
-    schedule = [
-        ("Get_Encoder_Estimates", codec.dlc("Get_Encoder_Estimates"), 2.0 * n_joints),
-        ("Set_Input_Torque", codec.dlc("Set_Input_Torque"), float(n_joints)),
-        ("Heartbeat", codec.dlc("Heartbeat"), n_joints / heartbeat_cycles if heartbeat_cycles else 0.0),
-    ]
-    return _classic_bus_load(schedule, n_joints, rate_hz, bitrate, worst_case, "odrive")
-
-
-def cia402_bus_load(
-    n_joints: int, rate_hz: float, bitrate: int = 1_000_000, worst_case: bool = True
-) -> BusLoad:
-    """Bus load of the ``cia402`` profile (classic CAN) with the EDS's PDO mapping: per cycle and
-    drive TPDO1 (statusword, position, mode: 7 bytes), TPDO2 (velocity, torque: 6), TPDO3 (load
-    position and velocity: 8) and RPDO1 (controlword, target torque: 4); one SYNC (no data)."""
-    schedule = [
-        ("TPDO1", 7, float(n_joints)),
-        ("TPDO2", 6, float(n_joints)),
-        ("TPDO3", 8, float(n_joints)),
-        ("RPDO1", 4, float(n_joints)),
-        ("SYNC", 0, 1.0),
-    ]
-    return _classic_bus_load(schedule, n_joints, rate_hz, bitrate, worst_case, "cia402")

@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from bridge.protocol.busload import bus_load, cia402_bus_load, odrive_bus_load
+from bridge.protocol.profiles import get_profile
 from bridge.results.jsonio import read_json, write_json
 from bridge.results.metrics import join_on_cycle, merged_tracking, percentiles
 from bridge.results.plots import plot_torque, plot_tracking
@@ -32,33 +32,15 @@ STREAM_DIRECTION = {
 
 
 def bus_load_summary(scenario: Scenario) -> dict[str, Any]:
-    """What the scenario's traffic needs on one CAN bus (on Zenoh: what a gateway's bus would carry)."""
-    bitrate = scenario.transport.bitrate
-    profile = scenario.drive.profile
-    if profile in ("odrive", "cia402"):
-        loads = {"odrive": odrive_bus_load, "cia402": cia402_bus_load}
-        load = loads[profile](scenario.n_joint, 1.0 / scenario.timing.step_s, bitrate=bitrate)
-        return {
-            "percent": load.percent,
-            "bitrate": bitrate,
-            "fd": False,
-            "warning": load.warning,
-            "profile": profile,
-            "breakdown": {item.name: item.percent for item in load.breakdown},
-        }
-    load = bus_load(
-        scenario.n_joint,
-        1.0 / scenario.timing.step_s,
-        bitrate=bitrate,
-        feedback_layout=scenario.drive.feedback_layout,
-        data_bitrate=scenario.transport.data_bitrate,
-        status_divider=scenario.drive.status_divider,
-    )
+    """What the scenario's traffic needs on one CAN bus (on Zenoh: what a gateway's bus would carry),
+    as its drive profile configures it."""
+    load = get_profile(scenario.drive.profile).bus_load(scenario)
     return {
         "percent": load.percent,
-        "bitrate": bitrate,
-        "fd": scenario.drive.fd,
+        "bitrate": load.bitrate,
+        "fd": load.fd,
         "warning": load.warning,
+        "profile": scenario.drive.profile,
         "breakdown": {item.name: item.percent for item in load.breakdown},
     }
 

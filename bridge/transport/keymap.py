@@ -98,3 +98,27 @@ def bundle_prefix(robot: str) -> str:
 def bundle_key(robot: str, role: str) -> str:
     """Key on which ``role`` publishes its frame bundles."""
     return f"{bundle_prefix(robot)}{role}"
+
+
+class TableKeyMap:
+    """A key map as a table built once: arbitration id ↔ Zenoh key, both ways (a drive profile's
+    key map: every frame of its protocol has a key that says what it is)."""
+
+    what = "message"  # what an id that is not in the table is not
+
+    def __init__(self, robot: str, key_by_id: dict[int, str]) -> None:
+        self.robot = robot
+        self._key_by_id = key_by_id
+        self._id_by_key = {key: arbitration_id for arbitration_id, key in key_by_id.items()}
+
+    def key_for(self, arbitration_id: int) -> str:
+        try:
+            return self._key_by_id[arbitration_id]
+        except KeyError:
+            raise KeyError(f"arbitration id 0x{arbitration_id:03x} is not {self.what}") from None
+
+    def arbitration_id_for(self, key: str) -> int:
+        return self._id_by_key[key]
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}({self.robot!r})"

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import math
 
-from bridge.protocol.odrive import OdriveCodec, OdriveMessage
+from bridge.profiles.odrive.codec import OdriveCodec, OdriveMessage
 
 Frame = tuple[int, bytes]
 #: ODrive's default ``controller.config.vel_limit_tolerance``. With ``enable_overspeed_error`` (on by

@@ -1,6 +1,6 @@
 """The two ends of a cycle for the ``cia402`` profile (CANopen CiA 402, cyclic synchronous torque).
 
-The drive end is one emulated CST drive per joint (:class:`~bridge.cycle.cia402_drive.Cia402Drive`,
+The drive end is one emulated CST drive per joint (:class:`~bridge.profiles.cia402.drive.Cia402Drive`,
 a canopen LocalNode on the EDS). The controller end is a small CANopen master: at start-up it
 configures each drive by SDO (rated torque 0x6076, max torque 0x6072 = the torque limit, mode of
 operation 10, cycle period 0x1006) and starts them by NMT; each cycle it walks the CiA 402 state
@@ -23,7 +23,6 @@ import math
 import struct
 from typing import Any
 
-from bridge.cycle.cia402_drive import Cia402Drive, FrameNetwork
 from bridge.cycle.controller_side import ControllerSide
 from bridge.cycle.drive_side import (
     CommandSlots,
@@ -38,8 +37,8 @@ from bridge.cycle.drive_unit import AdaptedUnit
 from bridge.cycle.faults import FeedbackSetView
 from bridge.cycle.plant import FmuPlant, PlantStepError
 from bridge.cycle.stats import BOOKKEEPING, CODEC
-from bridge.protocol import DriveCodec, DriveState, FaultCode, counter_for_cycle
-from bridge.protocol.cia402 import (
+from bridge.profiles.cia402.drive import Cia402Drive, FrameNetwork
+from bridge.profiles.cia402.objects import (
     EMCY_DESCRIPTIONS,
     EMCY_POSITION,
     EMCY_RPDO_TIMEOUT,
@@ -51,6 +50,7 @@ from bridge.protocol.cia402 import (
     OPERATION_ENABLED,
     SYNC_ID,
 )
+from bridge.protocol import DriveCodec, DriveState, FaultCode, counter_for_cycle
 from bridge.transport import Frame
 from bridge.transport.frame import trusted_frame
 from controller import Controller, Measurement

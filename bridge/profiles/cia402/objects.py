@@ -51,6 +51,6 @@ ERROR_REGISTER_GENERIC, ERROR_REGISTER_COMMUNICATION, ERROR_REGISTER_PROFILE = 0
 
 
 def eds_path() -> Path:
-    """The packaged bridge/protocol/cia402_cst.eds."""
-    return Path(str(resources.files("bridge.protocol").joinpath(EDS_NAME)))
+    """The packaged bridge/profiles/cia402/cia402_cst.eds."""
+    return Path(str(resources.files("bridge.profiles.cia402").joinpath(EDS_NAME)))
 

@@ -2,7 +2,7 @@
 native protocol's (:class:`DriveSide`, :class:`ControllerSide`), spoken in ODrive's frames.
 
 Per joint there are two ODrive nodes: the **motor axis** (``drive.node_ids``), which takes the torque,
-and a **link encoder** node (``drive.link_encoder_node_ids``), a second axis left IDLE whose encoder
+and a **link encoder** node (``[drive.odrive] link_encoder_node_ids``), a second axis left IDLE whose encoder
 estimates carry the link angle (one ODrive axis has one encoder). Per cycle the drive end sends
 Get_Encoder_Estimates of every node (motor turns; link turns), a Heartbeat of every motor axis each
 ``status_divider`` cycles (and at cycle 0), and no Sync: CANSimple has none, so the controller answers
@@ -31,18 +31,17 @@ from bridge.cycle.drive_side import (
 )
 from bridge.cycle.drive_unit import AdaptedUnit
 from bridge.cycle.faults import FeedbackSetView
-from bridge.cycle.odrive_axis import VEL_LIMIT_TOLERANCE, OdriveAxis
 from bridge.cycle.plant import FmuPlant
 from bridge.cycle.stats import BOOKKEEPING, CODEC
+from bridge.profiles.odrive import HEARTBEAT_CYCLES
+from bridge.profiles.odrive.axis import VEL_LIMIT_TOLERANCE, OdriveAxis
+from bridge.profiles.odrive.codec import OdriveCodec
 from bridge.protocol import DriveCodec, DriveState, FaultCode, FrameError, counter_for_cycle
-from bridge.protocol.odrive import OdriveCodec
 from bridge.transport import Frame
 from bridge.transport.frame import trusted_frame
 from controller import Controller, Measurement
 
 TWO_PI = 2.0 * math.pi
-#: How many cycles the drive end sends a Heartbeat of each motor axis (and at cycle 0).
-HEARTBEAT_CYCLES = 100
 #: The Heartbeat period while the axes wait to be configured (ODrive's default rate).
 STARTUP_HEARTBEAT_S = 0.1
 #: The largest finite float32: the estimates travel as float32, which cantools would send as ±inf.

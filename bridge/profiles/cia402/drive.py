@@ -1,6 +1,6 @@
 """Emulated CiA 402 servo drives in cyclic synchronous torque (CST), on the ``canopen`` package.
 
-The object dictionary comes from ``bridge/protocol/cia402_cst.eds`` (the cia402 profile's source of
+The object dictionary comes from ``bridge/profiles/cia402/cia402_cst.eds`` (the cia402 profile's source of
 truth). Each drive is a ``canopen.LocalNode``: canopen's own SDO server, NMT slave and EMCY producer.
 What ``LocalNode`` leaves to its user (canopen's docs and issues #145, #328, #558) is done here, on
 simulated time:
@@ -25,7 +25,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from bridge.protocol.cia402 import (
+from bridge.profiles.cia402.objects import (
     EMCY_HEARTBEAT,
     EMCY_RPDO_TIMEOUT,
     EMCY_SYNC,
