@@ -21,7 +21,7 @@ DEFAULT_ZENOH_ENDPOINT = "tcp/127.0.0.1:7447"
 
 def key_map_for(scenario: Scenario) -> Any:
     """The Zenoh key map of the scenario's drive profile."""
-    return get_profile(scenario.drive.profile).key_map(scenario.transport.zenoh.robot)
+    return get_profile(scenario.drive.profile).key_map(scenario)
 
 
 def profile_receive_ids(scenario: Scenario, role: str) -> list[int]:

@@ -83,8 +83,9 @@ class DriveProfile:
         """The controller end of a cycle (a bridge.cycle.controller_side.ControllerSide)."""
         raise NotImplementedError
 
-    def key_map(self, robot: str) -> Any:
-        """Arbitration id ↔ Zenoh key for every frame of the profile (bridge.transport.keymap)."""
+    def key_map(self, scenario: Any) -> Any:
+        """Arbitration id ↔ Zenoh key for every frame of the profile (bridge.transport.keymap), for
+        the robot ``scenario.transport.zenoh.robot``."""
         raise NotImplementedError
 
     def receive_ids(self, scenario: Any, role: str) -> list[int]:

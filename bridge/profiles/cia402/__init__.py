@@ -65,10 +65,10 @@ class Cia402Profile(DriveProfile):
             sync_window_us=self.options_of(drive).sync_window_us,
         )
 
-    def key_map(self, robot: str) -> Any:
+    def key_map(self, scenario: Any) -> Any:
         from .keys import Cia402KeyMap
 
-        return Cia402KeyMap(robot)
+        return Cia402KeyMap(scenario.transport.zenoh.robot)
 
     def receive_ids(self, scenario: Any, role: str) -> list[int]:
         from .keys import cia402_receive_ids

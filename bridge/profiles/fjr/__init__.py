@@ -50,10 +50,10 @@ class FjrProfile(DriveProfile):
             reset_faults=drive.reset_faults,
         )
 
-    def key_map(self, robot: str) -> Any:
+    def key_map(self, scenario: Any) -> Any:
         from .keys import DriveKeyMap
 
-        return DriveKeyMap(robot)
+        return DriveKeyMap(scenario.transport.zenoh.robot)
 
     def receive_ids(self, scenario: Any, role: str) -> list[int]:
         from .keys import receive_ids

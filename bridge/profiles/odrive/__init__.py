@@ -104,10 +104,10 @@ class OdriveProfile(DriveProfile):
             record_theta=record_theta,
         )
 
-    def key_map(self, robot: str) -> Any:
+    def key_map(self, scenario: Any) -> Any:
         from .keys import OdriveKeyMap
 
-        return OdriveKeyMap(robot)
+        return OdriveKeyMap(scenario.transport.zenoh.robot)
 
     def receive_ids(self, scenario: Any, role: str) -> list[int]:
         from .keys import odrive_receive_ids
