@@ -234,7 +234,9 @@ def test_ctrl_c_stops_the_campaign_and_resume_runs_only_the_missing_points(tmp_p
     while time.monotonic() < deadline and sweep.poll() is None:
         seen |= {p.pid for p in _descendants(sweep.pid)}
         runs = out / "runs"
-        if runs.is_dir() and len([p for p in runs.iterdir() if not p.name.startswith(".")]) >= 3:
+        # Two workers, one point each at a time: a 4th run folder means two points have ended on
+        # the workers, the first of them a point's run earlier (its row has reached the client).
+        if runs.is_dir() and len([p for p in runs.iterdir() if not p.name.startswith(".")]) >= 4:
             break
         time.sleep(0.05)
     seen |= {p.pid for p in _descendants(sweep.pid)}
@@ -252,7 +254,8 @@ def test_ctrl_c_stops_the_campaign_and_resume_runs_only_the_missing_points(tmp_p
     left = _alive(seen)
     assert not left, f"processes left after Ctrl-C: {left}"
     first = _table(out)
-    assert 3 <= len(first) < 12 and first["point_id"].is_unique
+    # The rows the client had when the stop came (how many depends on the machine's speed).
+    assert 1 <= len(first) < 12 and first["point_id"].is_unique
     resumed = _sweep(str(campaign), "--out", str(out), "--workers", "2", "--resume", "--keep", "none")
     assert resumed.returncode == 0, resumed.stderr
     table = _table(out)
