@@ -286,10 +286,10 @@ def _print_summary(summary: dict) -> None:
         f"real-time factor: {fmt(summary.get('real_time_factor'))}",
         f"  bus load (if on CAN): {fmt(summary.get('bus_load_percent'))} %",
     ]
+    print("\n".join(lines))
     warning = (summary.get("bus_load") or {}).get("warning")
     if warning:
-        lines.append(f"  WARNING: {warning}")
-    print("\n".join(lines))
+        print(f"fjr run: warning: {warning} (summary.json bus_load)", file=sys.stderr)
 
 
 def _register_hosts(subparsers: argparse._SubParsersAction) -> None:

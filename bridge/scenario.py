@@ -36,7 +36,7 @@ from pydantic import (
 from bridge.expectations import CHECK_BY_KEY
 from bridge.plant_contract import ALWAYS, ROLES, Role
 from bridge.protocol.layout import NODE_IDS
-from bridge.protocol.profiles import DriveProfile, ProfileError, get_profile, profile_names
+from bridge.protocol.profiles import DriveProfile, ProfileError, ProfileOptions, get_profile, profile_names
 from controller import ControllerParams
 
 #: The scenarios and plant presets shipped with the package (the repository's scenarios/ links here),
@@ -455,6 +455,18 @@ class Scenario(_Strict):
         return self
 
     @model_validator(mode="after")
+    def _bus_can_carry_it(self) -> Scenario:
+        """On a CAN interface, frames that need more than the whole bus are refused here; on Zenoh
+        or in process the run's summary warns (what a gateway's bus would have to carry)."""
+        if self.transport.kind in ("zenoh", "inprocess"):
+            return self
+        load = get_profile(self.drive.profile).bus_load(self)
+        problem = load.overload(f"transport.bitrate: the {self.drive.profile} profile's frames")
+        if problem:
+            raise ValueError(problem)
+        return self
+
+    @model_validator(mode="after")
     def _faults_where_injected(self) -> Scenario:
         for index, rule in enumerate(self.faults.rule):
             if rule.node is not None and rule.node not in self.drive.node_ids:
@@ -788,6 +800,11 @@ class _ListOf:
     item: Any
 
 
+def _is_profile_table(annotation: Any) -> bool:
+    model = _model_of(annotation)
+    return isinstance(model, type) and issubclass(model, ProfileOptions)
+
+
 def _is_model(kind: Any) -> bool:
     return isinstance(kind, type) and issubclass(kind, BaseModel)
 
@@ -811,7 +828,15 @@ def check_key(key: str) -> None:
             fields = {name: f for name, f in model.model_fields.items() if not f.exclude}
             if part not in fields:
                 prefix = ".".join(walked)
-                names = [f"{prefix}.{name}" if prefix else name for name in fields]
+                # A profile's table is offered only to a key that resembles its name (the dotted
+                # comparison would otherwise rank a short table name above the field meant).
+                offered = [
+                    name
+                    for name, f in fields.items()
+                    if not _is_profile_table(f.annotation)
+                    or difflib.SequenceMatcher(None, part, name).ratio() >= 0.6
+                ]
+                names = [f"{prefix}.{name}" if prefix else name for name in offered]
                 near = difflib.get_close_matches(".".join([*walked, part]), names, n=3, cutoff=0.5)
                 hint = f"; nearest: {', '.join(near)}" if near else f"; valid here: {', '.join(names)}"
                 raise ScenarioError(f"--set: unknown key {key!r}{hint}")

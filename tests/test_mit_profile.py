@@ -6,6 +6,7 @@ The expected bytes are worked out by hand from the frame layout and ``float_to_u
 
 from __future__ import annotations
 
+import json
 import re
 import subprocess
 import sys
@@ -197,3 +198,39 @@ def test_fjr_profiles_lists_mit_with_its_source() -> None:
     names = [line.split("\t")[0] for line in out.splitlines() if not line.startswith("\t")]
     assert names == ["fjr", "odrive", "cia402", "mit"]
     assert "bridge/profiles/mit/codec.py" in out
+
+
+def test_frames_a_bus_cannot_carry_are_refused_at_load_and_a_heavy_load_warns(tmp_path: Path) -> None:
+    # 1111 Hz: 1000 bits a cycle need 111.1 % of 1 Mbit/s, refused on a CAN interface (exit 2) ...
+    args = [
+        "run",
+        "paper",
+        "--profile",
+        "mit",
+        "--set",
+        "drive.mit.position_rad=25",
+        "--set",
+        "timing.step_s=0.0009",
+    ]
+    refused = subprocess.run(
+        [sys.executable, "-m", "bridge.cli", *args, "--transport", "virtual", "--out", str(tmp_path / "a")],
+        capture_output=True, text=True, timeout=120, check=False,
+    )  # fmt: skip
+    assert refused.returncode == 2
+    assert (
+        "transport.bitrate: the mit profile's frames: 2 joints at 1111.11 Hz need 111.1 % of a classic CAN "
+        "1 Mbit/s bus, which cannot carry them (per cycle: command 8 B × 2, link poll 8 B × 2, "
+        "reply 6 B × 4); at most 1000 Hz fits (timing.step_s >= 0.001), or a faster bus"
+    ) in refused.stderr
+    assert not (tmp_path / "a").exists()
+    # ... and over 70 % a warning on stderr and in summary.json (in process: what a bus would carry).
+    warned = subprocess.run(
+        [sys.executable, "-m", "bridge.cli", *args, "--transport", "inprocess", "--duration", "0.05",
+         "--out", str(tmp_path / "b")],
+        capture_output=True, text=True, timeout=120, check=False,
+    )  # fmt: skip
+    assert warned.returncode == 0, warned.stderr
+    assert "fjr run: warning: CAN bus load 111.1 % exceeds 70 %" in warned.stderr
+    assert "WARNING" not in warned.stdout
+    summary = json.loads((tmp_path / "b" / "summary.json").read_text())
+    assert summary["bus_load"]["warning"].startswith("CAN bus load 111.1 %")

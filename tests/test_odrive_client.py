@@ -209,8 +209,8 @@ def test_odrive_can_client_over_udp_multicast_between_two_processes_in_a_netns()
 
 
 def drive_fjr_drive_with_odrive_can(group: str) -> dict:
-    """What ODriveCAN does against ``fjr drive --profile odrive`` (no remote-frame queries: the
-    bridge's transports carry data frames only): start, closed loop, torque, silence."""
+    """What ODriveCAN does against ``fjr drive --profile odrive``: start, closed loop, torque, its
+    queries by remote frame (``_request``: Get_Torques, Get_Encoder_Estimates, Get_Error), silence."""
     estimates: dict[int, list[dict]] = {1: [], 2: []}
 
     async def client() -> dict:
@@ -238,9 +238,20 @@ def drive_fjr_drive_with_odrive_can(group: str) -> dict:
         setpoints[:] = [0.2, -0.5]
         await asyncio.sleep(0.3)
         result = {"estimates_during": [len(estimates[a]) - before[a - 1] for a in (1, 2)]}
+
+        async def ask(name: str) -> list[dict]:
+            answers = [await odrv._request(name, timeout=1.0) for odrv in clients]
+            return [{k: v if isinstance(v, int | float) else str(v) for k, v in a.items()} for a in answers]
+
+        result["torques"] = await ask("Get_Torques")
+        result["errors_queried"] = await ask("Get_Error")
         feeding[0] = False
         await feeder
         await asyncio.sleep(0.4)  # silence: the 20 ms watchdog trips; a Heartbeat every 100 ms says so
+        result["errors_after"] = await ask("Get_Error")
+        # Last: the estimates stream on the id this query shares, and odrive-can's one-slot response
+        # queue can then keep a streamed frame for the next request (its race, not the drive's).
+        result["estimates"] = await ask("Get_Encoder_Estimates")
         result["state"] = [str(odrv.axis_state) for odrv in clients]
         result["errors"] = [str(odrv._last_heartbeat.data["Axis_Error"]) for odrv in clients]
         for odrv in clients:
@@ -285,6 +296,11 @@ def test_odrive_can_client_drives_fjr_drive_over_udp_multicast_in_a_netns(tmp_pa
         namespace.__exit__(None, None, None)
     result = json.loads(out.strip().splitlines()[-1])
     assert min(result["estimates_during"]) > 200  # ~300 ms of 1 kHz encoder estimates per axis
+    # The queries by remote frame, answered over udp_multicast by the emulated axes.
+    assert [t["Torque_Target"] for t in result["torques"]] == [TORQUE_0, -0.5]
+    assert all(set(e) == {"Pos_Estimate", "Vel_Estimate"} for e in result["estimates"])
+    assert [e["Active_Errors"] for e in result["errors_queried"]] == ["NONE", "NONE"]  # its DBC names it
+    assert all("WATCHDOG_TIMER_EXPIRED" in str(e["Active_Errors"]) for e in result["errors_after"])
     assert result["state"] == ["IDLE", "IDLE"]
     assert result["errors"] == ["WATCHDOG_TIMER_EXPIRED", "WATCHDOG_TIMER_EXPIRED"]
     report = json.loads((tmp_path / "drive" / "drive.json").read_text())

@@ -163,7 +163,7 @@ def test_fjr_profiles_lists_each_profile_with_its_source_file(capsys: pytest.Cap
     out = capsys.readouterr().out
     sources = [line.split("source: ", 1)[1] for line in out.splitlines() if "source: " in line]
     names = [line.split("\t")[0] for line in out.splitlines() if line and not line.startswith("\t")]
-    assert names == ["fjr", "odrive", "cia402"]
+    assert names == ["fjr", "odrive", "cia402", "mit"]
     assert sources[0].endswith("fjr_drive.dbc") and sources[1].endswith("odrive-cansimple-0.6.10.dbc")
     assert sources[2].endswith("cia402_cst.eds")
     import canopen

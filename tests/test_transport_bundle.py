@@ -46,7 +46,7 @@ def test_pack_and_unpack_match_the_layout_byte_for_byte(frames: list[Frame], pay
         (b"\x02", "version 2"),
         (b"\x01\x80\x00\x00", "truncated: 3 bytes left of a 6-byte record header"),
         (b"\x01\x80\x00\x00\x00\x00\x04\x07", "says 4 bytes, 1 left"),
-        (b"\x01\x80\x00\x00\x00\x04\x00", "unknown flags 0x04"),
+        (b"\x01\x80\x00\x00\x00\x08\x00", "unknown flags 0x08"),
         (b"\x01\x00\x08\x00\x00\x00\x00", "out of 11-bit range"),  # id 0x800 without the 29-bit flag
         (b"\x01\x80\x00\x00\x00\x00\x09" + bytes(9), "classic CAN data length 9"),
         (b"\x01\x80\x00\x00\x00\x01\x09" + bytes(9), "CAN FD data length 9"),

@@ -255,7 +255,12 @@ class FaultInjector:
                 for _arrival, order, _toward, frame, corrupted in sorted(due, key=lambda held: held[:2]):
                     if wall_s is not None:  # it arrives now, not when it was sent
                         frame = trusted_frame(
-                            frame.arbitration_id, frame.data, frame.is_fd, frame.is_extended_id, wall_s
+                            frame.arbitration_id,
+                            frame.data,
+                            frame.is_fd,
+                            frame.is_extended_id,
+                            wall_s,
+                            frame.is_remote,
                         )
                     self._arrive(frame, order, corrupted, stalled, out)
         for frame in frames:

@@ -101,6 +101,25 @@ class BusLoad:
             f"({self.n_joints} joints at {self.rate_hz:g} Hz, {self.describe_bus()})"
         )
 
+    @property
+    def fastest_rate_hz(self) -> float:
+        """The highest cycle rate this bus carries these frames at (100 % of its time)."""
+        return self.rate_hz * 100.0 / self.percent if self.percent > 0 else math.inf
+
+    def overload(self, what: str) -> str | None:
+        """One line when the frames need more than the whole bus (``what``: whose frames), else None."""
+        if self.percent <= 100.0:
+            return None
+        frames = ", ".join(
+            f"{item.name} {item.payload_bytes} B × {item.frames_per_cycle:g}" for item in self.breakdown
+        )
+        fastest = self.fastest_rate_hz
+        return (
+            f"{what}: {self.n_joints} joints at {self.rate_hz:g} Hz need {self.percent:.1f} % of a "
+            f"{self.describe_bus()} bus, which cannot carry them (per cycle: {frames}); at most "
+            f"{math.floor(fastest):d} Hz fits (timing.step_s >= {1.0 / fastest:.6g}), or a faster bus"
+        )
+
     def describe_bus(self) -> str:
         if self.fd:
             return f"CAN FD {self.bitrate / 1e6:g}/{self.data_bitrate / 1e6:g} Mbit/s"

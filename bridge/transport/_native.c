@@ -17,16 +17,19 @@
 #define BUNDLE_VERSION 1
 #define FLAG_FD 0x01
 #define FLAG_EXTENDED 0x02
+#define FLAG_REMOTE 0x04
 #define HEADER_SIZE 6 /* u32 id, u8 flags, u8 length */
 
 /* The slots of the Frame type last seen, in its field order. */
 static PyTypeObject *frame_type = NULL;
-static Py_ssize_t slot_offset[5];
-static const char *slot_names[5] = {"arbitration_id", "data", "is_fd", "is_extended_id", "timestamp"};
+#define N_SLOTS 6
+static Py_ssize_t slot_offset[N_SLOTS];
+static const char *slot_names[N_SLOTS] = {"arbitration_id", "data",      "is_fd",
+                                          "is_extended_id", "timestamp", "is_remote"};
 
 static int bind_frame_type(PyTypeObject *type) {
     if (type == frame_type) return 0;
-    for (int i = 0; i < 5; i++) {
+    for (int i = 0; i < N_SLOTS; i++) {
         PyObject *descr = PyObject_GetAttrString((PyObject *)type, slot_names[i]);
         if (descr == NULL) return -1;
         int ok = Py_IS_TYPE(descr, &PyMemberDescr_Type) &&
@@ -51,19 +54,20 @@ static int valid_length(int length, int fd) {
 }
 
 static PyObject *new_frame(uint32_t id, const char *data, int length, int flags, PyObject *timestamp) {
-    PyObject *values[5] = {
+    PyObject *values[N_SLOTS] = {
         PyLong_FromUnsignedLong(id),
         PyBytes_FromStringAndSize(data, length),
         Py_NewRef((flags & FLAG_FD) ? Py_True : Py_False),
         Py_NewRef((flags & FLAG_EXTENDED) ? Py_True : Py_False),
         Py_NewRef(timestamp),
+        Py_NewRef((flags & FLAG_REMOTE) ? Py_True : Py_False),
     };
     PyObject *frame = (values[0] && values[1]) ? frame_type->tp_alloc(frame_type, 0) : NULL;
     if (frame == NULL) {
-        for (int i = 0; i < 5; i++) Py_XDECREF(values[i]);
+        for (int i = 0; i < N_SLOTS; i++) Py_XDECREF(values[i]);
         return NULL;
     }
-    for (int i = 0; i < 5; i++) *(PyObject **)((char *)frame + slot_offset[i]) = values[i];
+    for (int i = 0; i < N_SLOTS; i++) *(PyObject **)((char *)frame + slot_offset[i]) = values[i];
     return frame;
 }
 
@@ -85,7 +89,8 @@ static PyObject *unpack_bundle(PyObject *Py_UNUSED(module), PyObject *const *arg
         uint32_t id = (uint32_t)h[0] | (uint32_t)h[1] << 8 | (uint32_t)h[2] << 16 | (uint32_t)h[3] << 24;
         int flags = h[4], length = h[5];
         offset += HEADER_SIZE;
-        if (end - offset < length || (flags & ~(FLAG_FD | FLAG_EXTENDED))) Py_RETURN_NONE;
+        if (end - offset < length || (flags & ~(FLAG_FD | FLAG_EXTENDED | FLAG_REMOTE))) Py_RETURN_NONE;
+        if ((flags & FLAG_REMOTE) && (length || (flags & FLAG_FD))) Py_RETURN_NONE; /* RTR: no data */
         if (id > ((flags & FLAG_EXTENDED) ? 0x1FFFFFFFu : 0x7FFu)) Py_RETURN_NONE;
         if (!valid_length(length, flags & FLAG_FD)) Py_RETURN_NONE;
         offset += length;

@@ -84,7 +84,12 @@ class Transport(ABC):
         if self._observers:
             # A copy of a valid frame: no need for dataclasses.replace's re-validation.
             stamped = trusted_frame(
-                frame.arbitration_id, frame.data, frame.is_fd, frame.is_extended_id, time.monotonic()
+                frame.arbitration_id,
+                frame.data,
+                frame.is_fd,
+                frame.is_extended_id,
+                time.monotonic(),
+                frame.is_remote,
             )
             for observer in self._observers:
                 observer(stamped, False)
@@ -113,7 +118,7 @@ class Transport(ABC):
             now = time.monotonic()
             for frame in frames:
                 stamped = trusted_frame(
-                    frame.arbitration_id, frame.data, frame.is_fd, frame.is_extended_id, now
+                    frame.arbitration_id, frame.data, frame.is_fd, frame.is_extended_id, now, frame.is_remote
                 )
                 for observer in self._observers:
                     observer(stamped, False)

@@ -7,7 +7,8 @@ and 2 the other. One sample per cycle per direction keeps a cycle to one round t
 Layout (all little-endian), pure and apart from any session::
 
     byte 0          format version, 1
-    then per frame: u32 arbitration id · u8 flags (bit 0 CAN FD, bit 1 29-bit id) · u8 length · data
+    then per frame: u32 arbitration id · u8 flags (bit 0 CAN FD, bit 1 29-bit id, bit 2 remote
+                    (RTR), no data) · u8 length · data
 
 A bundle is published on ``fjr/<robot>/bundle/<role>``; a :class:`~bridge.transport.zenoh_backend.
 ZenohTransport` receives bundles and single-frame keys alike, so a sender that does not bundle (a third
@@ -26,6 +27,7 @@ from bridge.transport.frame import Frame, checked_frame
 BUNDLE_VERSION = 1
 FLAG_FD = 0x01
 FLAG_EXTENDED = 0x02
+FLAG_REMOTE = 0x04
 _HEADER = struct.Struct("<IBB")
 _VERSION_BYTE = bytes([BUNDLE_VERSION])
 
@@ -35,7 +37,11 @@ def pack_bundle(frames: Iterable[Frame]) -> bytes:
     parts = [_VERSION_BYTE]
     pack = _HEADER.pack
     for frame in frames:
-        flags = (FLAG_FD if frame.is_fd else 0) | (FLAG_EXTENDED if frame.is_extended_id else 0)
+        flags = (
+            (FLAG_FD if frame.is_fd else 0)
+            | (FLAG_EXTENDED if frame.is_extended_id else 0)
+            | (FLAG_REMOTE if frame.is_remote else 0)
+        )
         parts.append(pack(frame.arbitration_id, flags, len(frame.data)))
         parts.append(frame.data)
     return b"".join(parts)
@@ -88,7 +94,7 @@ def unpack_bundle_python(payload: bytes, timestamp: float = 0.0) -> list[Frame]:
             raise FrameError(
                 f"frame bundle truncated: frame 0x{arbitration_id:X} says {length} bytes, {end - offset} left"
             )
-        if flags & ~(FLAG_FD | FLAG_EXTENDED):
+        if flags & ~(FLAG_FD | FLAG_EXTENDED | FLAG_REMOTE):
             raise FrameError(f"frame bundle: unknown flags 0x{flags:02X} on frame 0x{arbitration_id:X}")
         frames.append(
             checked_frame(
@@ -97,6 +103,7 @@ def unpack_bundle_python(payload: bytes, timestamp: float = 0.0) -> list[Frame]:
                 bool(flags & FLAG_FD),
                 bool(flags & FLAG_EXTENDED),
                 timestamp,
+                bool(flags & FLAG_REMOTE),
             )
         )
         offset += length

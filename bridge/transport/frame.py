@@ -38,6 +38,8 @@ class Frame:
         stamped when the transport took the frame from its backend (python-can: in ``recv``;
         Zenoh: when the receive pump took it from zenoh, i.e. before queueing); 0.0 on frames
         built for sending. Not part of equality.
+    :param is_remote: a remote (RTR) frame: a request for the frame of this id, no data (its DLC
+        is not kept; it travels as 0, as odrive-can and candump send one). Classic CAN only.
     :raises FrameError: on an id out of range or a bad payload length/type.
     """
 
@@ -46,6 +48,7 @@ class Frame:
     is_fd: bool = False
     is_extended_id: bool = False
     timestamp: float = field(default=0.0, compare=False)
+    is_remote: bool = False
 
     def __post_init__(self) -> None:
         if not isinstance(self.data, bytes):
@@ -60,6 +63,8 @@ class Frame:
             kind = "29-bit" if self.is_extended_id else "11-bit"
             raise FrameError(f"arbitration_id 0x{self.arbitration_id:X} out of {kind} range 0..0x{id_max:X}")
         length = len(self.data)
+        if self.is_remote and (length or self.is_fd):
+            raise FrameError("a remote (RTR) frame is classic CAN and carries no data")
         if self.is_fd:
             if length not in FD_DATA_LENGTHS:
                 raise FrameError(f"CAN FD data length {length} is not one of {sorted(FD_DATA_LENGTHS)}")
@@ -68,7 +73,7 @@ class Frame:
 
 
 _new_frame = object.__new__
-_set_id, _set_data, _set_fd, _set_extended, _set_timestamp = (
+_set_id, _set_data, _set_fd, _set_extended, _set_timestamp, _set_remote = (
     getattr(Frame, name).__set__ for name in Frame.__dataclass_fields__
 )
 
@@ -79,6 +84,7 @@ def trusted_frame(
     is_fd: bool = False,
     is_extended_id: bool = False,
     timestamp: float = 0.0,
+    is_remote: bool = False,
 ) -> Frame:
     """A :class:`Frame` WITHOUT the constructor's checks, for content already known to be valid.
 
@@ -94,11 +100,17 @@ def trusted_frame(
     _set_fd(frame, is_fd)
     _set_extended(frame, is_extended_id)
     _set_timestamp(frame, timestamp)
+    _set_remote(frame, is_remote)
     return frame
 
 
 def checked_frame(
-    arbitration_id: int, data: bytes, is_fd: bool, is_extended_id: bool, timestamp: float
+    arbitration_id: int,
+    data: bytes,
+    is_fd: bool,
+    is_extended_id: bool,
+    timestamp: float,
+    is_remote: bool = False,
 ) -> Frame:
     """``Frame(...)`` for received content: the common valid case checked inline, anything else
     (wrong types, out-of-range id, bad length) handed to the full constructor so it raises the same
@@ -108,6 +120,14 @@ def checked_frame(
         and type(arbitration_id) is int
         and 0 <= arbitration_id <= (EXTENDED_ID_MAX if is_extended_id else STANDARD_ID_MAX)
         and (len(data) in FD_DATA_LENGTHS if is_fd else len(data) <= CLASSIC_MAX_DATA)
+        and not is_remote
     ):
         return trusted_frame(arbitration_id, data, bool(is_fd), bool(is_extended_id), timestamp)
-    return Frame(arbitration_id, data, is_fd=is_fd, is_extended_id=is_extended_id, timestamp=timestamp)
+    return Frame(
+        arbitration_id,
+        data,
+        is_fd=is_fd,
+        is_extended_id=is_extended_id,
+        timestamp=timestamp,
+        is_remote=bool(is_remote),
+    )

@@ -178,6 +178,7 @@ class PythonCanTransport(Transport):
             data=frame.data,
             is_fd=frame.is_fd,
             is_extended_id=frame.is_extended_id,
+            is_remote_frame=frame.is_remote,
             channel=self._echo_token,
             check=False,  # Frame already validated id range and length
         )
@@ -204,15 +205,16 @@ class PythonCanTransport(Transport):
             if (
                 not own_echo
                 and not message.is_error_frame
-                and not message.is_remote_frame
                 and (accepted is None or (message.arbitration_id, message.is_extended_id) in accepted)
             ):
+                remote = message.is_remote_frame
                 return checked_frame(
                     message.arbitration_id,
-                    bytes(message.data),
+                    b"" if remote else bytes(message.data),
                     message.is_fd,
                     message.is_extended_id,
                     arrival,
+                    remote,
                 )
             if deadline is not None:
                 # keep polling (recv(0) returns None once the queue is empty)
@@ -244,8 +246,9 @@ class PythonCanTransport(Transport):
                 fields = self._unpack(datagram, raw=False)
                 if fields.get("channel") == token:
                     continue  # our own frame, looped back by multicast
-                if fields.get("is_error_frame") or fields.get("is_remote_frame"):
+                if fields.get("is_error_frame"):
                     continue
+                remote = bool(fields.get("is_remote_frame", False))
                 is_fd = bool(fields.get("is_fd", False))
                 if is_fd and not fd_bus:
                     continue  # python-can drops FD frames on a classic bus the same way
@@ -253,11 +256,11 @@ class PythonCanTransport(Transport):
                 extended = bool(fields.get("is_extended_id", True))  # can.Message's default
                 if accepted is not None and (arbitration_id, extended) not in accepted:
                     continue
-                data = fields.get("data", b"")
+                data = b"" if remote else fields.get("data", b"")
                 data = data if type(data) is bytes else bytes(data)
             except Exception as error:  # not python-can's wire format
                 raise TransportError(f"{where}: could not unpack received message ({error})") from error
-            return checked_frame(arbitration_id, data, is_fd, extended, arrival)
+            return checked_frame(arbitration_id, data, is_fd, extended, arrival, remote)
 
     def _close(self) -> None:
         if self._udp_socket is not None:

@@ -39,6 +39,7 @@ def frame_to_message(frame: Frame, *, is_rx: bool, channel: str | None, timestam
         arbitration_id=frame.arbitration_id,
         is_extended_id=frame.is_extended_id,
         is_fd=frame.is_fd,
+        is_remote_frame=frame.is_remote,
         data=frame.data,
         is_rx=is_rx,
         channel=channel,

@@ -4,7 +4,7 @@
   (default :class:`~bridge.transport.HexKeyMap`: ``fjr/<robot>/id/<hex id>``).
 * Payload = the frame's data bytes unchanged, so a Zenoh↔CAN gateway forwards 1:1.
   Flags travel in a one-byte attachment, present only when non-zero
-  (bit 0 = CAN FD, bit 1 = 29-bit id).
+  (bit 0 = CAN FD, bit 1 = 29-bit id, bit 2 = remote (RTR) frame, whose payload is empty).
 * QoS: ``CongestionControl.BLOCK`` (a full queue makes ``send`` wait instead of silently
   losing a lockstep command), ``express=True`` (no batching delay), priority
   ``REAL_TIME``, reliable. Publications go to remote sessions only and subscriptions take
@@ -57,7 +57,8 @@ from bridge.transport.zenoh_config import RUNTIME_ENV, apply_runtime_default, ze
 
 FLAG_FD = 0x01
 FLAG_EXTENDED = 0x02
-_ATTACHMENTS = {flags: bytes([flags]) for flags in range(4)}
+FLAG_REMOTE = 0x04
+_ATTACHMENTS = {flags: bytes([flags]) for flags in range(8)}
 
 _PUT = zenoh.SampleKind.PUT
 CONGESTION_CONTROLS = {"block": zenoh.CongestionControl.BLOCK, "drop": zenoh.CongestionControl.DROP}
@@ -248,7 +249,11 @@ class ZenohTransport(Transport):
         return publisher
 
     def _send(self, frame: Frame) -> None:
-        flags = (FLAG_FD if frame.is_fd else 0) | (FLAG_EXTENDED if frame.is_extended_id else 0)
+        flags = (
+            (FLAG_FD if frame.is_fd else 0)
+            | (FLAG_EXTENDED if frame.is_extended_id else 0)
+            | (FLAG_REMOTE if frame.is_remote else 0)
+        )
         try:
             publisher = self._publisher(frame.arbitration_id)
             if flags:
@@ -345,6 +350,7 @@ class ZenohTransport(Transport):
                         bool(flags & FLAG_FD),
                         bool(flags & FLAG_EXTENDED),
                         arrival,
+                        bool(flags & FLAG_REMOTE),
                     )
                 ]
         except (KeyError, ValueError, IndexError, FrameError):

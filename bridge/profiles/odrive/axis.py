@@ -79,7 +79,9 @@ class OdriveAxis:
         self._next_encoder_s = 0.0
 
     # ---- frames in ------------------------------------------------------------------------------------
-    def on_frame(self, arbitration_id: int, data: bytes, is_remote: bool, now_s: float) -> list[Frame]:
+    def on_frame(
+        self, arbitration_id: int, data: bytes, is_remote: bool, now_s: float
+    ) -> list[tuple[int, bytes]]:
         """One frame for this axis; returns the answer to a query (remote frame), else nothing.
 
         A data frame of what an axis sends itself (Heartbeat, a Get_* answer) is no command: it is
@@ -123,7 +125,7 @@ class OdriveAxis:
         else:
             self.frames_rejected += 1  # a command this emulator does not model (counted, ignored)
 
-    def _answer(self, name: str) -> Frame | None:
+    def _answer(self, name: str) -> tuple[int, bytes] | None:
         values: dict[str, float | int]
         if name == "Heartbeat":
             return self._heartbeat()

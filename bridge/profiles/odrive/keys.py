@@ -36,9 +36,14 @@ class OdriveKeyMap(TableKeyMap):
         super().__init__(robot, table)
 
 
+#: The queries (remote frames) an emulated axis answers, as a real ODrive answers every Get_*.
+ODRIVE_QUERIES = ("Heartbeat", "Get_Encoder_Estimates", "Get_Torques", "Get_Error")
+
+
 def odrive_receive_ids(role: str, node_ids: list[int], link_nodes: list[int]) -> list[int]:
     codec = OdriveCodec()
     if role == ROLE_DRIVE:
-        return [codec.arbitration_id(node, name) for node in node_ids for name in ODRIVE_TO_DRIVE]
+        names = (*ODRIVE_TO_DRIVE, *ODRIVE_QUERIES)
+        return [codec.arbitration_id(node, name) for node in node_ids for name in names]
     estimates = [codec.arbitration_id(node, "Get_Encoder_Estimates") for node in [*node_ids, *link_nodes]]
     return estimates + [codec.arbitration_id(node, "Heartbeat") for node in node_ids]

@@ -297,8 +297,14 @@ class OdriveDriveSide(DriveSide):
         index = self._axis_index.get(node)
         if index is None or frame.arbitration_id >= 0x800:
             return []  # a link encoder node takes no command here; others are not ours
+        if frame.is_remote:
+            # A query (RTR): a real ODrive answers every Get_* it has, and odrive-can asks so.
+            answers = self.axes[index].on_frame(frame.arbitration_id, b"", True, self.time)
+            self.stats.streams["config"].received += 1
+            self.stats.streams["status"].sent += len(answers)
+            self.budget.lap(CODEC)
+            return [_frame(answer) for answer in answers]
         try:
-            # Our Frame carries data frames only (no RTR queries on the bridge's transports).
             self.axes[index].on_frame(frame.arbitration_id, bytes(frame.data), False, self.time)
         except FrameError as exc:
             self.stats.errors[type(exc).__name__] = self.stats.errors.get(type(exc).__name__, 0) + 1
@@ -400,6 +406,8 @@ class OdriveControllerSide(ControllerSide):
 
     def on_frame(self, frame: Frame, now: float = 0.0) -> list[Frame]:
         budget = self.budget
+        if frame.is_remote:
+            return []  # another master's query on a shared bus: the axis answers it, not us
         try:
             message = self.odrive.decode(frame.arbitration_id, frame.data)
         except FrameError as exc:
