@@ -282,7 +282,7 @@ def test_odrive_can_client_drives_fjr_drive_over_udp_multicast_in_a_netns(tmp_pa
             [
                 "-m", "bridge.cli", "drive", str(scenario_file), "--profile", "odrive", "--transport",
                 "udp_multicast", "--channel", group, "--mode", "realtime", "--duration", "5",
-                "--out", str(tmp_path / "drive"),
+                "--exit-on-controller-lost", "--out", str(tmp_path / "drive"),
             ],
         )  # fmt: skip
         try:
@@ -310,9 +310,95 @@ def test_odrive_can_client_drives_fjr_drive_over_udp_multicast_in_a_netns(tmp_pa
     assert report["profile"] == "odrive" and report["commands_applied"] > 50
 
 
+def recover_fjr_drive_with_odrive_can(group: str) -> dict:
+    """A master that falls silent, then clears the axes' errors and enables them again (one axis,
+    node 1; node 2 is never touched): what powered ODrives let it do."""
+
+    async def client() -> dict:
+        odrv = odrive_can.ODriveCAN(1, can.Bus(interface="udp_multicast", channel=group))
+        await odrv.start()
+        torque, feeding = [0.3], [True]
+
+        async def feed() -> None:
+            while feeding[0]:
+                odrv.set_input_torque(torque[0])
+                await asyncio.sleep(0.01)
+
+        odrv.set_controller_mode("TORQUE_CONTROL", "PASSTHROUGH")
+        feeder = asyncio.create_task(feed())
+        await odrv.set_axis_state("CLOSED_LOOP_CONTROL")
+        await asyncio.sleep(0.2)
+        result = {"first": (await odrv._request("Get_Torques", timeout=1.0))["Torque_Target"]}
+        feeding[0] = False
+        await feeder
+        await asyncio.sleep(0.4)  # silent: the watchdog trips, the drive process stays up
+        result["silent"] = [str(odrv.axis_state), str(odrv._last_heartbeat.data["Axis_Error"])]
+        odrv.clear_errors()
+        torque[0], feeding[0] = -0.4, True
+        feeder = asyncio.create_task(feed())
+        await odrv.set_axis_state("CLOSED_LOOP_CONTROL")
+        await asyncio.sleep(0.3)
+        result["again"] = [str(odrv.axis_state), str(odrv._last_heartbeat.data["Axis_Error"])]
+        result["torque_again"] = (await odrv._request("Get_Torques", timeout=1.0))["Torque_Target"]
+        feeding[0] = False
+        await feeder
+        odrv._running = False
+        return result
+
+    return asyncio.run(asyncio.wait_for(client(), 60))
+
+
+@pytest.mark.slow
+def test_fjr_drive_alone_stays_up_for_a_master_to_clear_and_re_enable_it(tmp_path: Path) -> None:
+    # `fjr drive` alone: no start-up wait for every node, no end when the master falls silent — the
+    # axis's own watchdog reaction (IDLE + WATCHDOG_TIMER_EXPIRED), then Clear_Errors and closed
+    # loop give torque again; the process is still running until it is told to stop.
+    scenario = load_scenario(scenario_path("paper")).with_overrides(**{"drive.watchdog_ms": 20.0})
+    scenario_file = tmp_path / "scenario.json"
+    scenario_file.write_text(scenario.model_dump_json())
+    try:
+        namespace = network_namespace()
+        name = namespace.__enter__()
+    except NetnsUnavailableError as exc:
+        pytest.skip(str(exc))
+    group = "239.74.163.12"
+    try:
+        drive = netns_popen(
+            name,
+            [
+                "-m", "bridge.cli", "drive", str(scenario_file), "--profile", "odrive", "--transport",
+                "udp_multicast", "--channel", group, "--mode", "realtime", "--duration", "60",
+                "--out", str(tmp_path / "drive"),
+            ],
+        )  # fmt: skip
+        try:
+            time.sleep(3.0)
+            client = netns_popen(name, [__file__, "fjr-drive-recover", group])
+            out, err = client.communicate(timeout=90)
+            assert client.returncode == 0, err
+            time.sleep(0.5)  # silent again, for longer than the 100 ms a run would allow
+            assert drive.poll() is None, "the drive process ended on its own"
+            drive.send_signal(signal.SIGTERM)
+        finally:
+            _drive_out, drive_err = drive.communicate(timeout=60)
+    finally:
+        namespace.__exit__(None, None, None)
+    result = json.loads(out.strip().splitlines()[-1])
+    assert result["first"] == pytest.approx(0.3)
+    assert result["silent"] == ["IDLE", "WATCHDOG_TIMER_EXPIRED"]
+    assert result["again"] == ["CLOSED_LOOP_CONTROL", "NONE"]
+    assert result["torque_again"] == pytest.approx(-0.4)
+    assert drive.returncode == 143, drive_err[-2000:]  # SIGTERM: files written, as documented
+    report = json.loads((tmp_path / "drive" / "drive.json").read_text())
+    assert report["watchdog_trips"] >= 1 and report["commands_applied"] > 50
+
+
 def _child(role: str, group: str) -> None:
     if role == "fjr-drive-client":
         print(json.dumps(drive_fjr_drive_with_odrive_can(group)), flush=True)
+        return
+    if role == "fjr-drive-recover":
+        print(json.dumps(recover_fjr_drive_with_odrive_can(group)), flush=True)
         return
     if role == "drives":
         stop = threading.Event()

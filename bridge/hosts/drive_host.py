@@ -109,7 +109,10 @@ def run_drive_host(scenario: Scenario, transport: Transport, options: HostOption
             drive.record.stream_to(out_dir / "plant.csv", spool)
             if options.bus_log:
                 recorder = open_bus_log(transport, out_dir, spool)
-            _wait_for_configuration(drive, transport, timing.startup_timeout_s, options)
+            if not options.standalone:
+                # Alone, each node is on its own: the drives cycle from power-on, enabled or not,
+                # and a master may start one node and leave the others.
+                _wait_for_configuration(drive, transport, timing.startup_timeout_s, options)
             abort_cycles = max(1, round(timing.abort_after_lost_ms / 1000.0 / timing.step_s))
             try:
                 policy = resolved_policy(timing, transport.kind)
@@ -547,7 +550,15 @@ def _drive_realtime(
         budget.end_cycle()
         if k > 0:
             drive.finish_cycle(start, False)  # apply the latest valid command over [t_{k-1}, t_k]
-            if drive.cycles_without_command >= abort_cycles and not options.stopped:
+            if (
+                drive.cycles_without_command >= abort_cycles
+                and not options.stopped
+                and (
+                    not options.standalone
+                    # alone, only a master that has commanded once can be lost
+                    or (options.exit_on_controller_lost and drive.commands.last_valid_cycle >= 0)
+                )
+            ):
                 raise HostAbortError(
                     EXIT_PEER_LOST,
                     f"no valid command for {drive.cycles_without_command} cycles: controller lost; "

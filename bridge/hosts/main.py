@@ -102,7 +102,12 @@ def add_host_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-bus-log", action="store_true", help="do not write bus.log/bus.blf")
     parser.add_argument("--progress", action="store_true", help="print progress as JSON lines on stdout")
     parser.add_argument("--sched-fifo", type=int, metavar="PRIORITY", help="try SCHED_FIFO at this priority")
-    # Started by `fjr run`, which prints the run's one line itself.
+    parser.add_argument(
+        "--exit-on-controller-lost", action="store_true",
+        help="drive, realtime: end (exit 3) when no valid command came for timing.abort_after_lost_ms, "
+        "as under fjr run; without it the drives stay up for the master to clear and re-enable them",
+    )  # fmt: skip
+    # Started by `fjr run`, which prints the run's one line itself (and keeps its verdicts).
     parser.add_argument("--quiet-exit", action="store_true", help=argparse.SUPPRESS)
 
 
@@ -159,6 +164,9 @@ def host_main(role: str, args: argparse.Namespace, early_signals: Sequence[int] 
     options.progress = _progress_printer() if args.progress else None
     options.bus_log = not args.no_bus_log and role == ROLE_DRIVE and scenario.outputs.bus_log
     options.fifo_priority = args.sched_fifo
+    # Under fjr run (--quiet-exit) a lost controller ends the run; alone, the drives stay powered.
+    options.standalone = role == ROLE_DRIVE and not args.quiet_exit and scenario.timing.mode == "realtime"
+    options.exit_on_controller_lost = bool(getattr(args, "exit_on_controller_lost", False))
     runner: Callable[[Scenario, Transport, HostOptions], int] = (
         run_drive_host if role == ROLE_DRIVE else run_controller_host
     )

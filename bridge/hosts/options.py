@@ -23,6 +23,11 @@ class HostOptions:
     fifo_priority: int | None = None
     #: The signal that set ``stop`` (None: the orchestrator's stop event, or none yet).
     stop_signal: int | None = None
+    #: ``fjr drive`` on its own in realtime (not under ``fjr run``): the drives behave as powered
+    #: drives for any master — each node on its own, a silent master gets each drive's own reaction
+    #: and the process stays up — unless ``exit_on_controller_lost``.
+    standalone: bool = False
+    exit_on_controller_lost: bool = False
 
     @property
     def stopped(self) -> bool:
