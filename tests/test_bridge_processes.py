@@ -222,21 +222,26 @@ def test_udp_multicast_two_processes_in_a_network_namespace(netns: str, tmp_path
 @pytest.mark.skipif(
     not Path("/sys/class/net/vcan0").exists(), reason="vcan0 not present (this kernel has no CAN support)"
 )
-@pytest.mark.parametrize(("profile", "duration"), [("fjr", 1.0), ("odrive", 0.2), ("cia402", 0.2)])
+@pytest.mark.parametrize(
+    ("profile", "duration"), [("fjr", 1.0), ("odrive", 0.2), ("cia402", 0.2), ("mit", 0.2)]
+)
 def test_socketcan_vcan0_lockstep_equals_in_process(tmp_path: Path, profile: str, duration: float) -> None:
     # Each drive protocol over the kernel's SocketCAN (the VM's vcan0); shorter for the profiles
     # that go through cantools / canopen in Python (the VM emulates its CPU).
     # The VM emulates its CPU (TCG): a cycle of the Python-heavy profiles can take longer than the
     # default 200 ms lockstep wait, and a command that misses it is held (a different run, not a
     # wrong one). Equality is what is tested here, so the wait is long and a timeout is named.
+    # mit: the paper plant's motor angle needs more than the model's ±12.5 rad (docs/profiles.md#mit).
+    sets = {"drive.mit.position_rad": 25.0} if profile == "mit" else {}
     result = fjr(
         "run", str(SCENARIO_DIR / "paper-vcan.toml"), "--duration", str(duration), "--profile", profile,
         "--set", "timing.lockstep_timeout_ms=5000", "--out", str(tmp_path),
+        *[f"--set={key}={value}" for key, value in sets.items()],
     )  # fmt: skip
     assert result.returncode == 0, result.stderr
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["timing"]["lockstep_timeouts"] == 0, summary["timing"]
-    assert_equals_in_process(tmp_path, paper(duration, **{"drive.profile": profile}))
+    assert_equals_in_process(tmp_path, paper(duration, **{"drive.profile": profile, **sets}))
 
 
 def test_bad_scenario_field_exits_2_with_one_line(tmp_path: Path) -> None:

@@ -25,12 +25,19 @@ REPO = Path(__file__).resolve().parents[1]
 #: The vcan-gated tests and the files that hold them; each must PASS inside the VM.
 #: The netem tests (the VM's kernel has sch_netem, this host's has not) run last: one of them
 #: reloads the vcan module with echo=1.
-GATED_FILES = ("tests/test_transport_virtual.py", "tests/test_bridge_processes.py", "tests/test_netem.py")
+GATED_FILES = (
+    "tests/test_transport_virtual.py",
+    "tests/test_bridge_processes.py",
+    "tests/test_mit_client.py",
+    "tests/test_netem.py",
+)
 GATED_TESTS = (
     "tests/test_transport_virtual.py::test_socketcan_vcan0_back_to_back",
     "tests/test_bridge_processes.py::test_socketcan_vcan0_lockstep_equals_in_process[fjr-1.0]",
     "tests/test_bridge_processes.py::test_socketcan_vcan0_lockstep_equals_in_process[odrive-0.2]",
     "tests/test_bridge_processes.py::test_socketcan_vcan0_lockstep_equals_in_process[cia402-0.2]",
+    "tests/test_bridge_processes.py::test_socketcan_vcan0_lockstep_equals_in_process[mit-0.2]",
+    "tests/test_mit_client.py::test_the_mini_cheetah_client_drives_fjr_drive_mit_on_vcan0_unchanged",
     "tests/test_netem.py::test_netem_on_vcan0_without_echo_drops_nothing_local_receivers_see",
     "tests/test_netem.py::test_netem_on_an_echoing_vcan0_loses_what_it_drops",
     "tests/test_netem.py::test_netem_loss_under_udp_multicast_is_counted_exactly_by_the_hosts",

@@ -33,6 +33,7 @@ class MitMotor:
         self.timed_out = False
         self.timeouts = 0
         self.spoke = False  # has received a frame, so it replies
+        self.heard = False  # has received a frame since its last reply
         self.zero_offset_rad = 0.0
         self.applied_nm = 0.0
         self.saturated = False
@@ -40,7 +41,7 @@ class MitMotor:
     def on_frame(self, data: bytes, now_s: float) -> str:
         """Take one frame (8 bytes): ``enter`` / ``exit`` / ``zero`` / ``command`` / ``ignored``
         (a command in menu mode). A malformed one raises FrameError (bridge.protocol.errors)."""
-        self.spoke = True
+        self.spoke = self.heard = True
         if data == ENTER_MOTOR_MODE:
             self.mode = MOTOR
             self.command = _IDLE_COMMAND

@@ -7,9 +7,10 @@ so no gear ratio appears on this wire. The link angle ``q`` comes from a **secon
 (``[drive.mit] link_encoder_ids``, default motor id + 16): an encoder that answers like a motor and
 applies no torque, as the odrive profile's link encoder node does.
 
-Per cycle the drive end sends the reply of every motor and link encoder that has heard a frame
-(Katz's firmware answers every frame it receives; the emulator answers once per cycle, with the
-state at the cycle's start, so a lost command costs a torque, not a measurement). The controller
+Katz's firmware answers every frame it receives. The emulator answers at the start of the next
+cycle, with the state then: in realtime each id that heard a frame since its last reply (one reply
+per frame for a master polling at the cycle rate or slower); in lockstep every id that has spoken,
+each cycle, so that a command the faults drop costs a torque, not the next measurement. The controller
 answers when it holds a reply of every id: one torque-mode command per motor (kp = kd = 0, the
 feed-forward torque) and one zero command per link encoder, which is what makes it reply. No Sync,
 no counters, no CRC: a lost or repeated frame cannot be told from a good one (docs/profiles.md#mit).
@@ -153,6 +154,7 @@ class MitDriveSide(DriveSide):
         self.health = DriveHealth(self.units)
         self._motor_index = {node: i for i, node in enumerate(self.node_ids)}
         self._link_index = {node: i for i, node in enumerate(self.link_ids)}
+        self._reply_every_cycle = True  # lockstep (on_frame says which)
 
     def _joint_state(self, index: int) -> Any:
         n = self.n
@@ -175,8 +177,9 @@ class MitDriveSide(DriveSide):
                 (link, "link", link.position(values[i]), values[n + i], 0.0),
             )
             for who, side, position, velocity, torque in state:
-                if not who.spoke:
+                if not who.spoke or not (who.heard or self._reply_every_cycle):
                     continue
+                who.heard = False
                 trip = self._range_trip_of(i, who, side, position, velocity)
                 if trip is not None:
                     trips.append(trip)
@@ -225,6 +228,7 @@ class MitDriveSide(DriveSide):
         return _frame(self.master_id, pack_reply(Reply(motor_id, position, velocity, torque), self.limits))
 
     def on_frame(self, frame: Frame, now: float = 0.0, lockstep: bool = True) -> list[Frame]:
+        self._reply_every_cycle = lockstep
         arbitration_id = frame.arbitration_id
         index = self._motor_index.get(arbitration_id)
         link = self._link_index.get(arbitration_id)
