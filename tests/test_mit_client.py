@@ -134,7 +134,12 @@ def _session(transport: str, channel: str, tmp_path: Path, run: object) -> None:
     out = tmp_path / "drive"
     drive, client = run(_drive_command(scenario_file, out, transport, channel)), None  # type: ignore[operator]
     try:
-        time.sleep(3.0)  # the drive host is up (imports, the FMU)
+        # Up once its record exists (the transport is open by then): seconds here, far longer
+        # under the VM's emulated CPU.
+        deadline = time.monotonic() + 180
+        while not (out / "plant.csv").exists() and drive.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.1)
+        time.sleep(1.0)
         client = run([__file__, "mit-client", channel, "shim" if transport != "socketcan" else "raw"])  # type: ignore[operator]
         client_out, client_err = client.communicate(timeout=120)
         assert client.returncode == 0, client_out[-3000:] + client_err[-3000:]
