@@ -393,6 +393,64 @@ def test_fjr_drive_alone_stays_up_for_a_master_to_clear_and_re_enable_it(tmp_pat
     assert report["watchdog_trips"] >= 1 and report["commands_applied"] > 50
 
 
+@pytest.mark.slow
+def test_odrive_can_client_drives_fjr_drive_over_zenoh_through_fjr_gateway(tmp_path: Path) -> None:
+    # A master on CAN, the drives on Zenoh: ODriveCAN on udp_multicast, `fjr gateway --drives-on
+    # zenoh`, `fjr drive --transport zenoh` — its remote-frame queries cross the gateway and Zenoh
+    # and come back answered; its commands give torque; clearing the watchdog error works too.
+    scenario = load_scenario(scenario_path("paper")).with_overrides(
+        **{"drive.profile": "odrive", "drive.watchdog_ms": 20.0}
+    )
+    scenario_file = tmp_path / "scenario.json"
+    scenario_file.write_text(scenario.model_dump_json())
+    try:
+        namespace = network_namespace()
+        name = namespace.__enter__()
+    except NetnsUnavailableError as exc:
+        pytest.skip(str(exc))
+    group, endpoint = "239.74.163.14", "tcp/127.0.0.1:7461"  # inside the namespace: its own loopback
+    try:
+        drive = netns_popen(
+            name,
+            [
+                "-m", "bridge.cli", "drive", str(scenario_file), "--transport", "zenoh", "--listen", endpoint,
+                "--mode", "realtime", "--duration", "60", "--out", str(tmp_path / "drive"),
+            ],
+        )  # fmt: skip
+        gateway = netns_popen(
+            name,
+            [
+                "-m", "bridge.cli", "gateway", str(scenario_file), "--can-interface", "udp_multicast",
+                "--can-channel", group, "--zenoh-connect", endpoint, "--drives-on", "zenoh",
+                "--drive-silence", "0", "--out", str(tmp_path / "gateway"),
+            ],
+        )  # fmt: skip
+        try:
+            assert '"ready": true' in gateway.stdout.readline()  # type: ignore[union-attr]
+            time.sleep(3.0)  # the drive host is up and its Heartbeat crosses the gateway
+            client = netns_popen(name, [__file__, "fjr-drive-recover", group])
+            out, err = client.communicate(timeout=90)
+            assert client.returncode == 0, err
+            assert drive.poll() is None and gateway.poll() is None
+        finally:
+            for process in (gateway, drive):
+                process.send_signal(signal.SIGTERM)
+            _gateway_out, gateway_err = gateway.communicate(timeout=60)
+            _drive_out, drive_err = drive.communicate(timeout=60)
+    finally:
+        namespace.__exit__(None, None, None)
+    result = json.loads(out.strip().splitlines()[-1])
+    assert result["first"] == pytest.approx(0.3)
+    assert result["silent"] == ["IDLE", "WATCHDOG_TIMER_EXPIRED"]
+    assert result["again"] == ["CLOSED_LOOP_CONTROL", "NONE"]
+    assert result["torque_again"] == pytest.approx(-0.4)
+    assert drive.returncode == 143, drive_err[-2000:]  # up until told to stop
+    assert gateway.returncode == 130, gateway_err[-2000:]  # (SIGTERM: interrupted, documented)
+    report = json.loads((tmp_path / "gateway" / "gateway.json").read_text())
+    assert report["drives_on"] == "zenoh"
+    assert report["can_to_zenoh"]["forwarded"] > 50 and report["zenoh_to_can"]["forwarded"] > 500, report
+
+
 def _child(role: str, group: str) -> None:
     if role == "fjr-drive-client":
         print(json.dumps(drive_fjr_drive_with_odrive_can(group)), flush=True)

@@ -1,8 +1,10 @@
-"""Zenoh ↔ CAN gateway: the controller on Zenoh, the drives on a python-can bus.
+"""Zenoh ↔ CAN gateway: the controller on Zenoh, the drives on a python-can bus — or, with
+``drives_on = "zenoh"``, a master on the CAN bus and the (emulated) drives on Zenoh.
 
 Topology (docs/zenoh.md)::
 
     controller (host A) ──Zenoh──▶ gateway (host B) ──can0 / vcan0 / udp_multicast──▶ drives
+    master on CAN (e.g. odrive-can) ──can0──▶ gateway ──Zenoh──▶ fjr drive (host C)   [--drives-on zenoh]
 
 Frames are forwarded 1:1: the Zenoh payload *is* the CAN data field and the key maps back to
 the same arbitration id (:class:`bridge.hosts.wiring.DriveKeyMap`), so neither side can tell that a
@@ -13,11 +15,15 @@ gateway is in the path. Two threads, one per direction:
 * CAN → Zenoh: the drives' messages (``receive_ids(ROLE_CONTROLLER, …)``: Sync, feedback, status,
   counters, acknowledgements).
 
+Remote (RTR) frames are forwarded like data frames, both ways (a query from a master on CAN reaches
+a drive on Zenoh, its answer comes back).
+
 Liveliness: the gateway's Zenoh session announces the role ``gateway`` and, standing in for the
-drives behind it, also a ``drive`` token (:class:`LivelinessStandIn`), so a controller's
-``wait_for_peer("drive")`` start-up barrier works unchanged. Once drive traffic has been seen on
-CAN, ``drive_silence_s`` of silence withdraws the ``drive`` token (the controller sees the drives
-vanish, as it would over Zenoh); the next CAN frame declares it again.
+drives behind it, also a ``drive`` token (``controller`` when the drives are on Zenoh;
+:class:`LivelinessStandIn`), so a controller's ``wait_for_peer("drive")`` start-up barrier works
+unchanged. Once drive traffic has been seen on CAN, ``drive_silence_s`` of silence withdraws the
+``drive`` token (the controller sees the drives vanish, as it would over Zenoh); the next CAN frame
+declares it again.
 
 ``python -m bridge.hosts.gateway SCENARIO --can-interface udp_multicast --zenoh-listen tcp/127.0.0.1:7448``
 (also ``fjr gateway``) runs :func:`run_gateway` and writes ``gateway.json`` into ``--out``.
@@ -386,6 +392,7 @@ def run_gateway(
     idle_timeout_s: float | None = None,
     drive_silence_s: float | None = 2.0,
     ready: Any = None,
+    drives_on: str = "can",
 ) -> int:
     """Run a gateway for ``scenario``'s robot and nodes until stopped; write ``out_dir/gateway.json``.
 
@@ -410,7 +417,15 @@ def run_gateway(
             connect = list(zenoh_spec.connect or [])
         else:
             listen = list(zenoh_spec.listen or []) or [f"tcp/127.0.0.1:{free_tcp_port()}"]
+    if drives_on not in ("can", "zenoh"):
+        raise ValueError(f"drives_on: expected 'can' or 'zenoh', found {drives_on!r}")
     to_can_ids, to_zenoh_ids = gateway_ids(scenario)
+    stand_in_role, closing = ROLE_DRIVE, _closing_ids(scenario)
+    if drives_on == "zenoh":
+        # The master on CAN, the drives on Zenoh: each direction carries the other side's frames;
+        # the gateway stands in for the master, and a master's cycle ends by a short silence.
+        to_can_ids, to_zenoh_ids = to_zenoh_ids, to_can_ids
+        stand_in_role, closing = ROLE_CONTROLLER, []
     report: dict[str, Any] = {
         "role": ROLE_GATEWAY,
         "pid": os.getpid(),
@@ -419,6 +434,7 @@ def run_gateway(
         "zenoh": {"mode": mode, "listen": listen, "connect": connect},
         "can": {"interface": can_kind, "channel": can_channel, "fd": scenario.drive.fd},
         "forwarded_ids": {ZENOH_TO_CAN: to_can_ids, CAN_TO_ZENOH: to_zenoh_ids},
+        "drives_on": drives_on,
     }
     code, reason = EXIT_OK, "completed"
     gateway: Gateway | None = None
@@ -446,7 +462,7 @@ def run_gateway(
             transports.append(can_side)
         except TransportError as error:
             raise _AbortError(EXIT_CONFIG, str(error)) from None
-        stand_in = LivelinessStandIn(zenoh_side, ROLE_DRIVE)
+        stand_in = LivelinessStandIn(zenoh_side, stand_in_role)
         stand_in.declare()
         gateway = Gateway(
             zenoh_side,
@@ -455,7 +471,7 @@ def run_gateway(
             to_zenoh_ids=to_zenoh_ids,
             stand_in=stand_in,
             drive_silence_s=drive_silence_s,
-            closing_ids=_closing_ids(scenario),
+            closing_ids=closing,
         ).start()
         if ready is not None:
             ready({"zenoh_listen": listen, "zenoh_connect": connect, "can": report["can"]})
@@ -548,6 +564,13 @@ def add_gateway_arguments(parser: argparse.ArgumentParser) -> None:
         help="stop after S s without frames (once traffic has flowed)",
     )
     parser.add_argument(
+        "--drives-on",
+        choices=("can", "zenoh"),
+        default="can",
+        help="where the drives are: on the CAN bus, the controller on Zenoh (default); or on Zenoh "
+        "(fjr drive), a master on the CAN bus",
+    )
+    parser.add_argument(
         "--drive-silence",
         type=float,
         default=2.0,
@@ -605,6 +628,7 @@ def cmd_gateway(args: argparse.Namespace) -> int:
         idle_timeout_s=args.idle_timeout,
         drive_silence_s=args.drive_silence or None,
         ready=announce,
+        drives_on=args.drives_on,
     )
     if code != EXIT_OK:
         reason = read_json(Path(args.out) / "gateway.json").get("reason", "")

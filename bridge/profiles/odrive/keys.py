@@ -46,4 +46,7 @@ def odrive_receive_ids(role: str, node_ids: list[int], link_nodes: list[int]) ->
         names = (*ODRIVE_TO_DRIVE, *ODRIVE_QUERIES)
         return [codec.arbitration_id(node, name) for node in node_ids for name in names]
     estimates = [codec.arbitration_id(node, "Get_Encoder_Estimates") for node in [*node_ids, *link_nodes]]
-    return estimates + [codec.arbitration_id(node, "Heartbeat") for node in node_ids]
+    # ... and the answers to every query an axis answers (a master on the far side of a gateway
+    # asks; this project's controller host ignores them).
+    answers = [name for name in ODRIVE_QUERIES if name != "Get_Encoder_Estimates"]
+    return estimates + [codec.arbitration_id(node, name) for node in node_ids for name in answers]
