@@ -6,6 +6,7 @@ simulated time with frames written out by hand, and canopen's own ``BaseNode402`
 from __future__ import annotations
 
 import math
+import signal
 import struct
 import sys
 import threading
@@ -630,5 +631,104 @@ def test_canopen_basenode402_drives_fjr_drive_in_realtime_following_its_sync(tmp
     assert drive.returncode == 7 and "torque-off" in drive_err, drive_err[-2000:]
 
 
+def _basenode402_one_node(group: str) -> None:
+    """(child, in the netns) canopen's master starting node 1 alone: its TPDOs flow, the CiA 402
+    walk into CST, torque; a pause longer than the RPDO timeout; fault reset, enable, torque again."""
+    import json
+
+    network = canopen.Network()
+    network.connect(interface="udp_multicast", channel=group)
+    node = BaseNode402(1, str(eds_path()))
+    network.add_node(node)
+    emergencies: list[int] = []
+    node.emcy.add_callback(lambda error: emergencies.append(error.code))
+    node.nmt.state = "PRE-OPERATIONAL"
+    node.setup_402_state_machine(read_pdos=True)
+    seen = {"tpdo": 0}
+    node.tpdo[1].add_callback(lambda _map: seen.__setitem__("tpdo", seen["tpdo"] + 1))
+    node.nmt.state = "OPERATIONAL"  # node 1 only: node 2 is never started
+    network.sync.start(0.002)
+    for number in (1, 2):
+        node.rpdo[number].start(0.002)
+    time.sleep(0.2)
+    result: dict = {"tpdos_before_enable": seen["tpdo"], "state_before": node.state}
+    node.op_mode = "CYCLIC SYNCHRONOUS TORQUE"
+    node.state = "OPERATION ENABLED"
+    node.rpdo["Target torque"].raw = 100
+    time.sleep(0.3)
+    result["torque"] = node.tpdo_values[0x6077]
+    for number in (1, 2):
+        node.rpdo[number].stop()  # the master pauses: no RPDO for longer than the drive allows
+    time.sleep(0.3)
+    result["after_pause"] = node.state
+    result["emergencies"] = list(emergencies)
+    for number in (1, 2):
+        node.rpdo[number].start(0.002)
+    node.rpdo["Target torque"].raw = -250
+    node.state = "SWITCH ON DISABLED"  # the fault reset (controlword bit 7)
+    node.state = "OPERATION ENABLED"
+    time.sleep(0.3)
+    result["again"] = node.state
+    result["torque_again"] = node.tpdo_values[0x6077]
+    print(json.dumps(result), flush=True)
+    time.sleep(30)  # SYNC goes on until the test ends this process
+
+
+@pytest.mark.slow
+def test_fjr_drive_alone_serves_a_master_that_starts_one_node_and_waits_to_be_reset(tmp_path: Path) -> None:
+    # `fjr drive --profile cia402` alone: each node on its own (node 1 started alone gets its TPDOs),
+    # no RPDO watchdog before OPERATION ENABLED, and after a fault the drive waits for the master to
+    # reset and enable it again; the process stays up until it is told to stop.
+    import json
+
+    from netns_util import NetnsUnavailableError, netns_popen, network_namespace
+
+    scenario = load_scenario(scenario_path("paper")).with_overrides(
+        **{"drive.profile": "cia402", "drive.watchdog_ms": 20.0}
+    )
+    scenario_file = tmp_path / "scenario.json"
+    scenario_file.write_text(scenario.model_dump_json())
+    try:
+        namespace = network_namespace()
+        name = namespace.__enter__()
+    except NetnsUnavailableError as exc:
+        pytest.skip(str(exc))
+    group = "239.74.163.15"
+    try:
+        drive = netns_popen(
+            name,
+            [
+                "-m", "bridge.cli", "drive", str(scenario_file), "--transport", "udp_multicast",
+                "--channel", group, "--mode", "realtime", "--duration", "60",
+                "--out", str(tmp_path / "drive"),
+            ],
+        )  # fmt: skip
+        master = None
+        try:
+            time.sleep(3.0)
+            master = netns_popen(name, [__file__, "basenode402-one-node", group])
+            assert master.stdout is not None
+            line = master.stdout.readline()
+            assert line, master.communicate(timeout=10)[1][-3000:]
+            result = json.loads(line)
+            assert drive.poll() is None, "the drive process ended on its own"
+            drive.send_signal(signal.SIGTERM)
+            _out, drive_err = drive.communicate(timeout=60)
+        finally:
+            for process in (drive, master):
+                if process is not None and process.poll() is None:
+                    process.kill()
+    finally:
+        namespace.__exit__(None, None, None)
+    assert result["tpdos_before_enable"] > 20 and result["state_before"] == "SWITCH ON DISABLED"
+    assert result["torque"] == 100
+    assert result["after_pause"] == "FAULT" and 0x8250 in result["emergencies"]  # RPDO timeout
+    assert result["again"] == "OPERATION ENABLED" and result["torque_again"] == -250
+    assert drive.returncode == 143, drive_err[-2000:]
+
+
 if __name__ == "__main__":
-    _basenode402_master(sys.argv[2])
+    if sys.argv[1] == "basenode402-one-node":
+        _basenode402_one_node(sys.argv[2])
+    else:
+        _basenode402_master(sys.argv[2])

@@ -242,6 +242,17 @@ def _wait_for_configuration(
             transport.send_many(replies)
 
 
+def _controller_lost(drive: DriveSide, abort_cycles: int, options: HostOptions) -> bool:
+    """No valid command for ``abort_cycles``: under ``fjr run`` the controller is lost (exit 3);
+    ``fjr drive`` alone keeps its drives powered unless ``--exit-on-controller-lost``, and then only
+    once the master had commanded them."""
+    if drive.cycles_without_command < abort_cycles or options.stopped:
+        return False
+    if not options.standalone:
+        return True
+    return options.exit_on_controller_lost and drive.commands.last_valid_cycle >= 0
+
+
 def _first_trip(drive: DriveSide) -> str:
     times = [t for u in drive.units for t in u.watchdog_trip_times_s]
     return f"{min(times):.6f} s" if times else "(not tripped)"
@@ -378,7 +389,7 @@ class _LockstepCycles:
         drive.finish_cycle(self.cycle_start, True)
         self.k += 1
         loop_timing.cycles = self.k
-        if drive.cycles_without_command >= self.abort_cycles and not options.stopped:
+        if _controller_lost(drive, self.abort_cycles, options):
             vanished = ""
             if self.controller_vanished:
                 vanished = " (controller vanished: its liveliness token is gone)"
@@ -550,15 +561,7 @@ def _drive_realtime(
         budget.end_cycle()
         if k > 0:
             drive.finish_cycle(start, False)  # apply the latest valid command over [t_{k-1}, t_k]
-            if (
-                drive.cycles_without_command >= abort_cycles
-                and not options.stopped
-                and (
-                    not options.standalone
-                    # alone, only a master that has commanded once can be lost
-                    or (options.exit_on_controller_lost and drive.commands.last_valid_cycle >= 0)
-                )
-            ):
+            if _controller_lost(drive, abort_cycles, options):
                 raise HostAbortError(
                     EXIT_PEER_LOST,
                     f"no valid command for {drive.cycles_without_command} cycles: controller lost; "
