@@ -442,6 +442,9 @@ class DriveSide:
     #: In realtime, whether the drives' cycle is the master's SYNC (CANopen) rather than this host's
     #: clock: then the host ends a cycle on each SYNC (:meth:`follow_master_sync`).
     follows_master_sync = False
+    #: ``fjr drive`` alone, serving any master (set by the drive host; not under ``fjr run``): a
+    #: profile whose drives speak only when spoken to answers as its firmware does then.
+    alone = False
 
     def follow_master_sync(self) -> None:
         raise NotImplementedError(f"{type(self).__name__} keeps its own clock")

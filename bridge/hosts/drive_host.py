@@ -102,6 +102,7 @@ def run_drive_host(scenario: Scenario, transport: Transport, options: HostOption
                 setup = plant_setup(scenario)
                 plant = make_plant(scenario, setup)
                 drive = make_drive_side(scenario, plant, setup)
+                drive.alone = options.standalone
             except (PlantError, ScenarioError) as exc:
                 raise HostAbortError(EXIT_CONFIG, str(exc)) from None
             # On disk as it runs, written by a process of its own (bridge.results.spool).

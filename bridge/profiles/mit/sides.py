@@ -8,9 +8,11 @@ so no gear ratio appears on this wire. The link angle ``q`` comes from a **secon
 applies no torque, as the odrive profile's link encoder node does.
 
 Katz's firmware answers every frame it receives. The emulator answers at the start of the next
-cycle, with the state then: in realtime each id that heard a frame since its last reply (one reply
-per frame for a master polling at the cycle rate or slower); in lockstep every id that has spoken,
-each cycle, so that a command the faults drop costs a torque, not the next measurement. The controller
+cycle, with the state then. Under ``fjr run`` every id that has spoken answers each cycle (the
+controller host polls every id every cycle, so this is the firmware's one reply per frame, and a
+command lost or late costs a torque, not the next measurement: the two ends keep the same cycle
+count). ``fjr drive`` alone (:attr:`alone`) answers as the firmware does for any master: each id
+that heard a frame since its last reply, once. The controller
 answers when it holds a reply of every id: one torque-mode command per motor (kp = kd = 0, the
 feed-forward torque) and one zero command per link encoder, which is what makes it reply. No Sync,
 no counters, no CRC: a lost or repeated frame cannot be told from a good one (docs/profiles.md#mit).
@@ -154,7 +156,6 @@ class MitDriveSide(DriveSide):
         self.health = DriveHealth(self.units)
         self._motor_index = {node: i for i, node in enumerate(self.node_ids)}
         self._link_index = {node: i for i, node in enumerate(self.link_ids)}
-        self._reply_every_cycle = True  # lockstep (on_frame says which)
 
     def _joint_state(self, index: int) -> Any:
         n = self.n
@@ -177,7 +178,7 @@ class MitDriveSide(DriveSide):
                 (link, "link", link.position(values[i]), values[n + i], 0.0),
             )
             for who, side, position, velocity, torque in state:
-                if not who.spoke or not (who.heard or self._reply_every_cycle):
+                if not who.spoke or (self.alone and not who.heard):
                     continue
                 who.heard = False
                 trip = self._range_trip_of(i, who, side, position, velocity)
@@ -228,7 +229,6 @@ class MitDriveSide(DriveSide):
         return _frame(self.master_id, pack_reply(Reply(motor_id, position, velocity, torque), self.limits))
 
     def on_frame(self, frame: Frame, now: float = 0.0, lockstep: bool = True) -> list[Frame]:
-        self._reply_every_cycle = lockstep
         arbitration_id = frame.arbitration_id
         index = self._motor_index.get(arbitration_id)
         link = self._link_index.get(arbitration_id)
