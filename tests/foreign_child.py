@@ -12,6 +12,7 @@ Usage: ``python tests/foreign_child.py run|loop|loop-exact SCENARIO.json OUT``; 
 from __future__ import annotations
 
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -25,11 +26,19 @@ def main() -> None:
         from bridge.run import run_scenario
 
         outcome = run_scenario(scenario, Path(out), show_progress=False)
-        print(json.dumps({"exit_code": outcome.exit_code, "message": outcome.message}))
-        return
+        print(json.dumps({"exit_code": outcome.exit_code, "message": outcome.message}), flush=True)
+        # After an exception in a PythonFMU's doStep, the interpreter's final garbage collection
+        # crashes on what the FMU binary left behind (SIGSEGV in 4 of 5 runs of the in-process
+        # test, after every file and this line were written). The outcome is out: end here,
+        # without that teardown.
+        sys.stderr.flush()
+        os._exit(0)
     from bridge.cycle.loop import run_closed_loop
 
     run_closed_loop(scenario, quantize=mode == "loop").drive_record.write_csv(Path(out))
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(0)  # (the same teardown, as above)
 
 
 if __name__ == "__main__":
