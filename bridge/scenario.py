@@ -772,7 +772,7 @@ def _key_parts(key: str) -> list[str]:
         return key.split(".") if key else []
     parts = []
     while isinstance(node, dict) and len(node) == 1:
-        (part, node), = node.items()
+        ((part, node),) = node.items()
         parts.append(part)
     return parts
 
@@ -842,9 +842,7 @@ def check_key(key: str) -> None:
                 raise ScenarioError(f"--set: unknown key {key!r}{hint}")
             model = _model_of(fields[part].annotation)
         else:
-            raise ScenarioError(
-                f"--set: unknown key {key!r}: {'.'.join(walked)} is a value, not a table"
-            )
+            raise ScenarioError(f"--set: unknown key {key!r}: {'.'.join(walked)} is a value, not a table")
         walked.append(part)
 
 

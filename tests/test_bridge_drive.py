@@ -98,7 +98,9 @@ def test_a_reboot_forgets_the_state_keeps_the_counts_and_waits_for_a_configurati
     assert drive.state is DriveState.FAULT and drive.watchdog_trips == 1
     drive.reboot()
     assert (drive.state, drive.fault_code, drive.torque_limit_nm) == (
-        DriveState.NOT_CONFIGURED, FaultCode.NONE, 50.0  # the power-on limit, not the configured 20
+        DriveState.NOT_CONFIGURED,
+        FaultCode.NONE,
+        50.0,  # the power-on limit, not the configured 20
     )
     assert (drive.rx_ok, drive.watchdog_trips, drive.reboots) == (1, 1, 1)  # the run's counts stay
     assert drive.torque_for_step(0.06) == 0.0

@@ -62,8 +62,9 @@ def test_not_a_zip_is_refused(tmp_path: Path) -> None:
 
 def test_missing_variable_names_the_variable_and_the_fix() -> None:
     with pytest.raises(
-        PlantError, match=r"expected a variable 'torque\[1\]' \(role torque, needed by every run\), found "
-        r"none; map it in \[plant.variables\].torque"
+        PlantError,
+        match=r"expected a variable 'torque\[1\]' \(role torque, needed by every run\), found "
+        r"none; map it in \[plant.variables\].torque",
     ):
         FmuPlant(default_fmu_path(), 2, variables=VariableMap(torque="torque[{i}]"))
 

@@ -37,9 +37,23 @@ FJR = [sys.executable, "-m", "bridge.cli"]
 DASK = str(Path(sys.executable).parent / "dask")
 #: Columns that follow the wall clock or the process, not the simulation (compared nowhere).
 WALL_COLUMNS = (
-    "wall_s", "cpu_s", "worker", "folder", "timing.wall_s", "timing.real_time_factor", "real_time_factor",
-    "timing.spins", "controller_timing.spins", "latency_us.", "release_to_command_us.", "feedback_age_us.",
-    "cycle_budget.", "processes.", "plant_check.fmu", "scenario_file", "files.",
+    "wall_s",
+    "cpu_s",
+    "worker",
+    "folder",
+    "timing.wall_s",
+    "timing.real_time_factor",
+    "real_time_factor",
+    "timing.spins",
+    "controller_timing.spins",
+    "latency_us.",
+    "release_to_command_us.",
+    "feedback_age_us.",
+    "cycle_budget.",
+    "processes.",
+    "plant_check.fmu",
+    "scenario_file",
+    "files.",
 )
 
 
@@ -110,7 +124,9 @@ def test_a_campaigns_rows_equal_its_points_run_one_by_one_with_fjr_run_set(tmp_p
         out = tmp_path / f"rerun-{row['point_id']}"
         rerun = subprocess.run(
             [*FJR, *command[1:], "--out", str(out), "--no-progress"],
-            capture_output=True, text=True, timeout=120,
+            capture_output=True,
+            text=True,
+            timeout=120,
         )
         assert rerun.returncode == 0, rerun.stderr
         expected = _flatten(json.loads((out / "summary.json").read_text()))
@@ -167,13 +183,27 @@ def test_a_real_cluster_with_a_worker_killed_mid_campaign_gives_every_point_once
     env = {**os.environ, "DASK_DISTRIBUTED__WORKER__DAEMON": "False"}
     scheduler = subprocess.Popen(
         [DASK, "scheduler", "--host", "127.0.0.1", "--port", str(port), "--no-dashboard"],
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        env=env,
     )
     workers = [
         subprocess.Popen(
-            [DASK, "worker", address, "--nthreads", "1", "--no-dashboard", "--name", f"w{i}",
-             "--local-directory", str(tmp_path / f"w{i}")],
-            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env,
+            [
+                DASK,
+                "worker",
+                address,
+                "--nthreads",
+                "1",
+                "--no-dashboard",
+                "--name",
+                f"w{i}",
+                "--local-directory",
+                str(tmp_path / f"w{i}"),
+            ],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+            env=env,
         )
         for i in range(2)
     ]
@@ -181,9 +211,21 @@ def test_a_real_cluster_with_a_worker_killed_mid_campaign_gives_every_point_once
         text = LOSS_CAMPAIGN.format(duration=3.0, seeds="[1, 2, 3, 4, 5, 6]")
         campaign = _write(tmp_path / "loss.toml", text)
         sweep = subprocess.Popen(
-            [*FJR, "sweep", str(campaign), "--scheduler", address, "--out", str(tmp_path / "cluster"),
-             "--keep", "none", "--no-progress"],
-            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+            [
+                *FJR,
+                "sweep",
+                str(campaign),
+                "--scheduler",
+                address,
+                "--out",
+                str(tmp_path / "cluster"),
+                "--keep",
+                "none",
+                "--no-progress",
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
         )
         # Wait until the first worker runs a point (nanny -> worker -> runner -> point), then kill -9
         # the worker process: its nanny restarts it and the scheduler runs its point elsewhere.
@@ -227,7 +269,10 @@ def test_ctrl_c_stops_the_campaign_and_resume_runs_only_the_missing_points(tmp_p
     out = tmp_path / "out"
     sweep = subprocess.Popen(
         [*FJR, "sweep", str(campaign), "--out", str(out), "--workers", "2", "--keep", "all", "--no-progress"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
     )
     seen: set[int] = set()
     deadline = time.monotonic() + 120
@@ -290,7 +335,7 @@ def test_a_raising_a_hanging_and_a_crashing_point_are_rows_and_junit_cases(
         tmp_path / "foreign.toml",
         'name = "foreign"\n[plant]\nfmu = "plant.fmu"\n[drive]\nnode_ids = [1]\n'
         '[controller]\nreference = "paper_q_d_per_joint"\n[transport]\nkind = "inprocess"\n'
-        '[timing]\nduration_s = 0.3\n[outputs]\nbus_log = false\n',
+        "[timing]\nduration_s = 0.3\n[outputs]\nbus_log = false\n",
     )
     campaign = _write(
         tmp_path / "misbehave.toml",

@@ -126,6 +126,37 @@ def test_power_on_sends_boot_up_and_nothing_cyclic_before_nmt_start() -> None:
     assert frames[0x380 + NODE] == struct.pack("<ii", 300, 4)
 
 
+@pytest.mark.parametrize(
+    ("kind", "inhibit_100us", "timer_ms", "walk_at", "sent_at"),
+    [
+        (1, 0, 0, (), list(range(12))),  # every SYNC
+        (3, 0, 0, (), [0, 3, 6, 9]),  # every 3rd SYNC, the first in OPERATIONAL included
+        (255, 0, 0, (2, 5), [0, 2, 5]),  # event-driven: the first, then each change of state
+        (255, 0, 4, (2,), [0, 2, 6, 10]),  # and at the latest every 4 ms (the event timer)
+        (255, 25, 0, (2, 3), [0, 3]),  # 2 ms after the last, a change waits out the 2.5 ms inhibit
+        (0, 0, 0, (), list(range(12))),  # acyclic: no events of its own here, every SYNC
+    ],
+)
+def test_a_tpdo_goes_out_by_its_transmission_type_event_timer_and_inhibit_time(
+    kind: int, inhibit_100us: int, timer_ms: int, walk_at: tuple[int, ...], sent_at: list[int]
+) -> None:
+    # CiA 301 (0x1800 sub 2, 3, 5), on TPDO1, SYNC k at k ms; a change of state is the walk's
+    # first steps (SWITCH ON DISABLED -> READY -> SWITCHED ON), commanded just before SYNC k.
+    drive, network = _drive()
+    for sub, value in ((2, kind), (3, inhibit_100us), (5, timer_ms)):
+        drive.node.sdo[0x1800][sub].raw = value
+    _operational(drive, network)
+    walk = iter((0x06, 0x07))
+    sent = []
+    for k in range(12):
+        if k in walk_at:
+            _rpdo(network, next(walk))
+        frames = _sync(drive, network, 0.001 * k)
+        sent += [k] * sum(frame[0] == 0x180 + NODE for frame in frames)
+        assert sum(frame[0] == 0x280 + NODE for frame in frames) == 1  # TPDO2 keeps type 1
+    assert sent == sent_at
+
+
 def test_the_state_machine_walk_and_the_torque_clamped_to_max_torque() -> None:
     drive, network = _drive()
     _operational(drive, network)
@@ -356,6 +387,10 @@ def _independent_cst_od() -> canopen.ObjectDictionary:
         record.add_member(variable("Highest sub-index", communication, 0, dt.UNSIGNED8, 2))
         record.add_member(variable("COB-ID", communication, 1, dt.UNSIGNED32, 0x80000000))  # invalid
         record.add_member(variable("Transmission type", communication, 2, dt.UNSIGNED8, 0xFF))
+        if communication >= 0x1800:  # a TPDO's: highest sub-index 5 (CiA 301), sub 4 reserved
+            record[0].default = 5
+            record.add_member(variable("Inhibit time", communication, 3, dt.UNSIGNED16))
+            record.add_member(variable("Event timer", communication, 5, dt.UNSIGNED16))
         od.add_object(record)
         mapping = ODRecord(f"PDO mapping 0x{communication + 0x200:04X}", communication + 0x200)
         mapping.add_member(variable("Number of mapped objects", communication + 0x200, 0, dt.UNSIGNED8, 0))
@@ -433,10 +468,27 @@ class IndependentSlave:
             self.network.send_message(cob_id & 0x7FF, data)
 
 
-def test_our_master_configures_and_drives_a_slave_that_is_not_ours() -> None:
+#: The TPDO mappings (0x1A00..0x1A02) and (transmission type, event timer) of 0x1800..0x1802 the
+#: master must configure, written from docs/profiles.md#cia402's table.
+MASTER_MAPPINGS = {
+    "cst": (
+        ([0x60410010, 0x60770010], [0x60640020, 0x60E40120], [0x606C0020, 0x60E50120]),
+        ((255, 10), (1, 0), (1, 0)),
+    ),
+    "eds": (
+        ([0x60410010, 0x60640020, 0x60610008], [0x606C0020, 0x60770010], [0x60E40120, 0x60E50120]),
+        ((1, 0), (1, 0), (1, 0)),
+    ),
+}
+
+
+@pytest.mark.parametrize("mapping", ["cst", "eds"])
+def test_our_master_configures_and_drives_a_slave_that_is_not_ours(mapping: str) -> None:
     from bridge.cycle.assembly import make_controller_side
 
-    scenario = load_scenario(scenario_path("paper")).with_overrides(**{"drive.profile": "cia402"})
+    scenario = load_scenario(scenario_path("paper")).with_overrides(
+        **{"drive.profile": "cia402", "drive.cia402.pdo_mapping": mapping}
+    )
     master = make_controller_side(scenario)
     slaves = {node: IndependentSlave(node) for node in (1, 2)}
     for slave in slaves.values():
@@ -459,12 +511,13 @@ def test_our_master_configures_and_drives_a_slave_that_is_not_ours() -> None:
         assert (sdo[0x6072].raw, sdo[0x6060].raw, sdo[0x1006].raw) == (1000, 10, 1000)
         ratio = master.gear_ratios[master.node_ids.index(node)]
         assert sdo[0x6076].raw == round(50.0 / ratio * 1000)  # the 50 N·m limit at the motor, mN·m
-        assert [sdo[0x1A00][s].raw for s in range(1, sdo[0x1A00][0].raw + 1)] == [
-            0x60410010,
-            0x60640020,
-            0x60610008,
-        ]
-        assert sdo[0x1400][1].raw == 0x200 + node and sdo[0x1800][2].raw == 1
+        entries, kinds = MASTER_MAPPINGS[mapping]
+        for number in range(3):
+            record = sdo[0x1A00 + number]
+            assert [record[s].raw for s in range(1, record[0].raw + 1)] == entries[number]
+            assert (sdo[0x1800 + number][2].raw, sdo[0x1800 + number][5].raw) == kinds[number]
+            assert sdo[0x1800 + number][1].raw == 0x180 + 0x100 * number + node  # valid
+        assert sdo[0x1400][1].raw == 0x200 + node
         assert slave.node.nmt.state == "OPERATIONAL"
     for slave in slaves.values():
         slave.sync()  # SYNC 0: the first TPDOs

@@ -16,9 +16,20 @@ from fmu_plant.fastio import open_plant
 G0 = 9.81
 # the physical defaults of the FMU, restated here so a silent change of a default fails the tests
 DEFAULTS = {
-    "m": (2.0, 1.0), "l": (0.5, 0.5), "lc": (0.25, 0.25), "I": (0.04, 0.02), "g": G0,
-    "K": (200.0, 150.0), "J": (0.1, 0.05), "B": (0.05, 0.05), "r": (1.0, 1.0),
-    "fv": (0.02, 0.02), "fc": (0.05, 0.05), "fc_eps": 0.05, "tau_max": 50.0, "coupling": 1,
+    "m": (2.0, 1.0),
+    "l": (0.5, 0.5),
+    "lc": (0.25, 0.25),
+    "I": (0.04, 0.02),
+    "g": G0,
+    "K": (200.0, 150.0),
+    "J": (0.1, 0.05),
+    "B": (0.05, 0.05),
+    "r": (1.0, 1.0),
+    "fv": (0.02, 0.02),
+    "fc": (0.05, 0.05),
+    "fc_eps": 0.05,
+    "tau_max": 50.0,
+    "coupling": 1,
     "q0": (0.3, 0.6),
 }
 
@@ -64,8 +75,10 @@ class ReferencePlant:
         m1, m2 = self.m
         if self.coupling == 0:
             return float(np.sum(self.m * self.g * self.lc * np.sin(q)))
-        return float(m1 * self.g * self.lc[0] * np.sin(q[0])
-                     + m2 * self.g * (self.l[0] * np.sin(q[0]) + self.lc[1] * np.sin(q[0] + q[1])))
+        return float(
+            m1 * self.g * self.lc[0] * np.sin(q[0])
+            + m2 * self.g * (self.l[0] * np.sin(q[0]) + self.lc[1] * np.sin(q[0] + q[1]))
+        )
 
     def energy(self, x: np.ndarray) -> float:
         q, qd, qm, qmd = x[0:2], x[2:4], x[4:6], x[6:8]
@@ -83,15 +96,27 @@ class ReferencePlant:
         qmdd = (tau_applied + d_motor - self.B * qmd - self.r * spring) / self.J
         return np.concatenate([qd, qdd, qmd, qmdd])
 
-    def simulate(self, x0: np.ndarray, segments: list[tuple[float, float, np.ndarray]], grid: np.ndarray,
-                 rtol: float = 1e-12) -> np.ndarray:
+    def simulate(
+        self,
+        x0: np.ndarray,
+        segments: list[tuple[float, float, np.ndarray]],
+        grid: np.ndarray,
+        rtol: float = 1e-12,
+    ) -> np.ndarray:
         """State at every ``grid`` time; ``segments`` = (t_start, t_end, [tau1, tau2, dl1, dl2, dm1, dm2])."""
         out = np.empty((len(grid), 8))
         x = np.array(x0, float)
         for t_start, t_end, u in segments:
             mask = (grid >= t_start - 1e-12) & (grid <= t_end + 1e-12)
-            sol = solve_ivp(lambda _t, y, u=u: self.rhs(y, u[0:2], u[2:4], u[4:6]), (t_start, t_end), x,
-                            method="DOP853", rtol=rtol, atol=rtol * 1e-2, t_eval=grid[mask])
+            sol = solve_ivp(
+                lambda _t, y, u=u: self.rhs(y, u[0:2], u[2:4], u[4:6]),
+                (t_start, t_end),
+                x,
+                method="DOP853",
+                rtol=rtol,
+                atol=rtol * 1e-2,
+                t_eval=grid[mask],
+            )
             assert sol.success, sol.message
             out[mask] = sol.y.T
             x = sol.y[:, -1]
@@ -101,8 +126,9 @@ class ReferencePlant:
         return (q0 + self.gravity(q0) / self.K) / self.r
 
 
-def random_torque_segments(rng: np.random.Generator, plant: ReferencePlant, q0: np.ndarray,
-                           stop_time: float, dt: float) -> list[tuple[float, float, np.ndarray]]:
+def random_torque_segments(
+    rng: np.random.Generator, plant: ReferencePlant, q0: np.ndarray, stop_time: float, dt: float
+) -> list[tuple[float, float, np.ndarray]]:
     """Piecewise-constant torques on a 1 ms grid: hold torque r G(q0) plus a random part, held 50-300 ms.
 
     Open loop, a torque-held arm above the horizontal is unstable, so the arm topples and swings

@@ -24,11 +24,16 @@ REPO = Path(fmu_plant.__file__).parent.parent
 # the interface names of issue 2 (the contract), independent of config.h
 CONTRACT = {
     "input": [f"{n}[{i}]" for n in ("tau", "d_link", "d_motor") for i in (1, 2)],
-    "output": [f"{n}[{i}]" for n in ("q", "qd", "qm", "qmd", "tau_applied", "tau_spring", "saturated")
-               for i in (1, 2)],
-    "parameter": [f"{n}[{i}]"
-                  for n in ("m", "l", "lc", "I", "K", "J", "B", "r", "fv", "fc", "q0", "qd0", "qm0", "qmd0")
-                  for i in (1, 2)]
+    "output": [
+        f"{n}[{i}]"
+        for n in ("q", "qd", "qm", "qmd", "tau_applied", "tau_spring", "saturated")
+        for i in (1, 2)
+    ],
+    "parameter": [
+        f"{n}[{i}]"
+        for n in ("m", "l", "lc", "I", "K", "J", "B", "r", "fv", "fc", "q0", "qd0", "qm0", "qmd0")
+        for i in (1, 2)
+    ]
     + ["g", "fc_eps", "tau_max", "coupling", "start_at_equilibrium", "h_max"],
 }
 
@@ -44,8 +49,12 @@ def xml_variables(path: Path) -> dict[str, dict]:
     found = {}
     for sv in root.iter("ScalarVariable"):
         (type_element,) = list(sv)
-        found[sv.get("name")] = {"vr": int(sv.get("valueReference")), "type": type_element.tag,
-                                 "causality": sv.get("causality"), "start": type_element.get("start")}
+        found[sv.get("name")] = {
+            "vr": int(sv.get("valueReference")),
+            "type": type_element.tag,
+            "causality": sv.get("causality"),
+            "start": type_element.get("start"),
+        }
     return found
 
 
@@ -59,9 +68,15 @@ def test_archive_is_complete(fmu_path: Path) -> None:
     with zipfile.ZipFile(fmu_path) as archive:
         names = set(archive.namelist())
         root = ET.fromstring(archive.read("modelDescription.xml"))
-    assert {"modelDescription.xml", "binaries/linux64/FJRPlant.so", "sources/model.c",
-            "sources/fmi2Functions.c", "sources/config.h", "sources/fmi2Functions.h",
-            "sources/fmi2TypesPlatform.h"} <= names
+    assert {
+        "modelDescription.xml",
+        "binaries/linux64/FJRPlant.so",
+        "sources/model.c",
+        "sources/fmi2Functions.c",
+        "sources/config.h",
+        "sources/fmi2Functions.h",
+        "sources/fmi2TypesPlatform.h",
+    } <= names
     cs = root.find("CoSimulation")
     assert cs.get("modelIdentifier") == fmu_plant.MODEL_IDENTIFIER == "FJRPlant"
     for flag in ("canHandleVariableCommunicationStepSize", "canGetAndSetFMUstate", "canSerializeFMUstate"):
@@ -76,8 +91,22 @@ def test_sources_in_the_archive_compile_on_their_own(fmu_path: Path, tmp_path: P
         archive.extractall(tmp_path)
         root = ET.fromstring(archive.read("modelDescription.xml"))
     sources = [str(tmp_path / "sources" / f.get("name")) for f in root.iter("File")]
-    done = subprocess.run(["cc", "-std=c99", "-shared", "-fPIC", "-O1", "-o", str(tmp_path / "x.so"),
-                           f"-I{tmp_path / 'sources'}", *sources, "-lm"], capture_output=True, text=True)
+    done = subprocess.run(
+        [
+            "cc",
+            "-std=c99",
+            "-shared",
+            "-fPIC",
+            "-O1",
+            "-o",
+            str(tmp_path / "x.so"),
+            f"-I{tmp_path / 'sources'}",
+            *sources,
+            "-lm",
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert done.returncode == 0, done.stderr
 
 
@@ -145,8 +174,9 @@ def test_fmu_reports_the_declared_start_values(fmu_path: Path) -> None:
 
 
 @pytest.mark.slow
-def test_build_is_cached_and_rebuilt_when_sources_change(tmp_path: Path,
-                                                         monkeypatch: pytest.MonkeyPatch) -> None:
+def test_build_is_cached_and_rebuilt_when_sources_change(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     sources = tmp_path / "src"
     shutil.copytree(SRC, sources)
     monkeypatch.setattr(fmu_build, "SOURCE_DIR", sources)
@@ -183,8 +213,9 @@ def test_build_dir_follows_environment(monkeypatch: pytest.MonkeyPatch, tmp_path
 
 
 def run_cli(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "fmu_plant", *args], capture_output=True, text=True,
-                          cwd=REPO, check=False)
+    return subprocess.run(
+        [sys.executable, "-m", "fmu_plant", *args], capture_output=True, text=True, cwd=REPO, check=False
+    )
 
 
 def test_cli_build_prints_the_fmu_path_last(fmu_path: Path) -> None:
@@ -204,8 +235,17 @@ def test_cli_info_lists_every_variable(fmu_path: Path) -> None:
 def test_cli_simulate_writes_csv_and_png(tmp_path: Path) -> None:
     import numpy as np
 
-    done = run_cli("simulate", "--stop-time", "0.2", "--out", str(tmp_path), "--param", "coupling=0",
-                   "--torque", "tau[1]=60")
+    done = run_cli(
+        "simulate",
+        "--stop-time",
+        "0.2",
+        "--out",
+        str(tmp_path),
+        "--param",
+        "coupling=0",
+        "--torque",
+        "tau[1]=60",
+    )
     assert done.returncode == 0, done.stderr
     csv_path, png_path = (Path(line) for line in done.stdout.strip().splitlines()[-2:])
     assert png_path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -20,8 +20,13 @@ LOSSLESS = {"B[1]": 0.0, "B[2]": 0.0, "fv[1]": 0.0, "fv[2]": 0.0, "fc[1]": 0.0, 
 def test_energy_is_conserved_without_losses(coupling: int) -> None:
     # springs relaxed at t = 0 (qm0 = q0) and no input: the arm falls and swings for 10 s
     q0 = DEFAULTS["q0"]
-    parameters = {**LOSSLESS, "coupling": coupling, "start_at_equilibrium": False,
-                  "qm0[1]": q0[0], "qm0[2]": q0[1]}
+    parameters = {
+        **LOSSLESS,
+        "coupling": coupling,
+        "start_at_equilibrium": False,
+        "qm0[1]": q0[0],
+        "qm0[2]": q0[1],
+    }
     reference = ReferencePlant(coupling=coupling, B=(0, 0), fv=(0, 0), fc=(0, 0))
     plant = open_plant(parameters=parameters)
     stepper = plant.stepper()
@@ -71,10 +76,25 @@ def test_start_at_equilibrium_holds_still(coupling: int) -> None:
 
 def test_equilibrium_with_normalised_preset() -> None:
     # the controller's "normalised with gravity" plant: D = 1, r = 0.1, K = 10 (rK = 1), J = 1, 10 cos q
-    preset = {"coupling": 0, "I[1]": 0.0, "I[2]": 0.0, "m[1]": 1.0, "m[2]": 1.0, "lc[1]": 1.0, "lc[2]": 1.0,
-              "g": 10.0, "K[1]": 10.0, "K[2]": 10.0, "r[1]": 0.1, "r[2]": 0.1, "J[1]": 1.0, "J[2]": 1.0}
-    reference = ReferencePlant(coupling=0, I=(0, 0), m=(1, 1), lc=(1, 1), g=10.0, K=(10, 10), r=(0.1, 0.1),
-                               J=(1, 1))
+    preset = {
+        "coupling": 0,
+        "I[1]": 0.0,
+        "I[2]": 0.0,
+        "m[1]": 1.0,
+        "m[2]": 1.0,
+        "lc[1]": 1.0,
+        "lc[2]": 1.0,
+        "g": 10.0,
+        "K[1]": 10.0,
+        "K[2]": 10.0,
+        "r[1]": 0.1,
+        "r[2]": 0.1,
+        "J[1]": 1.0,
+        "J[2]": 1.0,
+    }
+    reference = ReferencePlant(
+        coupling=0, I=(0, 0), m=(1, 1), lc=(1, 1), g=10.0, K=(10, 10), r=(0.1, 0.1), J=(1, 1)
+    )
     q0 = np.array(DEFAULTS["q0"])
     np.testing.assert_allclose(reference.inertia(q0), np.eye(2))
     plant = open_plant(parameters=preset)
@@ -98,8 +118,9 @@ def test_saturation_clamps_and_flags_exactly() -> None:
     applied_vrs = plant.references(["tau_applied[1]", "tau_applied[2]"])
     saturated_vrs = plant.references(["saturated[1]", "saturated[2]"], "Boolean")
     rng = np.random.default_rng(7)
-    commands = list(rng.uniform(-12, 12, size=(300, 2))) + [np.array(v) for v in
-                                                          [(5.0, -5.0), (5.0000001, -5.0000001), (-5.0, 0.0)]]
+    commands = list(rng.uniform(-12, 12, size=(300, 2))) + [
+        np.array(v) for v in [(5.0, -5.0), (5.0000001, -5.0000001), (-5.0, 0.0)]
+    ]
     t = 0.0
     for command in commands:
         fmu.setReal(tau_vrs, list(command))

@@ -20,16 +20,28 @@ from bridge.scenario import ScenarioError
 ODRIVE = {"drive.profile": "odrive"}
 
 
+EDS_MAPPING = {"drive.cia402.pdo_mapping": "eds"}
+
+
 @pytest.mark.parametrize(
-    ("profile", "transport", "feedback_frames"),
-    [("odrive", "zenoh", 4), ("odrive", "virtual", 4), ("cia402", "zenoh", 6), ("cia402", "virtual", 6)],
+    ("profile", "transport", "feedback_frames", "options"),
+    [
+        ("odrive", "zenoh", 4, {}),
+        ("odrive", "virtual", 4, {}),
+        ("cia402", "zenoh", 4.212, {}),
+        ("cia402", "virtual", 4.212, {}),
+        ("cia402", "virtual", 6, EDS_MAPPING),
+    ],
 )
 @pytest.mark.slow
 def test_lockstep_over_a_transport_equals_the_in_process_run_bit_for_bit(
-    tmp_path: Path, profile: str, transport: str, feedback_frames: int
+    tmp_path: Path, profile: str, transport: str, feedback_frames: float, options: dict
 ) -> None:
-    # feedback frames per cycle: odrive a motor and a link node per joint; cia402 three TPDOs a drive
-    chosen = {"drive.profile": profile}
+    # Feedback frames per cycle: odrive a motor and a link node per joint; cia402 with its default
+    # ('cst') mapping two TPDOs a drive every SYNC and the status TPDO every 10 ms, sooner on each
+    # change of state: 4 + 49 in 500 cycles (the first, 3 in the walk, then cycles 13, 23 … 493);
+    # with the EDS's mapping three TPDOs a drive every SYNC.
+    chosen = {"drive.profile": profile, **options}
     one = run_scenario(
         paper(0.5, **chosen, **{"transport.kind": "inprocess"}), tmp_path / "one", show_progress=False
     )
@@ -42,7 +54,7 @@ def test_lockstep_over_a_transport_equals_the_in_process_run_bit_for_bit(
         np.testing.assert_array_equal(a[name], b[name], err_msg=name)
     frames = two.summary["frames"]
     assert frames["command"]["sent"] == frames["command"]["received"] == 1000
-    assert frames["feedback"]["sent"] == frames["feedback"]["received"] == 500 * feedback_frames
+    assert frames["feedback"]["sent"] == frames["feedback"]["received"] == round(500 * feedback_frames)
     assert two.summary["tracking"] == one.summary["tracking"]
 
 
@@ -70,10 +82,22 @@ def test_cia402_bus_load_is_its_pdos_and_sync(tmp_path: Path) -> None:
         tmp_path,
         show_progress=False,
     )
-    # Per cycle and drive: TPDO1 7 bytes, TPDO2 6, TPDO3 8, RPDO1 4; one SYNC of 0 bytes.
-    bits = 2 * sum(classic_frame_bits(n) for n in (7, 6, 8, 4)) + classic_frame_bits(0)
-    assert bits == 2 * (125 + 115 + 135 + 95) + 55
+    # The default ('cst') mapping, per cycle and drive: TPDO1 4 bytes every 10th SYNC, TPDO2 8,
+    # TPDO3 8, RPDO1 4; one SYNC of 0 bytes. Frame lengths by hand from can-utils' worst case.
+    bits = 2 * (95 / 10 + 135 + 135 + 95) + 55
+    assert bits == 2 * (classic_frame_bits(4) / 10 + sum(classic_frame_bits(n) for n in (8, 8, 4))) + 55
     assert outcome.summary["bus_load_percent"] == pytest.approx(100.0 * bits / 1e6 * 1000, rel=1e-12)
+    assert outcome.summary["bus_load_percent"] == pytest.approx(80.4)
+    nominal = 2 * (79 / 10 + 111 + 111 + 79) + 47  # 47 + 8n bits a frame without stuffing
+    assert outcome.summary["bus_load"]["percent_without_stuffing"] == pytest.approx(nominal / 10)
+    # The EDS's mapping: TPDO1 7 bytes, TPDO2 6, TPDO3 8 every SYNC.
+    eds = run_scenario(
+        paper(0.1, **{"drive.profile": "cia402", "transport.kind": "inprocess"}, **EDS_MAPPING),
+        tmp_path / "eds",
+        show_progress=False,
+    )
+    bits = 2 * (125 + 115 + 135 + 95) + 55
+    assert eds.summary["bus_load_percent"] == pytest.approx(100.0 * bits / 1e6 * 1000, rel=1e-12)
 
 
 @pytest.mark.slow
@@ -100,6 +124,7 @@ def test_cia402_walks_the_state_machine_then_torques_and_tracks_like_fjr(tmp_pat
     plant = plant_columns(tmp_path / "plant.csv")
     # The master's walk: SWITCH ON DISABLED -> READY -> SWITCHED ON -> OPERATION ENABLED by the
     # RPDOs of cycles 0, 1, 2, each acted on at the next SYNC; torque from the step at SYNC 3 on.
+    # Each step on a statusword read: the default mapping's TPDO1 goes out on a change of state.
     assert plant["drive_state[1]"][:4].tolist() == [0.0, 0.0, 1.0, 1.0]
     assert plant["tau_applied[1]"][:2].tolist() == [0.0, 0.0] and plant["tau_applied[1]"][2] != 0.0
     exact = run_closed_loop(paper(1.0), quantize=False).drive_record

@@ -11,8 +11,9 @@ from bridge.protocol.busload import bus_load, classic_frame_bits, fd_frame_bits,
 
 
 # notes/can-drives.md §3 (can-utils canframelen.h / Davis et al. 2007): nominal 47 + 8n, worst 55 + 10n
-@pytest.mark.parametrize(("dlc", "nominal", "worst"),
-                         [(0, 47, 55), (1, 55, 65), (4, 79, 95), (6, 95, 115), (8, 111, 135)])
+@pytest.mark.parametrize(
+    ("dlc", "nominal", "worst"), [(0, 47, 55), (1, 55, 65), (4, 79, 95), (6, 95, 115), (8, 111, 135)]
+)
 def test_classic_frame_lengths(dlc: int, nominal: int, worst: int) -> None:
     assert classic_frame_bits(dlc, worst_case=False) == nominal
     assert classic_frame_bits(dlc) == worst
@@ -79,8 +80,15 @@ def test_two_joints_compact_meets_the_55_percent_goal() -> None:
     assert load.percent == pytest.approx(54.12) and load.percent <= 55
     assert not load.warn and load.warning is None
     shares = {item.name: item.percent for item in load.breakdown}
-    assert shares == pytest.approx({"Sync": 6.5, "TorqueCommand": 19.0, "FeedbackCompact": 27.0,
-                                    "DriveStatus": 1.35, "DriveCounters": 0.27})
+    assert shares == pytest.approx(
+        {
+            "Sync": 6.5,
+            "TorqueCommand": 19.0,
+            "FeedbackCompact": 27.0,
+            "DriveStatus": 1.35,
+            "DriveCounters": 0.27,
+        }
+    )
     assert sum(item.percent for item in load.breakdown) == pytest.approx(load.percent)
     summary = load.summary()
     assert "compact feedback" in summary and "FeedbackCompact" in summary and "54.12 %" in summary
@@ -120,8 +128,9 @@ def test_two_joints_fd_meets_the_55_percent_goal() -> None:
 def test_rates_and_options_scale_the_load() -> None:
     base = bus_load(1, 1000, status_divider=0, counters_divider=0, include_sync=False)
     assert base.percent == pytest.approx((95 + 135) / 10)  # compact: 230 bit per ms -> 23.0 %
-    assert bus_load(1, 1000, status_divider=0, counters_divider=0, include_sync=False,
-                    feedback_layout="split").percent == pytest.approx((95 + 2 * 125) / 10)
+    assert bus_load(
+        1, 1000, status_divider=0, counters_divider=0, include_sync=False, feedback_layout="split"
+    ).percent == pytest.approx((95 + 2 * 125) / 10)
     assert bus_load(
         1, 500, status_divider=0, counters_divider=0, include_sync=False
     ).percent == pytest.approx(base.percent / 2)
@@ -133,9 +142,17 @@ def test_rates_and_options_scale_the_load() -> None:
 
 
 @pytest.mark.parametrize(
-    "kwargs", [dict(n_joints=0), dict(n_joints=9), dict(rate_hz=0), dict(bitrate=0), dict(status_divider=-1),
-               dict(feedback_layout="classic"), dict(fd=True, feedback_layout="compact"),
-               dict(fd=False, feedback_layout="fd")]
+    "kwargs",
+    [
+        dict(n_joints=0),
+        dict(n_joints=9),
+        dict(rate_hz=0),
+        dict(bitrate=0),
+        dict(status_divider=-1),
+        dict(feedback_layout="classic"),
+        dict(fd=True, feedback_layout="compact"),
+        dict(fd=False, feedback_layout="fd"),
+    ],
 )
 def test_invalid_arguments(kwargs) -> None:
     arguments = dict(n_joints=2, rate_hz=1000) | kwargs
@@ -145,3 +162,16 @@ def test_invalid_arguments(kwargs) -> None:
 
 def test_threshold_constant() -> None:
     assert busload.warn_threshold_percent == 70
+
+
+def test_the_load_without_stuffing_is_the_same_frames_at_their_stuff_free_length() -> None:
+    # Classic: 47 + 8n bits a frame (can-utils' canframelen.c, no stuffing), by hand for the
+    # default: Sync 1 B, 2 commands 4 B, 2 compact feedback 8 B, status and counters (0.12 a cycle).
+    load = bus_load(2, 1000)
+    assert load.percent_without_stuffing == pytest.approx(0.1 * (55 + 2 * 79 + 2 * 111 + 0.12 * 111))
+    assert load.percent_without_stuffing == pytest.approx(bus_load(2, 1000, worst_case=False).percent)
+    fd = {"feedback_layout": "fd", "data_bitrate": 5_000_000}
+    assert bus_load(2, 1000, **fd).percent_without_stuffing == pytest.approx(
+        bus_load(2, 1000, worst_case=False, **fd).percent
+    )
+    assert "worst-case bit stuffing" in bus_load(2, 1000, feedback_layout="split").warning

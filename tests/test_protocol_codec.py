@@ -61,11 +61,17 @@ EXACT = [
     (Sync(64), 0x080, "40"),
     (FeedbackLink(1, 3.14159, -20.0, 5), 0x181, "92b57e7f01589e"),
     (FeedbackMotor(2, 6.0, -1.0, 9), 0x202, "3609366e018ffd"),  # r = 0.5: wire 3.0 rad, -0.5 rad/s
-    (DriveStatus(3, DriveState.FAULT, FaultCode.WATCHDOG_EXPIRED, True, True, -12.5, 50.0, 4), 0x303,
-     "66a40396e7470d03"),
+    (
+        DriveStatus(3, DriveState.FAULT, FaultCode.WATCHDOG_EXPIRED, True, True, -12.5, 50.0, 4),
+        0x303,
+        "66a40396e7470d03",
+    ),
     # after a reboot: State 3 at bit 12 (byte 1's high nibble 3, its low nibble the counter 7)
-    (DriveStatus(2, DriveState.NOT_CONFIGURED, FaultCode.NONE, False, False, 0.0, 50.0, 7), 0x302,
-     "0f37000000400d03"),
+    (
+        DriveStatus(2, DriveState.NOT_CONFIGURED, FaultCode.NONE, False, False, 0.0, 50.0, 7),
+        0x302,
+        "0f37000000400d03",
+    ),
     (DriveCounters(4, 16777215, 17, 4095, 0), 0x384, "6900ffffff11f0ff"),
     (TorqueLimitConfig(5, 50.0, 1), 0x405, "66016a18"),
     (TorqueLimitAck(6, LimitResult.CLAMPED, 40.0, 2), 0x486, "6e128813"),
@@ -138,8 +144,11 @@ def test_layouts_and_the_fd_keyword() -> None:
     assert DriveCodec(DB, fd=True).feedback_layout == "fd" and DriveCodec(DB, fd=True).fd
     assert DriveCodec(DB, fd=False).feedback_layout == "compact" and not DriveCodec(DB).fd
     assert DriveCodec(DB, fd=False, feedback_layout="split").feedback_layout == "split"
-    for kwargs in (dict(fd=True, feedback_layout="compact"), dict(fd=False, feedback_layout="fd"),
-                   dict(feedback_layout="classic")):
+    for kwargs in (
+        dict(fd=True, feedback_layout="compact"),
+        dict(fd=False, feedback_layout="fd"),
+        dict(feedback_layout="classic"),
+    ):
         with pytest.raises(ValueError, match="expected"):
             DriveCodec(DB, **kwargs)
 
@@ -195,16 +204,31 @@ position = grid(-(1 << 23), (1 << 23) - 1, 2e-06)
 velocity = grid(-(1 << 19), (1 << 19) - 1, 5e-05)
 # motor values are sent as r*qm with r = 0.5 (exact in binary), so qm = wire / 0.5 stays on the grid
 compact_feedback = st.builds(
-    Feedback, nodes, grid(-(1 << 20), (1 << 20) - 1, 4e-06), grid(-(1 << 15), (1 << 15) - 1, 0.0002),
+    Feedback,
+    nodes,
+    grid(-(1 << 20), (1 << 20) - 1, 4e-06),
+    grid(-(1 << 15), (1 << 15) - 1, 0.0002),
     grid(-(1 << 12), (1 << 12) - 1, 0.001).map(lambda x: x / 0.5),
-    grid(-(1 << 9), (1 << 9) - 1, 0.02).map(lambda x: x / 0.5), counters)
+    grid(-(1 << 9), (1 << 9) - 1, 0.02).map(lambda x: x / 0.5),
+    counters,
+)
 protected = st.one_of(
     st.builds(TorqueCommand, nodes, torque, st.booleans(), counters),
     st.builds(FeedbackLink, nodes, position, velocity, counters),
-    st.builds(DriveStatus, nodes, st.sampled_from(DriveState), st.sampled_from(FaultCode), st.booleans(),
-              st.booleans(), torque, limit, counters),
-    st.builds(DriveCounters, nodes, st.integers(0, 2**24 - 1), st.integers(0, 4095), st.integers(0, 4095),
-              counters),
+    st.builds(
+        DriveStatus,
+        nodes,
+        st.sampled_from(DriveState),
+        st.sampled_from(FaultCode),
+        st.booleans(),
+        st.booleans(),
+        torque,
+        limit,
+        counters,
+    ),
+    st.builds(
+        DriveCounters, nodes, st.integers(0, 2**24 - 1), st.integers(0, 4095), st.integers(0, 4095), counters
+    ),
     st.builds(TorqueLimitConfig, nodes, limit, counters),
     st.builds(TorqueLimitAck, nodes, st.sampled_from(LimitResult), limit, counters),
 )
@@ -228,7 +252,7 @@ def physical_feedback(draw, layout_name: str) -> Feedback:
 def test_fast_equals_cantools_and_round_trips(message) -> None:
     frames = FAST.encode(message)
     assert frames == REFERENCE.encode(message)
-    (arbitration_id, data), = frames
+    ((arbitration_id, data),) = frames
     decoded = FAST.decode(arbitration_id, data)
     assert decoded == REFERENCE.decode(arbitration_id, data)
     assert_same(decoded, message)  # on-grid values come back up to the float error of raw * scale
@@ -255,7 +279,7 @@ def test_feedback_fast_equals_cantools_within_resolution(data, layout_name: str)
 @given(protected)
 def test_every_protected_frame_is_valid_e2e_profile1(message) -> None:
     p01 = pytest.importorskip("e2e.p01", reason="autosar-e2e (independent C implementation) not installed")
-    (arbitration_id, data), = FAST.encode(message)
+    ((arbitration_id, data),) = FAST.encode(message)
     assert p01.e2e_p01_check(bytearray(data), arbitration_id)
     assert data[1] & 0x0F == message.counter
 
@@ -263,7 +287,7 @@ def test_every_protected_frame_is_valid_e2e_profile1(message) -> None:
 @settings(max_examples=200, deadline=None)
 @given(protected, st.data())
 def test_any_single_bit_flip_is_rejected(message, data) -> None:
-    (arbitration_id, payload), = FAST.encode(message)
+    ((arbitration_id, payload),) = FAST.encode(message)
     bit = data.draw(st.integers(0, 8 * len(payload) - 1))
     corrupted = bytearray(payload)
     corrupted[bit // 8] ^= 1 << (bit % 8)
@@ -337,8 +361,9 @@ class TestRejected:
         with pytest.raises(NonFiniteError, match=r"N2\.Torque: expected a finite number"):
             codec.encode(TorqueCommand(2, value, True, 0))
         for layout_name in CODECS:
-            for index, signal in enumerate(("LinkPosition", "LinkVelocity", "MotorPositionLink",
-                                            "MotorVelocityLink")):
+            for index, signal in enumerate(
+                ("LinkPosition", "LinkVelocity", "MotorPositionLink", "MotorVelocityLink")
+            ):
                 values = [0.0] * 4
                 values[index] = value
                 layout_codec = DriveCodec(DB, backend=codec.backend, feedback_layout=layout_name)
@@ -349,39 +374,68 @@ class TestRejected:
         with pytest.raises(NonFiniteError, match="TorqueLimit"):
             codec.encode(TorqueLimitConfig(1, value, 0))
 
-    @pytest.mark.parametrize("message", [
-        TorqueCommand(1, 524.3, True, 0), TorqueCommand(1, -524.3, True, 0),
-        FeedbackLink(1, 16.8, 0.0, 0), FeedbackLink(1, 0.0, -26.22, 0),
-        FeedbackMotor(1, 2 * 16.8, 0.0, 0),  # r = 0.5: wire value 16.8 rad
-        TorqueLimitConfig(1, -0.01, 0), TorqueLimitAck(1, LimitResult.ACCEPTED, 524.3, 0),
-        DriveCounters(1, 2**24, 0, 0, 0), DriveCounters(1, -1, 0, 0, 0), DriveCounters(1, 0, 4096, 0, 0),
-        DriveStatus(1, 4, FaultCode.NONE, False, False, 0.0, 0.0, 0), Sync(-1),
-        # compact (r = 0.5): wire ranges [-4.194304, 4.1943] rad, [-6.5536, 6.5534] rad/s,
-        # [-4.096, 4.095] rad, [-10.24, 10.22] rad/s
-        Feedback(1, 4.19431, 0.0, 0.0, 0.0, 0), Feedback(1, -4.19431, 0.0, 0.0, 0.0, 0),
-        Feedback(1, 0.0, 6.5535, 0.0, 0.0, 0), Feedback(1, 0.0, -6.5537, 0.0, 0.0, 0),
-        Feedback(1, 0.0, 0.0, 2 * 4.0951, 0.0, 0), Feedback(1, 0.0, 0.0, 2 * -4.0961, 0.0, 0),
-        Feedback(1, 0.0, 0.0, 0.0, 2 * 10.221, 0), Feedback(1, 0.0, 0.0, 0.0, 2 * -10.241, 0),
-    ])
+    @pytest.mark.parametrize(
+        "message",
+        [
+            TorqueCommand(1, 524.3, True, 0),
+            TorqueCommand(1, -524.3, True, 0),
+            FeedbackLink(1, 16.8, 0.0, 0),
+            FeedbackLink(1, 0.0, -26.22, 0),
+            FeedbackMotor(1, 2 * 16.8, 0.0, 0),  # r = 0.5: wire value 16.8 rad
+            TorqueLimitConfig(1, -0.01, 0),
+            TorqueLimitAck(1, LimitResult.ACCEPTED, 524.3, 0),
+            DriveCounters(1, 2**24, 0, 0, 0),
+            DriveCounters(1, -1, 0, 0, 0),
+            DriveCounters(1, 0, 4096, 0, 0),
+            DriveStatus(1, 4, FaultCode.NONE, False, False, 0.0, 0.0, 0),
+            Sync(-1),
+            # compact (r = 0.5): wire ranges [-4.194304, 4.1943] rad, [-6.5536, 6.5534] rad/s,
+            # [-4.096, 4.095] rad, [-10.24, 10.22] rad/s
+            Feedback(1, 4.19431, 0.0, 0.0, 0.0, 0),
+            Feedback(1, -4.19431, 0.0, 0.0, 0.0, 0),
+            Feedback(1, 0.0, 6.5535, 0.0, 0.0, 0),
+            Feedback(1, 0.0, -6.5537, 0.0, 0.0, 0),
+            Feedback(1, 0.0, 0.0, 2 * 4.0951, 0.0, 0),
+            Feedback(1, 0.0, 0.0, 2 * -4.0961, 0.0, 0),
+            Feedback(1, 0.0, 0.0, 0.0, 2 * 10.221, 0),
+            Feedback(1, 0.0, 0.0, 0.0, 2 * -10.241, 0),
+        ],
+    )
     def test_out_of_range(self, codec: DriveCodec, message) -> None:
         with pytest.raises(OutOfRangeError):
             codec.encode(message)
 
-    @pytest.mark.parametrize("message", [
-        Feedback(0, 0.0, 0.0, 0.0, 0.0, 0), Feedback(9, 0.0, 0.0, 0.0, 0.0, 0),
-        Feedback(True, 0.0, 0.0, 0.0, 0.0, 0), Feedback(1.0, 0.0, 0.0, 0.0, 0.0, 0),
-        Feedback(1, 0.0, 0.0, 0.0, 0.0, 15), Feedback(1, 0.0, 0.0, 0.0, 0.0, True),
-        Feedback(1, "0", 0.0, 0.0, 0.0, 0), Feedback(1, 0.0, 0.0, None, 0.0, 0),
-    ])
+    @pytest.mark.parametrize(
+        "message",
+        [
+            Feedback(0, 0.0, 0.0, 0.0, 0.0, 0),
+            Feedback(9, 0.0, 0.0, 0.0, 0.0, 0),
+            Feedback(True, 0.0, 0.0, 0.0, 0.0, 0),
+            Feedback(1.0, 0.0, 0.0, 0.0, 0.0, 0),
+            Feedback(1, 0.0, 0.0, 0.0, 0.0, 15),
+            Feedback(1, 0.0, 0.0, 0.0, 0.0, True),
+            Feedback(1, "0", 0.0, 0.0, 0.0, 0),
+            Feedback(1, 0.0, 0.0, None, 0.0, 0),
+        ],
+    )
     def test_bad_compact_node_counter_and_types(self, codec: DriveCodec, message) -> None:
         with pytest.raises(OutOfRangeError, match=r"(?i)expected"):
             codec.encode(message)
 
-    @pytest.mark.parametrize("message", [
-        TorqueCommand(0, 1.0, True, 0), TorqueCommand(9, 1.0, True, 0), TorqueCommand(True, 1.0, True, 0),
-        TorqueCommand(1, 1.0, True, 15), TorqueCommand(1, 1.0, True, -1), TorqueCommand(1, "1", True, 0),
-        TorqueCommand(1, 1.0, 2, 0), DriveCounters(1, 1.5, 0, 0, 0), FeedbackLink(1, None, 0.0, 0),
-    ])
+    @pytest.mark.parametrize(
+        "message",
+        [
+            TorqueCommand(0, 1.0, True, 0),
+            TorqueCommand(9, 1.0, True, 0),
+            TorqueCommand(True, 1.0, True, 0),
+            TorqueCommand(1, 1.0, True, 15),
+            TorqueCommand(1, 1.0, True, -1),
+            TorqueCommand(1, "1", True, 0),
+            TorqueCommand(1, 1.0, 2, 0),
+            DriveCounters(1, 1.5, 0, 0, 0),
+            FeedbackLink(1, None, 0.0, 0),
+        ],
+    )
     def test_bad_node_counter_and_types(self, codec: DriveCodec, message) -> None:
         with pytest.raises(OutOfRangeError, match=r"(?i)expected"):
             codec.encode(message)
@@ -453,18 +507,31 @@ def test_default_database_is_the_packaged_dbc() -> None:
     assert codec.encode(EXACT[0][0]) == [(0x101, bytes.fromhex("0893c1ff"))]
 
 
-@pytest.mark.parametrize(("old", "new", "problem"), [
-    ("SG_ Torque : 13|19@1- (0.002,0)", "SG_ Torque : 13|19@1- (0.001,0)", "TorqueCommand_N1.Torque"),
-    ("BO_ 385 FeedbackLink_N1: 7", "BO_ 385 FeedbackLink_N1: 8", "expected DLC 7"),
-    ("SG_ LinkPosition : 12|24@1-", "SG_ LinkPosition : 12|23@1-", "LinkPosition"),
-    ("BO_ 128 Sync: 1", "BO_ 129 Sync: 1", "0x080"),
-    ("BO_ 128 Sync: 1", "BO_ 128 Sync: 2", "Sync: expected DLC 1"),
-    ("SG_ LinkVelocity : 25|16@1- (0.0002,0)", "SG_ LinkVelocity : 25|16@1- (0.0001,0)",
-     "FeedbackCompact_N1.LinkVelocity"),
-    ("SG_ MotorVelocityLink : 54|10@1-", "SG_ MotorVelocityLink : 54|9@1-",
-     "FeedbackCompact_N1.MotorVelocityLink"),
-    ("SG_ Counter : 0|4@1+ (1,0) [0|14]", "SG_ Counter : 0|4@1+ (1,0) [0|15]", "FeedbackCompact_N1.Counter"),
-])
+@pytest.mark.parametrize(
+    ("old", "new", "problem"),
+    [
+        ("SG_ Torque : 13|19@1- (0.002,0)", "SG_ Torque : 13|19@1- (0.001,0)", "TorqueCommand_N1.Torque"),
+        ("BO_ 385 FeedbackLink_N1: 7", "BO_ 385 FeedbackLink_N1: 8", "expected DLC 7"),
+        ("SG_ LinkPosition : 12|24@1-", "SG_ LinkPosition : 12|23@1-", "LinkPosition"),
+        ("BO_ 128 Sync: 1", "BO_ 129 Sync: 1", "0x080"),
+        ("BO_ 128 Sync: 1", "BO_ 128 Sync: 2", "Sync: expected DLC 1"),
+        (
+            "SG_ LinkVelocity : 25|16@1- (0.0002,0)",
+            "SG_ LinkVelocity : 25|16@1- (0.0001,0)",
+            "FeedbackCompact_N1.LinkVelocity",
+        ),
+        (
+            "SG_ MotorVelocityLink : 54|10@1-",
+            "SG_ MotorVelocityLink : 54|9@1-",
+            "FeedbackCompact_N1.MotorVelocityLink",
+        ),
+        (
+            "SG_ Counter : 0|4@1+ (1,0) [0|14]",
+            "SG_ Counter : 0|4@1+ (1,0) [0|15]",
+            "FeedbackCompact_N1.Counter",
+        ),
+    ],
+)
 def test_layout_drift_from_dbc_is_detected(tmp_path: Path, old: str, new: str, problem: str) -> None:
     text = dbc_path().read_text()
     assert old in text

@@ -120,8 +120,9 @@ def _decoded_by_the_codec(codec: DriveCodec, values: list, nodes: tuple[int, ...
     out = [0.0] * (4 * n)
     for i, node in enumerate(nodes):
         try:
-            frames = codec.encode_feedback_values(node, values[i], values[n + i], values[2 * n + i],
-                                                  values[3 * n + i], 5)
+            frames = codec.encode_feedback_values(
+                node, values[i], values[n + i], values[2 * n + i], values[3 * n + i], 5
+            )
         except FrameError:
             return None
         for arbitration_id, data in frames:
@@ -167,8 +168,13 @@ def test_handed_over_feedback_equals_encode_then_decode(layout: str, values: lis
 
 
 @settings(max_examples=600, deadline=None)
-@given(st.lists(st.one_of(st.floats(-524.286, 524.286), st.sampled_from([0.0, -0.0, 0.001, -0.001, 0.003])),
-                min_size=1, max_size=4))
+@given(
+    st.lists(
+        st.one_of(st.floats(-524.286, 524.286), st.sampled_from([0.0, -0.0, 0.001, -0.001, 0.003])),
+        min_size=1,
+        max_size=4,
+    )
+)
 def test_handed_over_torques_equal_encode_then_decode(torques: list) -> None:
     from bridge.protocol import TorqueCommand, WireValues
 

@@ -80,13 +80,21 @@ def test_a_constant_or_single_series_is_exact() -> None:
     one = SampleHistogram()
     one.append(123.456789)
     assert percentiles(one) == {
-        "p50": 123.456789, "p99": 123.456789, "p99.9": 123.456789, "max": 123.456789, "count": 1
+        "p50": 123.456789,
+        "p99": 123.456789,
+        "p99.9": 123.456789,
+        "max": 123.456789,
+        "count": 1,
     }
 
 
 def test_an_empty_series_has_null_figures() -> None:
     assert percentiles(SampleHistogram()) == {
-        "p50": None, "p99": None, "p99.9": None, "max": None, "count": 0
+        "p50": None,
+        "p99": None,
+        "p99.9": None,
+        "max": None,
+        "count": 0,
     }
     assert percentiles(SampleHistogram()) == percentiles([])
     budget = CycleBudget().as_dict()

@@ -119,8 +119,11 @@ def test_later_sets_win_and_named_options_come_after(tmp_path: Path) -> None:
         ),
         # one past the end appends an element
         (
-            ['faults.rule=[{stream = "command", loss = 1.0}]', 'faults.rule.2.stream="feedback"',
-             "faults.rule.2.delay_ms=2"],
+            [
+                'faults.rule=[{stream = "command", loss = 1.0}]',
+                'faults.rule.2.stream="feedback"',
+                "faults.rule.2.delay_ms=2",
+            ],
             '[[faults.rule]]\nstream = "command"\nloss = 1.0\n'
             '[[faults.rule]]\nstream = "feedback"\ndelay_ms = 2\n',
         ),

@@ -338,8 +338,20 @@ def _sweep(
                 where = "" if engine.kind == "embedded" else " (when bokeh is installed on the scheduler)"
                 print(f"fjr sweep: Dask dashboard at {engine.dashboard}{where}", file=sys.stderr)
             interrupted = _run_points(
-                plan, todo, engine, out_dir, token, keep, axis_keys, table, counts, recorded, stops,
-                show_progress, timeline, started,
+                plan,
+                todo,
+                engine,
+                out_dir,
+                token,
+                keep,
+                axis_keys,
+                table,
+                counts,
+                recorded,
+                stops,
+                show_progress,
+                timeline,
+                started,
             )
             timeline["last_row_s"] = time.monotonic() - started
     finally:

@@ -105,8 +105,7 @@ class PointRunner:
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}
         return subprocess.Popen(
             bufsize=0,
-            args=
-            [sys.executable, "-m", "bridge.campaign.guard", *([] if self.warm_up else ["--no-warm-up"])],
+            args=[sys.executable, "-m", "bridge.campaign.guard", *([] if self.warm_up else ["--no-warm-up"])],
             stdin=subprocess.PIPE,
             stdout=subprocess.PIPE,
             start_new_session=True,  # a Ctrl-C at the user's terminal reaches the client, not the points

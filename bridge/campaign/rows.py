@@ -112,6 +112,7 @@ def outcome_row(outcome: dict[str, Any]) -> dict[str, Any]:
 
 def _column(values: list[Any]) -> pa.Array:
     import pyarrow as pa
+
     try:
         return pa.array(values)
     except (pa.ArrowInvalid, pa.ArrowTypeError):  # mixed kinds (rare): kept, as text
@@ -121,6 +122,7 @@ def _column(values: list[Any]) -> pa.Array:
 def to_table(rows: list[dict[str, Any]]) -> pa.Table:
     """Rows (dicts that need not share keys) as one table, columns in first-seen order."""
     import pyarrow as pa
+
     names: dict[str, None] = {}
     for row in rows:
         names.update(dict.fromkeys(row))
@@ -148,6 +150,7 @@ class ResultTable:
     def flush(self) -> None:
         """Write the rows held as one part (atomically: a part is complete or absent)."""
         import pyarrow.parquet as pq
+
         self._last_flush = time.monotonic()
         if not self._rows:
             return
@@ -175,6 +178,7 @@ def merge_parts(out_dir: Path, metadata: dict[str, str] | None = None) -> Path:
     ``metadata`` goes into its schema (else the earlier table's is kept)."""
     import pyarrow as pa
     import pyarrow.parquet as pq
+
     sources = _sources(out_dir)
     target = out_dir / TABLE
     parts = [path for path in sources if path != target]
@@ -199,6 +203,7 @@ def merge_parts(out_dir: Path, metadata: dict[str, str] | None = None) -> Path:
 
 def _conform(table: pa.Table, schema: pa.Schema) -> pa.Table:
     import pyarrow as pa
+
     columns = []
     for field in schema:
         if field.name in table.column_names:

@@ -87,6 +87,20 @@ class BusLoad:
     feedback_layout: str = "compact"
 
     @property
+    def percent_without_stuffing(self) -> float:
+        """The same frames with no stuff bits: the least they can take (the worst case, ``percent``,
+        is what the data cannot exceed)."""
+        seconds = 0.0
+        for item in self.breakdown:
+            if self.fd:
+                nominal, data = fd_frame_bits(item.payload_bytes, False)
+                seconds += item.frames_per_cycle * (nominal / self.bitrate + data / self.data_bitrate)
+            else:
+                bits = classic_frame_bits(item.payload_bytes, False)
+                seconds += item.frames_per_cycle * bits / self.bitrate
+        return 100.0 * seconds * self.rate_hz
+
+    @property
     def warn(self) -> bool:
         """True above ``warn_threshold_percent``."""
         return self.percent > warn_threshold_percent
@@ -98,7 +112,8 @@ class BusLoad:
             return None
         return (
             f"CAN bus load {self.percent:.1f} % exceeds {warn_threshold_percent:.0f} % "
-            f"({self.n_joints} joints at {self.rate_hz:g} Hz, {self.describe_bus()})"
+            f"({self.n_joints} joints at {self.rate_hz:g} Hz, {self.describe_bus()}; worst-case bit "
+            f"stuffing, {self.percent_without_stuffing:.1f} % without)"
         )
 
     @property

@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 
+from bridge.protocol.busload import warn_threshold_percent
 from bridge.protocol.profiles import get_profile
 from bridge.results.jsonio import read_json, write_json
 from bridge.results.metrics import join_on_cycle, merged_tracking, percentiles
@@ -36,7 +37,10 @@ def bus_load_summary(scenario: Scenario) -> dict[str, Any]:
     as its drive profile configures it."""
     load = get_profile(scenario.drive.profile).bus_load(scenario)
     return {
-        "percent": load.percent,
+        "percent": load.percent,  # worst-case bit stuffing
+        "percent_without_stuffing": load.percent_without_stuffing,
+        "ceiling_percent": warn_threshold_percent,  # the design ceiling: over it, the warning
+        "fastest_rate_hz": load.fastest_rate_hz,  # the rate at which these frames fill the bus
         "bitrate": load.bitrate,
         "fd": load.fd,
         "warning": load.warning,

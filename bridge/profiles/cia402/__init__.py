@@ -5,7 +5,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Any, ClassVar
+from typing import Annotated, Any, ClassVar, Literal
 
 from pydantic import Field
 
@@ -21,6 +21,24 @@ class Cia402Options(ProfileOptions):
         "gets no SYNC within the cycle period + this faults (EMCY 0x8100, the 0x6007 reaction); "
         "0: not checked",
     )
+    pdo_mapping: Literal["cst", "eds"] = Field(
+        "cst",
+        description="the TPDO mapping the master configures: 'cst' (what a CST installation of "
+        "flexible joints maps: TPDO1 statusword + torque actual event-driven, on a change of state "
+        "and every status_timer_ms; TPDO2 motor + load position and TPDO3 motor + load velocity "
+        "every SYNC) or 'eds' (the EDS's own mapping, three TPDOs every SYNC: 99.5 % of 1 Mbit/s "
+        "for two joints at 1 kHz)",
+    )
+    status_timer_ms: Annotated[int, Field(ge=1, le=65535)] = Field(
+        10,
+        description="'cst' mapping: the event timer of TPDO1 (0x1800:05): the statusword and torque "
+        "actual go out at least every this many ms, and at once on a change of state",
+    )
+
+    def layout(self) -> Any:
+        from .sides import pdo_layout
+
+        return pdo_layout(self.pdo_mapping, self.status_timer_ms)
 
 
 class Cia402Profile(DriveProfile):
@@ -46,7 +64,8 @@ class Cia402Profile(DriveProfile):
     ) -> Any:
         from .sides import Cia402DriveSide
 
-        return Cia402DriveSide(plant, codec, config, list(setup.gear_ratio), disturbance)
+        layout = self.options_of(scenario.drive).layout()
+        return Cia402DriveSide(plant, codec, config, list(setup.gear_ratio), disturbance, layout)
 
     def controller_side(
         self, scenario: Any, controller: Any, codec: Any, gear_ratio: list[float], record_theta: bool
@@ -63,6 +82,7 @@ class Cia402Profile(DriveProfile):
             list(gear_ratio),
             record_theta=record_theta,
             sync_window_us=self.options_of(drive).sync_window_us,
+            layout=self.options_of(drive).layout(),
         )
 
     def key_map(self, scenario: Any) -> Any:
@@ -79,23 +99,34 @@ class Cia402Profile(DriveProfile):
         return [0x380 + scenario.drive.node_ids[-1]]  # the last drive's TPDO3 ends its cycle
 
     def bus_load(self, scenario: Any) -> Any:
+        options = self.options_of(scenario.drive)
         return cia402_bus_load(
-            scenario.n_joint, 1.0 / scenario.timing.step_s, bitrate=scenario.transport.bitrate
+            scenario.n_joint,
+            1.0 / scenario.timing.step_s,
+            bitrate=scenario.transport.bitrate,
+            pdo_mapping=options.pdo_mapping,
+            status_timer_ms=options.status_timer_ms,
         )
 
 
 def cia402_bus_load(
-    n_joints: int, rate_hz: float, bitrate: int = 1_000_000, worst_case: bool = True
+    n_joints: int,
+    rate_hz: float,
+    bitrate: int = 1_000_000,
+    worst_case: bool = True,
+    pdo_mapping: str = "cst",
+    status_timer_ms: int = 10,
 ) -> Any:
-    """Bus load of the ``cia402`` profile (classic CAN) with the EDS's PDO mapping: per cycle and
-    drive TPDO1 (statusword, position, mode: 7 bytes), TPDO2 (velocity, torque: 6), TPDO3 (load
-    position and velocity: 8) and RPDO1 (controlword, target torque: 4); one SYNC (no data)."""
+    """Bus load of the ``cia402`` profile (classic CAN) with the mapping the master configures:
+    per drive its three TPDOs at their rates ('cst': 4 bytes every ``status_timer_ms``, 8 and 8
+    every SYNC; 'eds': 7, 6 and 8 every SYNC) and RPDO1 (controlword, target torque: 4 bytes); one
+    SYNC (no data) a cycle."""
     from bridge.protocol.busload import classic_bus_load
 
+    from .sides import pdo_layout
+
     schedule = [
-        ("TPDO1", 7, float(n_joints)),
-        ("TPDO2", 6, float(n_joints)),
-        ("TPDO3", 8, float(n_joints)),
+        *pdo_layout(pdo_mapping, status_timer_ms).schedule(n_joints, 1.0 / rate_hz),
         ("RPDO1", 4, float(n_joints)),
         ("SYNC", 0, 1.0),
     ]

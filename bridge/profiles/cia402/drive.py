@@ -105,6 +105,8 @@ class Cia402Drive:
         self.od = self.node.object_dictionary
         self._variables: dict[tuple[int, int], Any] = {}
         self._pdo_cache: dict[int, Any] = {}
+        self._syncs_operational = 0  # SYNCs seen in OPERATIONAL: the n of type-n TPDOs counts them
+        self._tpdo_sent: dict[int, tuple[float, int]] = {}  # TPDO number: (when, state) last sent
         self.state = SWITCH_ON_DISABLED
         self.error_code = 0
         self.fault_reason = ""
@@ -245,7 +247,41 @@ class Cia402Drive:
         self.set(0x60E5, load_velocity, sub=1)
         if self.operational:
             for number in range(3):
-                self._send_tpdo(number)
+                if self._tpdo_due(number):
+                    self._send_tpdo(number)
+                    self._tpdo_sent[number] = (self._now_s, self.state)
+            self._syncs_operational += 1
+        else:
+            self._syncs_operational = 0
+            self._tpdo_sent.clear()
+
+    def _tpdo_due(self, number: int) -> bool:
+        """Whether TPDO ``number`` goes out at this SYNC, by its transmission type (CiA 301):
+        1..240 on every n-th SYNC (the first in OPERATIONAL included); 254/255 (event-driven) on
+        this drive's event, a change of state (the statusword), no sooner than its inhibit time
+        (sub 3, 100 µs) after the last, and at the latest its event timer (sub 5, ms; 0: none)
+        after the last; 0 and the others every SYNC (this drive has no other events)."""
+        communication = 0x1800 + number
+        kind = self._pdo_entry(communication, 2)
+        if 1 <= kind <= 240:
+            return self._syncs_operational % kind == 0
+        if kind not in (254, 255):
+            return True
+        last = self._tpdo_sent.get(number)
+        if last is None:
+            return True
+        elapsed_s = self._now_s - last[0] + _TIME_EPS_S
+        if elapsed_s < self._pdo_entry(communication, 3) / 10_000.0:
+            return False
+        timer_ms = self._pdo_entry(communication, 5)
+        return last[1] != self.state or (timer_ms > 0 and elapsed_s >= timer_ms / 1000.0)
+
+    def _pdo_entry(self, communication: int, sub: int) -> int:
+        """A sub-index of a PDO communication record, kept until a write to a PDO object."""
+        value = self._pdo_cache.get(communication | sub << 16)
+        if value is None:
+            value = self._pdo_cache[communication | sub << 16] = self.get(communication, sub)
+        return value
 
     def _send_tpdo(self, number: int) -> None:
         cob_id = self._cob_id(0x1800 + number)

@@ -53,4 +53,3 @@ ERROR_REGISTER_GENERIC, ERROR_REGISTER_COMMUNICATION, ERROR_REGISTER_PROFILE = 0
 def eds_path() -> Path:
     """The packaged bridge/profiles/cia402/cia402_cst.eds."""
     return Path(str(resources.files("bridge.profiles.cia402").joinpath(EDS_NAME)))
-

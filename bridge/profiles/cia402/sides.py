@@ -61,16 +61,78 @@ TURN = 2.0 * math.pi
 NMT, EMCY, TPDO1, TPDO2, TPDO3, RPDO1, SDO_TX, SDO_RX, HEARTBEAT = (
     0x000, 0x080, 0x180, 0x280, 0x380, 0x200, 0x580, 0x600, 0x700,
 )  # fmt: skip
-#: The PDO mapping this master configures (index << 16 | sub << 8 | bits) and packs accordingly.
-RPDO1_MAPPING = (0x60400010, 0x60710010)  # controlword, target torque
-TPDO_MAPPINGS = (
-    (0x60410010, 0x60640020, 0x60610008),  # statusword, position actual, mode display
-    (0x606C0020, 0x60770010),  # velocity actual, torque actual
-    (0x60E40120, 0x60E50120),  # load position, load velocity (the link encoder)
-)
-_TPDO1, _TPDO2, _TPDO3 = struct.Struct("<HiB"), struct.Struct("<ih"), struct.Struct("<ii")
+#: RPDO1 of every mapping (index << 16 | sub << 8 | bits): controlword, target torque.
+RPDO1_MAPPING = (0x60400010, 0x60710010)
 _TPDOS = frozenset((TPDO1, TPDO2, TPDO3))
 _RPDO1 = struct.Struct("<Hh")
+#: The struct code of each object a TPDO may carry (its CiA 402 data type).
+_OBJECT_CODES = {
+    0x60410010: "H",  # statusword, UNSIGNED16
+    0x60610008: "b",  # modes of operation display, INTEGER8
+    0x60640020: "i",  # position actual value, INTEGER32
+    0x606C0020: "i",  # velocity actual value, INTEGER32
+    0x60770010: "h",  # torque actual value, INTEGER16
+    0x60E40120: "i",  # additional (load) position actual value, INTEGER32
+    0x60E50120: "i",  # additional (load) velocity actual value, INTEGER32
+}
+
+
+class PdoLayout:
+    """A TPDO mapping the master configures and reads: per TPDO its objects, its transmission type
+    (CiA 301: 1..240 every n-th SYNC, 255 event-driven) and its event timer (ms; 0: none). The
+    master's cycle closes on the TPDOs of type 1."""
+
+    def __init__(
+        self, name: str, tpdos: tuple[tuple[tuple[int, ...], int], ...], event_timer_ms: tuple[int, ...]
+    ) -> None:
+        self.name = name
+        self.tpdos = tpdos
+        self.event_timer_ms = event_timer_ms
+        self.structs = tuple(
+            struct.Struct("<" + "".join(_OBJECT_CODES[e] for e in entries)) for entries, _ in tpdos
+        )
+        #: TPDO numbers (0-based) sent every SYNC: one of each per drive completes a cycle.
+        self.every_sync = tuple(number for number, (_entries, kind) in enumerate(tpdos) if kind == 1)
+
+    def schedule(self, n_joints: int, cycle_s: float) -> list[tuple[str, int, float]]:
+        """(message, payload bytes, frames per cycle) of the TPDOs, for the bus load: an
+        event-driven TPDO at its event timer's rate (its events, changes of state, are rare)."""
+        rows = []
+        for number, ((_entries, kind), timer_ms, layout) in enumerate(
+            zip(self.tpdos, self.event_timer_ms, self.structs, strict=True)
+        ):
+            per_cycle = 1.0 / kind if 1 <= kind <= 240 else min(1.0, cycle_s * 1000.0 / timer_ms)
+            rows.append((f"TPDO{number + 1}", layout.size, n_joints * per_cycle))
+        return rows
+
+
+def pdo_layout(name: str, status_timer_ms: int = 10) -> PdoLayout:
+    """``cst`` (the default): what a CST installation of flexible joints maps at 1 kHz: TPDO1
+    statusword + torque actual event-driven (type 255: on a change of state, and every
+    ``status_timer_ms`` by its event timer), positions (motor, load) in TPDO2 and velocities in
+    TPDO3 every SYNC; ``eds``: the EDS's own mapping, all three TPDOs every SYNC (statusword +
+    position + mode, velocity + torque, load position + velocity)."""
+    if name == "eds":
+        return PdoLayout(
+            "eds",
+            (
+                ((0x60410010, 0x60640020, 0x60610008), 1),
+                ((0x606C0020, 0x60770010), 1),
+                ((0x60E40120, 0x60E50120), 1),
+            ),
+            (0, 0, 0),
+        )
+    if name == "cst":
+        return PdoLayout(
+            "cst",
+            (
+                ((0x60410010, 0x60770010), 255),
+                ((0x60640020, 0x60E40120), 1),
+                ((0x606C0020, 0x60E50120), 1),
+            ),
+            (status_timer_ms, 0, 0),
+        )
+    raise ValueError(f"unknown PDO mapping {name!r}: cst or eds")
 
 
 def _frames(pairs: list[tuple[int, bytes, bool]]) -> list[Frame]:
@@ -102,15 +164,19 @@ def master_heartbeat_cycles(dt: float) -> int:
 
 
 class Cia402Slots:
-    """The master's feedback slots: TPDO 1..3 of each drive, 3 per drive in node order."""
+    """The master's feedback slots: the TPDOs sent every SYNC of each drive, in node order (a TPDO
+    at a divided rate has none: the cycle does not wait for it)."""
 
-    def __init__(self, node_ids: list[int]) -> None:
+    def __init__(self, node_ids: list[int], layout: PdoLayout) -> None:
         self._index = {node: i for i, node in enumerate(node_ids)}
+        functions = (TPDO1, TPDO2, TPDO3)
+        self._slot = {functions[number]: k for k, number in enumerate(layout.every_sync)}
+        self.per_drive = len(layout.every_sync)
 
     def __call__(self, arbitration_id: int) -> int | None:
-        slot = {TPDO1: 0, TPDO2: 1, TPDO3: 2}.get(arbitration_id & 0x780)
+        slot = self._slot.get(arbitration_id & 0x780)
         index = self._index.get(arbitration_id & 0x7F)
-        return None if slot is None or index is None else 3 * index + slot
+        return None if slot is None or index is None else self.per_drive * index + slot
 
 
 class Cia402Unit(AdaptedUnit):
@@ -173,9 +239,13 @@ class Cia402DriveSide(DriveSide):
         config: DriveConfig,
         gear_ratios: list[float],
         disturbance: DisturbanceTorques | None = None,
+        layout: PdoLayout | None = None,
     ) -> None:
         super().__init__(plant, codec, config, disturbance)
         self.gear_ratios = list(gear_ratios)
+        #: The mapping the master configures (the drives follow whatever it writes; the fault
+        #: injector's view of the master needs to know which TPDOs complete a cycle).
+        self.layout = layout or pdo_layout("cst")
         self.network = FrameNetwork()
         self.drives = [Cia402Drive(node, self.network) for node in self.node_ids]
         for drive in self.drives:
@@ -327,9 +397,8 @@ class Cia402DriveSide(DriveSide):
         """The master answers each full set of TPDOs with an RPDO per drive and SYNC, and its
         heartbeat before them every ``master_heartbeat_cycles``."""
         every, n = master_heartbeat_cycles(self.dt), self.n
-        return FeedbackSetView(
-            Cia402Slots(self.node_ids), 3 * n, lambda answer: n + 1 + (answer % every == 0)
-        )
+        slots = Cia402Slots(self.node_ids, self.layout)
+        return FeedbackSetView(slots, slots.per_drive * n, lambda answer: n + 1 + (answer % every == 0))
 
     def finish_cycle(self, now: float = 0.0, lockstep: bool = True) -> None:
         super().finish_cycle(now, lockstep and not self._sync_only)
@@ -366,12 +435,15 @@ class Cia402ControllerSide(ControllerSide):
         gear_ratios: list[float],
         record_theta: bool = False,
         sync_window_us: float = 0.0,
+        layout: PdoLayout | None = None,
     ) -> None:
         super().__init__(controller, codec, node_ids, dt, torque_limit_nm, record_theta=record_theta)
         self.gear_ratios = list(gear_ratios)
         self.sync_window_us = sync_window_us
+        self.layout = layout or pdo_layout("cst")
+        self._slots = Cia402Slots(node_ids, self.layout)
         self._statusword = [0] * self.n
-        self._have = [False] * (3 * self.n)
+        self._have = [False] * (self._slots.per_drive * self.n)
         self._pending: dict[int, list[tuple[int, int, int, int]]] | None = None  # unanswered downloads
         self._next_cycle = 0
         self._heartbeat_cycles = master_heartbeat_cycles(dt)
@@ -384,22 +456,27 @@ class Cia402ControllerSide(ControllerSide):
 
     def _configuration(self, node: int, ratio: float) -> list[tuple[int, int, int, int]]:
         """(index, sub, value, size) of every SDO download to ``node``, in order: the PDO mapping
-        the master relies on (CiA 301's procedure: PDO invalid, count 0, entries, count, valid,
-        transmission type 1 = every SYNC), then the drive's CST settings."""
+        the master relies on (CiA 301's procedure: PDO invalid, count 0, entries, count, the
+        transmission type (n: every n-th SYNC), valid), then the drive's CST settings."""
         rated_mnm = round(self.torque_limit_nm / ratio * 1000.0)
         writes: list[tuple[int, int, int, int]] = []
-        for communication, cob_id, entries in (
-            (0x1400, RPDO1 + node, RPDO1_MAPPING),
-            (0x1800, TPDO1 + node, TPDO_MAPPINGS[0]),
-            (0x1801, TPDO2 + node, TPDO_MAPPINGS[1]),
-            (0x1802, TPDO3 + node, TPDO_MAPPINGS[2]),
-        ):
+        layout = self.layout
+        tpdos = [
+            (0x1800 + number, base + node, entries, kind, timer_ms)
+            for number, (base, (entries, kind), timer_ms) in enumerate(
+                zip((TPDO1, TPDO2, TPDO3), layout.tpdos, layout.event_timer_ms, strict=True)
+            )
+        ]
+        pdos = [(0x1400, RPDO1 + node, RPDO1_MAPPING, 1, 0), *tpdos]
+        for communication, cob_id, entries, kind, timer_ms in pdos:
             mapping = communication + 0x200
             writes.append((communication, 1, cob_id | 0x80000000, 4))
             writes.append((mapping, 0, 0, 1))
             writes += [(mapping, sub, entry, 4) for sub, entry in enumerate(entries, start=1)]
             writes.append((mapping, 0, len(entries), 1))
-            writes.append((communication, 2, 1, 1))
+            writes.append((communication, 2, kind, 1))
+            if timer_ms:
+                writes.append((communication, 5, timer_ms, 2))  # event timer, ms
             writes.append((communication, 1, cob_id, 4))
         return writes + [
             (0x1017, 0, HEARTBEAT_MS, 2),  # the drive's heartbeat, every 100 ms
@@ -477,24 +554,32 @@ class Cia402ControllerSide(ControllerSide):
             self.stats.streams["status"].received += 1
             self.emergencies.setdefault(node, []).append(int.from_bytes(data[:2], "little"))
             return []
-        slot = {TPDO1: 0, TPDO2: 1, TPDO3: 2}.get(function)
-        if slot is None:
+        number = {TPDO1: 0, TPDO2: 1, TPDO3: 2}.get(function)
+        if number is None:
             if function == HEARTBEAT:  # (a boot-up too: state 0)
                 self.stats.streams["status"].received += 1
             return []
-        i, r = index, self.gear_ratios[index]  # (slot 3·i + slot: Cia402Slots, which the view replays)
-        if slot == 0:
-            self._statusword[i], position, _mode = _TPDO1.unpack(data)
-            self._qm[i] = position * TURN / INCREMENTS_PER_TURN / r
-        elif slot == 1:
-            velocity, _torque = _TPDO2.unpack(data)
-            self._qmd[i] = velocity * TURN / INCREMENTS_PER_TURN / r
-        else:
-            load_position, load_velocity = _TPDO3.unpack(data)
-            self._q[i] = load_position * TURN / INCREMENTS_PER_TURN
-            self._qd[i] = load_velocity * TURN / INCREMENTS_PER_TURN
-        self._have[3 * i + slot] = True
+        i, r = index, self.gear_ratios[index]
+        layout = self.layout.structs[number]
+        if len(data) != layout.size:
+            return []  # not the mapping this master configured (a drive not yet configured)
+        per_increment = TURN / INCREMENTS_PER_TURN
+        for entry, value in zip(self.layout.tpdos[number][0], layout.unpack(data), strict=True):
+            if entry == 0x60410010:
+                self._statusword[i] = value
+            elif entry == 0x60640020:
+                self._qm[i] = value * per_increment / r
+            elif entry == 0x606C0020:
+                self._qmd[i] = value * per_increment / r
+            elif entry == 0x60E40120:
+                self._q[i] = value * per_increment
+            elif entry == 0x60E50120:
+                self._qd[i] = value * per_increment
         self.stats.streams["feedback"].received += 1
+        slot = self._slots(can_id)  # (the slots Cia402Slots gives, which the view replays)
+        if slot is None:
+            return []  # a TPDO at a divided rate: its values hold until the next
+        self._have[slot] = True
         self.budget.lap(BOOKKEEPING)
         return self._answer(now) if all(self._have) else []
 
@@ -509,7 +594,7 @@ class Cia402ControllerSide(ControllerSide):
         return 0x0F  # switched on, operation enabled, quick stop active: enable operation
 
     def _answer(self, now: float) -> list[Frame]:
-        self._have = [False] * (3 * self.n)
+        self._have = [False] * len(self._have)
         k = self._next_cycle
         self._next_cycle += 1
         measurement = Measurement.of(self._q[:], self._qd[:], self._qm[:], self._qmd[:])
