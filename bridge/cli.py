@@ -35,6 +35,7 @@ def build_parser() -> argparse.ArgumentParser:
     _register_compare(subparsers)
     _register_sweep(subparsers)
     _register_gateway(subparsers)
+    _register_security(subparsers)
     profiles = subparsers.add_parser(
         "profiles",
         help="list the drive protocols (profiles) and the file that defines each",
@@ -327,6 +328,14 @@ def _register_gateway(subparsers: argparse._SubParsersAction) -> None:
     from bridge.hosts import gateway
 
     gateway.register(subparsers)
+
+
+def _register_security(subparsers: argparse._SubParsersAction) -> None:
+    from bridge import security_cli
+    from bridge.hosts import router
+
+    router.register(subparsers)
+    security_cli.register(subparsers)
 
 
 def user_errors() -> tuple[type[BaseException], ...]:

@@ -155,7 +155,7 @@ def resolve(scenario: Scenario) -> Scenario:
     """Fill in what must be decided once for both processes (the Zenoh port, the gear ratios)."""
     spec = scenario.transport
     if spec.kind == "zenoh" and spec.zenoh.mode == "peer" and not spec.zenoh.listen:
-        endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+        endpoint = f"{spec.zenoh.scheme}/127.0.0.1:{free_tcp_port()}"
         scenario = scenario.with_overrides(**{"transport.zenoh.listen": [endpoint]})
     if spec.kind == "virtual" and not spec.channel:
         scenario = scenario.with_overrides(

@@ -217,6 +217,69 @@ DriveSpec = create_model(
 )  # fmt: skip
 
 
+#: What a subject of the access control may do (docs/security.md): ``controller`` put commands and
+#: configuration, receive feedback and status; ``drive`` the reverse; ``viewer`` receive feedback
+#: and status only; ``none`` nothing.
+PERMISSIONS = ("controller", "drive", "viewer", "none")
+
+
+class ZenohTlsSpec(_Strict):
+    """``[transport.zenoh.tls]``: mutual TLS on every Zenoh link (docs/security.md)."""
+
+    dir: str | None = Field(
+        None,
+        description="a folder as `fjr certs init` writes it: each host takes ca.pem and its role's "
+        "<role>.pem + <role>.key",
+    )
+    ca: str | None = Field(
+        None, description="the CA certificate (PEM) that signs every peer's; overrides dir"
+    )
+    cert: str | None = Field(None, description="this host's certificate (PEM); overrides dir's <role>.pem")
+    key: str | None = Field(None, description="this host's private key (PEM); overrides dir's <role>.key")
+
+    @field_validator("dir", "ca", "cert", "key")
+    @classmethod
+    def _absolute(cls, value: str | None) -> str | None:
+        # Absolute from the start: every host of a run reads the run's scenario.json.
+        return None if value is None else str(Path(value).expanduser().absolute())
+
+    @model_validator(mode="after")
+    def _complete(self) -> ZenohTlsSpec:
+        if self.dir is None and None in (self.ca, self.cert, self.key):
+            missing = [name for name in ("ca", "cert", "key") if getattr(self, name) is None]
+            raise ValueError(f"needs dir, or ca, cert and key (missing: {', '.join(missing)})")
+        return self
+
+
+class ZenohAccessSpec(_Strict):
+    """``[transport.zenoh.access]``: Zenoh's access control, compiled from this policy (default
+    deny; on with TLS unless ``enabled = false``). Subjects are certificate common names."""
+
+    enabled: bool | None = Field(None, description="default: on when [transport.zenoh.tls] is set")
+    subjects: dict[str, Literal["controller", "drive", "viewer", "none"]] = Field(
+        default_factory=lambda: {
+            "controller": "controller",
+            "drive": "drive",
+            "gateway": "drive",
+            "viewer": "viewer",
+        },
+        description="certificate common name -> what it may do: controller (put commands and "
+        "configuration, receive feedback and status), drive (the reverse), viewer (receive feedback "
+        "and status), none; a name not listed may do nothing. The gateway speaks for the drives on "
+        "Zenoh (`fjr gateway --drives-on zenoh`: for the master, then gateway = 'controller')",
+    )
+
+    @field_validator("subjects")
+    @classmethod
+    def _names(cls, value: dict[str, str]) -> dict[str, str]:
+        for name in value:
+            if not name or not all(c.isalnum() or c in "-_." for c in name):
+                raise ValueError(
+                    f"subject {name!r}: a certificate common name of letters, digits, '-', '_', '.'"
+                )
+        return value
+
+
 class ZenohSpec(_Strict):
     mode: Literal["peer", "client"] = "peer"
     robot: str = "fjr"
@@ -224,6 +287,41 @@ class ZenohSpec(_Strict):
         None, description="endpoints the drive side listens on; default: free port"
     )
     connect: list[str] | None = Field(None, description="endpoints to connect to (client mode: the router)")
+    tls: ZenohTlsSpec | None = Field(
+        None, description="mutual TLS on every link; endpoints then tls/HOST:PORT (docs/security.md)"
+    )
+    access: ZenohAccessSpec = Field(default_factory=ZenohAccessSpec)
+
+    @model_validator(mode="after")
+    def _endpoints_match_tls(self) -> ZenohSpec:
+        wanted = "tls/" if self.tls is not None else None
+        for field in ("listen", "connect"):
+            for endpoint in getattr(self, field) or []:
+                if wanted and not endpoint.startswith(wanted):
+                    raise ValueError(
+                        f"{field}: {endpoint!r} with [transport.zenoh.tls]: every link is TLS, "
+                        f"write it tls/{endpoint.split('/', 1)[-1]}"
+                    )
+                if not wanted and endpoint.startswith("tls/"):
+                    raise ValueError(
+                        f"{field}: {endpoint!r} is a TLS endpoint: set [transport.zenoh.tls] "
+                        "(ca, cert, key, or dir from `fjr certs init`)"
+                    )
+        if self.access.enabled and self.tls is None:
+            raise ValueError(
+                "access.enabled = true needs [transport.zenoh.tls]: the subjects are certificate names"
+            )
+        return self
+
+    @property
+    def access_control(self) -> bool:
+        """Whether Zenoh's access control is on (with TLS, unless the policy turns it off)."""
+        return self.tls is not None and self.access.enabled is not False
+
+    @property
+    def scheme(self) -> str:
+        """``tls`` with [transport.zenoh.tls], else ``tcp``: the default endpoints'."""
+        return "tls" if self.tls is not None else "tcp"
 
 
 class TransportSpec(_Strict):

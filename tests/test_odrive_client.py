@@ -14,6 +14,7 @@ import json
 import math
 import signal
 import struct
+import subprocess
 import sys
 import threading
 import time
@@ -312,12 +313,14 @@ def test_odrive_can_client_drives_fjr_drive_over_udp_multicast_in_a_netns(tmp_pa
     assert report["profile"] == "odrive" and report["commands_applied"] > 50
 
 
-def recover_fjr_drive_with_odrive_can(group: str) -> dict:
+def recover_fjr_drive_with_odrive_can(
+    group: str, interface: str = "udp_multicast", silent_s: float = 0.5
+) -> dict:
     """A master that falls silent, then clears the axes' errors and enables them again (one axis,
     node 1; node 2 is never touched): what powered ODrives let it do."""
 
     async def client() -> dict:
-        odrv = odrive_can.ODriveCAN(1, can.Bus(interface="udp_multicast", channel=group))
+        odrv = odrive_can.ODriveCAN(1, can.Bus(interface=interface, channel=group))
         await odrv.start()
         torque, feeding = [0.3], [True]
 
@@ -333,7 +336,7 @@ def recover_fjr_drive_with_odrive_can(group: str) -> dict:
         result = {"first": (await odrv._request("Get_Torques", timeout=1.0))["Torque_Target"]}
         feeding[0] = False
         await feeder
-        await asyncio.sleep(0.5)  # silent: the watchdog trips, the drive process stays up
+        await asyncio.sleep(silent_s)  # silent: the watchdog trips, the drive process stays up
         result["silent"] = [str(odrv.axis_state), str(odrv._last_heartbeat.data["Axis_Error"])]
         odrv.clear_errors()
         torque[0], feeding[0] = -0.4, True
@@ -454,12 +457,71 @@ def test_odrive_can_client_drives_fjr_drive_over_zenoh_through_fjr_gateway(tmp_p
     assert report["can_to_zenoh"]["forwarded"] > 50 and report["zenoh_to_can"]["forwarded"] > 500, report
 
 
+@pytest.mark.vcan
+@pytest.mark.slow
+def test_odrive_can_client_drives_fjr_drive_on_vcan0(tmp_path: Path) -> None:
+    # The same master on a real SocketCAN bus (vcan0, inside the vcan VM): ODriveCAN on python-can's
+    # socketcan interface, `fjr drive --transport socketcan`; its remote-frame query is answered,
+    # silence gives IDLE + WATCHDOG_TIMER_EXPIRED, Clear_Errors and closed loop give torque again.
+    # The VM's emulated CPU runs Python ~15x slower than this machine: a 500 ms watchdog, and the
+    # cycle at 10 ms, a real ODrive's default encoder message rate (at 1 kHz the client's reader
+    # thread, one asyncio hand-off per frame, fell seconds behind the Heartbeats there).
+    if not Path("/sys/class/net/vcan0").exists():
+        pytest.skip("needs vcan0 (tests/test_vcan_vm.py runs this inside the vcan VM)")
+    scenario = load_scenario(scenario_path("paper")).with_overrides(
+        **{"drive.watchdog_ms": 500.0, "timing.step_s": 0.01}
+    )
+    scenario_file = tmp_path / "scenario.json"
+    scenario_file.write_text(scenario.model_dump_json())
+    out_dir = tmp_path / "drive"
+    drive = subprocess.Popen(
+        [
+            sys.executable, "-m", "bridge.cli", "drive", str(scenario_file), "--profile", "odrive",
+            "--transport", "socketcan", "--channel", "vcan0", "--mode", "realtime", "--duration", "120",
+            "--out", str(out_dir),
+        ],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        deadline = time.monotonic() + 180  # up once its record exists (the bus is open by then)
+        while not (out_dir / "plant.csv").exists() and drive.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.1)
+        time.sleep(1.0)
+        client = subprocess.run(
+            [sys.executable, __file__, "fjr-drive-recover-vcan0", "vcan0"],
+            capture_output=True, text=True, timeout=180,
+        )  # fmt: skip
+        if client.returncode != 0:
+            drive.send_signal(signal.SIGTERM)
+            _drive_out, drive_err = drive.communicate(timeout=120)
+            raise AssertionError(
+                f"client: {client.stderr[-2500:]}\ndrive (exit {drive.returncode}): {drive_err[-4000:]}"
+            )
+        assert drive.poll() is None, "the drive process ended on its own"
+        drive.send_signal(signal.SIGTERM)
+    finally:
+        if drive.poll() is None:
+            drive.send_signal(signal.SIGTERM)
+        _drive_out, drive_err = drive.communicate(timeout=120)
+    result = json.loads(client.stdout.strip().splitlines()[-1])
+    assert result["first"] == pytest.approx(0.3)
+    assert result["silent"] == ["IDLE", "WATCHDOG_TIMER_EXPIRED"]
+    assert result["again"] == ["CLOSED_LOOP_CONTROL", "NONE"]
+    assert result["torque_again"] == pytest.approx(-0.4)
+    assert drive.returncode == 143, drive_err[-2000:]
+    report = json.loads((out_dir / "drive.json").read_text())
+    assert report["watchdog_trips"] >= 1 and report["commands_applied"] > 20
+
+
 def _child(role: str, group: str) -> None:
     if role == "fjr-drive-client":
         print(json.dumps(drive_fjr_drive_with_odrive_can(group)), flush=True)
         return
     if role == "fjr-drive-recover":
         print(json.dumps(recover_fjr_drive_with_odrive_can(group)), flush=True)
+        return
+    if role == "fjr-drive-recover-vcan0":
+        print(json.dumps(recover_fjr_drive_with_odrive_can(group, "socketcan", silent_s=1.5)), flush=True)
         return
     if role == "drives":
         stop = threading.Event()

@@ -46,7 +46,13 @@ from typing import Any
 
 from bridge.hosts.main import load_any
 from bridge.hosts.report import EXIT_CONFIG, EXIT_INTERRUPTED, EXIT_OK, EXIT_PEER_LOST
-from bridge.hosts.wiring import ROLE_CONTROLLER, ROLE_DRIVE, key_map_for, profile_receive_ids
+from bridge.hosts.wiring import (
+    ROLE_CONTROLLER,
+    ROLE_DRIVE,
+    key_map_for,
+    profile_receive_ids,
+    secure_zenoh_options,
+)
 from bridge.protocol.profiles import get_profile
 from bridge.results.jsonio import read_json, write_json
 from bridge.results.metrics import SampleHistogram, percentiles
@@ -416,7 +422,7 @@ def run_gateway(
         if mode == "client":
             connect = list(zenoh_spec.connect or [])
         else:
-            listen = list(zenoh_spec.listen or []) or [f"tcp/127.0.0.1:{free_tcp_port()}"]
+            listen = list(zenoh_spec.listen or []) or [f"{zenoh_spec.scheme}/127.0.0.1:{free_tcp_port()}"]
     if drives_on not in ("can", "zenoh"):
         raise ValueError(f"drives_on: expected 'can' or 'zenoh', found {drives_on!r}")
     to_can_ids, to_zenoh_ids = gateway_ids(scenario)
@@ -452,6 +458,9 @@ def run_gateway(
                 "connect": connect,
             }
             options.update(zenoh_options or {})
+            # TLS and the access policy: the gateway speaks for the side it stands in front of.
+            side = ROLE_CONTROLLER if drives_on == "zenoh" else ROLE_DRIVE
+            options = secure_zenoh_options(scenario, ROLE_GATEWAY, side, list(connect or []), options)
             zenoh_side = open_transport("zenoh", zenoh_spec.robot, **options)
             transports.append(zenoh_side)
             can_side = open_transport(

@@ -126,6 +126,7 @@ class ZenohTransport(Transport):
         connect_retry: dict[str, Any] | None = None,
         config_file: str | None = None,
         zenoh_options: dict[str, Any] | None = None,
+        bundle_from: Iterable[str] | None = None,
     ) -> None:
         if role is None:
             raise TransportError("zenoh transport needs role='drive'|'controller'|... (used for liveliness)")
@@ -189,6 +190,10 @@ class ZenohTransport(Transport):
         self._peers_changed = threading.Condition()
         self._peer_callbacks: tuple[PeerCallback, ...] = ()
         self.unmapped = 0  # samples on our key space the key map did not know (ignored)
+        # Bundles are opaque to Zenoh's access control (any frame may ride in one): with a policy,
+        # a side takes them only from the roles allowed to send what it receives (docs/security.md).
+        self._bundle_from = None if bundle_from is None else frozenset(bundle_from)
+        self.untrusted_bundles = 0  # bundles from a role not in bundle_from (ignored)
 
         try:
             config = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
@@ -336,6 +341,10 @@ class ZenohTransport(Transport):
         key = str(sample.key_expr)
         try:
             if key.startswith(self._bundle_prefix):
+                trusted = self._bundle_from
+                if trusted is not None and key[len(self._bundle_prefix) :] not in trusted:
+                    self.untrusted_bundles += 1
+                    return []
                 frames = unpack_bundle(sample.payload.to_bytes(), arrival)
             else:
                 arbitration_id = self._key_ids.get(key)

@@ -13,7 +13,7 @@ from typing import Any
 
 from bridge.transport.errors import TransportError
 
-MODES = ("peer", "client")
+MODES = ("peer", "client", "router")
 DEFAULT_LISTEN = ("tcp/127.0.0.1:0",)
 #: Background reconnect schedule: first retry after 50 ms, doubling up to 500 ms. Zenoh's
 #: default (1 s .. 4 s) makes a connecting side that started before its listener wait seconds.
@@ -82,8 +82,8 @@ def zenoh_config_inserts(
 ) -> dict[str, Any]:
     """JSON5 path → value pairs to apply with ``zenoh.Config.insert_json5``.
 
-    :param mode: ``"peer"`` (default) or ``"client"`` (against a zenohd router; then
-        ``connect`` must name the router and ``listen`` stays empty).
+    :param mode: ``"peer"`` (default), ``"client"`` (against a router; then ``connect`` must
+        name the router and ``listen`` stays empty) or ``"router"`` (``fjr router``; it listens).
     :param listen: endpoints to listen on; default ``tcp/127.0.0.1:0`` when ``connect`` is
         empty too, else none.
     :param connect: endpoints to connect to.
@@ -104,6 +104,8 @@ def zenoh_config_inserts(
             raise TransportError("zenoh client mode needs connect=[router endpoint], got none")
         if listen_endpoints:
             raise TransportError(f"zenoh client mode cannot listen, got listen={listen_endpoints}")
+    elif mode == "router" and not listen_endpoints:
+        raise TransportError("zenoh router mode needs listen=[endpoint], got none")
     elif listen is None and not connect_endpoints:
         listen_endpoints = list(DEFAULT_LISTEN)
     inserts: dict[str, Any] = {

@@ -11,8 +11,15 @@ from pydantic import Field, PositiveFloat
 
 from bridge.protocol.profiles import DriveProfile, ProfileOptions
 
-#: How many cycles the drive end sends a Heartbeat of each motor axis (bus load; sides.py sends it).
+#: Every how long an axis sends its Heartbeat: ODrive's default ``heartbeat_msg_rate_ms`` (100).
+HEARTBEAT_PERIOD_S = 0.1
+#: The same in cycles at 1 kHz (the bus load's default).
 HEARTBEAT_CYCLES = 100
+
+
+def heartbeat_cycles(step_s: float) -> int:
+    """Every how many cycles of ``step_s`` the drive end sends each axis's Heartbeat (100 ms)."""
+    return max(1, round(HEARTBEAT_PERIOD_S / step_s))
 
 
 class OdriveOptions(ProfileOptions):
@@ -121,8 +128,12 @@ class OdriveProfile(DriveProfile):
         return [OdriveCodec().arbitration_id(link_nodes(scenario.drive)[-1], "Get_Encoder_Estimates")]
 
     def bus_load(self, scenario: Any) -> Any:
+        step_s = scenario.timing.step_s
         return odrive_bus_load(
-            scenario.n_joint, 1.0 / scenario.timing.step_s, bitrate=scenario.transport.bitrate
+            scenario.n_joint,
+            1.0 / step_s,
+            bitrate=scenario.transport.bitrate,
+            heartbeat_cycles=heartbeat_cycles(step_s),
         )
 
 

@@ -33,7 +33,7 @@ from bridge.cycle.drive_unit import AdaptedUnit
 from bridge.cycle.faults import FeedbackSetView
 from bridge.cycle.plant import FmuPlant
 from bridge.cycle.stats import BOOKKEEPING, CODEC
-from bridge.profiles.odrive import HEARTBEAT_CYCLES
+from bridge.profiles.odrive import heartbeat_cycles
 from bridge.profiles.odrive.axis import VEL_LIMIT_TOLERANCE, OdriveAxis
 from bridge.profiles.odrive.codec import OdriveCodec
 from bridge.protocol import DriveCodec, DriveState, FaultCode, FrameError, counter_for_cycle
@@ -287,7 +287,7 @@ class OdriveDriveSide(DriveSide):
         return [_frame(axis._heartbeat()) for axis in self.axes]
 
     def occasional_frames(self) -> list[Frame]:
-        if self.cycle % HEARTBEAT_CYCLES:
+        if self.cycle % heartbeat_cycles(self.dt):
             return []
         self.stats.streams["status"].sent += self.n
         return [_frame(axis._heartbeat()) for axis in self.axes]
