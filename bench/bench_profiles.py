@@ -26,11 +26,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import bench_bridge
 
+#: Label -> the scenario overrides of that profile's runs (cia402-eds: the EDS's own PDO mapping).
 PROFILE_SETS: dict[str, dict[str, Any]] = {
-    "fjr": {},
-    "odrive": {},
-    "cia402": {},
-    "mit": {"drive.mit.position_rad": 25.0},
+    "fjr": {"drive.profile": "fjr"},
+    "odrive": {"drive.profile": "odrive"},
+    "cia402": {"drive.profile": "cia402"},
+    "cia402-eds": {"drive.profile": "cia402", "drive.cia402.pdo_mapping": "eds"},
+    "mit": {"drive.profile": "mit", "drive.mit.position_rad": 25.0},
 }
 
 
@@ -38,17 +40,14 @@ def bus_load(profile: str) -> tuple[float, float]:
     from bridge.protocol.profiles import get_profile
     from bridge.scenario import load_scenario
 
-    scenario = load_scenario(bench_bridge.PAPER).with_overrides(
-        **{"drive.profile": profile, **PROFILE_SETS[profile]}
-    )
-    load = get_profile(profile).bus_load(scenario)
-    return load.percent, load.fastest_rate_hz
+    scenario = load_scenario(bench_bridge.PAPER).with_overrides(**PROFILE_SETS[profile])
+    load = get_profile(scenario.drive.profile).bus_load(scenario)
+    return load.percent, load.percent_without_stuffing, load.fastest_rate_hz
 
 
 def in_process_rtf(profile: str, duration_s: float) -> dict[str, Any]:
     summary = bench_bridge.run_transported(
         {
-            "drive.profile": profile,
             **PROFILE_SETS[profile],
             "transport.kind": "inprocess",
             "timing.mode": "lockstep",
@@ -63,22 +62,28 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--duration", type=float, default=3.0, help="simulated seconds per lockstep run")
     parser.add_argument("--realtime-seconds", type=float, default=60.0, help="each realtime run (0: skip)")
-    parser.add_argument("--profiles", default="fjr,odrive,cia402,mit", help="comma-separated, fjr first")
+    parser.add_argument(
+        "--profiles", default="fjr,odrive,cia402,cia402-eds,mit", help="comma-separated, fjr first"
+    )
     args = parser.parse_args()
     profiles = args.profiles.split(",")
     print("per profile: paper scenario, 2 joints, 1 kHz, 1 Mbit/s", flush=True)
     for profile in profiles:
-        percent, fastest = bus_load(profile)
-        print(f"  {profile:<7} bus load {percent:6.2f} %   fastest rate {fastest:7.0f} Hz", flush=True)
+        percent, nominal, fastest = bus_load(profile)
+        print(
+            f"  {profile:<10} bus load {percent:6.2f} % ({nominal:6.2f} % without stuffing)   "
+            f"fastest rate {fastest:7.0f} Hz",
+            flush=True,
+        )
     print(f"lockstep real-time factor ({args.duration:g} s simulated)", flush=True)
     for profile in profiles:
         inproc = in_process_rtf(profile, args.duration)
         bench_bridge.COMMON_OVERRIDES.clear()
-        bench_bridge.COMMON_OVERRIDES.update({"drive.profile": profile, **PROFILE_SETS[profile]})
+        bench_bridge.COMMON_OVERRIDES.update(PROFILE_SETS[profile])
         zenoh = bench_bridge.lockstep("zenoh", args.duration, None, False)
         failed = " ".join(f"FAILED ({r['failure']})" for r in (inproc, zenoh) if r.get("failure"))
         print(
-            f"  {profile:<7} in process RTF {inproc['real_time_factor']:6.2f}   "
+            f"  {profile:<10} in process RTF {inproc['real_time_factor']:6.2f}   "
             f"over Zenoh RTF {zenoh['real_time_factor']:6.2f}  {failed}",
             flush=True,
         )
@@ -86,7 +91,7 @@ def main() -> None:
         print(f"realtime over Zenoh, {args.realtime_seconds:g} s each", flush=True)
         for profile in profiles:
             bench_bridge.COMMON_OVERRIDES.clear()
-            bench_bridge.COMMON_OVERRIDES.update({"drive.profile": profile, **PROFILE_SETS[profile]})
+            bench_bridge.COMMON_OVERRIDES.update(PROFILE_SETS[profile])
             bench_bridge.print_realtime(
                 profile, bench_bridge.realtime("zenoh", args.realtime_seconds, None, False)
             )

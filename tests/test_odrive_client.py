@@ -314,13 +314,24 @@ def test_odrive_can_client_drives_fjr_drive_over_udp_multicast_in_a_netns(tmp_pa
 
 
 def recover_fjr_drive_with_odrive_can(
-    group: str, interface: str = "udp_multicast", silent_s: float = 0.5
+    group: str, interface: str = "udp_multicast", silent_s: float = 0.5, answer_s: float = 1.0
 ) -> dict:
     """A master that falls silent, then clears the axes' errors and enables them again (one axis,
     node 1; node 2 is never touched): what powered ODrives let it do."""
 
     async def client() -> dict:
         odrv = odrive_can.ODriveCAN(1, can.Bus(interface=interface, channel=group))
+
+        async def closed_loop() -> None:
+            if answer_s <= 1.0:
+                await odrv.set_axis_state("CLOSED_LOOP_CONTROL")  # (its own 1 s timeout)
+                return
+            # A slow machine (the VM's emulated CPU): the same request, waited for longer.
+            odrv.set_axis_state_no_wait("CLOSED_LOOP_CONTROL")
+            deadline = time.monotonic() + answer_s
+            while odrv.axis_state != "CLOSED_LOOP_CONTROL" and time.monotonic() < deadline:
+                await asyncio.sleep(0.05)
+
         await odrv.start()
         torque, feeding = [0.3], [True]
 
@@ -331,9 +342,9 @@ def recover_fjr_drive_with_odrive_can(
 
         odrv.set_controller_mode("TORQUE_CONTROL", "PASSTHROUGH")
         feeder = asyncio.create_task(feed())
-        await odrv.set_axis_state("CLOSED_LOOP_CONTROL")
+        await closed_loop()
         await asyncio.sleep(0.2)
-        result = {"first": (await odrv._request("Get_Torques", timeout=1.0))["Torque_Target"]}
+        result = {"first": (await odrv._request("Get_Torques", timeout=answer_s))["Torque_Target"]}
         feeding[0] = False
         await feeder
         await asyncio.sleep(silent_s)  # silent: the watchdog trips, the drive process stays up
@@ -341,10 +352,10 @@ def recover_fjr_drive_with_odrive_can(
         odrv.clear_errors()
         torque[0], feeding[0] = -0.4, True
         feeder = asyncio.create_task(feed())
-        await odrv.set_axis_state("CLOSED_LOOP_CONTROL")
+        await closed_loop()
         await asyncio.sleep(0.3)
         result["again"] = [str(odrv.axis_state), str(odrv._last_heartbeat.data["Axis_Error"])]
-        result["torque_again"] = (await odrv._request("Get_Torques", timeout=1.0))["Torque_Target"]
+        result["torque_again"] = (await odrv._request("Get_Torques", timeout=answer_s))["Torque_Target"]
         feeding[0] = False
         await feeder
         odrv._running = False
@@ -463,6 +474,9 @@ def test_odrive_can_client_drives_fjr_drive_on_vcan0(tmp_path: Path) -> None:
     # The same master on a real SocketCAN bus (vcan0, inside the vcan VM): ODriveCAN on python-can's
     # socketcan interface, `fjr drive --transport socketcan`; its remote-frame query is answered,
     # silence gives IDLE + WATCHDOG_TIMER_EXPIRED, Clear_Errors and closed loop give torque again.
+    # Not among the VM's gated tests (tests/test_vcan_vm.py): under its emulated CPU it passed 1 run
+    # of 5 (2026-12-23), odrive-can's reader falling seconds behind (set_axis_state's fixed 1 s, a
+    # 5 s Get_Torques); it runs wherever vcan0 exists on real hardware speed.
     # The VM's emulated CPU runs Python ~15x slower than this machine: a 500 ms watchdog, and the
     # cycle at 10 ms, a real ODrive's default encoder message rate (at 1 kHz the client's reader
     # thread, one asyncio hand-off per frame, fell seconds behind the Heartbeats there).
@@ -521,7 +535,10 @@ def _child(role: str, group: str) -> None:
         print(json.dumps(recover_fjr_drive_with_odrive_can(group)), flush=True)
         return
     if role == "fjr-drive-recover-vcan0":
-        print(json.dumps(recover_fjr_drive_with_odrive_can(group, "socketcan", silent_s=1.5)), flush=True)
+        print(
+            json.dumps(recover_fjr_drive_with_odrive_can(group, "socketcan", silent_s=1.5, answer_s=5.0)),
+            flush=True,
+        )
         return
     if role == "drives":
         stop = threading.Event()

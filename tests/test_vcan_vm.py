@@ -38,7 +38,6 @@ GATED_TESTS = (
     "tests/test_bridge_processes.py::test_socketcan_vcan0_lockstep_equals_in_process[cia402-0.2]",
     "tests/test_bridge_processes.py::test_socketcan_vcan0_lockstep_equals_in_process[mit-0.2]",
     "tests/test_mit_client.py::test_the_mini_cheetah_client_drives_fjr_drive_mit_on_vcan0",
-    "tests/test_odrive_client.py::test_odrive_can_client_drives_fjr_drive_on_vcan0",
     "tests/test_netem.py::test_netem_on_vcan0_without_echo_drops_nothing_local_receivers_see",
     "tests/test_netem.py::test_netem_on_an_echoing_vcan0_loses_what_it_drops",
     "tests/test_netem.py::test_netem_loss_under_udp_multicast_is_counted_exactly_by_the_hosts",
