@@ -77,8 +77,8 @@ def main() -> None:
         )
     print(f"lockstep real-time factor ({args.duration:g} s simulated)", flush=True)
     for profile in profiles:
+        bench_bridge.COMMON_OVERRIDES.clear()  # (the runs before set another profile's options)
         inproc = in_process_rtf(profile, args.duration)
-        bench_bridge.COMMON_OVERRIDES.clear()
         bench_bridge.COMMON_OVERRIDES.update(PROFILE_SETS[profile])
         zenoh = bench_bridge.lockstep("zenoh", args.duration, None, False)
         failed = " ".join(f"FAILED ({r['failure']})" for r in (inproc, zenoh) if r.get("failure"))

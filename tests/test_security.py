@@ -175,6 +175,67 @@ def test_a_host_whose_tls_cannot_work_fails_at_start_up_in_one_line(
         drive.close()
 
 
+# ---- the policy at the router, in one process --------------------------------------------------
+@pytest.mark.parametrize(("viewer", "feedback_seen"), [("viewer", True), ("none", False)])
+def test_a_viewer_receives_feedback_only_if_the_policy_lets_it(
+    lab: Path, viewer: str, feedback_seen: bool
+) -> None:
+    # fjr router's session (ZenohRouter with the compiled policy) and the drive host's transport
+    # as a client; the viewer a bare zenoh-python client with the viewer's certificate.
+    import zenoh
+
+    from bridge.hosts.wiring import ROLE_DRIVE, open_for_role, secure_zenoh_options
+    from bridge.transport import Frame
+    from bridge.transport.zenoh_router import ZenohRouter
+
+    endpoint = f"tls/127.0.0.1:{free_tcp_port()}"
+    scenario = paper(
+        0.1,
+        **{
+            "transport.zenoh.tls.dir": str(lab),
+            "transport.zenoh.mode": "client",
+            "transport.zenoh.connect": [endpoint],
+            "transport.zenoh.access.subjects": {
+                "controller": "controller",
+                "drive": "drive",
+                "viewer": viewer,
+            },
+        },
+    )
+    router = ZenohRouter(
+        [endpoint], zenoh_options=secure_zenoh_options(scenario, "router", None, [], {})["zenoh_options"]
+    )
+    drive = open_for_role(scenario, ROLE_DRIVE)
+    config = zenoh.Config()
+    for key, value in {
+        "mode": "client",
+        "connect/endpoints": [endpoint],
+        "scouting/multicast/enabled": False,
+        "transport/link/protocols": ["tls"],
+        "transport/link/tls/root_ca_certificate": str(lab / "ca.pem"),
+        "transport/link/tls/connect_certificate": str(lab / "viewer.pem"),
+        "transport/link/tls/connect_private_key": str(lab / "viewer.key"),
+        "transport/link/tls/enable_mtls": True,
+    }.items():
+        config.insert_json5(key, json.dumps(value))
+    session = zenoh.open(config)
+    seen: list[str] = []
+    session.declare_subscriber("fjr/fjr/**", lambda sample: seen.append(str(sample.key_expr)))
+    try:
+        time.sleep(0.5)
+        for _ in range(20):
+            drive.send(Frame(0x501, bytes(8)))  # feedback_compact, node 1
+            drive.send_many([Frame(0x080, bytes(1)), Frame(0x502, bytes(8))])
+            time.sleep(0.01)
+        time.sleep(0.5)
+    finally:
+        session.close()
+        drive.close()
+        router.close()
+    # 20 per-key samples and 20 bundles (one sample each).
+    assert (len(seen) == 40) if feedback_seen else (seen == []), seen[:5]
+
+
 # ---- three parties over a router, and intruders --------------------------------------------------
 INTRUDERS = ("no-tls", "other-ca", "viewer", "drive-cert")
 

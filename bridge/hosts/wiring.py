@@ -50,7 +50,8 @@ def secure_zenoh_options(
     from bridge.security import TlsSetupError, session_options
 
     try:
-        added = session_options(scenario, role, side, connect, scenario.timing.startup_timeout_s)
+        listens = bool(options.get("listen")) or not connect
+        added = session_options(scenario, role, side, connect, scenario.timing.startup_timeout_s, listens)
     except TlsSetupError as error:
         raise TransportError(str(error)) from None
     merged = dict(options)

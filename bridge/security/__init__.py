@@ -27,6 +27,7 @@ def session_options(
     side: str | None,
     connect: Sequence[str],
     startup_timeout_s: float,
+    listens: bool = True,
 ) -> dict[str, Any]:
     """What a host of ``role`` adds to its Zenoh transport's options (``zenoh_options`` inserts and
     ``bundle_from``), after checking that its set-up can work: its own TLS files, its certificate's
@@ -57,10 +58,12 @@ def session_options(
                 f"{permission!r}; a {role} sends the {side}'s frames (subjects.{name} = {side!r}, or "
                 f"the {role}'s own certificate)"
             )
-        # On every node that accepts connections (peers, the router): a forwarding node without it
-        # would let anyone through. Not on a client: it accepts none, and its one link is to the
-        # router, whose name the policy does not list (it would deny the router everything).
-        if role == "router" or zenoh.mode != "client":
+        # On every node that accepts connections (a listening peer, the router): a forwarding node
+        # without it would let anyone through. Not on a node that only connects (a client; the
+        # controller peer): nobody can reach it but through the listener it dialled, which applies
+        # the policy; and a client's one link is to the router, whose name the policy does not list
+        # (it would deny the router everything). Each check costs a few µs per sample (measured).
+        if role == "router" or (zenoh.mode == "peer" and listens):
             inserts["access_control"] = access_control(scenario)
     deadline = time.monotonic() + startup_timeout_s
     for endpoint in connect:
