@@ -80,7 +80,9 @@ def test_config_always_disables_multicast_scouting_and_listens_on_loopback() -> 
     with pytest.raises(TransportError, match="client mode needs connect"):
         zenoh_config_inserts(mode="client")
     with pytest.raises(TransportError, match="mode must be one of"):
-        zenoh_config_inserts(mode="router")
+        zenoh_config_inserts(mode="gossip")
+    with pytest.raises(TransportError, match="router mode needs listen"):
+        zenoh_config_inserts(mode="router")  # (fjr router's: it listens)
 
 
 def test_hex_key_map_round_trip_and_layout() -> None:

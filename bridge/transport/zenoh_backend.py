@@ -29,7 +29,6 @@
 from __future__ import annotations
 
 import collections
-import json
 import logging
 import os
 import select
@@ -53,7 +52,7 @@ from bridge.transport.keymap import (
     check_segment,
     frames_key_expr,
 )
-from bridge.transport.zenoh_config import RUNTIME_ENV, apply_runtime_default, zenoh_config_inserts
+from bridge.transport.zenoh_config import open_session, zenoh_config_inserts
 
 FLAG_FD = 0x01
 FLAG_EXTENDED = 0x02
@@ -195,28 +194,8 @@ class ZenohTransport(Transport):
         self._bundle_from = None if bundle_from is None else frozenset(bundle_from)
         self.untrusted_bundles = 0  # bundles from a role not in bundle_from (ignored)
 
-        try:
-            config = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
-            for path, value in inserts.items():
-                config.insert_json5(path, json.dumps(value))
-        except Exception as error:
-            raise TransportError(f"zenoh config rejected: {error}") from error
-        # zenoh builds its runtimes when the process's first session opens: one thread unless the
-        # user set ZENOH_RUNTIME (zenoh_config.ONE_THREAD_RUNTIME says why).
-        apply_runtime_default()
-        try:
-            self.session = zenoh.open(config)
-        except Exception as error:
-            raise TransportError(
-                f"zenoh {mode} session (listen={inserts['listen/endpoints']},"
-                f" connect={inserts['connect/endpoints']}) could not open: {error}"
-            ) from error
-        except BaseException as error:  # pyo3's PanicException: zenoh could not build its runtime
-            if type(error).__name__ != "PanicException":
-                raise
-            raise TransportError(
-                f"zenoh could not start its runtime ({RUNTIME_ENV}={os.environ.get(RUNTIME_ENV)!r}): {error}"
-            ) from None
+        endpoints = f"listen={inserts['listen/endpoints']}, connect={inserts['connect/endpoints']}"
+        self.session = open_session(inserts, f"zenoh {mode} session ({endpoints})", config_file)
         try:
             # One wildcard subscription with a callback (no pump thread): a frame's only thread
             # hand-off is zenoh's thread → the thread in recv(). The receive filter is applied here.

@@ -127,3 +127,33 @@ def zenoh_config_inserts(
     # Last, so nothing above can undo it.
     inserts["scouting/multicast/enabled"] = False
     return inserts
+
+
+def open_session(inserts: dict[str, Any], what: str, config_file: str | None = None) -> Any:
+    """A zenoh session from ``config_file`` (or zenoh's defaults) with ``inserts`` applied; every
+    failure a TransportError naming ``what`` (the runtime zenoh cannot build too: pyo3's
+    PanicException is a BaseException)."""
+    import json
+    import os
+
+    import zenoh
+
+    try:
+        config = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
+        for path, value in inserts.items():
+            config.insert_json5(path, json.dumps(value))
+    except Exception as error:
+        raise TransportError(f"zenoh config rejected: {error}") from error
+    # zenoh builds its runtimes when the process's first session opens: one thread unless the
+    # user set ZENOH_RUNTIME (ONE_THREAD_RUNTIME says why).
+    apply_runtime_default()
+    try:
+        return zenoh.open(config)
+    except Exception as error:
+        raise TransportError(f"{what} could not open: {error}") from error
+    except BaseException as error:
+        if type(error).__name__ != "PanicException":
+            raise
+        raise TransportError(
+            f"zenoh could not start its runtime ({RUNTIME_ENV}={os.environ.get(RUNTIME_ENV)!r}): {error}"
+        ) from None

@@ -5,13 +5,10 @@ policy add."""
 
 from __future__ import annotations
 
-import json
-import os
 from collections.abc import Sequence
 from typing import Any
 
-from bridge.transport.errors import TransportError
-from bridge.transport.zenoh_config import RUNTIME_ENV, apply_runtime_default, zenoh_config_inserts
+from bridge.transport.zenoh_config import open_session, zenoh_config_inserts
 
 
 class ZenohRouter:
@@ -23,8 +20,6 @@ class ZenohRouter:
         connect: Sequence[str] = (),
         zenoh_options: dict[str, Any] | None = None,
     ) -> None:
-        import zenoh
-
         inserts = zenoh_config_inserts(
             mode="router", listen=list(listen), connect=list(connect), extra=zenoh_options
         )
@@ -33,23 +28,7 @@ class ZenohRouter:
         inserts.setdefault("scouting/gossip/enabled", False)
         inserts.setdefault("plugins_loading/enabled", False)
         self.listen = list(inserts["listen/endpoints"])
-        try:
-            config = zenoh.Config()
-            for path, value in inserts.items():
-                config.insert_json5(path, json.dumps(value))
-        except Exception as error:
-            raise TransportError(f"zenoh router config rejected: {error}") from error
-        apply_runtime_default()
-        try:
-            self.session = zenoh.open(config)
-        except Exception as error:
-            raise TransportError(f"zenoh router (listen={self.listen}) could not open: {error}") from error
-        except BaseException as error:  # pyo3's PanicException: zenoh could not build its runtime
-            if type(error).__name__ != "PanicException":
-                raise
-            raise TransportError(
-                f"zenoh could not start its runtime ({RUNTIME_ENV}={os.environ.get(RUNTIME_ENV)!r}): {error}"
-            ) from None
+        self.session = open_session(inserts, f"zenoh router (listen={self.listen})")
 
     def close(self) -> None:
         self.session.close()
