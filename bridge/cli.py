@@ -36,6 +36,7 @@ def build_parser() -> argparse.ArgumentParser:
     _register_sweep(subparsers)
     _register_gateway(subparsers)
     _register_security(subparsers)
+    _register_export(subparsers)
     profiles = subparsers.add_parser(
         "profiles",
         help="list the drive protocols (profiles) and the file that defines each",
@@ -133,6 +134,14 @@ def _register_run(subparsers: argparse._SubParsersAction) -> None:
     run.add_argument("--out", help="run folder (default: runs/<scenario name>)")
     run.add_argument("--no-progress", action="store_true", help="no progress bar")
     run.add_argument(
+        "--live",
+        nargs="?",
+        const="127.0.0.1:8765",
+        metavar="HOST:PORT",
+        help="serve the run live to Foxglove (WebSocket, subprotocol foxglove.sdk.v1) on HOST:PORT "
+        "(default 127.0.0.1:8765; port 0: any free one); prints the URL; docs/results.md",
+    )
+    run.add_argument(
         "--fault",
         action="append",
         default=[],
@@ -189,7 +198,7 @@ def _run(args: argparse.Namespace, stops: Any) -> int:
         scenario = scenario.with_overrides(faults=faults)
     out_dir = Path(args.out) if args.out else Path("runs") / scenario.name
     show = not args.no_progress and sys.stderr.isatty()
-    outcome = run_scenario(scenario, out_dir, show_progress=show, stops=stops)
+    outcome = run_scenario(scenario, out_dir, show_progress=show, stops=stops, live=args.live)
     from bridge.expectations import Outcome, junit_xml
 
     outcomes = [Outcome(**item) for item in outcome.summary.get("expectations") or []]
@@ -336,6 +345,39 @@ def _register_security(subparsers: argparse._SubParsersAction) -> None:
 
     router.register(subparsers)
     security_cli.register(subparsers)
+
+
+def _register_export(subparsers: argparse._SubParsersAction) -> None:
+    export = subparsers.add_parser(
+        "export",
+        help="an existing run folder as an MCAP recording (Foxglove opens it)",
+        description="Turn RUN_FOLDER's files (plant.csv, controller.csv, bus.log, scenario.json, "
+        "drive.json, summary.json) into the recording fjr run writes as run.mcap: every frame raw and "
+        "decoded, /joints, /events. Exit 0 written, 2 not a run folder (docs/results.md).",
+    )
+    export.add_argument("run_folder", help="a folder written by fjr run")
+    export.add_argument("--mcap", action="store_true", required=True, help="write MCAP (the one format)")
+    export.add_argument("--out", help="the file to write (default: RUN_FOLDER/run.mcap)")
+    export.set_defaults(handler=_cmd_export)
+
+
+def _cmd_export(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from bridge.results.recording import export_run_folder
+
+    folder = Path(args.run_folder)
+    if not folder.is_dir():
+        raise FileNotFoundError(f"{folder}: no such run folder")
+    try:
+        written = export_run_folder(folder, args.out)
+    except ValueError as exc:
+        print(f"fjr export: error: {exc}", file=sys.stderr)
+        return 2
+    if written.get("warning"):
+        print(f"fjr export: warning: {written['warning']}", file=sys.stderr)
+    print(f"{written['file']}: {written['messages']} messages ({written['joints']} cycles)")
+    return 0
 
 
 def user_errors() -> tuple[type[BaseException], ...]:

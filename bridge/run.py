@@ -72,6 +72,10 @@ RUN_FILES = (
     "torque.png",
     "bus.log",
     "bus.blf",
+    "drive.mcap",
+    "controller.mcap",
+    "run.mcap",
+    "live.json",
 )
 
 
@@ -199,7 +203,7 @@ class _Progress:
 
 
 def _run_threads(
-    scenario: Scenario, out_dir: Path, progress: _Progress, stops: StopRequests
+    scenario: Scenario, out_dir: Path, progress: _Progress, stops: StopRequests, live_socket: str | None
 ) -> dict[str, Any]:
     """Both hosts in this process (python-can ``virtual`` is an in-process bus)."""
     stop = threading.Event()
@@ -210,6 +214,8 @@ def _run_threads(
         ROLE_DRIVE: HostOptions(out_dir, stop, lambda k, n: progress.update(k), scenario.outputs.bus_log),
         ROLE_CONTROLLER: HostOptions(out_dir, stop),
     }
+    for host_options in options.values():
+        host_options.mcap, host_options.live_socket = scenario.outputs.mcap, live_socket
 
     def on_stop(signum: signal.Signals) -> None:
         for host_options in options.values():
@@ -252,10 +258,11 @@ def _run_threads(
 
 
 def _run_inprocess(
-    scenario: Scenario, out_dir: Path, progress: _Progress, stops: StopRequests
+    scenario: Scenario, out_dir: Path, progress: _Progress, stops: StopRequests, live_socket: str | None
 ) -> dict[str, Any]:
     """Both sides in one loop of this process (``--transport inprocess``)."""
     options = HostOptions(out_dir, threading.Event(), lambda k, n: progress.update(k), False)
+    options.mcap, options.live_socket = scenario.outputs.mcap, live_socket
 
     def on_stop(signum: signal.Signals) -> None:
         # The loop ends at the next cycle with the files written (as a host does).
@@ -324,7 +331,12 @@ class _Child:
 
 
 def _run_processes(
-    scenario: Scenario, scenario_file: Path, out_dir: Path, progress: _Progress, stops: StopRequests
+    scenario: Scenario,
+    scenario_file: Path,
+    out_dir: Path,
+    progress: _Progress,
+    stops: StopRequests,
+    live_socket: str | None,
 ) -> dict[str, Any]:
     # One BLAS thread per host: the 2-joint numerics gain nothing from more, and an idle OpenBLAS
     # worker spinning beside the loop cost ~60 µs of CPU per cycle (results are unchanged).
@@ -340,6 +352,7 @@ def _run_processes(
             "--out",
             str(out_dir),
             "--quiet-exit",
+            *(["--live-socket", live_socket] if live_socket else []),
             *extra,
         ]
 
@@ -498,7 +511,11 @@ def verdict(processes: dict[str, Any]) -> tuple[int, str]:
 
 
 def run_scenario(
-    scenario: Scenario, out_dir: Path, show_progress: bool = True, stops: StopRequests | None = None
+    scenario: Scenario,
+    out_dir: Path,
+    show_progress: bool = True,
+    stops: StopRequests | None = None,
+    live: str | None = None,
 ) -> RunOutcome:
     """Run ``scenario`` end to end into ``out_dir``; never raises for a failed run (see exit_code).
 
@@ -506,12 +523,12 @@ def run_scenario(
     cannot take the run, and the scenario's own load errors. SIGINT and SIGTERM are handled as
     :class:`StopRequests` for the whole run (``stops``: ones the caller installed earlier, e.g.
     ``fjr run`` before it loads the scenario): the summary is always written and no host is left
-    running.
+    running. ``live``: ``HOST:PORT`` of a Foxglove WebSocket view of the run (bridge.results.live).
     """
     if stops is not None:
-        return _run_scenario(scenario, out_dir, show_progress, stops)
+        return _run_scenario(scenario, out_dir, show_progress, stops, live)
     with StopRequests().installed() as own:
-        return _run_scenario(scenario, out_dir, show_progress, own)
+        return _run_scenario(scenario, out_dir, show_progress, own, live)
 
 
 def _interrupted_before_start(out_dir: Path, stops: StopRequests, where: str) -> RunOutcome:
@@ -530,7 +547,9 @@ def _interrupted_before_start(out_dir: Path, stops: StopRequests, where: str) ->
     return RunOutcome(code, out_dir, summary, message)
 
 
-def _run_scenario(scenario: Scenario, out_dir: Path, show_progress: bool, stops: StopRequests) -> RunOutcome:
+def _run_scenario(
+    scenario: Scenario, out_dir: Path, show_progress: bool, stops: StopRequests, live: str | None
+) -> RunOutcome:
     check_run_folder(out_dir, estimated_run_bytes(scenario))
     for stale in RUN_FILES:
         (out_dir / stale).unlink(missing_ok=True)
@@ -560,16 +579,28 @@ def _run_scenario(scenario: Scenario, out_dir: Path, show_progress: bool, stops:
     progress = _Progress(
         show_progress, scenario.timing.n_steps, f"{scenario.name} [{scenario.transport.kind}]"
     )
+    view = None
+    if live is not None:
+        from bridge.results.live import LiveView
+
+        try:
+            view = LiveView.start(live, out_dir, scenario.timing.mode == "realtime")
+        except (OSError, ValueError) as exc:
+            summary = {"exit_code": EXIT_CONFIG, "cycles_completed": 0}
+            return RunOutcome(EXIT_CONFIG, out_dir, summary, f"--live {live}: {exc}")
+        print(f"fjr run: live view at {view.url} (Foxglove: Open connection, Foxglove WebSocket)", flush=True)
+    live_socket = view.socket_path if view is not None else None
     started = time.monotonic()
     try:
         if scenario.transport.kind == INPROCESS:
-            processes = _run_inprocess(scenario, out_dir, progress, stops)
+            processes = _run_inprocess(scenario, out_dir, progress, stops, live_socket)
         elif scenario.transport.kind == "virtual":
-            processes = _run_threads(scenario, out_dir, progress, stops)
+            processes = _run_threads(scenario, out_dir, progress, stops, live_socket)
         else:
-            processes = _run_processes(scenario, scenario_file, out_dir, progress, stops)
+            processes = _run_processes(scenario, scenario_file, out_dir, progress, stops, live_socket)
     finally:
         progress.close()
+        live_stats = view.stop() if view is not None else None
 
     def skip_plots() -> str | None:
         # A second stop request hurries the end: the plots are what can wait.
@@ -599,12 +630,44 @@ def _run_scenario(scenario: Scenario, out_dir: Path, show_progress: bool, stops:
         if missing:
             message += f"; not written: {', '.join(missing)} (summary.json: files)"
     summary["verdict"] = {"exit_code": code, "message": message}
+    if live_stats is not None:
+        summary["live"] = live_stats
     if scenario.expect:
         code, message = _judge(scenario, out_dir, summary, code, message)
         summary["verdict"] = {"exit_code": code, "message": message}
     with contextlib.suppress(OSError):  # merge_results wrote it already: this adds the verdict
         write_json(out_dir / "summary.json", summary)
+    if scenario.outputs.mcap:
+        code, message = _write_recording(out_dir, summary, code, message)
     return RunOutcome(code, out_dir, summary, message)
+
+
+def _write_recording(out_dir: Path, summary: dict[str, Any], code: int, message: str) -> tuple[int, str]:
+    """run.mcap from the hosts' parts (which are then removed); a part cut short by a killed host is
+    joined up to its last chunk and said so. A recording that cannot be written fails the run."""
+    from bridge.results.recording import PART_FILES, write_run_recording
+
+    try:
+        written = write_run_recording(out_dir, PART_FILES)
+    except Exception as exc:  # the recording is a result: never a silent success without it
+        summary.setdefault("files", {})["run.mcap"] = {
+            "written": False,
+            "why": f"{type(exc).__name__}: {exc}",
+        }
+        if code == 0:
+            code, message = EXIT_RECORDS, f"run.mcap could not be written: {exc}"
+        summary["verdict"] = {"exit_code": code, "message": message}
+    else:
+        summary["recording"] = written
+        summary.setdefault("files", {})["run.mcap"] = {
+            "written": True, "bytes": (out_dir / "run.mcap").stat().st_size,
+        }  # fmt: skip
+        if all(written["parts_complete"].values()):
+            for name in PART_FILES.values():
+                (out_dir / name).unlink(missing_ok=True)
+    with contextlib.suppress(OSError):
+        write_json(out_dir / "summary.json", summary)
+    return code, message
 
 
 def _judge(

@@ -507,6 +507,11 @@ ExpectSpec = Annotated[dict[str, float], AfterValidator(_known_expectations)]
 class OutputSpec(_Strict):
     plots: bool = Field(True, description="write tracking.png and torque.png into the run folder")
     bus_log: bool = Field(True, description="write the drive side's bus log as bus.log (candump) and bus.blf")
+    mcap: bool = Field(
+        True,
+        description="write run.mcap (every frame raw and decoded, the per-cycle state, events; Foxglove "
+        "opens it; docs/results.md); campaigns turn it off unless they set it",
+    )
 
 
 class Scenario(_Strict):

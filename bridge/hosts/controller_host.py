@@ -15,7 +15,7 @@ from typing import Any
 from bridge.cycle.assembly import make_controller_side
 from bridge.cycle.controller_side import ControllerSide
 from bridge.cycle.stats import TRANSPORT, WAIT
-from bridge.hosts.options import HostOptions
+from bridge.hosts.options import HostOptions, close_recording, open_recording
 from bridge.hosts.pacing import (
     Pacer,
     raise_what_the_handler_raised,
@@ -53,6 +53,7 @@ def run_controller_host(scenario: Scenario, transport: Transport, options: HostO
     result: dict[str, Any] = {"role": "controller", "pid": os.getpid(), "mode": timing.mode}
     side: ControllerSide | None = None
     spool: Spool | None = None
+    recording: int | None = None
     ending = Ending()
     try:
         with recorded_ending(ending, lambda: side.last_cycle if side is not None else None):
@@ -63,6 +64,11 @@ def run_controller_host(scenario: Scenario, transport: Transport, options: HostO
             # On disk as it runs, written by a process of its own (bridge.results.spool).
             spool = Spool(idle=timing.mode == "realtime")
             side.record.stream_to(out_dir / "controller.csv", spool)
+            if options.mcap:
+                recording = open_recording(
+                    spool, out_dir / "controller.mcap", scenario, {"controller": side.record}, None,
+                    options.live_socket,
+                )  # fmt: skip
             try:
                 try:
                     policy = resolved_policy(timing, transport.kind)
@@ -97,6 +103,7 @@ def run_controller_host(scenario: Scenario, transport: Transport, options: HostO
             result["cycle_budget"] = side.budget.as_dict()
         if spool is not None:
             with ending.closing("the records"):
+                close_recording(spool, recording)
                 spool.close()
         finish_report(out_dir / "controller.json", result, transport, ending)
     return ending.code

@@ -24,7 +24,7 @@ from bridge.cycle.faults import (
 )
 from bridge.cycle.plant import PlantError, PlantStepError
 from bridge.cycle.stats import TRANSPORT, WAIT
-from bridge.hosts.options import HostOptions, open_bus_log
+from bridge.hosts.options import HostOptions, close_recording, open_bus_log, open_recording
 from bridge.hosts.pacing import (
     Pacer,
     raise_what_the_handler_raised,
@@ -91,6 +91,7 @@ def run_drive_host(scenario: Scenario, transport: Transport, options: HostOption
     result: dict[str, Any] = {"role": "drive", "pid": os.getpid(), "mode": timing.mode}
     recorder = None
     spool: Spool | None = None
+    recording: int | None = None
     drive: DriveSide | None = None
     plant = None
     ending = Ending()
@@ -110,6 +111,13 @@ def run_drive_host(scenario: Scenario, transport: Transport, options: HostOption
             drive.record.stream_to(out_dir / "plant.csv", spool)
             if options.bus_log:
                 recorder = open_bus_log(transport, out_dir, spool)
+                # bus.log's stamps are epoch seconds: this maps them back to plant.csv's wall_s.
+                result["bus_log_clock_offset_s"] = recorder.offset
+            if options.mcap:
+                recording = open_recording(
+                    spool, out_dir / "drive.mcap", scenario, {"plant": drive.record}, recorder,
+                    options.live_socket,
+                )  # fmt: skip
             if not options.standalone:
                 # Alone, each node is on its own: the drives cycle from power-on, enabled or not,
                 # and a master may start one node and leave the others.
@@ -188,6 +196,7 @@ def run_drive_host(scenario: Scenario, transport: Transport, options: HostOption
             plant.close()
         if spool is not None:
             with ending.closing("the records"):
+                close_recording(spool, recording)
                 spool.close()  # every record written before the report says the run ended
         result["timing"] = loop_timing.as_dict()
         finish_report(out_dir / "drive.json", result, transport, ending)

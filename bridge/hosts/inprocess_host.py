@@ -18,7 +18,7 @@ from bridge.cycle.drive_side import DriveSide, DriveTripError
 from bridge.cycle.faults import FaultConfigError, FaultInjector, check_corruption_detectable
 from bridge.cycle.loop import exchange_startup
 from bridge.cycle.plant import PlantError, PlantStepError
-from bridge.hosts.options import HostOptions
+from bridge.hosts.options import HostOptions, close_recording, open_recording
 from bridge.hosts.report import (
     EXIT_CONFIG,
     EXIT_CONTROLLER,
@@ -54,6 +54,7 @@ def run_inprocess(scenario: Scenario, options: HostOptions, frames: bool = False
     ctrl: ControllerSide | None = None
     plant = None
     spool: Spool | None = None
+    recordings: list[int] = []
     loop_timing: dict[str, Any] = {}
     faults_report: dict[str, Any] = {}
     try:
@@ -68,6 +69,13 @@ def run_inprocess(scenario: Scenario, options: HostOptions, frames: bool = False
             spool = Spool()
             drive.record.stream_to(out_dir / "plant.csv", spool)
             ctrl.record.stream_to(out_dir / "controller.csv", spool)
+            if options.mcap:  # the two hosts' parts of run.mcap, as two processes would write them
+                recordings = [
+                    open_recording(spool, out_dir / "drive.mcap", scenario, {"plant": drive.record}, None,
+                                   options.live_socket),
+                    open_recording(spool, out_dir / "controller.mcap", scenario, {"controller": ctrl.record},
+                                   None, options.live_socket),
+                ]  # fmt: skip
             try:
                 check_corruption_detectable(scenario.faults.rule, scenario.drive.feedback_layout)
             except FaultConfigError as exc:
@@ -119,6 +127,8 @@ def run_inprocess(scenario: Scenario, options: HostOptions, frames: bool = False
             plant.close()
         if spool is not None:
             with drive_ending.closing("the records"):
+                for key in recordings:
+                    close_recording(spool, key)
                 spool.close()
         if faults_report:
             drive_result["faults"] = faults_report

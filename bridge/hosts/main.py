@@ -100,6 +100,12 @@ def add_host_arguments(parser: argparse.ArgumentParser) -> None:
         help="set any scenario field by its dotted path, VALUE parsed as TOML (repeatable)",
     )  # fmt: skip
     parser.add_argument("--no-bus-log", action="store_true", help="do not write bus.log/bus.blf")
+    parser.add_argument("--no-mcap", action="store_true", help="do not write this host's part of run.mcap")
+    parser.add_argument(
+        "--live-socket",
+        metavar="PATH",
+        help="also stream the recording to the live view listening on this Unix socket (fjr run --live)",
+    )
     parser.add_argument("--progress", action="store_true", help="print progress as JSON lines on stdout")
     parser.add_argument("--sched-fifo", type=int, metavar="PRIORITY", help="try SCHED_FIFO at this priority")
     parser.add_argument(
@@ -163,6 +169,8 @@ def host_main(role: str, args: argparse.Namespace, early_signals: Sequence[int] 
         return EXIT_CONFIG
     options.progress = _progress_printer() if args.progress else None
     options.bus_log = not args.no_bus_log and role == ROLE_DRIVE and scenario.outputs.bus_log
+    options.mcap = not args.no_mcap and scenario.outputs.mcap
+    options.live_socket = args.live_socket
     options.fifo_priority = args.sched_fifo
     # Under fjr run (--quiet-exit) a lost controller ends the run; alone, the drives stay powered.
     options.standalone = role == ROLE_DRIVE and not args.quiet_exit and scenario.timing.mode == "realtime"

@@ -7,6 +7,7 @@ import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from bridge.results.spool import Spool, SpooledBusLog
 from bridge.transport import Transport
@@ -28,6 +29,10 @@ class HostOptions:
     #: and the process stays up — unless ``exit_on_controller_lost``.
     standalone: bool = False
     exit_on_controller_lost: bool = False
+    #: Write the host's part of run.mcap (scenario ``outputs.mcap``; docs/results.md).
+    mcap: bool = True
+    #: The live view's socket (``fjr run --live``): the recording is also streamed there.
+    live_socket: str | None = None
 
     @property
     def stopped(self) -> bool:
@@ -52,3 +57,29 @@ def open_bus_log(transport: Transport, out_dir: Path, spool: Spool) -> SpooledBu
     return SpooledBusLog(spool, str(out_dir / "bus.log"), str(out_dir / "bus.blf"), channel="fjr0").attach(
         transport
     )
+
+
+def open_recording(
+    spool: Spool,
+    path: Path,
+    scenario: Any,
+    records: dict[str, Any],
+    bus_log: SpooledBusLog | None,
+    live_socket: str | None,
+) -> int:
+    """The host's part of run.mcap, written by its spool from the same records and frames as the CSVs
+    and bus.log (``records``: record name → streamed ColumnRecorder). Returns the key to close it by."""
+    key = spool.new_key()
+    offset = bus_log.offset if bus_log is not None else None
+    spool.send(("mcap_open", key, str(path), scenario.model_dump(mode="json"), offset, live_socket))
+    for name, record in records.items():
+        spool.send(("mcap_record", key, record.stream_key, name))
+    if bus_log is not None:
+        spool.send(("mcap_bus", key, bus_log.key))
+    return key
+
+
+def close_recording(spool: Spool, key: int | None) -> None:
+    """After the records and the bus log are closed: the recording places its last frames and closes."""
+    if key is not None:
+        spool.send(("mcap_close", key))

@@ -100,6 +100,13 @@ class DriveProfile:
         """The run's load of one CAN bus (a bridge.protocol.busload.BusLoad)."""
         raise NotImplementedError
 
+    def frame_decoder(self, scenario: Any) -> Any:
+        """Frames to named signals in SI units (a bridge.protocol.decode.FrameDecoder), read by the
+        profile's source of truth, for recordings. Default: the DBC at :meth:`source`."""
+        from bridge.protocol.decode import DbcDecoder
+
+        return DbcDecoder(self.source())
+
     def options_of(self, drive: Any) -> ProfileOptions | None:
         """The scenario's ``[drive.<name>]`` table, or its defaults when the scenario has none."""
         if self.options is None:

@@ -112,6 +112,13 @@ class ColumnRecorder:
         return self
 
     @property
+    def stream_key(self) -> int:
+        """The key of this record's CSV in its spool (a recording subscribes to it)."""
+        if self._stream is None:
+            raise RuntimeError("the record is not streamed")
+        return self._stream.key
+
+    @property
     def streaming(self) -> bool:
         return self._stream is not None
 

@@ -42,7 +42,7 @@ FLUSH_S = 0.25
 #: One frame as the host hands it over, packed (a struct per frame costs the cycle loop ~0.3 µs and
 #: hands over as one bytes object): timestamp s, arbitration id, flags, data length, data.
 FRAME_RECORD = struct.Struct("<dIBB64s")
-FLAG_RX, FLAG_FD, FLAG_EXTENDED = 1, 2, 4
+FLAG_RX, FLAG_FD, FLAG_EXTENDED, FLAG_REMOTE = 1, 2, 4, 8
 #: The bus log hands its frames to the spool this often (a short hand-over keeps the lock short).
 BUS_HAND_OVER_S = 0.1
 
@@ -251,6 +251,7 @@ class SpooledBusLog:
             (FLAG_RX if is_rx else 0)
             | (FLAG_FD if frame.is_fd else 0)
             | (FLAG_EXTENDED if frame.is_extended_id else 0)
+            | (FLAG_REMOTE if frame.is_remote else 0)
         )
         data = frame.data
         self._pending.append(
@@ -287,13 +288,17 @@ class SpooledBusLog:
 class _CsvFile:
     def __init__(self, path: str, columns: list[str]) -> None:
         self.fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        self.column_names = list(columns)
         self.columns = len(columns)
+        self.recordings: list[tuple[Any, str]] = []  # (recording, record name) that get the rows too
         _write_all(self.fd, (",".join(columns) + "\r\n").encode())
 
     def rows(self, raw: bytes) -> None:
         values = np.frombuffer(raw, dtype=np.float64).reshape(-1, self.columns).tolist()
         # repr: the shortest text that reads back to the same float, so the CSV is bit-exact.
         _write_all(self.fd, "".join(",".join(map(repr, row)) + "\r\n" for row in values).encode())
+        for recording, name in self.recordings:
+            recording.rows(name, values)
 
     def close(self) -> None:
         os.close(self.fd)
@@ -317,6 +322,8 @@ class _BusLog:
             self.writers.append(can.BLFWriter(blf_path, channel=1 if number is None else number + 1))
         self.heap: list[tuple[float, int, int, int, int, bytes]] = []
         self.sequence = itertools.count()
+        #: Recordings (run.mcap parts) that get every frame as it is written, in the same order.
+        self.recordings: list[Any] = []
         self.newest = -float("inf")
 
     def frames(self, records: bytes) -> None:
@@ -327,15 +334,20 @@ class _BusLog:
     def write(self, final: bool) -> None:
         horizon = self.newest - REORDER_HORIZON_S
         message = self._can.Message
+        written: list[tuple[float, int, int, bytes]] = []
         while self.heap and (final or self.heap[0][0] <= horizon):
             stamp, _seq, arbitration_id, flags, length, data = heapq.heappop(self.heap)
             record = message(
                 timestamp=stamp, arbitration_id=arbitration_id, is_extended_id=bool(flags & FLAG_EXTENDED),
                 is_fd=bool(flags & FLAG_FD), data=data[:length], is_rx=bool(flags & FLAG_RX),
-                channel=None, check=False,
+                is_remote_frame=bool(flags & FLAG_REMOTE), channel=None, check=False,
             )  # fmt: skip
             for writer in self.writers:
                 writer.on_message_received(record)
+            if self.recordings:
+                written.append((stamp, arbitration_id, flags, data[:length]))
+        for recording in self.recordings:
+            recording.frames(written)
         self._log_file.append(self._log_text.getvalue().encode())
         self._log_text.seek(0)
         self._log_text.truncate()
@@ -429,6 +441,7 @@ def serve(fd: int) -> None:
 
     csv_files: dict[int, _CsvFile] = {}
     bus_logs: dict[int, _BusLog] = {}
+    recordings: dict[int, Any] = {}
     last_flush = time.monotonic()
     try:
         while True:
@@ -451,15 +464,45 @@ def serve(fd: int) -> None:
                     bus_logs[key].frames(payload)
                 elif kind == "bus_close":
                     bus_logs.pop(key).close()
+                elif kind == "mcap_open":
+                    recordings[key] = _open_recording(*rest)
+                elif kind == "mcap_record":  # a CSV's rows go to the recording too
+                    csv_key, name = rest
+                    recordings[key].record_open(name, csv_files[csv_key].column_names)
+                    csv_files[csv_key].recordings.append((recordings[key], name))
+                elif kind == "mcap_bus":  # a bus log's frames go to the recording too
+                    bus_logs[rest[0]].recordings.append(recordings[key])
+                elif kind == "mcap_close":
+                    _close_recording(recordings.pop(key))
             if time.monotonic() - last_flush >= FLUSH_S:
                 for log in bus_logs.values():
                     log.write(final=False)
+                for recording in recordings.values():
+                    recording.flush_if_due()
                 last_flush = time.monotonic()
     finally:
         for log in bus_logs.values():
             log.close()
         for csv_file in csv_files.values():
             csv_file.close()
+        for recording in recordings.values():
+            _close_recording(recording)
+
+
+def _open_recording(
+    path: str, scenario: dict[str, Any], clock_offset_s: float | None, live: str | None
+) -> Any:
+    """A host's part of run.mcap (bridge.results.recording), fed by the CSVs and bus logs linked to it."""
+    from bridge.results.live import LiveForwarder
+    from bridge.results.recording import SpooledRecording
+    from bridge.scenario import Scenario
+
+    forward = LiveForwarder(live) if live else None
+    return SpooledRecording(path, Scenario.model_validate(scenario), clock_offset_s, forward)
+
+
+def _close_recording(recording: Any) -> None:
+    recording.close()
 
 
 def main(idle: bool | None = None) -> int:

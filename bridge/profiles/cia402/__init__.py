@@ -85,6 +85,11 @@ class Cia402Profile(DriveProfile):
             layout=self.options_of(drive).layout(),
         )
 
+    def frame_decoder(self, scenario: Any) -> Any:
+        from .decode import Cia402Decoder
+
+        return Cia402Decoder(self.options_of(scenario.drive).layout())
+
     def key_map(self, scenario: Any) -> Any:
         from .keys import Cia402KeyMap
 

@@ -136,6 +136,12 @@ class MitProfile(DriveProfile):
             record_theta=record_theta,
         )
 
+    def frame_decoder(self, scenario: Any) -> Any:
+        from .decode import MitDecoder
+
+        options = self.options_of(scenario.drive)
+        return MitDecoder(limits_of(scenario.drive), options.master_id)
+
     def key_map(self, scenario: Any) -> Any:
         from .keys import MitKeyMap
 

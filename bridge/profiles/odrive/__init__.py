@@ -111,6 +111,11 @@ class OdriveProfile(DriveProfile):
             record_theta=record_theta,
         )
 
+    def frame_decoder(self, scenario: Any) -> Any:
+        from .decode import OdriveDecoder
+
+        return OdriveDecoder()
+
     def key_map(self, scenario: Any) -> Any:
         from .keys import OdriveKeyMap
 

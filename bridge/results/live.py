@@ -1,0 +1,359 @@
+"""The live view of a run (``fjr run --live``): a Foxglove WebSocket server in a process of its own.
+
+The hosts' spools, which write the recording anyway, hand every message of it to this process as
+datagrams on a Unix socket (:class:`LiveForwarder`). The socket's queue is the bounded queue between
+the run and the viewer: a send that would wait is dropped and counted instead, so a slow or stalled
+viewer (or this process) never slows a spool, let alone a cycle loop. The server is foxglove-sdk's
+(subprotocol ``foxglove.sdk.v1``); it sends each client only the channels it subscribed to, and the
+simulated time (``Capability.Time``). ``/record/plant`` and ``/record/controller`` are joined on
+``k`` into ``/joints`` here, as run.mcap has them.
+
+Measured (docs/results.md): a client subscribed to a server inside a 1 kHz loop's process cost the
+loop 45–166 µs a cycle (p99 up to 1.5 ms) on 2 cores; in this process, under SCHED_IDLE in a realtime
+run, the loop does not see it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import signal
+import socket
+import struct
+import sys
+import time
+from collections import OrderedDict
+from typing import Any
+
+#: A datagram holds messages up to this many bytes (a Unix datagram may be up to ~200 kB here).
+DATAGRAM_BYTES = 60_000
+#: The socket's receive buffer: about a second of a 2-joint run's messages.
+RECEIVE_BUFFER = 4 << 20
+_LEN = struct.Struct("<H")
+_MESSAGE = struct.Struct("<QI")
+KIND_CHANNEL, KIND_MESSAGE, KIND_END = b"C", b"M", b"E"
+
+
+def _text(value: str) -> bytes:
+    data = value.encode()
+    return _LEN.pack(len(data)) + data
+
+
+class LiveForwarder:
+    """The spool's end: messages batched into datagrams, sent without ever waiting."""
+
+    def __init__(self, path: str) -> None:
+        self.path = path
+        self.socket = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self.socket.setblocking(False)
+        self._batch: list[bytes] = []
+        self._batch_bytes = 0
+        self._batch_messages = 0
+        self._batch_topics: list[str] = []  # channels first advertised in this batch
+        self.advertised: set[str] = set()
+        self.sent = 0
+        self.dropped = 0
+
+    def send(self, topic: str, definition: tuple, data: bytes, log_time_ns: int) -> None:
+        if topic not in self.advertised:
+            name, schema_encoding, schema, message_encoding = definition
+            self._add(
+                KIND_CHANNEL + _text(topic) + _text(name) + _text(schema_encoding) + _text(message_encoding)
+                + struct.pack("<I", len(schema)) + schema, 0,
+            )  # fmt: skip
+            self.advertised.add(topic)
+            self._batch_topics.append(topic)
+        self._add(KIND_MESSAGE + _text(topic) + _MESSAGE.pack(log_time_ns, len(data)) + data, 1)
+
+    def _add(self, record: bytes, messages: int) -> None:
+        if self._batch_bytes + len(record) > DATAGRAM_BYTES:
+            self.flush()
+        self._batch.append(record)
+        self._batch_bytes += len(record)
+        self._batch_messages += messages
+
+    def flush(self) -> None:
+        if not self._batch:
+            return
+        try:
+            self.socket.sendto(b"".join(self._batch), self.path)
+            self.sent += self._batch_messages
+        except (BlockingIOError, ConnectionRefusedError, FileNotFoundError, OSError):
+            self.dropped += self._batch_messages  # the viewer's queue is full (or it is gone)
+            self.advertised.difference_update(self._batch_topics)  # advertise them again
+        self._batch, self._batch_bytes, self._batch_messages, self._batch_topics = [], 0, 0, []
+
+    def close(self) -> None:
+        """The rest, then this sender's account (its own counts; waits at most 1 s)."""
+        self.flush()
+        account = json.dumps({"pid": os.getpid(), "sent": self.sent, "dropped": self.dropped}).encode()
+        self.socket.settimeout(1.0)
+        with contextlib.suppress(OSError):
+            self.socket.sendto(KIND_END + account, self.path)
+        self.socket.close()
+
+
+def parse_datagram(data: bytes) -> list[tuple]:
+    """The records of one datagram: ('C', topic, name, schema_encoding, message_encoding, schema),
+    ('M', topic, log_time, data), ('E', account)."""
+    records: list[tuple] = []
+    view = memoryview(data)
+    at = 0
+
+    def text() -> str:
+        nonlocal at
+        (size,) = _LEN.unpack_from(view, at)
+        at += 2 + size
+        return bytes(view[at - size : at]).decode()
+
+    while at < len(view):
+        kind = bytes(view[at : at + 1])
+        at += 1
+        if kind == KIND_END:
+            records.append(("E", json.loads(bytes(view[at:]))))
+            break
+        topic = text()
+        if kind == KIND_CHANNEL:
+            name, schema_encoding, message_encoding = text(), text(), text()
+            (size,) = struct.unpack_from("<I", view, at)
+            at += 4 + size
+            records.append(("C", topic, name, schema_encoding, message_encoding, bytes(view[at - size : at])))
+        else:
+            log_time, size = _MESSAGE.unpack_from(view, at)
+            at += _MESSAGE.size + size
+            records.append(("M", topic, log_time, bytes(view[at - size : at])))
+    return records
+
+
+class LiveJoin:
+    """``/record/plant`` + ``/record/controller`` → ``/joints`` rows, as soon as both halves of a
+    cycle are there; a plant row whose controller row has not come within ``wait_s`` goes alone."""
+
+    def __init__(self, wait_s: float = 2.0, keep: int = 20_000) -> None:
+        self.wait_s = wait_s
+        self.keep = keep
+        self.plant: OrderedDict[int, tuple[float, dict[str, Any], int]] = OrderedDict()
+        self.controller: OrderedDict[int, dict[str, Any]] = OrderedDict()
+        self.plant_columns: list[str] | None = None
+        self.controller_columns: list[str] | None = None
+
+    def columns(self, name: str, schema: bytes) -> None:
+        columns = [c for c in json.loads(schema)["required"]]
+        if name == "/record/plant":
+            self.plant_columns = columns
+        else:
+            self.controller_columns = columns
+
+    def add(self, topic: str, data: bytes, log_time: int) -> list[tuple[dict[str, Any], int]]:
+        message = json.loads(data)
+        k = int(message["k"])
+        if topic == "/record/plant":
+            self.plant[k] = (time.monotonic(), message, log_time)
+        else:
+            self.controller[k] = message
+            while len(self.controller) > self.keep:
+                self.controller.popitem(last=False)
+        return self.ready()
+
+    def ready(self, final: bool = False) -> list[tuple[dict[str, Any], int]]:
+        from bridge.results.recording import joined_message
+
+        out = []
+        now = time.monotonic()
+        for k in list(self.plant):
+            arrived, message, log_time = self.plant[k]
+            other = self.controller.pop(k, None)
+            if other is None and not final and now - arrived < self.wait_s:
+                continue
+            del self.plant[k]
+            if self.plant_columns is not None and self.controller_columns is not None:
+                out.append(
+                    (joined_message(self.plant_columns, self.controller_columns, message, other), log_time)
+                )
+        return out
+
+
+class LiveView:
+    """The live view process as ``fjr run`` starts and stops it."""
+
+    def __init__(self, process: Any, url: str, socket_path: str, stats_path: str, folder: str) -> None:
+        self.process, self.url, self.socket_path, self.stats_path, self._folder = (
+            process, url, socket_path, stats_path, folder,
+        )  # fmt: skip
+
+    @classmethod
+    def start(cls, address: str, out_dir: Any, idle: bool) -> LiveView:
+        """Serve on ``HOST:PORT`` (port 0: any free one); raises ValueError/OSError with one line."""
+        import subprocess
+        import tempfile
+
+        host, _, port_text = address.rpartition(":")
+        if not host or not port_text.isdigit() or not 0 <= int(port_text) <= 65535:
+            raise ValueError("expected HOST:PORT, e.g. 127.0.0.1:8765")
+        folder = tempfile.mkdtemp(prefix="fjr-live-")  # 0700: only this user's processes send to it
+        socket_path = os.path.join(folder, "live.sock")
+        stats_path = os.path.join(str(out_dir), "live.json")
+        process = subprocess.Popen(
+            [sys.executable, "-m", "bridge.results.live", "--host", host, "--port", port_text,
+             "--socket", socket_path, "--stats", stats_path, *(["--idle"] if idle else [])],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+            env={**os.environ, "OPENBLAS_NUM_THREADS": "1"},
+        )  # fmt: skip
+        line = process.stdout.readline().strip() if process.stdout is not None else ""
+        if not line.startswith("ws://"):
+            process.wait(timeout=10)
+            error = (process.stderr.read() if process.stderr is not None else "").strip().splitlines()
+            raise OSError(
+                error[-1].removeprefix("error: ") if error else f"the live view exited {process.returncode}"
+            )
+        return cls(process, line, socket_path, stats_path, folder)
+
+    def stop(self) -> dict[str, Any]:
+        """End the view (after the hosts: their spools have sent everything); its counts."""
+        import shutil
+        import subprocess
+
+        self.process.terminate()
+        try:
+            self.process.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            self.process.kill()
+            self.process.wait()
+        shutil.rmtree(self._folder, ignore_errors=True)
+        try:
+            with open(self.stats_path, encoding="utf-8") as handle:
+                return dict(json.load(handle))
+        except (OSError, ValueError):
+            return {
+                "url": self.url,
+                "error": f"the live view exited {self.process.returncode} without its counts",
+            }
+
+
+def serve(host: str, port: int, socket_path: str, stats_path: str | None, idle: bool) -> int:
+    import foxglove
+    from foxglove import Capability, Channel, Context, Schema
+
+    from bridge.results.recording import joined_columns, record_schema
+
+    with contextlib.suppress(OSError):
+        os.nice(19)
+    if idle:  # realtime run: only CPU the loops do not want (the server's threads inherit it)
+        with contextlib.suppress(OSError, AttributeError):
+            os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+    receiver = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    receiver.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECEIVE_BUFFER)
+    receiver.bind(socket_path)
+    context = Context()
+    try:
+        server = foxglove.start_server(
+            name="fjr-hil", host=host, port=port, capabilities=[Capability.Time], context=context
+        )
+    except Exception as exc:
+        print(f"error: live view on {host}:{port}: {exc}", file=sys.stderr, flush=True)
+        return 2
+    print(f"ws://{host}:{server.port}", flush=True)
+    stopping = False
+
+    def stop(_signum: int, _frame: Any) -> None:
+        nonlocal stopping
+        stopping = True
+
+    signal.signal(signal.SIGTERM, stop)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is fjr run's: it ends this process
+    channels: dict[str, Any] = {}
+    join = LiveJoin()
+    received = 0
+    accounts: list[dict[str, Any]] = []
+    newest = 0
+    last_time = 0.0
+    receiver.settimeout(0.1)
+
+    def publish(topic: str, data: bytes, log_time: int) -> None:
+        channels[topic].log(data, log_time=log_time)
+
+    def publish_joined(rows: list[tuple[dict[str, Any], int]]) -> None:
+        from bridge.results.recording import dumps
+
+        if not rows:
+            return
+        if "/joints" not in channels:
+            columns = joined_columns(join.plant_columns or [], join.controller_columns or [])
+            schema = record_schema("fjr.Joints", columns)
+            data = json.dumps(schema).encode()
+            channels["/joints"] = Channel(
+                "/joints", schema=Schema(name="fjr.Joints", encoding="jsonschema", data=data),
+                message_encoding="json", context=context,
+            )  # fmt: skip
+        for message, log_time in rows:
+            publish("/joints", dumps(message), log_time)
+
+    def handle(data: bytes) -> None:
+        nonlocal received, newest
+        for record in parse_datagram(data):
+            if record[0] == "C":
+                _, topic, name, schema_encoding, message_encoding, schema = record
+                if topic.startswith("/record/"):
+                    join.columns(topic, schema)
+                if topic not in channels:
+                    channels[topic] = Channel(
+                        topic, schema=Schema(name=name, encoding=schema_encoding, data=schema),
+                        message_encoding=message_encoding, context=context,
+                    )  # fmt: skip
+            elif record[0] == "M":
+                _, topic, log_time, payload = record
+                received += 1
+                if topic in channels:
+                    publish(topic, payload, log_time)
+                if topic.startswith("/record/"):
+                    publish_joined(join.add(topic, payload, log_time))
+                newest = max(newest, log_time)
+            else:
+                accounts.append(record[1])
+
+    while not stopping:
+        try:
+            handle(receiver.recv(1 << 18))
+        except TimeoutError:
+            publish_joined(join.ready())
+        except InterruptedError:
+            continue
+        if time.monotonic() - last_time > 0.05:
+            server.broadcast_time(newest)
+            last_time = time.monotonic()
+    receiver.setblocking(False)  # what the spools sent before they ended
+    with contextlib.suppress(BlockingIOError):
+        while True:
+            handle(receiver.recv(1 << 18))
+    publish_joined(join.ready(final=True))
+    if stats_path:
+        stats = {
+            "url": f"ws://{host}:{server.port}",
+            "received": received,
+            "sent": sum(a["sent"] for a in accounts),
+            "dropped": sum(a["dropped"] for a in accounts),
+            "senders": len(accounts),
+        }
+        with open(stats_path, "w", encoding="utf-8") as handle:
+            json.dump(stats, handle)
+    server.stop()
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m bridge.results.live", description=__doc__.splitlines()[0]
+    )
+    parser.add_argument("--host", default="127.0.0.1")
+    parser.add_argument("--port", type=int, default=8765)
+    parser.add_argument("--socket", required=True, help="the Unix datagram socket the spools send to")
+    parser.add_argument("--stats", help="write the counts here at the end (JSON)")
+    parser.add_argument("--idle", action="store_true", help="run under SCHED_IDLE (realtime runs)")
+    args = parser.parse_args(argv)
+    return serve(args.host, args.port, args.socket, args.stats, args.idle)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,649 @@
+"""The MCAP recording of a run: its channels, their JSON schemas, and how a host's records become them.
+
+Written with foxglove-sdk (``foxglove.open_mcap``), never by hand. Every message's log time is the
+**simulated** time (ns), so Foxglove's time line is the run's; the wall clock is a field:
+
+- ``/can/<stream>``: every bus frame, raw (``id``, ``remote``, ``dlc``, ``data``, ``direction``,
+  ``node``, ``wall_s``), ``<stream>`` the last segment of the frame's Zenoh key (``torque_command``,
+  ``feedback_compact``, ``tpdo2`` …; ``unknown`` for an id the profile does not know);
+- ``/decoded/<Message>``: the same frame read by its profile's source of truth (DBC / EDS / the MIT
+  layout) in SI units, one channel per message;
+- ``/record/plant``, ``/record/controller``: a host's per-cycle record (the CSV's columns), in the
+  hosts' parts; ``/joints`` in run.mcap: the two joined on ``k``, the columns of timeseries.csv;
+- ``/events``: ``foxglove.Log`` — drive state changes, EMCYs and drive errors, fault injections,
+  watchdog trips, the verdict.
+
+A frame's simulated time comes from the drive's cycle starts (plant.csv ``k, t, wall_s``): between
+the starts of cycles k and k+1 it is interpolated, so a frame sits inside the cycle it belongs to in
+lockstep as in realtime. Frames are placed by their candump stamp (µs), so a run's own recording and
+``fjr export`` of its files agree to the nanosecond (docs/results.md).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import struct
+from collections import deque
+from collections.abc import Callable, Iterable, Sequence
+from typing import Any
+
+from bridge.results.spool import FLAG_EXTENDED, FLAG_FD, FLAG_REMOTE, FLAG_RX
+
+RECORDING_FORMAT = "fjr-hil/recording/1"
+
+#: The parts each host's spool writes during the run, by host; fjr run joins them into run.mcap.
+PART_FILES = {"drive": "drive.mcap", "controller": "controller.mcap"}
+RUN_MCAP = "run.mcap"
+#: The recording is flushed (a chunk closed) at least this often: a killed host loses at most this.
+FLUSH_S = 1.0
+
+
+FRAME_SCHEMA: dict[str, Any] = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    "title": "fjr.CanFrame",
+    "description": "One CAN frame as it was on the bus (bus.log), at the simulated time of its cycle",
+    "type": "object",
+    "properties": {
+        "id": {"type": "integer", "minimum": 0, "description": "arbitration id"},
+        "remote": {"type": "boolean", "description": "remote (RTR) frame"},
+        "dlc": {"type": "integer", "minimum": 0, "maximum": 64, "description": "data length, bytes"},
+        "data": {"type": "array", "items": {"type": "integer", "minimum": 0, "maximum": 255}},
+        "direction": {"enum": ["tx", "rx"], "description": "sent or received by the recording host"},
+        "node": {"type": ["integer", "null"], "description": "drive node, null for a broadcast"},
+        "extended": {"type": "boolean"},
+        "fd": {"type": "boolean"},
+        "wall_s": {"type": "number", "description": "wall clock (epoch s, µs), as in bus.log"},
+    },
+    "required": ["id", "remote", "dlc", "data", "direction"],
+}
+
+LEVELS = {"debug": "Debug", "info": "Info", "warning": "Warning", "error": "Error", "fatal": "Fatal"}
+
+
+def _json_value(value: float) -> float | None:
+    return None if value != value or value in (math.inf, -math.inf) else value
+
+
+def record_schema(name: str, columns: Sequence[str]) -> dict[str, Any]:
+    """Per-cycle columns as number fields (null: not recorded that cycle), ``q[1]``… also as arrays
+    ``q`` (Foxglove plots ``/joints.q[0]``)."""
+    properties: dict[str, Any] = {c: {"type": ["number", "null"]} for c in columns}
+    for prefix in _array_prefixes(columns):
+        properties[prefix] = {"type": "array", "items": {"type": ["number", "null"]}}
+    return {
+        "$schema": "https://json-schema.org/draft/2020-12/schema",
+        "title": name,
+        "type": "object",
+        "properties": properties,
+        "required": list(columns),
+    }
+
+
+def _array_prefixes(columns: Sequence[str]) -> dict[str, list[int]]:
+    arrays: dict[str, list[int]] = {}
+    for i, column in enumerate(columns):
+        if column.endswith("]") and "[" in column:
+            arrays.setdefault(column[: column.index("[")], []).append(i)
+    return arrays
+
+
+def decoded_schema(message: str, signals: dict[str, Any], units: dict[str, str]) -> dict[str, Any]:
+    def kind(value: Any) -> str:
+        return "string" if isinstance(value, str) else "integer" if isinstance(value, int) else "number"
+
+    properties: dict[str, Any] = {
+        "id": {"type": "integer"},
+        "node": {"type": ["integer", "null"]},
+        "direction": {"enum": ["tx", "rx"]},
+    }
+    for name, value in signals.items():
+        properties[name] = {"type": [kind(value), "number"] if kind(value) == "integer" else kind(value)}
+        if name in units:
+            properties[name]["description"] = units[name]
+    return {
+        "$schema": "https://json-schema.org/draft/2020-12/schema",
+        "title": message,
+        "type": "object",
+        "properties": properties,
+    }
+
+
+def dumps(message: dict[str, Any]) -> bytes:
+    # repr floats (json's): the exact value reads back, so a recording equals its CSV bit for bit.
+    return json.dumps(message, separators=(",", ":"), allow_nan=False).encode()
+
+
+def candump_seconds(stamp: float) -> float:
+    """A stamp as bus.log carries it (python-can's candump writer: ``%f``, µs)."""
+    return float(f"{stamp:f}")
+
+
+class Sink:
+    """One MCAP file written by foxglove-sdk, channels by topic, each message also handed to
+    ``forward`` (the live view) when given. The file gets a chunk at least every FLUSH_S."""
+
+    def __init__(self, path: str, forward: Callable[[str, tuple, bytes, int], None] | None = None) -> None:
+        import foxglove
+        from foxglove.mcap import MCAPCompression, MCAPWriteOptions
+
+        self._foxglove = foxglove
+        self.path = path
+        self.context = foxglove.Context()  # one per file: never the SDK's default (a live server's)
+        self.writer = foxglove.open_mcap(
+            path,
+            allow_overwrite=True,
+            context=self.context,
+            writer_options=MCAPWriteOptions(compression=MCAPCompression.Zstd, chunk_size=1 << 20),
+        )
+        self.channels: dict[str, Any] = {}
+        self.definitions: dict[str, tuple] = {}
+        self.forward = forward
+        self.messages = 0
+
+    def channel(
+        self, topic: str, schema_name: str, schema: bytes, schema_encoding: str = "jsonschema",
+        message_encoding: str = "json",
+    ) -> None:  # fmt: skip
+        if topic in self.channels:
+            return
+        fg = self._foxglove
+        self.channels[topic] = fg.Channel(
+            topic,
+            schema=fg.Schema(name=schema_name, encoding=schema_encoding, data=schema),
+            message_encoding=message_encoding,
+            context=self.context,
+        )
+        self.definitions[topic] = (schema_name, schema_encoding, schema, message_encoding)
+
+    def json_channel(self, topic: str, schema: dict[str, Any]) -> None:
+        if topic not in self.channels:
+            self.channel(topic, schema["title"], json.dumps(schema).encode())
+
+    def log(self, topic: str, data: bytes, log_time_ns: int) -> None:
+        self.channels[topic].log(data, log_time=log_time_ns)
+        self.messages += 1
+        if self.forward is not None:
+            self.forward(topic, self.definitions[topic], data, log_time_ns)
+
+    def event(self, log_time_ns: int, level: str, name: str, text: str) -> None:
+        from foxglove import messages
+
+        if "/events" not in self.channels:
+            schema = messages.Log.get_schema()
+            self.channel("/events", schema.name, schema.data, schema.encoding, "protobuf")
+        sec, nsec = divmod(log_time_ns, 1_000_000_000)
+        log = messages.Log(
+            timestamp=messages.Timestamp(sec=sec, nsec=nsec),
+            level=getattr(messages.LogLevel, LEVELS[level]),
+            message=text,
+            name=name,
+        )
+        self.log("/events", log.encode(), log_time_ns)
+
+    def flush(self) -> None:
+        self.writer.flush()
+
+    def metadata(self, name: str, values: dict[str, str]) -> None:
+        self.writer.write_metadata(name, values)
+
+    def attach(self, name: str, media_type: str, data: bytes, log_time_ns: int = 0) -> None:
+        self.writer.attach(
+            log_time=log_time_ns, create_time=log_time_ns, name=name, media_type=media_type, data=data
+        )
+
+    def close(self) -> None:
+        self.writer.close()
+
+
+class CycleClock:
+    """Simulated time (ns) of a wall-clock stamp, from the cycle starts (epoch s) of the drive."""
+
+    def __init__(self) -> None:
+        self.starts: deque[tuple[float, int]] = deque()  # (wall epoch s, simulated ns), in order
+        self.final = False
+
+    def add(self, wall_epoch_s: float, t_s: float) -> None:
+        if wall_epoch_s == wall_epoch_s:  # a cycle without its stamp (NaN) cannot place frames
+            self.starts.append((wall_epoch_s, round(t_s * 1e9)))
+
+    def covers(self, stamp: float) -> bool:
+        """Whether the time of ``stamp`` is settled (a later cycle start is known, or no more come)."""
+        return self.final or (bool(self.starts) and self.starts[-1][0] > stamp)
+
+    def log_time(self, stamp: float) -> int:
+        starts = self.starts
+        if not starts:
+            return 0
+        while len(starts) > 1 and starts[1][0] <= stamp:
+            starts.popleft()  # frames come in time order: earlier cycles are done with
+        wall, t_ns = starts[0]
+        if stamp < wall:  # before the first cycle (start-up): the time line starts at 0
+            return max(0, t_ns - round((wall - stamp) * 1e9))
+        if len(starts) == 1:  # after the last cycle start: wall seconds
+            return t_ns + round((stamp - wall) * 1e9)
+        next_wall, next_t = starts[1]
+        return t_ns + round((stamp - wall) / (next_wall - wall) * (next_t - t_ns))
+
+
+def stream_and_node(key: str | None) -> tuple[str, int | None]:
+    """``fjr/<robot>/…/n2/torque_command`` → (``torque_command``, 2); broadcast keys: node None."""
+    if key is None:
+        return "unknown", None
+    parts = key.split("/")
+    node = parts[-2]
+    return parts[-1], int(node[1:]) if node.startswith("n") and node[1:].isdigit() else None
+
+
+class HostRecording:
+    """What one host's records become in its part of the recording (live in its spool, or from its
+    files in ``fjr export``): frames placed on the simulated time line, records, events.
+
+    ``scenario``: the resolved scenario (bridge.scenario.Scenario); frames decoded by its profile.
+    """
+
+    def __init__(self, sink: Sink, scenario: Any, clock_offset_s: float | None) -> None:
+        from bridge.protocol.profiles import get_profile
+
+        self.sink = sink
+        self.offset = clock_offset_s
+        profile = get_profile(scenario.drive.profile)
+        self.decoder = profile.frame_decoder(scenario)
+        self.key_map = profile.key_map(scenario)
+        self.clock = CycleClock()
+        self.pending: deque[tuple[float, int, int, bytes]] = deque()
+        self._topics: dict[int, tuple[str, int | None]] = {}
+        self._record_columns: dict[str, list[str]] = {}
+        self._drive_states: list[float] | None = None
+        self._fault_events = sorted(
+            ((event.at_s, event) for event in scenario.faults.event), key=lambda pair: pair[0]
+        )
+        self.frames_written = 0
+
+    # ---- frames ---------------------------------------------------------------------------
+    def frames(self, frames: Iterable[tuple[float, int, int, bytes]]) -> None:
+        """(epoch stamp s, id, flags, data), in time order (as bus.log writes them)."""
+        self.pending.extend((candump_seconds(stamp), i, flags, data) for stamp, i, flags, data in frames)
+        self.write_frames()
+
+    def write_frames(self) -> None:
+        pending, clock = self.pending, self.clock
+        while pending and clock.covers(pending[0][0]):
+            self._frame(*pending.popleft())
+
+    def _frame(self, stamp: float, arbitration_id: int, flags: int, data: bytes) -> None:
+        log_time = self.clock.log_time(stamp)
+        topic = self._topics.get(arbitration_id)
+        if topic is None:
+            try:
+                key = self.key_map.key_for(arbitration_id)
+            except Exception:  # an id the profile does not know: recorded all the same
+                key = None
+            topic = self._topics[arbitration_id] = stream_and_node(key)
+        stream, node = topic
+        direction = "rx" if flags & FLAG_RX else "tx"
+        remote = bool(flags & FLAG_REMOTE)
+        raw_topic = f"/can/{stream}"
+        self.sink.json_channel(raw_topic, FRAME_SCHEMA)
+        self.sink.log(
+            raw_topic,
+            dumps({
+                "id": arbitration_id, "remote": remote, "dlc": len(data), "data": list(data),
+                "direction": direction, "node": node, "extended": bool(flags & FLAG_EXTENDED),
+                "fd": bool(flags & FLAG_FD), "wall_s": stamp,
+            }),
+            log_time,
+        )  # fmt: skip
+        self.frames_written += 1
+        decoded = self.decoder.decode(arbitration_id, data, remote)
+        if decoded is None:
+            return
+        decoded_topic = f"/decoded/{decoded.message}"
+        if decoded_topic not in self.sink.channels:
+            self.sink.json_channel(
+                decoded_topic, decoded_schema(decoded.message, decoded.signals, decoded.units)
+            )
+        self.sink.log(
+            decoded_topic,
+            dumps({"id": arbitration_id, "node": node, "direction": direction, **decoded.signals}),
+            log_time,
+        )
+        if decoded.event:
+            self.sink.event(log_time, decoded.level, "bus", decoded.event)
+
+    # ---- records ---------------------------------------------------------------------------
+    def record_open(self, name: str, columns: list[str]) -> None:
+        self._record_columns[name] = list(columns)
+        self.sink.json_channel(f"/record/{name}", record_schema(f"fjr.record.{name}", columns))
+
+    def rows(self, name: str, rows: Iterable[Sequence[float]]) -> None:
+        columns = self._record_columns[name]
+        topic = f"/record/{name}"
+        arrays = _array_prefixes(columns)
+        plant = name == "plant"
+        k_at, t_at, wall_at = columns.index("k"), columns.index("t"), columns.index("wall_s")
+        states = [i for i, c in enumerate(columns) if c.startswith("drive_state[")] if plant else []
+        for row in rows:
+            values = [_json_value(v) for v in row]
+            message = dict(zip(columns, values, strict=True))
+            for prefix, indexes in arrays.items():
+                message[prefix] = [values[i] for i in indexes]
+            log_time = round(row[t_at] * 1e9)
+            self.sink.log(topic, dumps(message), log_time)
+            if plant:
+                if self.offset is not None:
+                    self.clock.add(row[wall_at] + self.offset, row[t_at])
+                self._events_of_cycle(int(row[k_at]), row[t_at], log_time, [row[i] for i in states])
+        if plant:
+            self.write_frames()
+
+    def _events_of_cycle(self, k: int, t_s: float, log_time: int, states: list[float]) -> None:
+        while self._fault_events and self._fault_events[0][0] <= t_s + 1e-12:
+            at_s, event = self._fault_events.pop(0)
+            where = f" of node {event.node}" if event.node is not None else ""
+            self.sink.event(
+                round(at_s * 1e9), "warning", "faults",
+                f"fault injection: {event.kind}{where} for {event.duration_ms:g} ms",
+            )  # fmt: skip
+        previous = self._drive_states
+        for joint, state in enumerate(states):
+            if previous is None or state != previous[joint]:
+                name = DRIVE_STATE_NAMES.get(int(state), str(state)) if state == state else "unknown"
+                level = "error" if name == "FAULT" else "info"
+                self.sink.event(log_time, level, "drive", f"joint {joint + 1}: drive {name} (cycle {k})")
+        self._drive_states = states
+
+    def close(self) -> None:
+        """No more rows come: the frames still waiting are placed (after the last cycle start)."""
+        self.clock.final = True
+        self.write_frames()
+
+
+#: plant.csv drive_state (docs/results.md).
+DRIVE_STATE_NAMES = {0: "DISABLED", 1: "ENABLED", 2: "FAULT", 3: "NOT_CONFIGURED"}
+
+
+class SpooledRecording:
+    """A host's part of the recording as its spool writes it: the sink, what feeds it, the flushes."""
+
+    def __init__(self, path: str, scenario: Any, clock_offset_s: float | None, forward: Any = None) -> None:
+        import time
+
+        self._time = time
+        self.forwarder = forward
+        self.sink = Sink(path, forward.send if forward is not None else None)
+        self.host = HostRecording(self.sink, scenario, clock_offset_s)
+        self._flushed_at = time.monotonic()
+
+    def record_open(self, name: str, columns: list[str]) -> None:
+        self.host.record_open(name, columns)
+
+    def rows(self, name: str, rows: Iterable[Sequence[float]]) -> None:
+        self.host.rows(name, rows)
+
+    def frames(self, frames: Iterable[tuple[float, int, int, bytes]]) -> None:
+        self.host.frames(frames)
+
+    def flush_if_due(self) -> None:
+        if self.forwarder is not None:
+            self.forwarder.flush()
+        if self._time.monotonic() - self._flushed_at >= FLUSH_S:
+            self.sink.flush()  # a chunk on disk: a kill -9 from now on loses less than FLUSH_S
+            self._flushed_at = self._time.monotonic()
+
+    def close(self) -> None:
+        self.host.close()
+        self.sink.close()
+        if self.forwarder is not None:
+            self.forwarder.close()
+
+
+# ---- run.mcap: the hosts' parts joined (fjr run), or a run folder's files (fjr export) -------------
+def joined_columns(plant_columns: Sequence[str], controller_columns: Sequence[str]) -> list[str]:
+    """timeseries.csv's columns (bridge.results.merge.write_timeseries)."""
+    extra = [c for c in controller_columns if c not in ("k", "t", "wall_s")]
+    return [*plant_columns, *(f"ctrl_{c}" if c in plant_columns else c for c in extra)]
+
+
+def joined_message(
+    plant_columns: Sequence[str],
+    controller_columns: Sequence[str],
+    plant: dict[str, Any],
+    controller: dict[str, Any] | None,
+) -> dict[str, Any]:
+    """One /joints message: the plant row with the controller's columns of the same k (null if none)."""
+    extra = [c for c in controller_columns if c not in ("k", "t", "wall_s")]
+    values = [plant[c] for c in plant_columns] + [
+        controller.get(c) if controller is not None else None for c in extra
+    ]
+    columns = joined_columns(plant_columns, controller_columns)
+    message = dict(zip(columns, values, strict=True))
+    for prefix, indexes in _array_prefixes(columns).items():
+        message[prefix] = [values[i] for i in indexes]
+    return message
+
+
+class PartMessage:
+    __slots__ = ("data", "definition", "log_time", "topic")
+
+    def __init__(self, topic: str, definition: tuple, data: bytes, log_time: int) -> None:
+        self.topic, self.definition, self.data, self.log_time = topic, definition, data, log_time
+
+
+def read_part(path: str) -> tuple[Iterable[PartMessage], bool]:
+    """A part's messages in log-time order, and whether the file was complete. A part whose writer
+    was killed (no footer) is read up to its last complete chunk (mcap's NonSeekingReader)."""
+    from mcap.exceptions import McapError
+    from mcap.reader import NonSeekingReader, make_reader
+
+    def message(schema: Any, channel: Any, record: Any) -> PartMessage:
+        definition = (schema.name, schema.encoding, schema.data, channel.message_encoding)
+        return PartMessage(channel.topic, definition, record.data, record.log_time)
+
+    try:
+        with open(path, "rb") as handle:
+            reader = make_reader(handle, validate_crcs=True)
+            reader.get_summary()
+    except (McapError, OSError, ValueError, struct.error):
+        recovered: list[PartMessage] = []
+        with open(path, "rb") as handle, contextlib.suppress(McapError, ValueError, EOFError, struct.error):
+            for schema, channel, record in NonSeekingReader(handle).iter_messages(log_time_order=False):
+                recovered.append(message(schema, channel, record))
+        recovered.sort(key=lambda m: m.log_time)  # stable: file order among equal times
+        return recovered, False
+
+    def complete() -> Iterable[PartMessage]:
+        with open(path, "rb") as handle:
+            for schema, channel, record in make_reader(handle, validate_crcs=True).iter_messages(
+                log_time_order=True
+            ):
+                yield message(schema, channel, record)
+
+    return complete(), True
+
+
+def post_run_events(
+    drive_report: dict[str, Any], summary: dict[str, Any], end_ns: int
+) -> list[tuple[int, str, str, str]]:
+    """(log time, level, name, text) of what only the end of the run knows: watchdog trips and
+    over-range trips (drive.json), the verdict (summary.json)."""
+    events = [
+        (round(t * 1e9), "error", "drive", f"watchdog trip: no valid command for watchdog_ms (at {t:.6f} s)")
+        for t in drive_report.get("watchdog_trip_times_s") or []
+    ]
+    for fault in drive_report.get("over_range_faults") or []:
+        events.append(
+            (round(float(fault.get("time_s", 0.0)) * 1e9), "error", "drive", str(fault.get("reason")))
+        )
+    verdict = summary.get("verdict") or {}
+    if verdict:
+        code = verdict.get("exit_code")
+        events.append(
+            (
+                end_ns,
+                "info" if code == 0 else "error",
+                "run",
+                f"verdict: exit {code}: {verdict.get('message')}",
+            )
+        )
+    return events
+
+
+def write_run_recording(out_dir: Any, parts: dict[str, str], out_file: Any = None) -> dict[str, Any]:
+    """run.mcap (or ``out_file``) from the hosts' parts (host → part file) and the run folder's JSON:
+    every part's frames, decoded frames and events, ``/joints`` (plant and controller records joined on
+    k, as timeseries.csv), the end-of-run events, the scenario as metadata, the JSON files attached.
+    Returns what it wrote (messages, per-part completeness)."""
+    import heapq
+    from pathlib import Path
+
+    out_dir = Path(out_dir)
+    target = Path(out_file) if out_file is not None else out_dir / RUN_MCAP
+    streams: list[Iterable[PartMessage]] = []
+    complete: dict[str, bool] = {}
+    plant_columns: list[str] | None = None
+    controller_columns: list[str] | None = None
+    controller_rows: dict[int, dict[str, Any]] = {}
+    for host, name in parts.items():
+        path = out_dir / name
+        if not path.is_file():
+            continue
+        messages, whole = read_part(str(path))
+        complete[host] = whole
+        if host == "controller":  # its rows are joined to the plant's: read them first
+            rest = []
+            for m in messages:
+                if m.topic == "/record/controller":
+                    controller_columns = controller_columns or json.loads(m.definition[2])["required"]
+                    row = json.loads(m.data)
+                    controller_rows[int(row["k"])] = row
+                else:
+                    rest.append(m)
+            streams.append(rest)
+        else:
+            streams.append(messages)
+    sink = Sink(str(target))
+    end_ns = 0
+    joints = 0
+    for m in heapq.merge(*streams, key=lambda m: m.log_time):
+        end_ns = max(end_ns, m.log_time)
+        if m.topic == "/record/plant":
+            plant_columns = plant_columns or json.loads(m.definition[2])["required"]
+            row = json.loads(m.data)
+            if controller_columns is None:
+                controller_columns = []
+            if "/joints" not in sink.channels:
+                sink.json_channel(
+                    "/joints", record_schema("fjr.Joints", joined_columns(plant_columns, controller_columns))
+                )
+            sink.log(
+                "/joints",
+                dumps(
+                    joined_message(plant_columns, controller_columns, row, controller_rows.get(int(row["k"])))
+                ),
+                m.log_time,
+            )
+            joints += 1
+            continue
+        if m.topic.startswith("/record/"):
+            continue
+        name, schema_encoding, schema, message_encoding = m.definition
+        sink.channel(m.topic, name, schema, schema_encoding, message_encoding)
+        sink.log(m.topic, m.data, m.log_time)
+    drive_report = _read_json(out_dir / "drive.json")
+    summary = _read_json(out_dir / "summary.json")
+    for log_time, level, name, text in post_run_events(drive_report, summary, end_ns):
+        sink.event(log_time, level, name, text)
+    scenario = _read_json(out_dir / "scenario.json")
+    sink.metadata("fjr-hil", {
+        "format": RECORDING_FORMAT,
+        "scenario": str(scenario.get("name", "")),
+        "scenario_file": str(scenario.get("source", "")),
+        "profile": str((scenario.get("drive") or {}).get("profile", "")),
+        "transport": str((scenario.get("transport") or {}).get("kind", "")),
+        "mode": str((scenario.get("timing") or {}).get("mode", "")),
+        "step_s": str((scenario.get("timing") or {}).get("step_s", "")),
+        "parts_complete": json.dumps(complete),
+    })  # fmt: skip
+    for name in ("scenario.json", "plant_check.json", "summary.json"):
+        path = out_dir / name
+        if path.is_file():
+            sink.attach(name, "application/json", path.read_bytes())
+    messages = sink.messages
+    sink.close()
+    return {"file": str(target), "messages": messages, "joints": joints, "parts_complete": complete}
+
+
+def _read_json(path: Any) -> dict[str, Any]:
+    try:
+        with open(path, encoding="utf-8") as handle:
+            value = json.load(handle)
+        return value if isinstance(value, dict) else {}
+    except (OSError, ValueError):
+        return {}
+
+
+def export_run_folder(run_dir: Any, out_file: Any = None) -> dict[str, Any]:
+    """``fjr export RUN --mcap``: a run folder's files (plant.csv, controller.csv, bus.log, the JSON)
+    as the run's recording. The parts are made from the files by the code the spools run, in a
+    temporary folder, then joined as fjr run joins them."""
+    import shutil
+    import tempfile
+    from pathlib import Path
+
+    import can
+
+    from bridge.results.records import read_csv
+    from bridge.scenario import Scenario
+
+    run_dir = Path(run_dir)
+    scenario_data = _read_json(run_dir / "scenario.json")
+    if not scenario_data:
+        raise ValueError(f"{run_dir}: no scenario.json (not a run folder of fjr run)")
+    scenario = Scenario.model_validate(scenario_data)
+    drive_report = _read_json(run_dir / "drive.json")
+    target = Path(out_file) if out_file is not None else run_dir / RUN_MCAP
+    with tempfile.TemporaryDirectory(prefix="fjr-export-") as scratch:
+        scratch_dir = Path(scratch)
+        for name in ("scenario.json", "plant_check.json", "summary.json", "drive.json"):
+            if (run_dir / name).is_file():
+                shutil.copy(run_dir / name, scratch_dir / name)
+        plant_csv, bus_log = run_dir / "plant.csv", run_dir / "bus.log"
+        offset = drive_report.get("bus_log_clock_offset_s")
+        if plant_csv.is_file():
+            columns, rows = read_csv(plant_csv)
+            sink = Sink(str(scratch_dir / PART_FILES["drive"]))
+            host = HostRecording(sink, scenario, offset if bus_log.is_file() else None)
+            host.record_open("plant", columns)
+            host.rows("plant", rows.tolist())
+            if bus_log.is_file() and offset is not None:
+                host.frames(_bus_log_frames(can, bus_log))
+            host.close()
+            sink.close()
+        controller_csv = run_dir / "controller.csv"
+        if controller_csv.is_file():
+            columns, rows = read_csv(controller_csv)
+            sink = Sink(str(scratch_dir / PART_FILES["controller"]))
+            host = HostRecording(sink, scenario, None)
+            host.record_open("controller", columns)
+            host.rows("controller", rows.tolist())
+            host.close()
+            sink.close()
+        result = write_run_recording(scratch_dir, PART_FILES, target)
+    if plant_csv.is_file() and bus_log.is_file() and offset is None:
+        result["warning"] = (
+            "drive.json has no bus_log_clock_offset_s (a run before it was recorded): no frames"
+        )
+    return result
+
+
+def _bus_log_frames(can: Any, path: Any) -> Iterable[tuple[float, int, int, bytes]]:
+    for message in can.LogReader(str(path)):
+        flags = (
+            (FLAG_RX if message.is_rx else 0)
+            | (FLAG_FD if message.is_fd else 0)
+            | (FLAG_EXTENDED if message.is_extended_id else 0)
+            | (FLAG_REMOTE if message.is_remote_frame else 0)
+        )
+        yield message.timestamp, message.arbitration_id, flags, bytes(message.data or b"")
