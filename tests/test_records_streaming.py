@@ -8,6 +8,7 @@ file back with an independent reader: our CSV reader, python-can's ``LogReader``
 from __future__ import annotations
 
 import itertools
+import json
 import os
 import signal
 import subprocess
@@ -18,6 +19,8 @@ from pathlib import Path
 import can
 import numpy as np
 import psutil
+from mcap.exceptions import McapError
+from mcap.reader import NonSeekingReader
 import pytest
 from bridge_util import paper, start_long_run
 
@@ -90,6 +93,23 @@ def test_kill_9_mid_run_leaves_every_file_readable(tmp_path: Path) -> None:
     log = list(can.LogReader(str(run_dir / "bus.log")))
     blf = list(can.BLFReader(str(run_dir / "bus.blf")))
     assert len(log) > 5000 and len(blf) > 5000
+    # The drive's part of run.mcap (issue 25): without a footer when its spool was killed too, and
+    # readable up to its last chunk by mcap's own NonSeekingReader; the chunks are at most ~1 s apart.
+    rows = []
+    frames = 0
+    with (run_dir / "drive.mcap").open("rb") as handle:
+        try:
+            for _schema, channel, message in NonSeekingReader(handle, validate_crcs=True).iter_messages(
+                log_time_order=False
+            ):
+                if channel.topic == "/record/plant":
+                    rows.append(json.loads(message.data)["k"])
+                frames += channel.topic.startswith("/can/")
+        except McapError:
+            pass  # the open chunk the kill cut: everything before it was read
+    assert len(rows) > len(plant) - 2500, (len(rows), len(plant))
+    assert sorted(rows) == list(range(len(rows)))
+    assert frames > 2000
 
 
 def test_rows_appended_after_a_read_go_on_after_the_last_row() -> None:

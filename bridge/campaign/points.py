@@ -159,6 +159,9 @@ def iter_points(campaign: Campaign) -> Iterator[Point]:
         # Two PNGs per point cost ~0.5 s of CPU (more than a 5 s point's own run) and are rarely
         # looked at; a kept folder is rerun by its `rerun` line with plots on.
         common.append("outputs.plots=false")
+    if "outputs.mcap" not in campaign.set and not any(axis.key == "outputs.mcap" for axis in campaign.axis):
+        # A recording per point doubles what a point writes and costs its spool CPU the workers want.
+        common.append("outputs.mcap=false")
     if campaign.expect:
         common += [_assignment(f"expect.{key}", value) for key, value in campaign.expect.items()]
     if campaign.run.transport != base.transport.kind:

@@ -1,9 +1,11 @@
 """The live view of a run (``fjr run --live``): a Foxglove WebSocket server in a process of its own.
 
-The hosts' spools, which write the recording anyway, hand every message of it to this process as
-datagrams on a Unix socket (:class:`LiveForwarder`). The socket's queue is the bounded queue between
-the run and the viewer: a send that would wait is dropped and counted instead, so a slow or stalled
-viewer (or this process) never slows a spool, let alone a cycle loop. The server is foxglove-sdk's
+The hosts' spools, which write the recording anyway, hand every message of it to this process in
+batches over a Unix stream socket (:class:`LiveForwarder`), never waiting: what the socket does not
+take at once waits in the forwarder's own buffer, and a batch that would grow that buffer beyond
+:data:`BACKLOG_BYTES` is dropped and counted instead, so a slow or stalled viewer (or this process)
+never slows a spool, let alone a cycle loop. (Not datagrams: Linux queues at most
+``net.unix.max_dgram_qlen`` = 10 of them, which a second of rows overflows.) The server is foxglove-sdk's
 (subprotocol ``foxglove.sdk.v1``); it sends each client only the channels it subscribed to, and the
 simulated time (``Capability.Time``). ``/record/plant`` and ``/record/controller`` are joined on
 ``k`` into ``/joints`` here, as run.mcap has them.
@@ -27,11 +29,12 @@ import time
 from collections import OrderedDict
 from typing import Any
 
-#: A datagram holds messages up to this many bytes (a Unix datagram may be up to ~200 kB here).
-DATAGRAM_BYTES = 60_000
-#: The socket's receive buffer: about a second of a 2-joint run's messages.
-RECEIVE_BUFFER = 4 << 20
+#: A batch holds messages up to this many bytes.
+BATCH_BYTES = 64_000
+#: What a forwarder holds beyond the socket's own buffer before it drops: seconds of a run.
+BACKLOG_BYTES = 16 << 20
 _LEN = struct.Struct("<H")
+_BATCH = struct.Struct("<I")
 _MESSAGE = struct.Struct("<QI")
 KIND_CHANNEL, KIND_MESSAGE, KIND_END = b"C", b"M", b"E"
 
@@ -42,16 +45,22 @@ def _text(value: str) -> bytes:
 
 
 class LiveForwarder:
-    """The spool's end: messages batched into datagrams, sent without ever waiting."""
+    """The spool's end: messages batched, sent without ever waiting, dropped (counted) beyond a bound."""
 
     def __init__(self, path: str) -> None:
         self.path = path
-        self.socket = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self.socket = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        self.broken = False
+        try:
+            self.socket.connect(path)
+        except OSError:  # no view (it failed, or ended): the recording goes on, every message dropped
+            self.broken = True
         self.socket.setblocking(False)
         self._batch: list[bytes] = []
         self._batch_bytes = 0
         self._batch_messages = 0
         self._batch_topics: list[str] = []  # channels first advertised in this batch
+        self._out = bytearray()  # batches the socket has not taken yet
         self.advertised: set[str] = set()
         self.sent = 0
         self.dropped = 0
@@ -68,35 +77,56 @@ class LiveForwarder:
         self._add(KIND_MESSAGE + _text(topic) + _MESSAGE.pack(log_time_ns, len(data)) + data, 1)
 
     def _add(self, record: bytes, messages: int) -> None:
-        if self._batch_bytes + len(record) > DATAGRAM_BYTES:
+        if self._batch_bytes + len(record) > BATCH_BYTES:
             self.flush()
         self._batch.append(record)
         self._batch_bytes += len(record)
         self._batch_messages += messages
 
     def flush(self) -> None:
-        if not self._batch:
-            return
-        try:
-            self.socket.sendto(b"".join(self._batch), self.path)
-            self.sent += self._batch_messages
-        except (BlockingIOError, ConnectionRefusedError, FileNotFoundError, OSError):
-            self.dropped += self._batch_messages  # the viewer's queue is full (or it is gone)
-            self.advertised.difference_update(self._batch_topics)  # advertise them again
-        self._batch, self._batch_bytes, self._batch_messages, self._batch_topics = [], 0, 0, []
+        """Hand the batch over (or drop it), then give the socket what it takes now."""
+        if self._batch:
+            if self.broken or len(self._out) + self._batch_bytes > BACKLOG_BYTES:
+                self.dropped += self._batch_messages  # the viewer is behind (or gone)
+                self.advertised.difference_update(self._batch_topics)  # advertise them again
+            else:
+                self._out += _BATCH.pack(self._batch_bytes) + b"".join(self._batch)
+                self.sent += self._batch_messages
+            self._batch, self._batch_bytes, self._batch_messages, self._batch_topics = [], 0, 0, []
+        self._drain()
+
+    def _drain(self) -> None:
+        while self._out and not self.broken:
+            try:
+                taken = self.socket.send(self._out)
+            except BlockingIOError:
+                return
+            except OSError:  # the view ended: the rest is dropped
+                self.broken = True
+                return
+            del self._out[:taken]
 
     def close(self) -> None:
-        """The rest, then this sender's account (its own counts; waits at most 1 s)."""
+        """The rest (waiting at most 2 s for the view to take it), then this sender's account."""
         self.flush()
+        deadline = time.monotonic() + 2.0
+        while self._out and not self.broken and time.monotonic() < deadline:
+            time.sleep(0.005)
+            self._drain()
+        if self._out:
+            self.broken = True
         account = json.dumps({"pid": os.getpid(), "sent": self.sent, "dropped": self.dropped}).encode()
+        end = KIND_END + account
+        self.socket.setblocking(True)
         self.socket.settimeout(1.0)
         with contextlib.suppress(OSError):
-            self.socket.sendto(KIND_END + account, self.path)
+            if not self.broken:
+                self.socket.sendall(_BATCH.pack(len(end)) + end)
         self.socket.close()
 
 
-def parse_datagram(data: bytes) -> list[tuple]:
-    """The records of one datagram: ('C', topic, name, schema_encoding, message_encoding, schema),
+def parse_batch(data: bytes) -> list[tuple]:
+    """The records of one batch: ('C', topic, name, schema_encoding, message_encoding, schema),
     ('M', topic, log_time, data), ('E', account)."""
     records: list[tuple] = []
     view = memoryview(data)
@@ -129,15 +159,18 @@ def parse_datagram(data: bytes) -> list[tuple]:
 
 class LiveJoin:
     """``/record/plant`` + ``/record/controller`` → ``/joints`` rows, as soon as both halves of a
-    cycle are there; a plant row whose controller row has not come within ``wait_s`` goes alone."""
+    cycle are there, or the controller's record has gone past the cycle (it has no row for it: the
+    row goes with nulls, as in run.mcap); a plant row whose controller half has not come within
+    ``wait_s`` (a stalled controller) goes alone."""
 
-    def __init__(self, wait_s: float = 2.0, keep: int = 20_000) -> None:
+    def __init__(self, wait_s: float = 10.0, keep: int = 20_000) -> None:
         self.wait_s = wait_s
         self.keep = keep
         self.plant: OrderedDict[int, tuple[float, dict[str, Any], int]] = OrderedDict()
         self.controller: OrderedDict[int, dict[str, Any]] = OrderedDict()
         self.plant_columns: list[str] | None = None
         self.controller_columns: list[str] | None = None
+        self.controller_newest = -1
 
     def columns(self, name: str, schema: bytes) -> None:
         columns = [c for c in json.loads(schema)["required"]]
@@ -153,6 +186,7 @@ class LiveJoin:
             self.plant[k] = (time.monotonic(), message, log_time)
         else:
             self.controller[k] = message
+            self.controller_newest = max(self.controller_newest, k)
             while len(self.controller) > self.keep:
                 self.controller.popitem(last=False)
         return self.ready()
@@ -165,7 +199,7 @@ class LiveJoin:
         for k in list(self.plant):
             arrived, message, log_time = self.plant[k]
             other = self.controller.pop(k, None)
-            if other is None and not final and now - arrived < self.wait_s:
+            if other is None and not final and k >= self.controller_newest and now - arrived < self.wait_s:
                 continue
             del self.plant[k]
             if self.plant_columns is not None and self.controller_columns is not None:
@@ -243,9 +277,9 @@ def serve(host: str, port: int, socket_path: str, stats_path: str | None, idle: 
     if idle:  # realtime run: only CPU the loops do not want (the server's threads inherit it)
         with contextlib.suppress(OSError, AttributeError):
             os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
-    receiver = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-    receiver.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECEIVE_BUFFER)
-    receiver.bind(socket_path)
+    listener = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    listener.bind(socket_path)
+    listener.listen(16)
     context = Context()
     try:
         server = foxglove.start_server(
@@ -269,7 +303,11 @@ def serve(host: str, port: int, socket_path: str, stats_path: str | None, idle: 
     accounts: list[dict[str, Any]] = []
     newest = 0
     last_time = 0.0
-    receiver.settimeout(0.1)
+    import selectors
+
+    selector = selectors.DefaultSelector()
+    selector.register(listener, selectors.EVENT_READ, None)
+    buffers: dict[socket.socket, bytearray] = {}
 
     def publish(topic: str, data: bytes, log_time: int) -> None:
         channels[topic].log(data, log_time=log_time)
@@ -292,7 +330,7 @@ def serve(host: str, port: int, socket_path: str, stats_path: str | None, idle: 
 
     def handle(data: bytes) -> None:
         nonlocal received, newest
-        for record in parse_datagram(data):
+        for record in parse_batch(data):
             if record[0] == "C":
                 _, topic, name, schema_encoding, message_encoding, schema = record
                 if topic.startswith("/record/"):
@@ -313,20 +351,51 @@ def serve(host: str, port: int, socket_path: str, stats_path: str | None, idle: 
             else:
                 accounts.append(record[1])
 
+    def read(connection: socket.socket) -> bool:
+        """Take what the connection has; handle every whole batch; False once it closed."""
+        try:
+            chunk = connection.recv(1 << 20)
+        except BlockingIOError:
+            return True
+        except OSError:
+            chunk = b""
+        buffer = buffers[connection]
+        buffer += chunk
+        while len(buffer) >= _BATCH.size:
+            (size,) = _BATCH.unpack_from(buffer)
+            if len(buffer) < _BATCH.size + size:
+                break
+            handle(bytes(buffer[_BATCH.size : _BATCH.size + size]))
+            del buffer[: _BATCH.size + size]
+        if not chunk:
+            selector.unregister(connection)
+            del buffers[connection]
+            connection.close()
+            return False
+        return True
+
     while not stopping:
         try:
-            handle(receiver.recv(1 << 18))
-        except TimeoutError:
-            publish_joined(join.ready())
+            events = selector.select(timeout=0.1)
         except InterruptedError:
             continue
+        for key, _mask in events:
+            if key.fileobj is listener:
+                connection, _ = listener.accept()
+                connection.setblocking(False)
+                buffers[connection] = bytearray()
+                selector.register(connection, selectors.EVENT_READ, None)
+            else:
+                read(key.fileobj)  # type: ignore[arg-type]
+        if not events:
+            publish_joined(join.ready())
         if time.monotonic() - last_time > 0.05:
             server.broadcast_time(newest)
             last_time = time.monotonic()
-    receiver.setblocking(False)  # what the spools sent before they ended
-    with contextlib.suppress(BlockingIOError):
-        while True:
-            handle(receiver.recv(1 << 18))
+    for connection in list(buffers):  # what the spools sent before they ended, to its end
+        connection.settimeout(1.0)
+        while read(connection):
+            pass
     publish_joined(join.ready(final=True))
     if stats_path:
         stats = {
@@ -348,7 +417,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--host", default="127.0.0.1")
     parser.add_argument("--port", type=int, default=8765)
-    parser.add_argument("--socket", required=True, help="the Unix datagram socket the spools send to")
+    parser.add_argument("--socket", required=True, help="the Unix socket the spools send to")
     parser.add_argument("--stats", help="write the counts here at the end (JSON)")
     parser.add_argument("--idle", action="store_true", help="run under SCHED_IDLE (realtime runs)")
     args = parser.parse_args(argv)
