@@ -217,7 +217,7 @@ def test_a_live_client_gets_the_recorded_values_and_a_stalled_one_slows_nothing(
     summary = json.loads((out / "summary.json").read_text())
     assert summary["cycles_completed"] == summary["cycles_planned"] == 9000
     live = summary["live"]
-    assert live["senders"] == 2 and live["sent"] + live["dropped"] > 100_000
+    assert live["senders"] == 2 and live["sent"] + live["dropped"] > 50_000
     assert received["advertised"] >= {
         "/joints",
         "/can/torque_command",

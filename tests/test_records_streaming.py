@@ -19,10 +19,10 @@ from pathlib import Path
 import can
 import numpy as np
 import psutil
-from mcap.exceptions import McapError
-from mcap.reader import NonSeekingReader
 import pytest
 from bridge_util import paper, start_long_run
+from mcap.exceptions import McapError
+from mcap.reader import NonSeekingReader
 
 from bridge import run
 from bridge.results import records

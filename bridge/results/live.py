@@ -231,7 +231,8 @@ class LiveView:
         stats_path = os.path.join(str(out_dir), "live.json")
         process = subprocess.Popen(
             [sys.executable, "-m", "bridge.results.live", "--host", host, "--port", port_text,
-             "--socket", socket_path, "--stats", stats_path, *(["--idle"] if idle else [])],
+             "--socket", socket_path, "--stats", stats_path, *(["--idle"] if idle else []),
+             "--scenario", os.path.join(str(out_dir), "scenario.json")],
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
             env={**os.environ, "OPENBLAS_NUM_THREADS": "1"},
         )  # fmt: skip
@@ -266,7 +267,14 @@ class LiveView:
             }
 
 
-def serve(host: str, port: int, socket_path: str, stats_path: str | None, idle: bool) -> int:
+def serve(
+    host: str,
+    port: int,
+    socket_path: str,
+    stats_path: str | None,
+    idle: bool,
+    scenario_path: str | None = None,
+) -> int:
     import foxglove
     from foxglove import Capability, Channel, Context, Schema
 
@@ -299,6 +307,13 @@ def serve(host: str, port: int, socket_path: str, stats_path: str | None, idle: 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is fjr run's: it ends this process
     channels: dict[str, Any] = {}
     join = LiveJoin()
+    decoding = None
+    if scenario_path:  # the frames read by the profile, as run.mcap has them
+        from bridge.results.recording import FrameDecoding
+        from bridge.scenario import Scenario
+
+        with open(scenario_path, encoding="utf-8") as handle:
+            decoding = FrameDecoding(Scenario.model_validate(json.load(handle)))
     received = 0
     accounts: list[dict[str, Any]] = []
     newest = 0
@@ -328,6 +343,22 @@ def serve(host: str, port: int, socket_path: str, stats_path: str | None, idle: 
         for message, log_time in rows:
             publish("/joints", dumps(message), log_time)
 
+    def publish_decoded(decoded: Any, log_time: int) -> None:
+        if decoded is None:
+            return
+        topic, schema, data, event = decoded
+        if topic not in channels:
+            text = json.dumps(schema).encode()
+            channels[topic] = Channel(
+                topic, schema=Schema(name=schema["title"], encoding="jsonschema", data=text),
+                message_encoding="json", context=context,
+            )  # fmt: skip
+        publish(topic, data, log_time)
+        if event is not None and "/events" in channels:
+            from bridge.results.recording import log_message
+
+            publish("/events", log_message(log_time, event[0], "bus", event[1]), log_time)
+
     def handle(data: bytes) -> None:
         nonlocal received, newest
         for record in parse_batch(data):
@@ -347,6 +378,8 @@ def serve(host: str, port: int, socket_path: str, stats_path: str | None, idle: 
                     publish(topic, payload, log_time)
                 if topic.startswith("/record/"):
                     publish_joined(join.add(topic, payload, log_time))
+                elif decoding is not None and topic.startswith("/can/"):
+                    publish_decoded(decoding.decode(payload), log_time)
                 newest = max(newest, log_time)
             else:
                 accounts.append(record[1])
@@ -420,8 +453,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--socket", required=True, help="the Unix socket the spools send to")
     parser.add_argument("--stats", help="write the counts here at the end (JSON)")
     parser.add_argument("--idle", action="store_true", help="run under SCHED_IDLE (realtime runs)")
+    parser.add_argument("--scenario", help="the run's scenario.json: frames are decoded by its profile")
     args = parser.parse_args(argv)
-    return serve(args.host, args.port, args.socket, args.stats, args.idle)
+    return serve(args.host, args.port, args.socket, args.stats, args.idle, args.scenario)
 
 
 if __name__ == "__main__":

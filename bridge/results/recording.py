@@ -66,11 +66,11 @@ def _json_value(value: float) -> float | None:
     return None if value != value or value in (math.inf, -math.inf) else value
 
 
-def record_schema(name: str, columns: Sequence[str]) -> dict[str, Any]:
+def record_schema(name: str, columns: Sequence[str], arrays: bool = True) -> dict[str, Any]:
     """Per-cycle columns as number fields (null: not recorded that cycle), ``q[1]``… also as arrays
-    ``q`` (Foxglove plots ``/joints.q[0]``)."""
+    ``q`` (Foxglove plots ``/joints.q[0]``) unless ``arrays`` is False (the hosts' parts)."""
     properties: dict[str, Any] = {c: {"type": ["number", "null"]} for c in columns}
-    for prefix in _array_prefixes(columns):
+    for prefix in _array_prefixes(columns) if arrays else ():
         properties[prefix] = {"type": "array", "items": {"type": ["number", "null"]}}
     return {
         "$schema": "https://json-schema.org/draft/2020-12/schema",
@@ -108,6 +108,27 @@ def decoded_schema(message: str, signals: dict[str, Any], units: dict[str, str])
         "type": "object",
         "properties": properties,
     }
+
+
+_FRAME_JSON = (
+    '{{"id":{},"remote":{},"dlc":{},"data":[{}],"direction":"{}","node":{},'
+    '"extended":{},"fd":{},"wall_s":{}}}'
+)
+_BOOL = ("false", "true")
+
+
+def log_message(log_time_ns: int, level: str, name: str, text: str) -> bytes:
+    """A foxglove.Log, encoded (protobuf, the SDK's own schema)."""
+    from foxglove import messages
+
+    sec, nsec = divmod(log_time_ns, 1_000_000_000)
+    log = messages.Log(
+        timestamp=messages.Timestamp(sec=sec, nsec=nsec),
+        level=getattr(messages.LogLevel, LEVELS[level]),
+        message=text,
+        name=name,
+    )
+    return bytes(log.encode())
 
 
 def dumps(message: dict[str, Any]) -> bytes:
@@ -168,19 +189,12 @@ class Sink:
             self.forward(topic, self.definitions[topic], data, log_time_ns)
 
     def event(self, log_time_ns: int, level: str, name: str, text: str) -> None:
-        from foxglove import messages
-
         if "/events" not in self.channels:
+            from foxglove import messages
+
             schema = messages.Log.get_schema()
             self.channel("/events", schema.name, schema.data, schema.encoding, "protobuf")
-        sec, nsec = divmod(log_time_ns, 1_000_000_000)
-        log = messages.Log(
-            timestamp=messages.Timestamp(sec=sec, nsec=nsec),
-            level=getattr(messages.LogLevel, LEVELS[level]),
-            message=text,
-            name=name,
-        )
-        self.log("/events", log.encode(), log_time_ns)
+        self.log("/events", log_message(log_time_ns, level, name, text), log_time_ns)
 
     def flush(self) -> None:
         self.writer.flush()
@@ -248,9 +262,7 @@ class HostRecording:
 
         self.sink = sink
         self.offset = clock_offset_s
-        profile = get_profile(scenario.drive.profile)
-        self.decoder = profile.frame_decoder(scenario)
-        self.key_map = profile.key_map(scenario)
+        self.key_map = get_profile(scenario.drive.profile).key_map(scenario)
         self.clock = CycleClock()
         self.pending: deque[tuple[float, int, int, bytes]] = deque()
         self._topics: dict[int, tuple[str, int | None]] = {}
@@ -280,57 +292,50 @@ class HostRecording:
                 key = self.key_map.key_for(arbitration_id)
             except Exception:  # an id the profile does not know: recorded all the same
                 key = None
-            topic = self._topics[arbitration_id] = stream_and_node(key)
-        stream, node = topic
-        direction = "rx" if flags & FLAG_RX else "tx"
-        remote = bool(flags & FLAG_REMOTE)
-        raw_topic = f"/can/{stream}"
-        self.sink.json_channel(raw_topic, FRAME_SCHEMA)
+            stream, node = stream_and_node(key)
+            topic = self._topics[arbitration_id] = (f"/can/{stream}", "null" if node is None else str(node))
+            self.sink.json_channel(topic[0], FRAME_SCHEMA)
+        # Formatted by hand (json.dumps cost 3x as much, and the spool writes every frame); the
+        # bytes are what json.dumps would give (a test parses them back).
         self.sink.log(
-            raw_topic,
-            dumps({
-                "id": arbitration_id, "remote": remote, "dlc": len(data), "data": list(data),
-                "direction": direction, "node": node, "extended": bool(flags & FLAG_EXTENDED),
-                "fd": bool(flags & FLAG_FD), "wall_s": stamp,
-            }),
+            topic[0],
+            _FRAME_JSON.format(
+                arbitration_id, _BOOL[bool(flags & FLAG_REMOTE)], len(data), ",".join(map(str, data)),
+                "rx" if flags & FLAG_RX else "tx", topic[1], _BOOL[bool(flags & FLAG_EXTENDED)],
+                _BOOL[bool(flags & FLAG_FD)], repr(stamp),
+            ).encode(),
             log_time,
         )  # fmt: skip
         self.frames_written += 1
-        decoded = self.decoder.decode(arbitration_id, data, remote)
-        if decoded is None:
-            return
-        decoded_topic = f"/decoded/{decoded.message}"
-        if decoded_topic not in self.sink.channels:
-            self.sink.json_channel(
-                decoded_topic, decoded_schema(decoded.message, decoded.signals, decoded.units)
-            )
-        self.sink.log(
-            decoded_topic,
-            dumps({"id": arbitration_id, "node": node, "direction": direction, **decoded.signals}),
-            log_time,
-        )
-        if decoded.event:
-            self.sink.event(log_time, decoded.level, "bus", decoded.event)
 
     # ---- records ---------------------------------------------------------------------------
     def record_open(self, name: str, columns: list[str]) -> None:
         self._record_columns[name] = list(columns)
-        self.sink.json_channel(f"/record/{name}", record_schema(f"fjr.record.{name}", columns))
+        schema = record_schema(f"fjr.record.{name}", columns, arrays=False)
+        self.sink.json_channel(f"/record/{name}", schema)
 
-    def rows(self, name: str, rows: Iterable[Sequence[float]]) -> None:
+    def rows(self, name: str, rows: Sequence[Sequence[float]], lines: Sequence[str] | None = None) -> None:
+        """Per-cycle rows of record ``name``; ``lines``: their CSV text (``repr`` of each value, as the
+        spool writes the CSV), which is JSON's text for every finite value, so it is not made twice."""
         columns = self._record_columns[name]
         topic = f"/record/{name}"
-        arrays = _array_prefixes(columns)
+        keys = [f'"{c}":' for c in columns]
         plant = name == "plant"
         k_at, t_at, wall_at = columns.index("k"), columns.index("t"), columns.index("wall_s")
         states = [i for i, c in enumerate(columns) if c.startswith("drive_state[")] if plant else []
-        for row in rows:
-            values = [_json_value(v) for v in row]
-            message = dict(zip(columns, values, strict=True))
-            for prefix, indexes in arrays.items():
-                message[prefix] = [values[i] for i in indexes]
+        log = self.sink.log
+        if lines is None:
+            lines = [",".join(map(repr, row)) for row in rows]
+        for row, line in zip(rows, lines, strict=True):
+            fields = line.replace("nan", "null").split(",")
+            if "inf" in line:  # JSON has no infinity: null, as for NaN
+                fields = ["null" if "inf" in f else f for f in fields]
             log_time = round(row[t_at] * 1e9)
-            self.sink.log(topic, dumps(message), log_time)
+            log(
+                topic,
+                ("{" + ",".join([k + f for k, f in zip(keys, fields, strict=True)]) + "}").encode(),
+                log_time,
+            )
             if plant:
                 if self.offset is not None:
                     self.clock.add(row[wall_at] + self.offset, row[t_at])
@@ -379,8 +384,8 @@ class SpooledRecording:
     def record_open(self, name: str, columns: list[str]) -> None:
         self.host.record_open(name, columns)
 
-    def rows(self, name: str, rows: Iterable[Sequence[float]]) -> None:
-        self.host.rows(name, rows)
+    def rows(self, name: str, rows: Sequence[Sequence[float]], lines: Sequence[str] | None = None) -> None:
+        self.host.rows(name, rows, lines)
 
     def frames(self, frames: Iterable[tuple[float, int, int, bytes]]) -> None:
         self.host.frames(frames)
@@ -397,6 +402,38 @@ class SpooledRecording:
         self.sink.close()
         if self.forwarder is not None:
             self.forwarder.close()
+
+
+class FrameDecoding:
+    """Raw ``/can/…`` messages read by the profile's source of truth: ``/decoded/<Message>`` messages
+    and the events the frames report (EMCY, drive errors). Done where the recording is joined (and in
+    the live view), not in the spools: cantools and canopen cost ~25 µs a frame, which the spools of a
+    lockstep run over Zenoh cannot spare beside the loops on 2 cores (docs/performance.md)."""
+
+    def __init__(self, scenario: Any) -> None:
+        from bridge.protocol.profiles import get_profile
+
+        self.decoder = get_profile(scenario.drive.profile).frame_decoder(scenario)
+        self.schemas: dict[str, dict[str, Any]] = {}
+
+    def decode(self, raw: bytes) -> tuple[str, dict[str, Any], bytes, tuple[str, str] | None] | None:
+        """(topic, schema, message, (level, event text) or None) of one raw frame message, or None."""
+        frame = json.loads(raw)
+        decoded = self.decoder.decode(frame["id"], bytes(frame["data"]), frame["remote"])
+        if decoded is None:
+            return None
+        topic = f"/decoded/{decoded.message}"
+        schema = self.schemas.get(topic)
+        if schema is None:
+            schema = self.schemas[topic] = decoded_schema(decoded.message, decoded.signals, decoded.units)
+        message = {
+            "id": frame["id"],
+            "node": frame["node"],
+            "direction": frame["direction"],
+            **decoded.signals,
+        }
+        event = (decoded.level, decoded.event) if decoded.event else None
+        return topic, schema, dumps(message), event
 
 
 # ---- run.mcap: the hosts' parts joined (fjr run), or a run folder's files (fjr export) -------------
@@ -523,6 +560,9 @@ def write_run_recording(out_dir: Any, parts: dict[str, str], out_file: Any = Non
             streams.append(rest)
         else:
             streams.append(messages)
+    from bridge.scenario import Scenario
+
+    decoding = FrameDecoding(Scenario.model_validate(_read_json(out_dir / "scenario.json")))
     sink = Sink(str(target))
     end_ns = 0
     joints = 0
@@ -551,6 +591,14 @@ def write_run_recording(out_dir: Any, parts: dict[str, str], out_file: Any = Non
         name, schema_encoding, schema, message_encoding = m.definition
         sink.channel(m.topic, name, schema, schema_encoding, message_encoding)
         sink.log(m.topic, m.data, m.log_time)
+        if m.topic.startswith("/can/"):
+            decoded = decoding.decode(m.data)
+            if decoded is not None:
+                topic, decoded_schema_, data, event = decoded
+                sink.json_channel(topic, decoded_schema_)
+                sink.log(topic, data, m.log_time)
+                if event is not None:
+                    sink.event(m.log_time, event[0], "bus", event[1])
     drive_report = _read_json(out_dir / "drive.json")
     summary = _read_json(out_dir / "summary.json")
     for log_time, level, name, text in post_run_events(drive_report, summary, end_ns):

@@ -296,9 +296,10 @@ class _CsvFile:
     def rows(self, raw: bytes) -> None:
         values = np.frombuffer(raw, dtype=np.float64).reshape(-1, self.columns).tolist()
         # repr: the shortest text that reads back to the same float, so the CSV is bit-exact.
-        _write_all(self.fd, "".join(",".join(map(repr, row)) + "\r\n" for row in values).encode())
+        lines = [",".join(map(repr, row)) for row in values]
+        _write_all(self.fd, ("\r\n".join(lines) + "\r\n").encode() if lines else b"")
         for recording, name in self.recordings:
-            recording.rows(name, values)
+            recording.rows(name, values, lines)
 
     def close(self) -> None:
         os.close(self.fd)
