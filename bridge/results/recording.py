@@ -319,7 +319,7 @@ class HostRecording:
         spool writes the CSV), which is JSON's text for every finite value, so it is not made twice."""
         columns = self._record_columns[name]
         topic = f"/record/{name}"
-        keys = [f'"{c}":' for c in columns]
+        template = "{" + ",".join(f'"{c}":%s' for c in columns) + "}"
         plant = name == "plant"
         k_at, t_at, wall_at = columns.index("k"), columns.index("t"), columns.index("wall_s")
         states = [i for i, c in enumerate(columns) if c.startswith("drive_state[")] if plant else []
@@ -333,7 +333,7 @@ class HostRecording:
             log_time = round(row[t_at] * 1e9)
             log(
                 topic,
-                ("{" + ",".join([k + f for k, f in zip(keys, fields, strict=True)]) + "}").encode(),
+                (template % tuple(fields)).encode(),
                 log_time,
             )
             if plant:
