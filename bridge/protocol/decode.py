@@ -41,16 +41,28 @@ def si_signals(message: Any, values: dict[str, Any]) -> tuple[dict[str, float | 
     """cantools values with their DBC units turned into SI (rev → rad); named values stay numbers."""
     signals: dict[str, float | int | str] = {}
     units: dict[str, str] = {}
-    for signal in message.signals:
-        if signal.name not in values:
+    for name, factor, unit in si_plan(message):
+        if name not in values:
             continue  # a multiplexed signal of another page
-        value = values[signal.name]
-        unit = signal.unit or ""
-        factor, si = SI_UNITS.get(unit, (1.0, unit))
-        signals[signal.name] = value * factor if factor != 1.0 else value
-        if si:
-            units[signal.name] = si
+        value = values[name]
+        signals[name] = value * factor if factor != 1.0 else value
+        if unit:
+            units[name] = unit
     return signals, units
+
+
+_PLANS: dict[int, list[tuple[str, float, str]]] = {}
+
+
+def si_plan(message: Any) -> list[tuple[str, float, str]]:
+    """(signal, factor to SI, SI unit) of each signal of a cantools message, worked out once."""
+    plan = _PLANS.get(id(message))
+    if plan is None:
+        plan = _PLANS[id(message)] = [
+            (signal.name, *SI_UNITS.get(signal.unit or "", (1.0, signal.unit or "")))
+            for signal in message.signals
+        ]
+    return plan
 
 
 class DbcDecoder:
@@ -60,12 +72,15 @@ class DbcDecoder:
         import cantools
 
         self.database = cantools.database.load_file(str(path), strict=False)
+        self._by_id: dict[int, Any] = {}
 
     def decode(self, arbitration_id: int, data: bytes, remote: bool) -> Decoded | None:
         if remote:
             return None  # a request carries no signals
+        message = self._by_id.get(arbitration_id)
         try:
-            message = self.database.get_message_by_frame_id(arbitration_id)
+            if message is None:
+                message = self._by_id[arbitration_id] = self.database.get_message_by_frame_id(arbitration_id)
             values = message.decode(data, decode_choices=False, scaling=True)
         except Exception:  # unknown id, wrong length: the raw frame says what it was
             return None

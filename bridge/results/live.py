@@ -26,7 +26,7 @@ import socket
 import struct
 import sys
 import time
-from collections import OrderedDict
+from collections import OrderedDict, deque
 from typing import Any
 
 #: A batch holds messages up to this many bytes.
@@ -60,7 +60,8 @@ class LiveForwarder:
         self._batch_bytes = 0
         self._batch_messages = 0
         self._batch_topics: list[str] = []  # channels first advertised in this batch
-        self._out = bytearray()  # batches the socket has not taken yet
+        self._out: deque[list[Any]] = deque()  # [unsent bytes, messages] of the batches not taken yet
+        self._out_bytes = 0
         self.advertised: set[str] = set()
         self.sent = 0
         self.dropped = 0
@@ -86,39 +87,65 @@ class LiveForwarder:
     def flush(self) -> None:
         """Hand the batch over (or drop it), then give the socket what it takes now."""
         if self._batch:
-            if self.broken or len(self._out) + self._batch_bytes > BACKLOG_BYTES:
+            if self.broken or self._out_bytes + self._batch_bytes > BACKLOG_BYTES:
                 self.dropped += self._batch_messages  # the viewer is behind (or gone)
                 self.advertised.difference_update(self._batch_topics)  # advertise them again
             else:
-                self._out += _BATCH.pack(self._batch_bytes) + b"".join(self._batch)
+                frame = _BATCH.pack(self._batch_bytes) + b"".join(self._batch)
+                self._out.append([memoryview(frame), self._batch_messages])
+                self._out_bytes += len(frame)
                 self.sent += self._batch_messages
             self._batch, self._batch_bytes, self._batch_messages, self._batch_topics = [], 0, 0, []
         self._drain()
 
     def _drain(self) -> None:
         while self._out and not self.broken:
+            head = self._out[0]
             try:
-                taken = self.socket.send(self._out)
+                taken = self.socket.send(head[0])
             except BlockingIOError:
                 return
-            except OSError:  # the view ended: the rest is dropped
-                self.broken = True
+            except OSError:  # the view ended: what it did not get is dropped
+                self._give_up()
                 return
-            del self._out[:taken]
+            head[0] = head[0][taken:]
+            self._out_bytes -= taken
+            if not head[0]:
+                self._out.popleft()
+
+    def _give_up(self) -> None:
+        self.broken = True
+        lost = sum(messages for _data, messages in self._out)
+        self.sent -= lost
+        self.dropped += lost
+        self._out.clear()
+        self._out_bytes = 0
 
     def close(self) -> None:
-        """The rest (waiting at most 2 s for the view to take it), then this sender's account."""
+        """The rest (the view gets the CPU once the loops are done; at most 30 s), then this sender's
+        account: what it sent, and what it dropped, the batches the view never took included."""
         self.flush()
-        deadline = time.monotonic() + 2.0
+        deadline = time.monotonic() + 30.0
         while self._out and not self.broken and time.monotonic() < deadline:
             time.sleep(0.005)
             self._drain()
-        if self._out:
-            self.broken = True
+        self.socket.setblocking(True)
+        self.socket.settimeout(2.0)
+        if self._out and not self.broken:
+            started = self._out[0][0].nbytes < len(self._out[0][0].obj)  # a batch half sent: finish it
+            keep = [self._out.popleft()] if started else []
+            lost = sum(messages for _data, messages in self._out)
+            self.sent -= lost
+            self.dropped += lost
+            self._out.clear()
+            try:
+                for data, _messages in keep:
+                    self.socket.sendall(data)
+            except OSError:
+                self._out.extend(keep)
+                self._give_up()
         account = json.dumps({"pid": os.getpid(), "sent": self.sent, "dropped": self.dropped}).encode()
         end = KIND_END + account
-        self.socket.setblocking(True)
-        self.socket.settimeout(1.0)
         with contextlib.suppress(OSError):
             if not self.broken:
                 self.socket.sendall(_BATCH.pack(len(end)) + end)

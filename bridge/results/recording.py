@@ -21,7 +21,7 @@ lockstep as in realtime. Frames are placed by their candump stamp (µs), so a ru
 
 from __future__ import annotations
 
-import contextlib
+import functools
 import json
 import math
 import struct
@@ -272,17 +272,39 @@ class HostRecording:
             ((event.at_s, event) for event in scenario.faults.event), key=lambda pair: pair[0]
         )
         self.frames_written = 0
+        # The part is written in log-time order (so it is joined by streaming, not sorting): with a
+        # bus log, a plant row waits until the frames up to its cycle start have come (they come in
+        # bus.log's order, ~0.35 s after their time, the rows up to 1 s before).
+        self.held: deque[tuple[float, int, str, bytes, list[tuple[int, str, str, str]]]] = deque()
+        self.frames_through = -math.inf
+        self.final = False
 
     # ---- frames ---------------------------------------------------------------------------
-    def frames(self, frames: Iterable[tuple[float, int, int, bytes]]) -> None:
+    def frames(self, frames: Sequence[tuple[float, int, int, bytes]]) -> None:
         """(epoch stamp s, id, flags, data), in time order (as bus.log writes them)."""
         self.pending.extend((candump_seconds(stamp), i, flags, data) for stamp, i, flags, data in frames)
+        if self.pending:
+            self.frames_through = self.pending[-1][0]
         self.write_frames()
 
     def write_frames(self) -> None:
-        pending, clock = self.pending, self.clock
-        while pending and clock.covers(pending[0][0]):
-            self._frame(*pending.popleft())
+        """Whatever can be placed now, frames and held rows, in log-time order."""
+        pending, clock, held = self.pending, self.clock, self.held
+        while True:
+            frame_ready = bool(pending) and clock.covers(pending[0][0])
+            row_ready = bool(held) and (self.final or held[0][0] <= self.frames_through)
+            if frame_ready and (not row_ready or clock.log_time(pending[0][0]) <= held[0][1]):
+                self._frame(*pending.popleft())
+            elif row_ready:
+                _wall, log_time, topic, data, events = held.popleft()
+                self._row(topic, data, log_time, events)
+            else:
+                return
+
+    def _row(self, topic: str, data: bytes, log_time: int, events: list[tuple[int, str, str, str]]) -> None:
+        for event in events:
+            self.sink.event(*event)
+        self.sink.log(topic, data, log_time)
 
     def _frame(self, stamp: float, arbitration_id: int, flags: int, data: bytes) -> None:
         log_time = self.clock.log_time(stamp)
@@ -323,7 +345,6 @@ class HostRecording:
         plant = name == "plant"
         k_at, t_at, wall_at = columns.index("k"), columns.index("t"), columns.index("wall_s")
         states = [i for i, c in enumerate(columns) if c.startswith("drive_state[")] if plant else []
-        log = self.sink.log
         if lines is None:
             lines = [",".join(map(repr, row)) for row in rows]
         for row, line in zip(rows, lines, strict=True):
@@ -331,37 +352,42 @@ class HostRecording:
             if "inf" in line:  # JSON has no infinity: null, as for NaN
                 fields = ["null" if "inf" in f else f for f in fields]
             log_time = round(row[t_at] * 1e9)
-            log(
-                topic,
-                (template % tuple(fields)).encode(),
-                log_time,
-            )
-            if plant:
-                if self.offset is not None:
-                    self.clock.add(row[wall_at] + self.offset, row[t_at])
-                self._events_of_cycle(int(row[k_at]), row[t_at], log_time, [row[i] for i in states])
+            data = (template % tuple(fields)).encode()
+            events = self._events_of_cycle(int(row[k_at]), row[t_at], log_time, [row[i] for i in states])
+            if plant and self.offset is not None:
+                wall = row[wall_at] + self.offset
+                self.clock.add(wall, row[t_at])
+                self.held.append((wall if wall == wall else -math.inf, log_time, topic, data, events))
+            else:
+                self._row(topic, data, log_time, events)
         if plant:
             self.write_frames()
 
-    def _events_of_cycle(self, k: int, t_s: float, log_time: int, states: list[float]) -> None:
+    def _events_of_cycle(
+        self, k: int, t_s: float, log_time: int, states: list[float]
+    ) -> list[tuple[int, str, str, str]]:
+        """(log time, level, name, text) of the fault injections due by this cycle and its drives'
+        changes of state."""
+        events = []
         while self._fault_events and self._fault_events[0][0] <= t_s + 1e-12:
             at_s, event = self._fault_events.pop(0)
             where = f" of node {event.node}" if event.node is not None else ""
-            self.sink.event(
-                round(at_s * 1e9), "warning", "faults",
-                f"fault injection: {event.kind}{where} for {event.duration_ms:g} ms",
-            )  # fmt: skip
+            text = f"fault injection: {event.kind}{where} for {event.duration_ms:g} ms"
+            events.append((round(at_s * 1e9), "warning", "faults", text))
         previous = self._drive_states
         for joint, state in enumerate(states):
             if previous is None or state != previous[joint]:
                 name = DRIVE_STATE_NAMES.get(int(state), str(state)) if state == state else "unknown"
                 level = "error" if name == "FAULT" else "info"
-                self.sink.event(log_time, level, "drive", f"joint {joint + 1}: drive {name} (cycle {k})")
-        self._drive_states = states
+                events.append((log_time, level, "drive", f"joint {joint + 1}: drive {name} (cycle {k})"))
+        if states:
+            self._drive_states = states
+        return events
 
     def close(self) -> None:
-        """No more rows come: the frames still waiting are placed (after the last cycle start)."""
+        """No more rows or frames come: what still waits is placed (frames after the last cycle start)."""
         self.clock.final = True
+        self.final = True
         self.write_frames()
 
 
@@ -418,22 +444,41 @@ class FrameDecoding:
 
     def decode(self, raw: bytes) -> tuple[str, dict[str, Any], bytes, tuple[str, str] | None] | None:
         """(topic, schema, message, (level, event text) or None) of one raw frame message, or None."""
-        frame = json.loads(raw)
-        decoded = self.decoder.decode(frame["id"], bytes(frame["data"]), frame["remote"])
+        arbitration_id, remote, data, direction, node = _raw_fields(raw)
+        decoded = self.decoder.decode(arbitration_id, data, remote)
         if decoded is None:
             return None
         topic = f"/decoded/{decoded.message}"
         schema = self.schemas.get(topic)
         if schema is None:
             schema = self.schemas[topic] = decoded_schema(decoded.message, decoded.signals, decoded.units)
-        message = {
-            "id": frame["id"],
-            "node": frame["node"],
-            "direction": frame["direction"],
-            **decoded.signals,
-        }
+        message = {"id": arbitration_id, "node": node, "direction": direction, **decoded.signals}
         event = (decoded.level, decoded.event) if decoded.event else None
         return topic, schema, dumps(message), event
+
+
+def _raw_fields(raw: bytes) -> tuple[int, bool, bytes, str, int | None]:
+    """id, remote, data, direction, node of a raw frame message: sliced out of the fixed text
+    HostRecording writes (json.loads cost 3x as much), parsed in full when it is other JSON."""
+    try:
+        if not raw.startswith(b'{"id":'):
+            raise ValueError
+        comma = raw.index(b",", 6)
+        start = raw.index(b'"data":[', comma) + 8
+        end = raw.index(b"]", start)
+        direction_at = end + 14  # '],"direction":"' is 15 bytes; the value is "rx" or "tx"
+        node_at = raw.index(b'"node":', end) + 7
+        node_text = raw[node_at : raw.index(b",", node_at)]
+        return (
+            int(raw[6:comma]),
+            raw[comma + 10 : comma + 14] == b"true",
+            bytes(map(int, raw[start:end].split(b","))) if end > start else b"",
+            raw[direction_at + 1 : direction_at + 3].decode(),
+            None if node_text == b"null" else int(node_text),
+        )
+    except ValueError:
+        frame = json.loads(raw)
+        return frame["id"], frame["remote"], bytes(frame["data"]), frame["direction"], frame["node"]
 
 
 # ---- run.mcap: the hosts' parts joined (fjr run), or a run folder's files (fjr export) -------------
@@ -450,15 +495,23 @@ def joined_message(
     controller: dict[str, Any] | None,
 ) -> dict[str, Any]:
     """One /joints message: the plant row with the controller's columns of the same k (null if none)."""
-    extra = [c for c in controller_columns if c not in ("k", "t", "wall_s")]
-    values = [plant[c] for c in plant_columns] + [
-        controller.get(c) if controller is not None else None for c in extra
-    ]
-    columns = joined_columns(plant_columns, controller_columns)
+    extra, columns, arrays = _join_plan(tuple(plant_columns), tuple(controller_columns))
+    values = [plant[c] for c in plant_columns] + (
+        [controller.get(c) for c in extra] if controller is not None else [None] * len(extra)
+    )
     message = dict(zip(columns, values, strict=True))
-    for prefix, indexes in _array_prefixes(columns).items():
+    for prefix, indexes in arrays:
         message[prefix] = [values[i] for i in indexes]
     return message
+
+
+@functools.cache
+def _join_plan(
+    plant_columns: tuple[str, ...], controller_columns: tuple[str, ...]
+) -> tuple[list[str], list[str], list[tuple[str, list[int]]]]:
+    extra = [c for c in controller_columns if c not in ("k", "t", "wall_s")]
+    columns = joined_columns(plant_columns, controller_columns)
+    return extra, columns, list(_array_prefixes(columns).items())
 
 
 class PartMessage:
@@ -469,35 +522,37 @@ class PartMessage:
 
 
 def read_part(path: str) -> tuple[Iterable[PartMessage], bool]:
-    """A part's messages in log-time order, and whether the file was complete. A part whose writer
-    was killed (no footer) is read up to its last complete chunk (mcap's NonSeekingReader)."""
+    """A part's messages in file order, which is log-time order (HostRecording writes them so), and
+    whether the file was complete. A part whose writer was killed (no footer) is read up to its last
+    complete chunk (mcap's NonSeekingReader)."""
     from mcap.exceptions import McapError
     from mcap.reader import NonSeekingReader, make_reader
 
-    def message(schema: Any, channel: Any, record: Any) -> PartMessage:
-        definition = (schema.name, schema.encoding, schema.data, channel.message_encoding)
-        return PartMessage(channel.topic, definition, record.data, record.log_time)
-
     try:
         with open(path, "rb") as handle:
-            reader = make_reader(handle, validate_crcs=True)
-            reader.get_summary()
+            make_reader(handle, validate_crcs=True).get_summary()
+        whole = True
     except (McapError, OSError, ValueError, struct.error):
-        recovered: list[PartMessage] = []
-        with open(path, "rb") as handle, contextlib.suppress(McapError, ValueError, EOFError, struct.error):
-            for schema, channel, record in NonSeekingReader(handle).iter_messages(log_time_order=False):
-                recovered.append(message(schema, channel, record))
-        recovered.sort(key=lambda m: m.log_time)  # stable: file order among equal times
-        return recovered, False
+        whole = False
 
-    def complete() -> Iterable[PartMessage]:
+    def messages() -> Iterable[PartMessage]:
+        definitions: dict[int, tuple] = {}
         with open(path, "rb") as handle:
-            for schema, channel, record in make_reader(handle, validate_crcs=True).iter_messages(
-                log_time_order=True
-            ):
-                yield message(schema, channel, record)
+            reader = make_reader(handle, validate_crcs=True) if whole else NonSeekingReader(handle)
+            try:
+                for schema, channel, record in reader.iter_messages(log_time_order=False):
+                    definition = definitions.get(channel.id)
+                    if definition is None:
+                        definition = definitions[channel.id] = (
+                            schema.name, schema.encoding, schema.data, channel.message_encoding,
+                        )  # fmt: skip
+                    yield PartMessage(channel.topic, definition, record.data, record.log_time)
+            except (McapError, ValueError, EOFError, struct.error):
+                if whole:
+                    raise
+                # the open chunk the kill cut: everything before it was read
 
-    return complete(), True
+    return messages(), whole
 
 
 def post_run_events(
