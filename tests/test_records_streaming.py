@@ -107,7 +107,12 @@ def test_kill_9_mid_run_leaves_every_file_readable(tmp_path: Path) -> None:
                 frames += channel.topic.startswith("/can/")
         except McapError:
             pass  # the open chunk the kill cut: everything before it was read
-    assert len(rows) > len(plant) - 2500, (len(rows), len(plant))
+    # The part lags plant.csv by at most its flush (1 s), the frames' hand-over and reorder horizon
+    # (0.35 s) and its rows' wait for them: 3 s of wall time at the run's own pace is the bound.
+    wall = plant[:, header.index("wall_s")]
+    cycles_per_wall_s = (len(plant) - 1) / (wall[-1] - wall[0])
+    assert len(rows) > 1000
+    assert len(rows) >= len(plant) - 3.0 * cycles_per_wall_s, (len(rows), len(plant), cycles_per_wall_s)
     assert sorted(rows) == list(range(len(rows)))
     assert frames > 2000
 
