@@ -300,3 +300,40 @@ def test_the_shipped_foxglove_layout_points_at_what_a_run_records(fjr_run: Path)
             value = first[topic][name]
             if index:
                 assert isinstance(value, list) and int(index.rstrip("]")) < len(value), path
+
+
+def test_the_joined_text_is_what_json_dumps_gives_of_the_joined_row() -> None:
+    # run.mcap's /joints is made from the parts' text (a dict and json.dumps cost 60 µs a cycle);
+    # the judge here is the standard library's json, on rows with NaN, -0.0, tiny and huge values,
+    # a column both records have (x: ctrl_x, as timeseries.csv names it) and cycles without a
+    # controller row.
+    import random
+
+    from bridge.results.recording import _joined_text, _text_join_plan, _values
+
+    plant = ["k", "t", "wall_s", "q[1]", "q[2]", "tau[1]", "tau[2]", "x"]
+    controller = ["k", "t", "wall_s", "q_d[1]", "q_d[2]", "x", "u[1]", "u[2]"]
+    plan = _text_join_plan(plant, controller)
+    rng = random.Random(1)
+
+    def text(columns: list[str], values: list[float]) -> bytes:
+        return json.dumps(dict(zip(columns, [None if v != v else v for v in values], strict=True)),
+                          separators=(",", ":")).encode()  # fmt: skip
+
+    for trial in range(300):
+        choices = (rng.gauss(0, 1e3), float("nan"), 1e-300, -0.0, 1.5e300)
+        plant_row = [float(trial), trial * 1e-3, rng.random() * 1e5] + [
+            rng.choice(choices) for _ in plant[3:]
+        ]
+        ctrl_row = [float(trial), trial * 1e-3, rng.random()] + [rng.choice(choices) for _ in controller[3:]]
+        with_controller = trial % 3 != 0
+        joined = json.loads(text(plant, plant_row))
+        extra = json.loads(text(controller, ctrl_row)) if with_controller else {}
+        for name in controller[3:]:
+            joined["ctrl_x" if name == "x" else name] = extra.get(name)
+        for prefix in ("q", "tau", "q_d", "u"):
+            joined[prefix] = [joined[f"{prefix}[1]"], joined[f"{prefix}[2]"]]
+        made = _joined_text(plan, _values(text(plant, plant_row)),
+                            _values(text(controller, ctrl_row)) if with_controller else None)  # fmt: skip
+        assert json.loads(made) == joined
+        assert made == json.dumps(joined, separators=(",", ":")).encode()

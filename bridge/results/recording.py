@@ -24,7 +24,9 @@ from __future__ import annotations
 import functools
 import json
 import math
+import os
 import struct
+import sys
 from collections import deque
 from collections.abc import Callable, Iterable, Sequence
 from typing import Any
@@ -514,6 +516,35 @@ def _join_plan(
     return extra, columns, list(_array_prefixes(columns).items())
 
 
+def _values(data: bytes) -> list[str]:
+    """The value texts of a record message (``{"k":0.0,"t":0.0,...}``: names have no ',' or ':')."""
+    return [field[field.index(":") + 1 :] for field in data.decode()[1:-1].split(",")]
+
+
+def _text_join_plan(plant_columns: Sequence[str], controller_columns: Sequence[str]) -> tuple:
+    """What :func:`_joined_text` needs: the names of the joined columns, which controller values
+    go, and the arrays (prefix, indexes into the joined values)."""
+    columns = joined_columns(plant_columns, controller_columns)
+    extra_at = [i for i, c in enumerate(controller_columns) if c not in ("k", "t", "wall_s")]
+    keys = [f'"{c}":' for c in columns]
+    arrays = [(f'"{prefix}":[', indexes) for prefix, indexes in _array_prefixes(columns).items()]
+    return keys, extra_at, arrays
+
+
+def _joined_text(plan: tuple, plant_values: list[str], controller_values: list[str] | None) -> bytes:
+    """The /joints message of :func:`joined_message`, byte for byte, from the parts' texts (the values
+    are json's own text already: a dict and json.dumps cost 60 µs a cycle)."""
+    keys, extra_at, arrays = plan
+    values = plant_values + (
+        [controller_values[i] for i in extra_at]
+        if controller_values is not None
+        else ["null"] * len(extra_at)
+    )
+    fields = [key + value for key, value in zip(keys, values, strict=True)]
+    fields += [prefix + ",".join([values[i] for i in indexes]) + "]" for prefix, indexes in arrays]
+    return ("{" + ",".join(fields) + "}").encode()
+
+
 class PartMessage:
     __slots__ = ("data", "definition", "log_time", "topic")
 
@@ -553,6 +584,116 @@ def read_part(path: str) -> tuple[Iterable[PartMessage], bool]:
                 # the open chunk the kill cut: everything before it was read
 
     return messages(), whole
+
+
+def decoded_part(path: str, scenario_file: str) -> tuple[Iterable[PartMessage], bool]:
+    """A part's messages, each raw frame followed by its decoded message (and the event it reports),
+    read and decoded by a child process (``python -m bridge.results.recording``) while this one
+    writes: the two halves of the join on two cores (about half the join's time)."""
+    import pickle
+    import subprocess
+    import sys
+
+    child = subprocess.Popen(
+        [sys.executable, "-m", "bridge.results.recording", "decode-part", path, scenario_file],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+        env={**os.environ, "OPENBLAS_NUM_THREADS": "1"},
+    )  # fmt: skip
+    assert child.stdout is not None
+    try:
+        whole = bool(pickle.load(child.stdout))
+    except EOFError:
+        error = child.stderr.read().decode(errors="replace").strip().splitlines() if child.stderr else []
+        child.wait()
+        raise OSError(
+            f"reading {path} failed: {error[-1] if error else f'exit {child.returncode}'}"
+        ) from None
+
+    def messages() -> Iterable[PartMessage]:
+        definitions: dict[str, tuple] = {}
+        try:
+            while True:
+                try:
+                    batch = pickle.load(child.stdout)
+                except EOFError:
+                    break
+                for topic, definition, data, log_time in batch:
+                    if definition is not None:
+                        definitions[topic] = definition
+                    yield PartMessage(topic, definitions[topic], data, log_time)
+        finally:
+            child.stdout.close()
+            code = child.wait()
+            error = child.stderr.read().decode(errors="replace").strip() if child.stderr else ""
+            if code != 0:
+                raise OSError(f"reading {path} failed: {error.splitlines()[-1] if error else f'exit {code}'}")
+
+    return messages(), whole
+
+
+def _json_definition(schema: dict[str, Any]) -> tuple[str, str, bytes, str]:
+    return schema["title"], "jsonschema", json.dumps(schema).encode(), "json"
+
+
+def _decode_part_main(path: str, scenario_file: str) -> int:
+    """The child of :func:`decoded_part`: the part's messages and the decoded frames, pickled in
+    batches on stdout, after whether the part was complete."""
+    import pickle
+
+    from bridge.scenario import Scenario
+
+    decoding = FrameDecoding(Scenario.model_validate(_read_json(scenario_file)))
+    out = sys.stdout.buffer
+    messages, whole = read_part(path)
+    pickle.dump(whole, out)
+    sent: set[str] = set()
+    batch: list[tuple] = []
+
+    def add(topic: str, definition: Any, data: bytes, log_time: int) -> None:
+        """``definition``: the channel's, or a function making it (called once per channel)."""
+        if topic in sent:
+            batch.append((topic, None, data, log_time))
+        else:
+            batch.append((topic, definition() if callable(definition) else definition, data, log_time))
+            sent.add(topic)
+
+    log_definition = None
+    for m in messages:
+        add(m.topic, m.definition, m.data, m.log_time)
+        if m.topic.startswith("/can/"):
+            decoded = decoding.decode(m.data)
+            if decoded is not None:
+                topic, schema, data, event = decoded
+                add(
+                    topic,
+                    functools.partial(_json_definition, schema),
+                    data,
+                    m.log_time,
+                )
+                if event is not None:
+                    if log_definition is None:
+                        from foxglove import messages as fg_messages
+
+                        log_schema = fg_messages.Log.get_schema()
+                        log_definition = (
+                            log_schema.name,
+                            log_schema.encoding,
+                            bytes(log_schema.data),
+                            "protobuf",
+                        )
+                    add(
+                        "/events",
+                        log_definition,
+                        log_message(m.log_time, event[0], "bus", event[1]),
+                        m.log_time,
+                    )
+        if len(batch) >= 2000:
+            pickle.dump(batch, out, protocol=pickle.HIGHEST_PROTOCOL)
+            batch = []
+    if batch:
+        pickle.dump(batch, out, protocol=pickle.HIGHEST_PROTOCOL)
+    out.flush()
+    return 0
 
 
 def post_run_events(
@@ -596,48 +737,44 @@ def write_run_recording(out_dir: Any, parts: dict[str, str], out_file: Any = Non
     complete: dict[str, bool] = {}
     plant_columns: list[str] | None = None
     controller_columns: list[str] | None = None
-    controller_rows: dict[int, dict[str, Any]] = {}
+    controller_rows: dict[int, list[str]] = {}
+    plan: tuple = ()
     for host, name in parts.items():
         path = out_dir / name
         if not path.is_file():
             continue
-        messages, whole = read_part(str(path))
+        if host == "controller":
+            messages, whole = read_part(str(path))
+        else:  # read and decoded by a child process, beside this one's writing
+            messages, whole = decoded_part(str(path), str(out_dir / "scenario.json"))
         complete[host] = whole
         if host == "controller":  # its rows are joined to the plant's: read them first
             rest = []
             for m in messages:
                 if m.topic == "/record/controller":
                     controller_columns = controller_columns or json.loads(m.definition[2])["required"]
-                    row = json.loads(m.data)
-                    controller_rows[int(row["k"])] = row
+                    values = _values(m.data)
+                    controller_rows[int(float(values[0]))] = values  # k is the first column
                 else:
                     rest.append(m)
             streams.append(rest)
         else:
             streams.append(messages)
-    from bridge.scenario import Scenario
-
-    decoding = FrameDecoding(Scenario.model_validate(_read_json(out_dir / "scenario.json")))
     sink = Sink(str(target))
     end_ns = 0
     joints = 0
     for m in heapq.merge(*streams, key=lambda m: m.log_time):
         end_ns = max(end_ns, m.log_time)
         if m.topic == "/record/plant":
-            plant_columns = plant_columns or json.loads(m.definition[2])["required"]
-            row = json.loads(m.data)
-            if controller_columns is None:
-                controller_columns = []
-            if "/joints" not in sink.channels:
-                sink.json_channel(
-                    "/joints", record_schema("fjr.Joints", joined_columns(plant_columns, controller_columns))
-                )
+            if plant_columns is None:
+                plant_columns = json.loads(m.definition[2])["required"]
+                controller_columns = controller_columns or []
+                joined = joined_columns(plant_columns, controller_columns)
+                sink.json_channel("/joints", record_schema("fjr.Joints", joined))
+                plan = _text_join_plan(plant_columns, controller_columns)
+            values = _values(m.data)
             sink.log(
-                "/joints",
-                dumps(
-                    joined_message(plant_columns, controller_columns, row, controller_rows.get(int(row["k"])))
-                ),
-                m.log_time,
+                "/joints", _joined_text(plan, values, controller_rows.get(int(float(values[0])))), m.log_time
             )
             joints += 1
             continue
@@ -646,14 +783,6 @@ def write_run_recording(out_dir: Any, parts: dict[str, str], out_file: Any = Non
         name, schema_encoding, schema, message_encoding = m.definition
         sink.channel(m.topic, name, schema, schema_encoding, message_encoding)
         sink.log(m.topic, m.data, m.log_time)
-        if m.topic.startswith("/can/"):
-            decoded = decoding.decode(m.data)
-            if decoded is not None:
-                topic, decoded_schema_, data, event = decoded
-                sink.json_channel(topic, decoded_schema_)
-                sink.log(topic, data, m.log_time)
-                if event is not None:
-                    sink.event(m.log_time, event[0], "bus", event[1])
     drive_report = _read_json(out_dir / "drive.json")
     summary = _read_json(out_dir / "summary.json")
     for log_time, level, name, text in post_run_events(drive_report, summary, end_ns):
@@ -750,3 +879,9 @@ def _bus_log_frames(can: Any, path: Any) -> Iterable[tuple[float, int, int, byte
             | (FLAG_REMOTE if message.is_remote_frame else 0)
         )
         yield message.timestamp, message.arbitration_id, flags, bytes(message.data or b"")
+
+
+if __name__ == "__main__":  # python -m bridge.results.recording decode-part PART SCENARIO_JSON
+    if sys.argv[1:2] != ["decode-part"] or len(sys.argv) != 4:
+        sys.exit("usage: python -m bridge.results.recording decode-part PART.mcap SCENARIO.json")
+    sys.exit(_decode_part_main(sys.argv[2], sys.argv[3]))
