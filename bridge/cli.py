@@ -214,7 +214,7 @@ def _run(args: argparse.Namespace, stops: Any) -> int:
     if outcome.summary.get("cycles_completed"):
         _print_summary(outcome.summary)  # figures only for a run that ran (none after a load error)
         written = sorted(
-            p.name for p in outcome.out_dir.iterdir() if p.suffix in (".png", ".csv", ".log", ".blf")
+            p.name for p in outcome.out_dir.iterdir() if p.suffix in (".png", ".csv", ".log", ".blf", ".mcap")
         )
         print(f"  wrote: {', '.join(written)}")
     # The last line of stdout is the summary's path (scripts read it), when there is one.
