@@ -107,14 +107,13 @@ def test_kill_9_mid_run_leaves_every_file_readable(tmp_path: Path) -> None:
                 frames += channel.topic.startswith("/can/")
         except McapError:
             pass  # the open chunk the kill cut: everything before it was read
-    # The part lags plant.csv by at most its flush (1 s), the frames' hand-over and reorder horizon
-    # (0.35 s) and its rows' wait for them: 3 s of wall time at the run's own pace is the bound.
-    wall = plant[:, header.index("wall_s")]
-    cycles_per_wall_s = (len(plant) - 1) / (wall[-1] - wall[0])
+    # The part follows bus.log (a row waits for the frames before it, and bus.log itself trails
+    # plant.csv by seconds in a starved lockstep run): it holds bus.log's frames but its last chunk,
+    # flushed at least every second, so 2 s of the run's frames is the bound.
+    frames_per_wall_s = (len(log) - 1) / (log[-1].timestamp - log[0].timestamp)
     assert len(rows) > 1000
-    assert len(rows) >= len(plant) - 3.0 * cycles_per_wall_s, (len(rows), len(plant), cycles_per_wall_s)
-    assert sorted(rows) == list(range(len(rows)))
-    assert frames > 2000
+    assert frames >= len(log) - 2.0 * frames_per_wall_s, (frames, len(log), frames_per_wall_s)
+    assert rows == list(range(len(rows)))  # in order, none missing
 
 
 def test_rows_appended_after_a_read_go_on_after_the_last_row() -> None:
