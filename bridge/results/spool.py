@@ -190,6 +190,11 @@ class Spool:
             if self._closed:
                 return
             self._closed = True
+            # The loop is over and the host waits for its spool: a SCHED_IDLE spool gets the CPU now,
+            # so a host that failed reports before its peer's watchdog reacts (a realtime peer still
+            # running beside it could starve the spool; seen once in four full test runs).
+            with contextlib.suppress(OSError, AttributeError):
+                os.sched_setscheduler(self._process.pid, os.SCHED_OTHER, os.sched_param(0))
             with contextlib.suppress(BrokenPipeError):
                 self._pipe.close()
         try:
