@@ -81,6 +81,9 @@ RUN_FILES = (
 
 #: After a second SIGINT / SIGTERM, how long a host still gets to write its files before it is killed.
 HURRY_S = 1.0
+#: How long a host whose peer was lost (exit 3) leaves that peer to end by itself before fjr run
+#: stops it: a peer that failed on its own is then the verdict, with its reason.
+PEER_LOST_WAIT_S = 3.0
 
 
 class StopRequests:
@@ -366,6 +369,7 @@ def _run_processes(
     threading.Thread(target=_reader, args=(drive_process.stdout, lines), daemon=True).start()
     drive_cycling = False
     first_failure_at: float | None = None
+    stop_peer_at: float | None = None  # when the host still running after a failure is stopped
     terminated = killed = False
     # After a stop request: when the hosts still running are killed (a second request brings it near).
     stop_deadline: float | None = None
@@ -402,13 +406,23 @@ def _run_processes(
         failed = [child for child in children.values() if child.failed]
         if failed and first_failure_at is None and stop_deadline is None:
             first_failure_at = now
-            first = min(failed, key=lambda child: child.ended_at or now).name.replace("_", " ")
+            first_child = min(failed, key=lambda child: child.ended_at or now)
+            first = first_child.name.replace("_", " ")
+            # A host that only lost its peer most often lost it because the peer is failing and
+            # still writing its files (a realtime watchdog trips within 0.1 s of the peer's
+            # error): the peer gets PEER_LOST_WAIT_S to end on its own and say why.
+            if first_child.process.returncode == EXIT_PEER_LOST:
+                stop_peer_at = now + PEER_LOST_WAIT_S
+            else:
+                stop_peer_at = now
+        if first_failure_at is not None and stop_peer_at is not None and now >= stop_peer_at:
+            stop_peer_at = None
             # The drives notice a dead controller themselves (watchdog → safe torque off, then
-            # the abort time); a controller whose drives died is stopped at once, and so are
-            # drives still waiting at start-up for a controller that failed.
-            if controller.running:
+            # the abort time); a controller whose drives died is stopped, and so are drives
+            # still waiting at start-up for a controller that failed.
+            if controller.running and stop_deadline is None:
                 controller.stop(signal.SIGTERM, f"the {first} had failed")
-            elif not drive_cycling and drive.running:
+            elif not drive_cycling and drive.running and stop_deadline is None:
                 drive.stop(signal.SIGTERM, f"the {first} had failed")
         elapsed = now - first_failure_at if first_failure_at is not None else 0.0
         if first_failure_at is not None and elapsed > grace_s and not terminated:
@@ -422,12 +436,26 @@ def _run_processes(
     for child in children.values():
         child.reap()
     result: dict[str, Any] = {name: child.as_dict() for name, child in children.items()}
-    # Who failed first decides the verdict: the order in which the hosts ended non-zero.
+    # Who failed first decides the verdict: the order in which the hosts ended non-zero, except
+    # that a host which only lost its peer (exit 3) comes after a peer that ended with an error
+    # of its own: the peer's failure is why it was lost, even when the peer took longer to end
+    # (it writes its files first; a realtime watchdog trips 0.1 s after the peer went quiet).
     ended = sorted((c for c in children.values() if c.failed), key=lambda c: c.ended_at or 0.0)
-    result["failure_order"] = [child.name for child in ended]
+    result["ended_order"] = [child.name for child in ended]
+    own = [c for c in ended if _failed_on_its_own(c.process.returncode, bool(c.stopped_by_run))]
+    lost = [c for c in ended if c not in own]
+    result["failure_order"] = [child.name for child in (own + lost if own else ended)]
     if stops.first is not None:
         result["interrupted"] = stops.first.name
     return result
+
+
+def _failed_on_its_own(code: int | None, stopped_by_run: bool) -> bool:
+    """A host's failure was its own: not a lost peer, and not fjr run's stop (unless it then
+    ended with an error of its own — plant, controller, records — so it was already failing)."""
+    if code is None or code == 0 or code == EXIT_PEER_LOST:
+        return False
+    return not stopped_by_run or 0 < code < EXIT_INTERRUPTED
 
 
 def _signal_name(code: int) -> str:
@@ -491,7 +519,12 @@ def verdict(processes: dict[str, Any]) -> tuple[int, str]:
 
     def stopped(name: str) -> bool:
         # Without the processes' record (one process: threads, in-process), 130 is the stop event.
-        return bool(hosts[name].get("stopped_by_run")) or (not recorded and codes[name] == EXIT_INTERRUPTED)
+        # A host fjr run signalled that still ended with an error of its own (plant, controller,
+        # records …) was already failing: its code says so, and it is a cause.
+        code = codes[name]
+        if hosts[name].get("stopped_by_run"):
+            return not _failed_on_its_own(code, True)
+        return not recorded and code == EXIT_INTERRUPTED
 
     causes = [name for name in failed if not stopped(name) and codes[name] is not None]
     # A host that lost its peer (exit 3) is the cause only when no other host failed on its own:

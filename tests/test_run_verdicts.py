@@ -104,6 +104,30 @@ def test_a_transport_failure_mid_run_is_not_success(tmp_path: Path, monkeypatch:
             "drive emulator exited with 4 (plant error): injected plant failure; then controller exited"
             " with 3",
         ),
+        # A host fjr run signalled after its peer was lost, which still ended with an error of its
+        # own (it was failing, writing its files), is the cause; one that ended 143 is not.
+        (
+            {
+                "drive_emulator": {"exit_code": EXIT_PEER_LOST, "reason": "controller lost"},
+                "controller": {
+                    "exit_code": 5,
+                    "reason": "injected controller failure",
+                    "stopped_by_run": "SIGTERM (the drive emulator had failed)",
+                },
+                "failure_order": ["drive_emulator", "controller"],
+            },
+            5,
+            "controller exited with 5 (controller error): injected controller failure; then drive",
+        ),
+        (
+            {
+                "drive_emulator": {"exit_code": EXIT_PEER_LOST, "reason": "controller lost"},
+                "controller": {"exit_code": 143, "reason": "terminated", "stopped_by_run": "SIGTERM (x)"},
+                "failure_order": ["drive_emulator", "controller"],
+            },
+            EXIT_PEER_LOST,
+            "drive emulator exited with 3 (peer lost): controller lost; the controller was then stopped",
+        ),
     ],
 )
 def test_verdict_from_recorded_codes(processes: dict, code: int, words: str) -> None:
