@@ -37,6 +37,7 @@ def build_parser() -> argparse.ArgumentParser:
     _register_gateway(subparsers)
     _register_security(subparsers)
     _register_export(subparsers)
+    _register_replay(subparsers)
     profiles = subparsers.add_parser(
         "profiles",
         help="list the drive protocols (profiles) and the file that defines each",
@@ -378,6 +379,63 @@ def _cmd_export(args: argparse.Namespace) -> int:
         print(f"fjr export: warning: {written['warning']}", file=sys.stderr)
     print(f"{written['file']}: {written['messages']} messages ({written['joints']} cycles)")
     return 0
+
+
+def _register_replay(subparsers: argparse._SubParsersAction) -> None:
+    replay = subparsers.add_parser(
+        "replay",
+        help="feed a run's recorded bus back through its controller, offline; or another controller",
+        description="Read the controller's own record of the bus (RUN_FOLDER/controller_bus.log: every "
+        "frame it received and sent, in that order) and feed the received frames to a fresh "
+        "controller built from RUN_FOLDER/scenario.json: no transport, no clock, no plant. Every "
+        "command it produces is compared bit for bit with the one recorded for the same cycle. With "
+        "--set the same measurements go into another controller (a what-if, open loop): "
+        "replay.png and replay.csv show both command series. A bus log of another tool (candump -L "
+        ".log, .blf, .asc …) replays given --scenario. Writes replay.json and replay.csv "
+        "(docs/replay.md).",
+        epilog="exit codes: 0 every command equal; 10 a command differs (the first differing cycle in "
+        "the last line; a what-if's commands differ by design); 2 the folder or log cannot be "
+        "replayed (what is missing is named); 1 internal error.",
+    )
+    replay.add_argument(
+        "run_folder", help="a run folder (fjr run, fjr controller), or a bus log with --scenario"
+    )
+    replay.add_argument(
+        "--out",
+        help="folder for replay.json, replay.csv, replay.png (default: RUN_FOLDER/replay; with --set "
+        "RUN_FOLDER/what-if)",
+    )
+    replay.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="a what-if: change the controller's scenario before the replay, e.g. --set "
+        "controller.approximator=fuzzy (repeatable; VALUE parsed as TOML)",
+    )
+    replay.add_argument(
+        "--scenario", help="the scenario of a bus log recorded by another tool (TOML or scenario.json)"
+    )
+    replay.set_defaults(handler=_cmd_replay)
+
+
+def _cmd_replay(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from bridge.replay import EXIT_CANNOT_REPLAY, ReplayError, run_replay
+
+    try:
+        code, line, _report = run_replay(
+            Path(args.run_folder),
+            Path(args.out) if args.out else None,
+            args.set,
+            Path(args.scenario) if args.scenario else None,
+        )
+    except ReplayError as exc:
+        print(f"fjr replay: error: {exc} (exit {EXIT_CANNOT_REPLAY})", file=sys.stderr)
+        return EXIT_CANNOT_REPLAY
+    print(line, file=sys.stderr if code else sys.stdout)
+    return code
 
 
 def user_errors() -> tuple[type[BaseException], ...]:

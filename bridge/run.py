@@ -72,6 +72,7 @@ RUN_FILES = (
     "torque.png",
     "bus.log",
     "bus.blf",
+    "controller_bus.log",
     "drive.mcap",
     "controller.mcap",
     "run.mcap",
@@ -215,7 +216,7 @@ def _run_threads(
     controller_transport = open_for_role(scenario, ROLE_CONTROLLER)
     options = {
         ROLE_DRIVE: HostOptions(out_dir, stop, lambda k, n: progress.update(k), scenario.outputs.bus_log),
-        ROLE_CONTROLLER: HostOptions(out_dir, stop),
+        ROLE_CONTROLLER: HostOptions(out_dir, stop, None, scenario.outputs.bus_log),
     }
     for host_options in options.values():
         host_options.mcap, host_options.live_socket = scenario.outputs.mcap, live_socket

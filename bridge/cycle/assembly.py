@@ -173,13 +173,17 @@ def make_drive_side(scenario: Scenario, plant: FmuPlant, setup: PlantSetup) -> D
 
 
 def make_controller_side(
-    scenario: Scenario, gear_ratio: list[float] | None = None, record_theta: bool = False
+    scenario: Scenario,
+    gear_ratio: list[float] | None = None,
+    record_theta: bool = False,
+    native: bool | None = None,
 ) -> ControllerSide:
-    """The controller side; its gear ratios come from the scenario unless given (no FMU is read)."""
+    """The controller side; its gear ratios come from the scenario unless given (no FMU is read).
+    ``native``: the controller's compiled step (None: where it applies; see make_controller)."""
     drive = scenario.drive
     gear_ratio = wire_gear_ratios(scenario) if gear_ratio is None else gear_ratio
     codec = make_codec(drive.node_ids, gear_ratio, drive.feedback_layout)
     side: ControllerSide = get_profile(drive.profile).controller_side(
-        scenario, make_controller(scenario.controller), codec, list(gear_ratio), record_theta
+        scenario, make_controller(scenario.controller, native=native), codec, list(gear_ratio), record_theta
     )
     return side

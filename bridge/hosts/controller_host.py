@@ -15,7 +15,7 @@ from typing import Any
 from bridge.cycle.assembly import make_controller_side
 from bridge.cycle.controller_side import ControllerSide
 from bridge.cycle.stats import TRANSPORT, WAIT
-from bridge.hosts.options import HostOptions, close_recording, open_recording
+from bridge.hosts.options import HostOptions, close_recording, open_handled_frames, open_recording
 from bridge.hosts.pacing import (
     Pacer,
     raise_what_the_handler_raised,
@@ -34,7 +34,7 @@ from bridge.hosts.report import (
 )
 from bridge.protocol import layout
 from bridge.results.metrics import percentiles
-from bridge.results.spool import Spool
+from bridge.results.spool import CONTROLLER_BUS_LOG, HandledFrames, Spool
 from bridge.scenario import Scenario, ScenarioError
 from bridge.transport import Frame, Transport
 from controller import ControllerError, ControllerInputError
@@ -53,6 +53,7 @@ def run_controller_host(scenario: Scenario, transport: Transport, options: HostO
     result: dict[str, Any] = {"role": "controller", "pid": os.getpid(), "mode": timing.mode}
     side: ControllerSide | None = None
     spool: Spool | None = None
+    handled: HandledFrames | None = None
     recording: int | None = None
     ending = Ending()
     try:
@@ -64,6 +65,10 @@ def run_controller_host(scenario: Scenario, transport: Transport, options: HostO
             # On disk as it runs, written by a process of its own (bridge.results.spool).
             spool = Spool(idle=timing.mode == "realtime")
             side.record.stream_to(out_dir / "controller.csv", spool)
+            if options.bus_log:
+                # Every frame this host handled, in that order: what fjr replay feeds back.
+                handled = open_handled_frames(out_dir, spool, CONTROLLER_BUS_LOG)
+                result["bus_log_clock_offset_s"] = handled.bus_log.offset
             if options.mcap:
                 recording = open_recording(
                     spool, out_dir / "controller.mcap", scenario, {"controller": side.record}, None,
@@ -87,7 +92,7 @@ def run_controller_host(scenario: Scenario, transport: Transport, options: HostO
                         result["timing"].update(spin_margin_us=margin * 1e6, spin_margin_source=source)
                     pacer = Pacer(transport, policy, margin)
                     try:
-                        _serve(side, pacer, scenario, options)
+                        _serve(side, pacer, scenario, options, handled)
                     finally:
                         result["timing"]["spins"] = pacer.spins
             except (FloatingPointError, ControllerInputError) as exc:
@@ -101,6 +106,9 @@ def run_controller_host(scenario: Scenario, transport: Transport, options: HostO
             result["streams"] = side.stats.streams_dict()
             result["feedback_age_us"] = percentiles(side.feedback_age_us)
             result["cycle_budget"] = side.budget.as_dict()
+        if handled is not None:
+            with ending.closing(CONTROLLER_BUS_LOG):
+                handled.stop()
         if spool is not None:
             with ending.closing("the records"):
                 close_recording(spool, recording)
@@ -109,13 +117,20 @@ def run_controller_host(scenario: Scenario, transport: Transport, options: HostO
     return ending.code
 
 
-def _serve(side: ControllerSide, pacer: Pacer, scenario: Scenario, options: HostOptions) -> None:
+def _serve(
+    side: ControllerSide,
+    pacer: Pacer,
+    scenario: Scenario,
+    options: HostOptions,
+    handled: HandledFrames | None = None,
+) -> None:
     """Configure the drives, then answer every Sync: frames taken by this loop, or (the ``callback``
-    policy, Zenoh) handled in the transport's receiving thread once the drives are configured."""
+    policy, Zenoh) handled in the transport's receiving thread once the drives are configured.
+    ``handled`` records every frame taken and sent, in that order."""
     transport = pacer.transport
     pacer.budget = side.budget
     timing = scenario.timing
-    served = _Served(side, timing.n_steps, timing.step_s)
+    served = _Served(side, timing.n_steps, timing.step_s, handled)
     if timing.mode == "realtime" and hasattr(side, "sync_period_s"):
         side.sync_period_s = timing.step_s  # a CANopen master: its SYNC is the drives' clock
     idle_s = max(5.0, 20 * timing.lockstep_timeout_ms / 1000.0)
@@ -144,7 +159,7 @@ def _serve(side: ControllerSide, pacer: Pacer, scenario: Scenario, options: Host
                     f"acknowledged: {sorted(side.acknowledged) or 'none'} of {side.node_ids})"
                     + "".join(f"; {abort}" for abort in getattr(side, "sdo_aborts", [])),
                 )
-            transport.send_many(side.startup_frames())
+            served.send(side.startup_frames(), transport)
             last_config = now
         if in_receive_thread and side.ever_configured:
             _serve_in_receive_thread(served, transport, options, idle_s)
@@ -159,10 +174,11 @@ def _serve(side: ControllerSide, pacer: Pacer, scenario: Scenario, options: Host
 class _Served:
     """Frames in, commands out: what the controller host does with each frame it receives."""
 
-    def __init__(self, side: ControllerSide, n_steps: int, dt: float) -> None:
+    def __init__(self, side: ControllerSide, n_steps: int, dt: float, handled: HandledFrames | None) -> None:
         self.side = side
         self.n_steps = n_steps
         self.dt = dt
+        self.handled = handled
         self.budget = side.budget
         self.last_frame = time.monotonic()
         self.expected_sync: float | None = None  # when the next Sync should arrive (hybrid spins then)
@@ -172,20 +188,30 @@ class _Served:
         last = self.side.last_cycle
         return last is not None and last >= self.n_steps - 1
 
+    def send(self, frames: list[Frame], transport: Transport) -> None:
+        """Frames this host sends of its own accord (the configuration, a master's SYNC)."""
+        transport.send_many(frames)
+        if self.handled is not None:
+            self.handled.sent(frames, time.monotonic())
+
     def on_frames(self, frames: list[Frame], transport: Transport) -> None:
-        side, budget = self.side, self.budget
+        side, budget, handled = self.side, self.budget, self.handled
         for frame in frames:
             self.last_frame = arrival = frame.timestamp or time.monotonic()
+            if handled is not None:
+                handled.received(frame, arrival)
             replies = side.on_frame(frame, arrival)
             if frame.arbitration_id == SYNC_ID:
                 self.expected_sync = arrival + self.dt
             if replies:
                 transport.send_many(replies)  # one cycle's commands: one bundle on Zenoh
+                if handled is not None:
+                    handled.sent(replies, time.monotonic())
                 budget.lap(TRANSPORT)
                 due = side.take_due_sync() if hasattr(side, "take_due_sync") else None
                 if due is not None:  # a CANopen master's clock: SYNC at its time, not before
                     _sleep_until(due[0])
-                    transport.send_many([due[1]])
+                    self.send([due[1]], transport)
                     budget.lap(WAIT)
                 if side.ever_configured:
                     budget.end_cycle()  # a controller cycle ends with its commands sent

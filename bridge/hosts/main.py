@@ -99,7 +99,12 @@ def add_host_arguments(parser: argparse.ArgumentParser) -> None:
         "--set", action="append", default=[], metavar="KEY=VALUE",
         help="set any scenario field by its dotted path, VALUE parsed as TOML (repeatable)",
     )  # fmt: skip
-    parser.add_argument("--no-bus-log", action="store_true", help="do not write bus.log/bus.blf")
+    parser.add_argument(
+        "--no-bus-log",
+        action="store_true",
+        help="do not write this host's record of the bus (drive: bus.log, bus.blf; controller: "
+        "controller_bus.log)",
+    )
     parser.add_argument("--no-mcap", action="store_true", help="do not write this host's part of run.mcap")
     parser.add_argument(
         "--live-socket",
@@ -167,8 +172,10 @@ def host_main(role: str, args: argparse.Namespace, early_signals: Sequence[int] 
     except RunFolderError as exc:
         _say(role, f"error: {exc} (exit {EXIT_CONFIG})")
         return EXIT_CONFIG
+    if role != ROLE_DRIVE:
+        _write_scenario(out_dir, scenario, Path(source))
     options.progress = _progress_printer() if args.progress else None
-    options.bus_log = not args.no_bus_log and role == ROLE_DRIVE and scenario.outputs.bus_log
+    options.bus_log = not args.no_bus_log and scenario.outputs.bus_log
     options.mcap = not args.no_mcap and scenario.outputs.mcap
     options.live_socket = args.live_socket
     options.fifo_priority = args.sched_fifo
@@ -193,6 +200,18 @@ def host_main(role: str, args: argparse.Namespace, early_signals: Sequence[int] 
         reason = read_json(out_dir / f"{role}.json").get("reason", "")
         _say(role, f"{reason} (exit {code})")
     return code
+
+
+def _write_scenario(out_dir: Path, scenario: Scenario, started_from: Path) -> None:
+    """The controller's folder says what ran (fjr replay rebuilds the controller from it): its
+    scenario.json, unless that is the very file it was started from (fjr run's, which the drive
+    may be reading at this moment)."""
+    path = out_dir / "scenario.json"
+    if path.exists() and started_from.exists() and started_from.resolve() == path.resolve():
+        return
+    data = scenario.model_dump(mode="json")
+    data["source"] = scenario.source
+    path.write_text(json.dumps(data, indent=2) + "\n")
 
 
 def main(role: str, argv: Sequence[str] | None = None, early_signals: Sequence[int] = ()) -> int:

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from bridge.results.spool import Spool, SpooledBusLog
+from bridge.results.spool import HandledFrames, Spool, SpooledBusLog
 from bridge.transport import Transport
 
 ProgressFn = Callable[[int, int], None]
@@ -20,6 +20,8 @@ class HostOptions:
     out_dir: Path
     stop: threading.Event | None = None
     progress: ProgressFn | None = None
+    #: The host's record of the bus: the drive's bus.log / bus.blf (every frame its transport
+    #: passed), the controller's controller_bus.log (every frame it handled, in that order).
     bus_log: bool = True
     fifo_priority: int | None = None
     #: The signal that set ``stop`` (None: the orchestrator's stop event, or none yet).
@@ -57,6 +59,11 @@ def open_bus_log(transport: Transport, out_dir: Path, spool: Spool) -> SpooledBu
     return SpooledBusLog(spool, str(out_dir / "bus.log"), str(out_dir / "bus.blf"), channel="fjr0").attach(
         transport
     )
+
+
+def open_handled_frames(out_dir: Path, spool: Spool, name: str) -> HandledFrames:
+    """``name`` (candump): the frames this host handled, in the order it handled them."""
+    return HandledFrames(SpooledBusLog(spool, str(out_dir / name), None, channel="fjr0"))
 
 
 def open_recording(

@@ -252,6 +252,12 @@ class SpooledBusLog:
         return self
 
     def _observe(self, frame: Frame, is_rx: bool) -> None:
+        self.record(frame, is_rx, frame.timestamp)
+
+    def record(self, frame: Frame, is_rx: bool, stamp: float) -> None:
+        """One frame at ``stamp`` (time.monotonic). The file is written in stamp order (frames of one
+        stamp in the order recorded), so a host that records frames itself with nondecreasing stamps
+        gets them in the order it handled them (:class:`HandledFrames`)."""
         flags = (
             (FLAG_RX if is_rx else 0)
             | (FLAG_FD if frame.is_fd else 0)
@@ -259,9 +265,7 @@ class SpooledBusLog:
             | (FLAG_REMOTE if frame.is_remote else 0)
         )
         data = frame.data
-        self._pending.append(
-            self._pack(frame.timestamp + self.offset, frame.arbitration_id, flags, len(data), data)
-        )
+        self._pending.append(self._pack(stamp + self.offset, frame.arbitration_id, flags, len(data), data))
 
     def _hand_over(self) -> None:
         pending = self._pending
@@ -287,6 +291,38 @@ class SpooledBusLog:
         self._thread.join()
         self._hand_over()
         self.spool.send(("bus_close", self.key))
+
+
+#: The controller host's own record of the bus (:class:`HandledFrames`): what ``fjr replay`` reads.
+CONTROLLER_BUS_LOG = "controller_bus.log"
+
+
+class HandledFrames:
+    """A host's own record of the bus: every frame it handled, in the order it handled them.
+
+    Not the transport's view (bus.log: every frame as it passed, stamped where the transport stamps
+    it) but the host's: a received frame when the host took it, the frames it sent when it sent
+    them. The stamps never go backwards (a frame stamped earlier than the one before it takes that
+    one's stamp), so the file's order is the handling order — what ``fjr replay`` feeds back.
+    """
+
+    def __init__(self, bus_log: SpooledBusLog) -> None:
+        self.bus_log = bus_log
+        self._last = -float("inf")
+        self._record = bus_log.record
+
+    def received(self, frame: Frame, stamp: float) -> None:
+        self._last = stamp = stamp if stamp > self._last else self._last
+        self._record(frame, True, stamp)
+
+    def sent(self, frames: list[Frame], stamp: float) -> None:
+        self._last = stamp = stamp if stamp > self._last else self._last
+        record = self._record
+        for frame in frames:
+            record(frame, False, stamp)
+
+    def stop(self) -> None:
+        self.bus_log.stop()
 
 
 # ---- the spool process ------------------------------------------------------------------------

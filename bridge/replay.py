@@ -1,0 +1,593 @@
+"""``fjr replay``: a run's controller fed its own record of the bus again, offline (docs/replay.md).
+
+The controller host records every frame it handled, in the order it handled them
+(``controller_bus.log``, bridge.results.spool.HandledFrames). Replay builds a fresh controller side
+from the run's ``scenario.json`` — the same code the host runs, with no transport, no clock and no
+plant — feeds it the received frames in that order, and compares every frame a cycle's answer
+carries with the frame the host sent, bit for bit. The controller side is a pure function of the
+frames it is given (its time is ``k · step_s``; a frame's arrival stamp only feeds the records'
+``wall_s`` and feedback age), so the commands come out equal unless something else went in: a hidden
+input (wall clock, a random source), another build of the controller, or an edited record.
+
+Commands are matched in order: a cycle's answer joins a queue and each frame the record shows the
+host sending takes the head of that queue. Frames the host sends of its own accord between frames
+(a configuration resent every 0.5 s until acknowledged) are timed by its clock, not by the frames:
+the replay sends each once, and a recorded repeat of one of them is counted, not compared. A bus
+recorded by another tool (``candump -L can0``) works the same way once each frame's direction is
+known: there, a frame the controller listens to (its profile's ``receive_ids``) is fed, any other
+frame is one the controller sent.
+
+With ``--set`` (a what-if) the same measurements go into another controller, open loop: what it
+would have commanded, not what the plant would then have done.
+"""
+
+from __future__ import annotations
+
+import binascii
+import math
+import re
+import time
+from collections import deque
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from bridge.cycle.assembly import make_controller_side
+from bridge.protocol.profiles import get_profile
+from bridge.results.jsonio import read_json, write_json
+from bridge.results.records import read_csv
+from bridge.results.spool import CONTROLLER_BUS_LOG
+from bridge.scenario import Scenario
+from bridge.transport import Frame
+from bridge.transport.frame import trusted_frame
+
+#: Exit codes of ``fjr replay`` (0: every command equal).
+EXIT_CANNOT_REPLAY = 2
+EXIT_DIFFERS = 10
+
+#: What a replay writes into its out folder.
+REPLAY_FILES = ("replay.json", "replay.csv", "replay.png")
+
+#: A candump -L line: ``(stamp) interface id#data`` (``id#R`` remote, ``id##<flags>data`` CAN FD),
+#: and python-can's direction suffix `` R`` / `` T`` when it wrote the file.
+_CANDUMP_LINE = re.compile(
+    rb"^\((\d+\.\d+)\)[ \t]+\S+[ \t]+([0-9A-Fa-f]{1,8})(#{1,2})([0-9A-Fa-f]*|R[0-9A-Fa-f]?)"
+    rb"(?:[ \t]+([RT]))?[ \t]*\r?$",
+    re.MULTILINE,
+)
+
+
+class ReplayError(ValueError):
+    """The folder or file cannot be replayed (what is missing or wrong, in one line)."""
+
+
+@dataclass(frozen=True)
+class BusRecord:
+    """Frames in the order they were handled: stamps (s), frames, True for one the controller received."""
+
+    path: Path
+    stamps: list[float]
+    frames: list[Frame]
+    received: list[bool]
+    #: Where each frame's direction came from: "recorded" (the controller's own record) or
+    #: "by id" (a log of another tool: the profile's receive_ids).
+    direction: str
+
+
+def read_bus_record(path: Path, receive_ids: Iterable[int] | None = None) -> BusRecord:
+    """A bus log (candump ``.log``, or any format python-can reads: ``.blf``, ``.asc``, ``.trc`` …).
+
+    ``receive_ids``: the ids the controller listens to; given, each frame's direction is taken from
+    its id (a log of another tool: a drive's, a sniffer's); None, from the file's own direction
+    marks (the controller's record, which has one on every line).
+    """
+    if not path.is_file():
+        raise ReplayError(f"{path}: no such file")
+    if path.suffix.lower() == ".log":
+        stamps, frames, marks = _read_candump(path)
+    else:
+        stamps, frames, marks = _read_python_can(path)
+    if receive_ids is not None:
+        listened = set(receive_ids)
+        received = [frame.arbitration_id in listened for frame in frames]
+        return BusRecord(path, stamps, frames, received, "by id")
+    if any(mark is None for mark in marks):
+        line = marks.index(None) + 1
+        raise ReplayError(
+            f"{path}: frame {line} has no direction mark (R/T): not the controller's own record; "
+            "give the scenario (--scenario) to replay a log of another tool"
+        )
+    return BusRecord(path, stamps, frames, [bool(mark) for mark in marks], "recorded")
+
+
+def _read_candump(path: Path) -> tuple[list[float], list[Frame], list[bool | None]]:
+    """candump -L text, parsed in one pass of a compiled pattern: python-can's LogReader reads a
+    frame in ≈ 10 µs, the whole replay of a cycle has to be faster than that (docs/replay.md)."""
+    raw = path.read_bytes()
+    matches = _CANDUMP_LINE.findall(raw)
+    lines = sum(1 for line in raw.splitlines() if line.strip())
+    if len(matches) != lines:
+        for number, line in enumerate(raw.splitlines(), start=1):
+            if line.strip() and not _CANDUMP_LINE.match(line):
+                text = line.decode(errors="replace")[:80]
+                raise ReplayError(f"{path}:{number}: not a candump -L line: {text!r}")
+    stamps: list[float] = []
+    frames: list[Frame] = []
+    marks: list[bool | None] = []
+    unhexlify = binascii.unhexlify
+    for stamp, ident, hashes, data, mark in matches:
+        fd = len(hashes) == 2
+        if fd:
+            payload = unhexlify(data[1:])  # the first nibble is the FD flags (BRS, ESI)
+            remote = False
+        elif data[:1] == b"R":
+            payload, remote = b"", True
+        else:
+            payload, remote = unhexlify(data), False
+        frames.append(
+            trusted_frame(int(ident, 16), payload, fd, len(ident) > 3, 0.0, remote)
+            if fd or remote or len(ident) > 3
+            else trusted_frame(int(ident, 16), payload)
+        )
+        stamps.append(float(stamp))
+        marks.append(None if not mark else mark == b"R")
+    return stamps, frames, marks
+
+
+def _read_python_can(path: Path) -> tuple[list[float], list[Frame], list[bool | None]]:
+    import can
+
+    stamps: list[float] = []
+    frames: list[Frame] = []
+    marks: list[bool | None] = []
+    try:
+        reader = can.LogReader(str(path))
+    except (ValueError, NotImplementedError) as exc:
+        raise ReplayError(f"{path}: not a bus log python-can reads ({exc})") from None
+    with reader:
+        for message in reader:
+            if message.is_error_frame:
+                continue
+            frames.append(
+                trusted_frame(
+                    message.arbitration_id,
+                    bytes(message.data),
+                    message.is_fd,
+                    message.is_extended_id,
+                    0.0,
+                    message.is_remote_frame,
+                )
+            )
+            stamps.append(float(message.timestamp))
+            marks.append(message.is_rx)
+    return stamps, frames, marks
+
+
+@dataclass
+class Difference:
+    """The first frame the replayed controller sent that is not the one the host sent."""
+
+    cycle: int | None
+    arbitration_id: int
+    recorded: Frame | None
+    replayed: Frame | None
+    #: Where in the record (0-based frame index), and what went wrong, in words.
+    record_index: int | None
+    what: str
+
+
+@dataclass
+class ReplayResult:
+    cycles: int = 0
+    commands_compared: int = 0
+    commands_equal: int = 0
+    frames_fed: int = 0
+    frames_recorded_sent: int = 0
+    #: Frames the host sent of its own accord again (resends timed by its clock): counted, not compared.
+    resent: int = 0
+    differences: int = 0
+    first_difference: Difference | None = None
+    loop_s: float = 0.0
+    #: Per replayed cycle: k, the measurement the controller was given (q, qd, qm, qmd per joint).
+    inputs: list[tuple[int, list[float]]] = field(default_factory=list)
+    side: Any = None
+
+
+class _Observed:
+    """The controller with its inputs noted: the measurement of every step (for the table and a
+    difference's state), everything else passed through."""
+
+    def __init__(self, controller: Any, inputs: list[tuple[int, list[float]]], dt: float) -> None:
+        self._controller = controller
+        self._inputs = inputs
+        self._dt = dt
+
+    def step_values(self, t: float, measurement: Any, dt: float) -> list[float]:
+        self._inputs.append(
+            (round(t / self._dt), [*measurement.q, *measurement.qd, *measurement.qm, *measurement.qmd])
+        )
+        return self._controller.step_values(t, measurement, dt)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._controller, name)
+
+
+class _NoBudget:
+    """The cycle budget's interface, measuring nothing: replay has no cycle time to account for."""
+
+    def lap(self, _where: int) -> None:
+        pass
+
+    def end_cycle(self) -> None:
+        pass
+
+
+def _key(frame: Frame) -> tuple[int, bytes, bool, bool]:
+    return (frame.arbitration_id, bytes(frame.data), frame.is_fd, frame.is_remote)
+
+
+def replay_frames(
+    scenario: Scenario,
+    record: BusRecord,
+    native: bool | None = None,
+    clock_offset_s: float = 0.0,
+) -> ReplayResult:
+    """Feed ``record``'s received frames to a fresh controller side of ``scenario``; compare every
+    frame its cycles answer with what the record shows sent (see the module's description)."""
+    side = make_controller_side(scenario, native=native)
+    result = ReplayResult(side=side)
+    side.controller = _Observed(side.controller, result.inputs, scenario.timing.step_s)
+    side.budget = _NoBudget()
+    if scenario.timing.mode == "realtime" and hasattr(side, "sync_period_s"):
+        side.sync_period_s = scenario.timing.step_s  # as the host sets it: SYNC from the master's clock
+    take_due = getattr(side, "take_due_sync", None)
+    # What the host sends of its own accord (configuration, resends): once, then counted.
+    own_accord: set[tuple[int, bytes, bool, bool]] = set()
+    expected: deque[tuple[int | None, Frame]] = deque()
+    for frame in side.startup_frames():
+        own_accord.add(_key(frame))
+        expected.append((None, frame))
+    received, frames, stamps = record.received, record.frames, record.stamps
+    sent_at = [i for i, is_rx in enumerate(received) if not is_rx]
+    # Frames after the host's last send were never answered in the record (the run ended there).
+    end = sent_at[-1] + 1 if sent_at else 0
+    result.frames_recorded_sent = len(sent_at)
+    on_frame = side.on_frame
+    started = time.perf_counter()
+    compared = equal = resent = fed = 0
+    first: Difference | None = None
+    differences = 0
+    for index in range(end):
+        frame = frames[index]
+        if received[index]:
+            fed += 1
+            cycles = side.cycles_done
+            replies = on_frame(frame, stamps[index] - clock_offset_s)
+            if replies:
+                if take_due is not None:
+                    due = take_due()
+                    if due is not None:
+                        replies = [*replies, due[1]]
+                if side.cycles_done != cycles:
+                    k = side.last_cycle
+                    expected.extend([(k, reply) for reply in replies])
+                else:
+                    for reply in replies:  # not a cycle's answer: a configuration step, a reconfiguration
+                        own_accord.add(_key(reply))
+                        expected.append((None, reply))
+            continue
+        # A frame the host sent: the head of what the replay has answered, or a resend.
+        if expected:
+            k, head = expected[0]
+            if (
+                head.arbitration_id == frame.arbitration_id
+                and head.data == frame.data
+                and head.is_fd == frame.is_fd
+                and head.is_remote == frame.is_remote
+            ):
+                expected.popleft()
+                if k is not None:
+                    compared += 1
+                    equal += 1
+                continue
+        if _key(frame) in own_accord:
+            resent += 1
+            continue
+        differences += 1
+        if expected:
+            k, head = expected.popleft()
+            if k is not None:
+                compared += 1
+            if first is None:
+                first = Difference(k, frame.arbitration_id, frame, head, index, "a different frame")
+        elif first is None:
+            first = Difference(
+                side.last_cycle, frame.arbitration_id, frame, None, index,
+                "the host sent a frame the replayed controller did not",
+            )  # fmt: skip
+    for k, head in expected:  # answered by the replay, never sent by the host
+        if k is None:
+            continue
+        compared += 1
+        differences += 1
+        if first is None:
+            first = Difference(
+                k, head.arbitration_id, None, head, None, "the replay sent a frame the host did not"
+            )
+    result.loop_s = time.perf_counter() - started
+    result.cycles = side.cycles_done
+    result.commands_compared, result.commands_equal = compared, equal
+    result.resent, result.frames_fed = resent, fed
+    result.differences, result.first_difference = differences, first
+    return result
+
+
+# -- the run folder --------------------------------------------------------------------------------
+@dataclass
+class ReplaySource:
+    """What a replay reads: the scenario, the bus record, the recorded controller rows (if any)."""
+
+    scenario: Scenario
+    record: BusRecord
+    native: bool | None
+    clock_offset_s: float
+    recorded: tuple[list[str], Any] | None  # controller.csv (columns, rows), when the folder has it
+    folder: Path | None
+
+
+def load_source(source: Path, scenario_path: Path | None = None) -> ReplaySource:
+    """A run folder (its controller_bus.log, scenario.json, controller.json / .csv), or a bus log of
+    another tool with ``scenario_path``. ReplayError names what is missing."""
+    from bridge.hosts.main import load_any
+    from bridge.scenario import ScenarioError
+
+    if source.is_dir():
+        folder, log = source, source / CONTROLLER_BUS_LOG
+    elif source.is_file():
+        folder, log = None, source
+    else:
+        raise ReplayError(f"{source}: no such run folder or bus log")
+    scenario_file = scenario_path or (folder / "scenario.json" if folder else None)
+    if scenario_file is None:
+        raise ReplayError(f"{source}: a bus log on its own needs the run's scenario (--scenario FILE)")
+    if not scenario_file.exists() and scenario_path is None:
+        raise ReplayError(
+            f"{source}: no scenario.json (the scenario the controller ran: every run folder of fjr run "
+            "and fjr controller has one; give one with --scenario)"
+        )
+    try:
+        scenario = load_any(scenario_file)
+    except ScenarioError as exc:
+        raise ReplayError(str(exc)) from None
+    if scenario.transport.kind == "inprocess" and folder is not None and not log.exists():
+        raise ReplayError(
+            f"{source}: an in-process run hands values over, not frames: there is no bus to replay"
+        )
+    if folder is not None and not log.exists():
+        bus = " (bus.log is the drive's view of the bus, not the order the controller handled it)"
+        raise ReplayError(
+            f"{source}: no {CONTROLLER_BUS_LOG}, the controller's record of the frames it handled"
+            + (bus if (folder / "bus.log").exists() else "")
+            + "; runs with outputs.bus_log = false, --no-bus-log or from before fjr-hil recorded it have none"
+        )
+    info = read_json(folder / "controller.json") if folder is not None else {}
+    native = {"native": True, "python": False}.get(info.get("controller_implementation", ""))
+    own = folder is not None and scenario_path is None
+    receive_ids = None if own else get_profile(scenario.drive.profile).receive_ids(scenario, "controller")
+    record = read_bus_record(log, receive_ids)
+    if not any(record.received):
+        raise ReplayError(f"{log}: no frame the controller received")
+    recorded = None
+    if folder is not None and (folder / "controller.csv").exists():
+        try:
+            recorded = read_csv(folder / "controller.csv")
+        except ValueError:
+            recorded = None  # (the table then lacks the recorded torques; the frames still compare)
+    offset = float(info.get("bus_log_clock_offset_s", 0.0)) if own else 0.0
+    return ReplaySource(scenario, record, native, offset, recorded, folder)
+
+
+def frame_text(frame: Frame | None) -> str | None:
+    if frame is None:
+        return None
+    data = "R" if frame.is_remote else bytes(frame.data).hex().upper()
+    return f"{frame.arbitration_id:03X}#{data}"
+
+
+def _decoded(decoder: Any, frame: Frame | None) -> dict[str, Any] | None:
+    if frame is None or decoder is None:
+        return None
+    try:
+        decoded = decoder.decode(frame.arbitration_id, bytes(frame.data), frame.is_remote)
+    except Exception as exc:  # a frame the profile's decoder refuses is shown raw, with why
+        return {"error": str(exc)}
+    if decoded is None:
+        return None
+    return {"message": decoded.message, "signals": decoded.signals}
+
+
+def _row_at(columns: list[str], rows: Any, k: int) -> dict[str, float] | None:
+    """The row of cycle ``k`` of a controller record (column ``k``), by name."""
+    if rows is None or not len(rows) or "k" not in columns:
+        return None
+    index = columns.index("k")
+    hits = [i for i in range(len(rows)) if rows[i][index] == k]
+    if not hits:
+        return None
+    return {name: float(value) for name, value in zip(columns, rows[hits[0]], strict=True)}
+
+
+def describe(result: ReplayResult, source: ReplaySource, scenario: Scenario) -> dict[str, Any]:
+    """replay.json: the counts, and the first difference with both frames and the state there."""
+    first = result.first_difference
+    side = result.side
+    report: dict[str, Any] = {
+        "source": str(source.record.path),
+        "scenario": scenario.name,
+        "profile": scenario.drive.profile,
+        "controller_implementation": side.controller.implementation,
+        "direction": source.record.direction,
+        "cycles": result.cycles,
+        "commands_compared": result.commands_compared,
+        "commands_equal": result.commands_equal,
+        "differences": result.differences,
+        "frames_fed": result.frames_fed,
+        "frames_recorded_sent": result.frames_recorded_sent,
+        "resent_frames_not_compared": result.resent,
+        "loop_s": result.loop_s,
+        "cycles_per_s": result.cycles / result.loop_s if result.loop_s > 0 else None,
+        "first_difference": None,
+    }
+    if first is None:
+        return report
+    decoder = None
+    try:
+        decoder = get_profile(scenario.drive.profile).frame_decoder(scenario)
+    except Exception:  # the decoded values are an aid; the raw frames are the finding
+        decoder = None
+    replay_columns = list(side.record.columns)
+    difference: dict[str, Any] = {
+        "cycle": first.cycle,
+        "t_s": None if first.cycle is None else first.cycle * scenario.timing.step_s,
+        "what": first.what,
+        "arbitration_id": f"0x{first.arbitration_id:03X}",
+        "record_frame_index": first.record_index,
+        "recorded": {"frame": frame_text(first.recorded), "decoded": _decoded(decoder, first.recorded)},
+        "replayed": {"frame": frame_text(first.replayed), "decoded": _decoded(decoder, first.replayed)},
+    }
+    if first.cycle is not None:
+        n = scenario.n_joint
+        inputs = dict(result.inputs)
+        values = inputs.get(first.cycle)
+        if values is not None:
+            names = ("q", "qd", "qm", "qmd")
+            difference["measurement"] = {
+                f"{name}[{j + 1}]": values[g * n + j] for g, name in enumerate(names) for j in range(n)
+            }
+        difference["controller_state_replayed"] = _row_at(replay_columns, side.record.data, first.cycle)
+        if source.recorded is not None:
+            difference["controller_state_recorded"] = _row_at(*source.recorded, first.cycle)
+    report["first_difference"] = difference
+    return report
+
+
+def last_line(report: dict[str, Any], what_if: bool) -> str:
+    first = report["first_difference"]
+    counts = f"{report['commands_equal']} of {report['commands_compared']} commands equal bit for bit"
+    if first is None:
+        return f"replayed {report['cycles']} cycles: {counts}"
+    where = (
+        "at start-up" if first["cycle"] is None else f"at cycle {first['cycle']} (t = {first['t_s']:.3f} s)"
+    )
+    frames = f"recorded {first['recorded']['frame']}, replayed {first['replayed']['frame']}"
+    prefix = "what-if (open loop): the commands differ from the recorded ones" if what_if else "differs"
+    return f"{prefix}: first {where}, {first['arbitration_id']}: {frames}; {counts}"
+
+
+def write_table(path: Path, result: ReplayResult, source: ReplaySource, scenario: Scenario) -> Path:
+    """replay.csv: per replayed cycle k, t, the measurement given, the recorded and replayed torque."""
+    n = scenario.n_joint
+    side = result.side
+    columns = list(side.record.columns)
+    rows = side.record.data
+    k_index = columns.index("k")
+    u_index = [columns.index(f"u[{j}]") for j in range(1, n + 1)]
+    recorded_u: dict[int, list[float]] = {}
+    if source.recorded is not None:
+        rec_columns, rec_rows = source.recorded
+        if "k" in rec_columns and all(f"u[{j}]" in rec_columns for j in range(1, n + 1)):
+            rk = rec_columns.index("k")
+            ru = [rec_columns.index(f"u[{j}]") for j in range(1, n + 1)]
+            recorded_u = {int(row[rk]): [float(row[i]) for i in ru] for row in rec_rows}
+    inputs = dict(result.inputs)
+    header = ["k", "t"]
+    for name in ("q", "qd", "qm", "qmd"):
+        header += [f"{name}[{j}]" for j in range(1, n + 1)]
+    header += [f"u_recorded[{j}]" for j in range(1, n + 1)] + [f"u_replayed[{j}]" for j in range(1, n + 1)]
+    nan = [math.nan] * n
+    lines = [",".join(header)]
+    for row in rows:
+        k = int(row[k_index])
+        values = [k, k * scenario.timing.step_s, *inputs.get(k, [math.nan] * 4 * n)]
+        values += recorded_u.get(k, nan) + [float(row[i]) for i in u_index]
+        lines.append(",".join(map(repr, map(float, values))))
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def plot(path: Path, table: Path, scenario: Scenario, what: str) -> Path:
+    """replay.png: per joint, the recorded command and the replayed one over each other."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    data = np.genfromtxt(table, delimiter=",", names=True)
+    n = scenario.n_joint
+    figure, axes = plt.subplots(n, 1, figsize=(9, 2.6 * n), sharex=True, squeeze=False)
+    for j in range(1, n + 1):
+        axis = axes[j - 1][0]
+        axis.plot(data["t"], data[f"u_recorded{j}"], label="recorded (closed loop)", linewidth=1.0)
+        axis.plot(data["t"], data[f"u_replayed{j}"], label=what, linewidth=1.0, linestyle="--")
+        axis.set_ylabel(f"u[{j}] (N·m)")
+        axis.grid(True, alpha=0.3)
+        axis.legend(loc="upper right", fontsize=8)
+    axes[-1][0].set_xlabel("t (s)")
+    figure.suptitle(
+        f"{scenario.name}: commanded torque on the recorded measurements (open loop: the plant "
+        "would have reacted differently)",
+        fontsize=9,
+    )
+    figure.tight_layout()
+    figure.savefig(path, dpi=110)
+    plt.close(figure)
+    return path
+
+
+def run_replay(
+    source_path: Path,
+    out_dir: Path | None,
+    assignments: Sequence[str] = (),
+    scenario_path: Path | None = None,
+) -> tuple[int, str, dict[str, Any]]:
+    """``fjr replay``: (exit code, last line, replay.json). ReplayError for what cannot be replayed."""
+    from bridge.scenario import ScenarioError, assignment_overrides
+
+    source = load_source(source_path, scenario_path)
+    scenario = source.scenario
+    what_if = bool(assignments)
+    if what_if:
+        try:
+            scenario = scenario.with_overrides(**assignment_overrides(assignments))
+        except ScenarioError as exc:
+            raise ReplayError(str(exc)) from None
+    if out_dir is None:
+        base = source.folder if source.folder is not None else source.record.path.parent
+        out_dir = base / ("what-if" if what_if else "replay")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    for stale in REPLAY_FILES:
+        (out_dir / stale).unlink(missing_ok=True)
+    native = source.native if not what_if else None
+    result = replay_frames(scenario, source.record, native=native, clock_offset_s=source.clock_offset_s)
+    report = describe(result, source, scenario)
+    report["what_if"] = list(assignments)
+    table = write_table(out_dir / "replay.csv", result, source, scenario)
+    report["table"] = table.name
+    if what_if:
+        label = "replayed with " + ", ".join(assignments)
+        report["plot"] = plot(out_dir / "replay.png", table, scenario, label).name
+        report["note"] = (
+            "open loop: the recorded measurements into another controller; the plant would have "
+            "reacted to its commands, so what it measured afterwards would have differed"
+        )
+    if report["commands_compared"] == 0:
+        code = EXIT_CANNOT_REPLAY
+        line = f"{source.record.path}: nothing to compare: the record holds no command the controller sent"
+    else:
+        code = 0 if report["first_difference"] is None else EXIT_DIFFERS
+        line = last_line(report, what_if)
+    report["exit_code"] = code
+    write_json(out_dir / "replay.json", report)
+    return code, line, report
