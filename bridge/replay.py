@@ -40,7 +40,7 @@ from bridge.results.records import read_csv
 from bridge.results.spool import CONTROLLER_BUS_LOG
 from bridge.scenario import Scenario
 from bridge.transport import Frame
-from bridge.transport.frame import trusted_frame
+from bridge.transport.frame import STANDARD_ID_MAX, checked_frame, trusted_frame
 
 #: Exit codes of ``fjr replay`` (0: every command equal).
 EXIT_CANNOT_REPLAY = 2
@@ -102,34 +102,71 @@ def read_bus_record(path: Path, receive_ids: Iterable[int] | None = None) -> Bus
 
 
 def _read_candump(path: Path) -> tuple[list[float], list[Frame], list[bool | None]]:
-    """candump -L text, parsed in one pass of a compiled pattern: python-can's LogReader reads a
-    frame in ≈ 10 µs, the whole replay of a cycle has to be faster than that (docs/replay.md)."""
+    """candump -L text. The controller's own record (four fields a line, a direction mark on each)
+    is split in one pass of bytes.split; anything else goes line by line through a compiled
+    pattern. python-can's LogReader takes ≈ 10 µs a frame, more than the replay of a whole cycle
+    may cost (docs/replay.md, "Speed")."""
     raw = path.read_bytes()
-    matches = _CANDUMP_LINE.findall(raw)
-    lines = sum(1 for line in raw.splitlines() if line.strip())
-    if len(matches) != lines:
-        for number, line in enumerate(raw.splitlines(), start=1):
-            if line.strip() and not _CANDUMP_LINE.match(line):
-                text = line.decode(errors="replace")[:80]
-                raise ReplayError(f"{path}:{number}: not a candump -L line: {text!r}")
+    tokens = raw.split()
+    lines = [line for line in raw.split(b"\n") if line.strip()]
+    if tokens and len(tokens) == 4 * len(lines):
+        stamps, frames, marks = tokens[0::4], tokens[2::4], tokens[3::4]
+        if set(marks) <= {b"R", b"T"} and all(stamp[:1] == b"(" for stamp in stamps):
+            try:
+                return _parsed(path, stamps, frames, marks)
+            except ValueError:
+                pass  # (the line-by-line reading names the line)
+    return _read_candump_lines(path)
+
+
+def _parsed(
+    path: Path, stamps: list[bytes], texts: list[bytes], marks: list[bytes]
+) -> tuple[list[float], list[Frame], list[bool | None]]:
+    unhexlify = binascii.unhexlify
+    frames: list[Frame] = []
+    append = frames.append
+    for text in texts:
+        ident, _, data = text.partition(b"#")
+        if data[:1] in (b"#", b"R") or len(ident) > 3:
+            append(_frame(ident, data))
+            continue
+        payload = unhexlify(data)
+        frame_id = int(ident, 16)
+        if frame_id > STANDARD_ID_MAX or len(payload) > 8:
+            raise ValueError(text)
+        append(trusted_frame(frame_id, payload))
+    received: list[bool | None] = [mark == b"R" for mark in marks]
+    return [float(stamp[1:-1]) for stamp in stamps], frames, received
+
+
+def _frame(ident: bytes, data: bytes) -> Frame:
+    """One frame of candump's text: ``ID#DATA``, ``ID#R`` (remote), ``ID##<flags>DATA`` (CAN FD);
+    an 8-digit id is extended. Checked as any frame from outside (FrameError: ValueError)."""
+    fd = data[:1] == b"#"
+    remote = data[:1] == b"R"
+    payload = b"" if remote else binascii.unhexlify(data[2:] if fd else data)
+    return checked_frame(int(ident, 16), payload, fd, len(ident) > 3, 0.0, remote)
+
+
+def _read_candump_lines(path: Path) -> tuple[list[float], list[Frame], list[bool | None]]:
     stamps: list[float] = []
     frames: list[Frame] = []
     marks: list[bool | None] = []
-    unhexlify = binascii.unhexlify
-    for stamp, ident, hashes, data, mark in matches:
-        fd = len(hashes) == 2
-        if fd:
-            payload = unhexlify(data[1:])  # the first nibble is the FD flags (BRS, ESI)
-            remote = False
-        elif data[:1] == b"R":
-            payload, remote = b"", True
-        else:
-            payload, remote = unhexlify(data), False
-        frames.append(
-            trusted_frame(int(ident, 16), payload, fd, len(ident) > 3, 0.0, remote)
-            if fd or remote or len(ident) > 3
-            else trusted_frame(int(ident, 16), payload)
-        )
+    number = 0
+    for line in path.read_bytes().splitlines():
+        number += 1
+        if not line.strip():
+            continue
+        match = _CANDUMP_LINE.match(line)
+        try:
+            if match is None:
+                raise ValueError("not a candump -L line")
+            stamp, ident, hashes, data, mark = match.groups()
+            frames.append(_frame(ident, (b"#" if len(hashes) == 2 else b"") + data))
+        except (ValueError, binascii.Error) as exc:
+            text = line.decode(errors="replace")[:80]
+            why = str(exc) if match is not None else "not a candump -L line"
+            raise ReplayError(f"{path}:{number}: {why}: {text!r}") from None
         stamps.append(float(stamp))
         marks.append(None if not mark else mark == b"R")
     return stamps, frames, marks
@@ -189,25 +226,23 @@ class ReplayResult:
     differences: int = 0
     first_difference: Difference | None = None
     loop_s: float = 0.0
-    #: Per replayed cycle: k, the measurement the controller was given (q, qd, qm, qmd per joint).
-    inputs: list[tuple[int, list[float]]] = field(default_factory=list)
+    #: The measurement of each step the controller made, in order (that of the record's rows).
+    inputs: list[Any] = field(default_factory=list)
     side: Any = None
 
 
 class _Observed:
-    """The controller with its inputs noted: the measurement of every step (for the table and a
-    difference's state), everything else passed through."""
+    """The controller with its inputs kept: the measurement of every step, in step order (the i-th is
+    that of the record's i-th row), for the table and a difference's state; all else passed through."""
 
-    def __init__(self, controller: Any, inputs: list[tuple[int, list[float]]], dt: float) -> None:
+    def __init__(self, controller: Any, inputs: list[Any]) -> None:
         self._controller = controller
-        self._inputs = inputs
-        self._dt = dt
+        self._step = controller.step_values
+        self._keep = inputs.append
 
     def step_values(self, t: float, measurement: Any, dt: float) -> list[float]:
-        self._inputs.append(
-            (round(t / self._dt), [*measurement.q, *measurement.qd, *measurement.qm, *measurement.qmd])
-        )
-        return self._controller.step_values(t, measurement, dt)
+        self._keep(measurement)  # (a Measurement holds copies: the side never writes to it again)
+        return self._step(t, measurement, dt)
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self._controller, name)
@@ -237,7 +272,7 @@ def replay_frames(
     frame its cycles answer with what the record shows sent (see the module's description)."""
     side = make_controller_side(scenario, native=native)
     result = ReplayResult(side=side)
-    side.controller = _Observed(side.controller, result.inputs, scenario.timing.step_s)
+    side.controller = _Observed(side.controller, result.inputs)
     side.budget = _NoBudget()
     if scenario.timing.mode == "realtime" and hasattr(side, "sync_period_s"):
         side.sync_period_s = scenario.timing.step_s  # as the host sets it: SYNC from the master's clock
@@ -407,15 +442,27 @@ def _decoded(decoder: Any, frame: Frame | None) -> dict[str, Any] | None:
     return {"message": decoded.message, "signals": decoded.signals}
 
 
-def _row_at(columns: list[str], rows: Any, k: int) -> dict[str, float] | None:
-    """The row of cycle ``k`` of a controller record (column ``k``), by name."""
+def _row_index(columns: list[str], rows: Any, k: int) -> int | None:
+    """Which row of a controller record (column ``k``) is cycle ``k``."""
     if rows is None or not len(rows) or "k" not in columns:
         return None
-    index = columns.index("k")
-    hits = [i for i in range(len(rows)) if rows[i][index] == k]
-    if not hits:
+    column = columns.index("k")
+    return next((i for i in range(len(rows)) if rows[i][column] == k), None)
+
+
+def _row_at(columns: list[str], rows: Any, k: int) -> dict[str, float] | None:
+    """The row of cycle ``k`` of a controller record, by name."""
+    index = _row_index(columns, rows, k)
+    if index is None:
         return None
-    return {name: float(value) for name, value in zip(columns, rows[hits[0]], strict=True)}
+    return {name: float(value) for name, value in zip(columns, rows[index], strict=True)}
+
+
+def _measurement_values(measurement: Any) -> list[float]:
+    """q, qd, qm, qmd of every joint, in that order (a Measurement holds lists or arrays)."""
+    return [
+        float(v) for part in (measurement.q, measurement.qd, measurement.qm, measurement.qmd) for v in part
+    ]
 
 
 def describe(result: ReplayResult, source: ReplaySource, scenario: Scenario) -> dict[str, Any]:
@@ -457,15 +504,15 @@ def describe(result: ReplayResult, source: ReplaySource, scenario: Scenario) -> 
         "replayed": {"frame": frame_text(first.replayed), "decoded": _decoded(decoder, first.replayed)},
     }
     if first.cycle is not None:
-        n = scenario.n_joint
-        inputs = dict(result.inputs)
-        values = inputs.get(first.cycle)
-        if values is not None:
-            names = ("q", "qd", "qm", "qmd")
-            difference["measurement"] = {
-                f"{name}[{j + 1}]": values[g * n + j] for g, name in enumerate(names) for j in range(n)
-            }
-        difference["controller_state_replayed"] = _row_at(replay_columns, side.record.data, first.cycle)
+        rows = side.record.data
+        index = _row_index(replay_columns, rows, first.cycle)
+        if index is not None and index < len(result.inputs):
+            values = _measurement_values(result.inputs[index])
+            names = [
+                f"{name}[{j}]" for name in ("q", "qd", "qm", "qmd") for j in range(1, scenario.n_joint + 1)
+            ]
+            difference["measurement"] = dict(zip(names, values, strict=True))
+        difference["controller_state_replayed"] = _row_at(replay_columns, rows, first.cycle)
         if source.recorded is not None:
             difference["controller_state_recorded"] = _row_at(*source.recorded, first.cycle)
     report["first_difference"] = difference
@@ -500,16 +547,17 @@ def write_table(path: Path, result: ReplayResult, source: ReplaySource, scenario
             rk = rec_columns.index("k")
             ru = [rec_columns.index(f"u[{j}]") for j in range(1, n + 1)]
             recorded_u = {int(row[rk]): [float(row[i]) for i in ru] for row in rec_rows}
-    inputs = dict(result.inputs)
+    inputs = result.inputs
     header = ["k", "t"]
     for name in ("q", "qd", "qm", "qmd"):
         header += [f"{name}[{j}]" for j in range(1, n + 1)]
     header += [f"u_recorded[{j}]" for j in range(1, n + 1)] + [f"u_replayed[{j}]" for j in range(1, n + 1)]
     nan = [math.nan] * n
     lines = [",".join(header)]
-    for row in rows:
+    for index, row in enumerate(rows):
         k = int(row[k_index])
-        values = [k, k * scenario.timing.step_s, *inputs.get(k, [math.nan] * 4 * n)]
+        given = _measurement_values(inputs[index]) if index < len(inputs) else [math.nan] * 4 * n
+        values = [k, k * scenario.timing.step_s, *given]
         values += recorded_u.get(k, nan) + [float(row[i]) for i in u_index]
         lines.append(",".join(map(repr, map(float, values))))
     path.write_text("\n".join(lines) + "\n")

@@ -242,6 +242,36 @@ def test_socketcan_vcan0_lockstep_equals_in_process(tmp_path: Path, profile: str
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["timing"]["lockstep_timeouts"] == 0, summary["timing"]
     assert_equals_in_process(tmp_path, paper(duration, **{"drive.profile": profile, **sets}))
+    _assert_replays(tmp_path)
+
+
+def _assert_replays(run_dir: Path) -> None:
+    """fjr replay of the run (issue 26): every command the controller sent, bit for bit."""
+    result = fjr("replay", str(run_dir))
+    assert result.returncode == 0, result.stderr
+    report = json.loads((run_dir / "replay" / "replay.json").read_text())
+    host = json.loads((run_dir / "controller.json").read_text())
+    assert report["cycles"] == host["cycles"] > 0
+    assert report["commands_compared"] == report["commands_equal"] >= 2 * host["cycles"]
+
+
+@pytest.mark.vcan
+@pytest.mark.skipif(
+    not Path("/sys/class/net/vcan0").exists(), reason="vcan0 not present (this kernel has no CAN support)"
+)
+@pytest.mark.parametrize("profile", ["fjr", "odrive", "cia402", "mit"])
+def test_socketcan_vcan0_realtime_replays_bit_for_bit(tmp_path: Path, profile: str) -> None:
+    # Realtime on the kernel's SocketCAN: the controller's record replays exactly whatever the
+    # emulated CPU (TCG) did to the timing. 250 Hz and a 200 ms watchdog: the VM's Python is ~15x
+    # slower, and a run that trips a drive is not the run this test is about.
+    sets = ["--set", "drive.mit.position_rad=25.0"] if profile == "mit" else []
+    result = fjr(
+        "run", str(SCENARIO_DIR / "paper-vcan.toml"), "--duration", "0.4", "--profile", profile,
+        "--set", "timing.mode=realtime", "--set", "timing.step_s=0.004", "--set", "drive.watchdog_ms=200",
+        "--set", "outputs.plots=false", "--out", str(tmp_path), *sets,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    _assert_replays(tmp_path)
 
 
 def test_bad_scenario_field_exits_2_with_one_line(tmp_path: Path) -> None:

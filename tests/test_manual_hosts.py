@@ -3,7 +3,8 @@
 * ``fjr drive S`` and ``fjr controller S`` in two terminals on the default Zenoh meet without any
   endpoint in the scenario or on the command line (the drive says where it listens).
 * The controller starts from the scenario alone: ``plant.fmu`` names a file that does not exist,
-  no C compiler is on PATH and the FMU cache is empty, against drives emulated by another process.
+  no C compiler is on PATH and the FMU cache is empty, against drives emulated by another process;
+  its folder alone then replays (``fjr replay``, issue 26), still without FMU or compiler.
 Both lockstep runs must equal the in-process loop bit for bit.
 """
 
@@ -11,6 +12,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import socket
 import subprocess
 import sys
@@ -114,6 +116,18 @@ def test_controller_needs_neither_the_fmu_nor_a_compiler(tmp_path: Path) -> None
     assert report["exit_code"] == 0 and report["cycles"] == 500
     assert not list(empty.iterdir()), "the controller wrote into the FMU cache"
     assert_equals_in_process(tmp_path / "drive", paper(float(DURATION_S)))
+    # The real-drives path replayed from the controller's folder alone (moved away from the
+    # drive's), again with no FMU and no compiler: its scenario.json and controller_bus.log suffice.
+    alone = tmp_path / "elsewhere" / "controller"
+    shutil.move(tmp_path / "controller", alone)
+    shutil.rmtree(tmp_path / "drive")
+    replay = subprocess.run(
+        [*FJR, "replay", str(alone)], capture_output=True, text=True, timeout=120, env=env, check=False
+    )
+    assert replay.returncode == 0, replay.stderr
+    replayed = json.loads((alone / "replay" / "replay.json").read_text())
+    assert replayed["cycles"] == 500 and replayed["commands_compared"] == replayed["commands_equal"] == 1000
+    assert json.loads((alone / "scenario.json").read_text())["plant"]["fmu"] == "/nonexistent/plant.fmu"
 
 
 @pytest.mark.parametrize(
