@@ -231,23 +231,6 @@ class ReplayResult:
     side: Any = None
 
 
-class _Observed:
-    """The controller with its inputs kept: the measurement of every step, in step order (the i-th is
-    that of the record's i-th row), for the table and a difference's state; all else passed through."""
-
-    def __init__(self, controller: Any, inputs: list[Any]) -> None:
-        self._controller = controller
-        self._step = controller.step_values
-        self._keep = inputs.append
-
-    def step_values(self, t: float, measurement: Any, dt: float) -> list[float]:
-        self._keep(measurement)  # (a Measurement holds copies: the side never writes to it again)
-        return self._step(t, measurement, dt)
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self._controller, name)
-
-
 class _NoBudget:
     """The cycle budget's interface, measuring nothing: replay has no cycle time to account for."""
 
@@ -256,6 +239,14 @@ class _NoBudget:
 
     def end_cycle(self) -> None:
         pass
+
+
+def _cycle_being_answered(side: Any) -> int:
+    """The cycle a host's command answers when the replay answered none: the one the latest Sync
+    announced (fjr), else the one after the last answered."""
+    last = side.last_cycle if side.last_cycle is not None else -1
+    announced = side.last_sync_cycle
+    return announced if announced is not None and announced > last else last + 1
 
 
 def _key(frame: Frame) -> tuple[int, bytes, bool, bool]:
@@ -272,7 +263,6 @@ def replay_frames(
     frame its cycles answer with what the record shows sent (see the module's description)."""
     side = make_controller_side(scenario, native=native)
     result = ReplayResult(side=side)
-    side.controller = _Observed(side.controller, result.inputs)
     side.budget = _NoBudget()
     if scenario.timing.mode == "realtime" and hasattr(side, "sync_period_s"):
         side.sync_period_s = scenario.timing.step_s  # as the host sets it: SYNC from the master's clock
@@ -289,24 +279,29 @@ def replay_frames(
     end = sent_at[-1] + 1 if sent_at else 0
     result.frames_recorded_sent = len(sent_at)
     on_frame = side.on_frame
+    inputs = result.inputs
+    keep = inputs.append
+    push = expected.extend
+    head_of = expected.popleft
     started = time.perf_counter()
     compared = equal = resent = fed = 0
     first: Difference | None = None
     differences = 0
-    for index in range(end):
-        frame = frames[index]
-        if received[index]:
+    cycles = 0
+    for index, frame, is_rx, stamp in zip(range(end), frames, received, stamps, strict=False):
+        if is_rx:
             fed += 1
-            cycles = side.cycles_done
-            replies = on_frame(frame, stamps[index] - clock_offset_s)
+            replies = on_frame(frame, stamp - clock_offset_s)
             if replies:
                 if take_due is not None:
                     due = take_due()
                     if due is not None:
                         replies = [*replies, due[1]]
                 if side.cycles_done != cycles:
+                    cycles = side.cycles_done
                     k = side.last_cycle
-                    expected.extend([(k, reply) for reply in replies])
+                    keep(side.last_measurement)
+                    push([(k, reply) for reply in replies])
                 else:
                     for reply in replies:  # not a cycle's answer: a configuration step, a reconfiguration
                         own_accord.add(_key(reply))
@@ -316,12 +311,12 @@ def replay_frames(
         if expected:
             k, head = expected[0]
             if (
-                head.arbitration_id == frame.arbitration_id
-                and head.data == frame.data
+                head.data == frame.data
+                and head.arbitration_id == frame.arbitration_id
                 and head.is_fd == frame.is_fd
                 and head.is_remote == frame.is_remote
             ):
-                expected.popleft()
+                head_of()
                 if k is not None:
                     compared += 1
                     equal += 1
@@ -331,14 +326,14 @@ def replay_frames(
             continue
         differences += 1
         if expected:
-            k, head = expected.popleft()
+            k, head = head_of()
             if k is not None:
                 compared += 1
             if first is None:
                 first = Difference(k, frame.arbitration_id, frame, head, index, "a different frame")
         elif first is None:
             first = Difference(
-                side.last_cycle, frame.arbitration_id, frame, None, index,
+                _cycle_being_answered(side), frame.arbitration_id, frame, None, index,
                 "the host sent a frame the replayed controller did not",
             )  # fmt: skip
     for k, head in expected:  # answered by the replay, never sent by the host

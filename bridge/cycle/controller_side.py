@@ -118,6 +118,7 @@ class ControllerSide:
         self.feedback_age_us = SampleHistogram()  # bounded: a buffer folded into a histogram
         self.cycles_done = 0
         self.last_cycle: int | None = None
+        self.last_measurement: Measurement | None = None
         self.record_theta = record_theta
         self.theta1: list[np.ndarray] = []
         self.theta2: list[np.ndarray] = []
@@ -374,6 +375,7 @@ class ControllerSide:
         budget = self.budget
         budget.lap(BOOKKEEPING)
         t = k * self.dt
+        self.last_measurement = measurement  # what this cycle was given (fjr replay's table)
         u = self.controller.step_values(t, measurement, self.dt)
         budget.lap(PHYSICS)
         high, low = WIRE_TORQUE_MAX_NM, -WIRE_TORQUE_MAX_NM
