@@ -24,11 +24,14 @@ would have commanded, not what the plant would then have done.
 from __future__ import annotations
 
 import binascii
+import contextlib
+import gc
 import math
+import os
 import re
 import time
 from collections import deque
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -36,7 +39,6 @@ from typing import Any
 from bridge.cycle.assembly import make_controller_side
 from bridge.protocol.profiles import get_profile
 from bridge.results.jsonio import read_json, write_json
-from bridge.results.records import read_csv
 from bridge.results.spool import CONTROLLER_BUS_LOG
 from bridge.scenario import Scenario
 from bridge.transport import Frame
@@ -62,17 +64,39 @@ class ReplayError(ValueError):
     """The folder or file cannot be replayed (what is missing or wrong, in one line)."""
 
 
+#: A frame the controller sent, as the record holds it: (arbitration_id, data, is_fd,
+#: is_extended_id, is_remote) — a tuple, compared field by field (a Frame costs ≈ 1 µs to build).
+Sent = tuple[int, bytes, bool, bool, bool]
+
+
 @dataclass(frozen=True)
 class BusRecord:
-    """Frames in the order they were handled: stamps (s), frames, True for one the controller received."""
+    """Frames in the order they were handled: stamps (s), each a Frame the controller received or a
+    :data:`Sent` tuple it sent, and True for the received ones."""
 
     path: Path
     stamps: list[float]
-    frames: list[Frame]
+    frames: list[Any]
     received: list[bool]
     #: Where each frame's direction came from: "recorded" (the controller's own record) or
     #: "by id" (a log of another tool: the profile's receive_ids).
     direction: str
+
+
+@contextlib.contextmanager
+def _collector_paused() -> Iterator[None]:
+    """No cyclic garbage collection inside: reading a record and the replay loop allocate hundreds of
+    thousands of small, acyclic objects (frames, tuples), and each collection the allocations trigger
+    scans every one kept so far (the reading took 0.13 s with the collector, 0.07 s without). What
+    was kept is frozen afterwards, out of later collections' sight, as the hosts' loops do."""
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if enabled:
+            gc.freeze()
+            gc.enable()
 
 
 def read_bus_record(path: Path, receive_ids: Iterable[int] | None = None) -> BusRecord:
@@ -84,57 +108,121 @@ def read_bus_record(path: Path, receive_ids: Iterable[int] | None = None) -> Bus
     """
     if not path.is_file():
         raise ReplayError(f"{path}: no such file")
-    if path.suffix.lower() == ".log":
-        stamps, frames, marks = _read_candump(path)
-    else:
-        stamps, frames, marks = _read_python_can(path)
-    if receive_ids is not None:
-        listened = set(receive_ids)
-        received = [frame.arbitration_id in listened for frame in frames]
-        return BusRecord(path, stamps, frames, received, "by id")
-    if any(mark is None for mark in marks):
-        line = marks.index(None) + 1
-        raise ReplayError(
-            f"{path}: frame {line} has no direction mark (R/T): not the controller's own record; "
-            "give the scenario (--scenario) to replay a log of another tool"
-        )
-    return BusRecord(path, stamps, frames, [bool(mark) for mark in marks], "recorded")
+    with _collector_paused():
+        if path.suffix.lower() == ".log":
+            stamps, frames, marks = read_candump(path.read_bytes(), path)
+        else:
+            stamps, frames, marks = _read_python_can(path)
+    if receive_ids is None:
+        # The controller's own record: its marks are the directions (and the readers made every
+        # frame marked T a Sent tuple already).
+        if None in marks:
+            line = marks.index(None) + 1
+            raise ReplayError(
+                f"{path}: frame {line} has no direction mark (R/T): not the controller's own record; "
+                "give the scenario (--scenario) to replay a log of another tool"
+            )
+        return BusRecord(path, stamps, frames, marks, "recorded")  # type: ignore[arg-type]
+    listened = set(receive_ids)
+    received = [_id_of(frame) in listened for frame in frames]
+    frames = [_as_received(f) if rx else _as_sent(f) for f, rx in zip(frames, received, strict=True)]
+    return BusRecord(path, stamps, frames, received, "by id")
 
 
-def _read_candump(path: Path) -> tuple[list[float], list[Frame], list[bool | None]]:
-    """candump -L text. The controller's own record (four fields a line, a direction mark on each)
-    is split in one pass of bytes.split; anything else goes line by line through a compiled
-    pattern. python-can's LogReader takes ≈ 10 µs a frame, more than the replay of a whole cycle
-    may cost (docs/replay.md, "Speed")."""
-    raw = path.read_bytes()
+def _id_of(frame: Frame | Sent) -> int:
+    return frame[0] if type(frame) is tuple else frame.arbitration_id
+
+
+def _as_sent(frame: Frame | Sent) -> Sent:
+    if type(frame) is tuple:
+        return frame
+    return (frame.arbitration_id, frame.data, frame.is_fd, frame.is_extended_id, frame.is_remote)
+
+
+def _as_received(frame: Frame | Sent) -> Frame:
+    return frame if type(frame) is not tuple else sent_frame(frame)
+
+
+def sent_frame(sent: Sent) -> Frame:
+    """The Frame of a :data:`Sent` tuple (for reports)."""
+    arbitration_id, data, is_fd, is_extended_id, is_remote = sent
+    return trusted_frame(arbitration_id, data, is_fd, is_extended_id, 0.0, is_remote)
+
+
+def _compiled_candump() -> Any:
+    """bridge/transport/_native.c's parse_candump, where built and not turned off by FJR_NATIVE=0."""
+    if os.environ.get("FJR_NATIVE", "1").strip() == "0":
+        return None
+    try:
+        from bridge.transport._native import parse_candump
+    except ImportError:  # not built here (no compiler or headers), or built before it existed
+        return None
+    return parse_candump
+
+
+def read_candump(raw: bytes, path: Path) -> tuple[list[float], list[Frame | Sent], list[bool | None]]:
+    """candump -L text: stamps, frames (a line marked T as a :data:`Sent` tuple), direction marks
+    (True R, False T, None none). python-can's LogReader takes ≈ 10 µs a frame, more than the
+    replay of a whole cycle may cost (docs/replay.md, "Speed"): the compiled reader takes the text
+    in one pass, else the controller's own record (four fields a line) is split at once in Python;
+    anything else, or a line either refuses, goes line by line (and a bad line is named)."""
+    compiled = _compiled_candump()
+    if compiled is not None:
+        parsed = compiled(raw, Frame)
+        if parsed is not None:
+            return parsed
+    return read_candump_python(raw, path)
+
+
+def read_candump_python(raw: bytes, path: Path) -> tuple[list[float], list[Frame | Sent], list[bool | None]]:
+    """:func:`read_candump` in Python: the reference of the compiled reader, and what names a bad line."""
     tokens = raw.split()
     lines = [line for line in raw.split(b"\n") if line.strip()]
     if tokens and len(tokens) == 4 * len(lines):
         stamps, frames, marks = tokens[0::4], tokens[2::4], tokens[3::4]
         if set(marks) <= {b"R", b"T"} and all(stamp[:1] == b"(" for stamp in stamps):
             try:
-                return _parsed(path, stamps, frames, marks)
+                return _parsed(stamps, frames, marks)
             except ValueError:
                 pass  # (the line-by-line reading names the line)
-    return _read_candump_lines(path)
+    return _read_candump_lines(raw, path)
 
 
 def _parsed(
-    path: Path, stamps: list[bytes], texts: list[bytes], marks: list[bytes]
-) -> tuple[list[float], list[Frame], list[bool | None]]:
+    stamps: list[bytes], texts: list[bytes], marks: list[bytes]
+) -> tuple[list[float], list[Frame | Sent], list[bool | None]]:
+    """The controller's record, split: a frame it received becomes a Frame (the same Frame object
+    for the same text: a Sync's 256 values, a status that did not change), one it sent a tuple."""
     unhexlify = binascii.unhexlify
-    frames: list[Frame] = []
+    frames: list[Frame | Sent] = []
     append = frames.append
-    for text in texts:
+    cache: dict[bytes, Frame] = {}
+    for text, mark in zip(texts, marks, strict=True):
+        if mark == b"R":
+            frame = cache.get(text)
+            if frame is None:
+                ident, _, data = text.partition(b"#")
+                if data[:1] in (b"#", b"R") or len(ident) > 3:
+                    frame = _frame(ident, data)
+                else:
+                    payload = unhexlify(data)
+                    frame_id = int(ident, 16)
+                    if frame_id > STANDARD_ID_MAX or len(payload) > 8:
+                        raise ValueError(text)
+                    frame = trusted_frame(frame_id, payload)
+                if len(cache) < 65536:
+                    cache[text] = frame
+            append(frame)
+            continue
         ident, _, data = text.partition(b"#")
         if data[:1] in (b"#", b"R") or len(ident) > 3:
-            append(_frame(ident, data))
+            append(_as_sent(_frame(ident, data)))
             continue
         payload = unhexlify(data)
         frame_id = int(ident, 16)
         if frame_id > STANDARD_ID_MAX or len(payload) > 8:
             raise ValueError(text)
-        append(trusted_frame(frame_id, payload))
+        append((frame_id, payload, False, False, False))
     received: list[bool | None] = [mark == b"R" for mark in marks]
     return [float(stamp[1:-1]) for stamp in stamps], frames, received
 
@@ -148,12 +236,12 @@ def _frame(ident: bytes, data: bytes) -> Frame:
     return checked_frame(int(ident, 16), payload, fd, len(ident) > 3, 0.0, remote)
 
 
-def _read_candump_lines(path: Path) -> tuple[list[float], list[Frame], list[bool | None]]:
+def _read_candump_lines(raw: bytes, path: Path) -> tuple[list[float], list[Frame | Sent], list[bool | None]]:
     stamps: list[float] = []
-    frames: list[Frame] = []
+    frames: list[Frame | Sent] = []
     marks: list[bool | None] = []
     number = 0
-    for line in path.read_bytes().splitlines():
+    for line in raw.splitlines():
         number += 1
         if not line.strip():
             continue
@@ -162,7 +250,8 @@ def _read_candump_lines(path: Path) -> tuple[list[float], list[Frame], list[bool
             if match is None:
                 raise ValueError("not a candump -L line")
             stamp, ident, hashes, data, mark = match.groups()
-            frames.append(_frame(ident, (b"#" if len(hashes) == 2 else b"") + data))
+            frame = _frame(ident, (b"#" if len(hashes) == 2 else b"") + data)
+            frames.append(_as_sent(frame) if mark == b"T" else frame)
         except (ValueError, binascii.Error) as exc:
             text = line.decode(errors="replace")[:80]
             why = str(exc) if match is not None else "not a candump -L line"
@@ -172,11 +261,11 @@ def _read_candump_lines(path: Path) -> tuple[list[float], list[Frame], list[bool
     return stamps, frames, marks
 
 
-def _read_python_can(path: Path) -> tuple[list[float], list[Frame], list[bool | None]]:
+def _read_python_can(path: Path) -> tuple[list[float], list[Frame | Sent], list[bool | None]]:
     import can
 
     stamps: list[float] = []
-    frames: list[Frame] = []
+    frames: list[Frame | Sent] = []
     marks: list[bool | None] = []
     try:
         reader = can.LogReader(str(path))
@@ -186,8 +275,8 @@ def _read_python_can(path: Path) -> tuple[list[float], list[Frame], list[bool | 
         for message in reader:
             if message.is_error_frame:
                 continue
-            frames.append(
-                trusted_frame(
+            try:
+                frame = checked_frame(
                     message.arbitration_id,
                     bytes(message.data),
                     message.is_fd,
@@ -195,7 +284,9 @@ def _read_python_can(path: Path) -> tuple[list[float], list[Frame], list[bool | 
                     0.0,
                     message.is_remote_frame,
                 )
-            )
+            except ValueError as exc:
+                raise ReplayError(f"{path}: frame {len(frames) + 1}: {exc}") from None
+            frames.append(frame if message.is_rx else _as_sent(frame))
             stamps.append(float(message.timestamp))
             marks.append(message.is_rx)
     return stamps, frames, marks
@@ -232,13 +323,12 @@ class ReplayResult:
 
 
 class _NoBudget:
-    """The cycle budget's interface, measuring nothing: replay has no cycle time to account for."""
+    """The cycle budget's interface, measuring nothing: a replay has no cycle time to account for.
+    Its two methods are C builtins that ignore what they are given (a Python no-op costs ≈ 0.1 µs
+    a call, and a cycle makes a dozen)."""
 
-    def lap(self, _where: int) -> None:
-        pass
-
-    def end_cycle(self) -> None:
-        pass
+    lap = staticmethod(id)
+    end_cycle = staticmethod(tuple)
 
 
 def _cycle_being_answered(side: Any) -> int:
@@ -249,8 +339,8 @@ def _cycle_being_answered(side: Any) -> int:
     return announced if announced is not None and announced > last else last + 1
 
 
-def _key(frame: Frame) -> tuple[int, bytes, bool, bool]:
-    return (frame.arbitration_id, bytes(frame.data), frame.is_fd, frame.is_remote)
+def _key(frame: Frame) -> Sent:
+    return (frame.arbitration_id, bytes(frame.data), frame.is_fd, frame.is_extended_id, frame.is_remote)
 
 
 def replay_frames(
@@ -266,9 +356,15 @@ def replay_frames(
     side.budget = _NoBudget()
     if scenario.timing.mode == "realtime" and hasattr(side, "sync_period_s"):
         side.sync_period_s = scenario.timing.step_s  # as the host sets it: SYNC from the master's clock
+    with _collector_paused():
+        return _replay_loop(side, result, record, clock_offset_s)
+
+
+def _replay_loop(side: Any, result: ReplayResult, record: BusRecord, clock_offset_s: float) -> ReplayResult:
+    """The loop of :func:`replay_frames` (see there)."""
     take_due = getattr(side, "take_due_sync", None)
     # What the host sends of its own accord (configuration, resends): once, then counted.
-    own_accord: set[tuple[int, bytes, bool, bool]] = set()
+    own_accord: set[Sent] = set()
     expected: deque[tuple[int | None, Frame]] = deque()
     for frame in side.startup_frames():
         own_accord.add(_key(frame))
@@ -279,8 +375,7 @@ def replay_frames(
     end = sent_at[-1] + 1 if sent_at else 0
     result.frames_recorded_sent = len(sent_at)
     on_frame = side.on_frame
-    inputs = result.inputs
-    keep = inputs.append
+    keep = result.inputs.append
     push = expected.extend
     head_of = expected.popleft
     started = time.perf_counter()
@@ -307,21 +402,22 @@ def replay_frames(
                         own_accord.add(_key(reply))
                         expected.append((None, reply))
             continue
-        # A frame the host sent: the head of what the replay has answered, or a resend.
+        # A frame the host sent (a Sent tuple): the head of what the replay answered, or a resend.
         if expected:
             k, head = expected[0]
             if (
-                head.data == frame.data
-                and head.arbitration_id == frame.arbitration_id
-                and head.is_fd == frame.is_fd
-                and head.is_remote == frame.is_remote
+                head.data == frame[1]
+                and head.arbitration_id == frame[0]
+                and head.is_fd == frame[2]
+                and head.is_extended_id == frame[3]
+                and head.is_remote == frame[4]
             ):
                 head_of()
                 if k is not None:
                     compared += 1
                     equal += 1
                 continue
-        if _key(frame) in own_accord:
+        if frame in own_accord:
             resent += 1
             continue
         differences += 1
@@ -330,10 +426,10 @@ def replay_frames(
             if k is not None:
                 compared += 1
             if first is None:
-                first = Difference(k, frame.arbitration_id, frame, head, index, "a different frame")
+                first = Difference(k, frame[0], sent_frame(frame), head, index, "a different frame")
         elif first is None:
             first = Difference(
-                _cycle_being_answered(side), frame.arbitration_id, frame, None, index,
+                _cycle_being_answered(side), frame[0], sent_frame(frame), None, index,
                 "the host sent a frame the replayed controller did not",
             )  # fmt: skip
     for k, head in expected:  # answered by the replay, never sent by the host
@@ -362,8 +458,31 @@ class ReplaySource:
     record: BusRecord
     native: bool | None
     clock_offset_s: float
-    recorded: tuple[list[str], Any] | None  # controller.csv (columns, rows), when the folder has it
     folder: Path | None
+    _rows: tuple[list[str], Any] | None = field(default=None, init=False, repr=False)
+
+    @property
+    def recorded(self) -> tuple[list[str], Any] | None:
+        """controller.csv as (columns, rows), read on first use (None: the folder has none, or it
+        cannot be read — the table then lacks the recorded torques; the frames still compare)."""
+        if self._rows is None and self.folder is not None and (self.folder / "controller.csv").exists():
+            self._rows = _read_controller_csv(self.folder / "controller.csv")
+        return self._rows
+
+
+def _read_controller_csv(path: Path) -> tuple[list[str], Any] | None:
+    """By pyarrow's CSV reader (the records module's csv reading takes 0.3 s for 20 000 rows)."""
+    import numpy as np
+    import pyarrow as pa
+    import pyarrow.csv as pa_csv
+
+    try:
+        table = pa_csv.read_csv(path)
+    except (pa.ArrowInvalid, OSError):
+        return None
+    columns = list(table.column_names)
+    rows = np.column_stack([table.column(name).to_numpy().astype(float) for name in columns])
+    return columns, rows
 
 
 def load_source(source: Path, scenario_path: Path | None = None) -> ReplaySource:
@@ -408,14 +527,8 @@ def load_source(source: Path, scenario_path: Path | None = None) -> ReplaySource
     record = read_bus_record(log, receive_ids)
     if not any(record.received):
         raise ReplayError(f"{log}: no frame the controller received")
-    recorded = None
-    if folder is not None and (folder / "controller.csv").exists():
-        try:
-            recorded = read_csv(folder / "controller.csv")
-        except ValueError:
-            recorded = None  # (the table then lacks the recorded torques; the frames still compare)
     offset = float(info.get("bus_log_clock_offset_s", 0.0)) if own else 0.0
-    return ReplaySource(scenario, record, native, offset, recorded, folder)
+    return ReplaySource(scenario, record, native, offset, folder)
 
 
 def frame_text(frame: Frame | None) -> str | None:

@@ -339,3 +339,70 @@ def test_a_malformed_line_is_named(tmp_path: Path) -> None:
     result, _ = _replay(str(folder))
     assert result.returncode == EXIT_CANNOT_REPLAY
     assert f"{folder / 'controller_bus.log'}:2: not a candump -L line" in result.stderr
+
+
+# The compiled reader against the Python one, and both against frames written out by hand.
+CANDUMP_LINES = [
+    (b"(1798083976.672603) fjr0 401#5C006A18 T", (0x401, "5C006A18", False, False, False), False),
+    (b"(0.000001) can0 080#00 R", (0x080, "00", False, False, False), True),
+    (b"(12.5) vcan0 1F334455#1122334455667788", (0x1F334455, "1122334455667788", False, True, False), None),
+    (b"(3.250000) can1 029#R", (0x029, "", False, False, True), None),
+    (b"(3.250000) can1 029#R8 T", (0x029, "", False, False, True), False),
+    (b"(4.000000) can0 123##1" + b"AB" * 12, (0x123, "AB" * 12, True, False, False), None),
+    (b"(5.000000) can0 7FF# R", (0x7FF, "", False, False, False), True),
+    (b"(6.000000) can0 101#F9300080 R\r", (0x101, "F9300080", False, False, False), True),
+]
+
+
+def _as_tuple(frame) -> tuple:
+    if type(frame) is tuple:
+        return (frame[0], frame[1].hex().upper(), frame[2], frame[3], frame[4])
+    return (
+        frame.arbitration_id,
+        frame.data.hex().upper(),
+        frame.is_fd,
+        frame.is_extended_id,
+        frame.is_remote,
+    )
+
+
+def test_the_compiled_candump_reader_equals_the_python_one_and_the_frames_written_by_hand(
+    tmp_path: Path,
+) -> None:
+    from bridge import replay
+
+    compiled = replay._compiled_candump()
+    if compiled is None:
+        pytest.skip("bridge.transport._native not built here: the Python reader runs (tested below)")
+    text = b"\n  \n".join(line for line, _, _ in CANDUMP_LINES) + b"\n"
+    stamps, frames, marks = compiled(text, replay.Frame)
+    py_stamps, py_frames, py_marks = replay.read_candump_python(text, tmp_path / "x.log")
+    assert stamps == py_stamps == [float(line[1 : line.index(b")")]) for line, _, _ in CANDUMP_LINES]
+    assert (
+        [_as_tuple(f) for f in frames]
+        == [_as_tuple(f) for f in py_frames]
+        == [row for _, row, _ in CANDUMP_LINES]
+    )
+    assert marks == py_marks == [mark for _, _, mark in CANDUMP_LINES]
+    # A sent frame is a tuple, any other a Frame, in both.
+    assert (
+        [type(f) is tuple for f in frames]
+        == [type(f) is tuple for f in py_frames]
+        == [m is False for m in marks]
+    )
+
+
+@pytest.mark.parametrize(
+    "line",
+    [b"(1.0) can0 800#00 R", b"(1.0) can0 123#123 R", b"(1.0) can0 123#00112233445566778899 R",
+     b"1.0 can0 123#00 R", b"(1.0) can0 123#00 X", b"(1.0) can0 123##1" + b"00" * 9, b"(1.0)can0 123#00"],
+)  # fmt: skip
+def test_a_line_either_reader_refuses_is_named_by_the_python_one(tmp_path: Path, line: bytes) -> None:
+    from bridge import replay
+
+    compiled = replay._compiled_candump()
+    text = b"(0.5) can0 080#00 R\n" + line + b"\n"
+    if compiled is not None:
+        assert compiled(text, replay.Frame) is None
+    with pytest.raises(replay.ReplayError, match=r"x\.log:2: "):
+        replay.read_candump(text, tmp_path / "x.log")

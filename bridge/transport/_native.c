@@ -113,15 +113,160 @@ static PyObject *unpack_bundle(PyObject *Py_UNUSED(module), PyObject *const *arg
     return frames;
 }
 
+/* ---- candump -L text (bridge/replay.py's reading of the controller's record) ----------------
+
+   Why C: a replay's whole cycle must cost less than half the in-process run's (issue 26); in Python
+   a recorded line takes 3-4 µs to split, convert and turn into a Frame, five lines a cycle. Each line
+   is "(SECONDS.FRACTION) IFACE ID#DATA" with python-can's direction mark " R" or " T" optional;
+   ID#R is a remote frame, ID##<flags nibble>DATA a CAN FD frame; an id of more than 3 hex digits is
+   extended; blank lines are skipped. A line marked T (a frame the controller sent) becomes a tuple
+   (id, data, is_fd, is_extended_id, is_remote), any other line a Frame. Anything else in the text,
+   an id or a length a Frame refuses: None, and the Python reading runs and names the line. */
+
+static int hex_value(unsigned char c) {
+    if (c >= '0' && c <= '9') return c - '0';
+    if (c >= 'a' && c <= 'f') return c - 'a' + 10;
+    if (c >= 'A' && c <= 'F') return c - 'A' + 10;
+    return -1;
+}
+
+static int is_blank(unsigned char c) { return c == ' ' || c == '\t'; }
+
+/* One line [p, end) parsed into its parts; 0 when it is not a line this reader takes. */
+typedef struct {
+    double stamp;
+    uint32_t id;
+    int flags, length, mark; /* mark: 'R', 'T' or 0 */
+    unsigned char data[64];
+} line_t;
+
+static int parse_line(const unsigned char *p, const unsigned char *end, line_t *out) {
+    if (p >= end || *p != '(') return 0;
+    const unsigned char *q = ++p;
+    while (q < end && *q >= '0' && *q <= '9') q++;
+    if (q == p || q >= end || *q != '.') return 0;
+    q++;
+    const unsigned char *fraction = q;
+    while (q < end && *q >= '0' && *q <= '9') q++;
+    if (q == fraction || q >= end || *q != ')') return 0;
+    char number[64];
+    if (q - p >= (Py_ssize_t)sizeof number) return 0;
+    memcpy(number, p, (size_t)(q - p));
+    number[q - p] = 0;
+    out->stamp = PyOS_string_to_double(number, NULL, NULL);
+    if (out->stamp == -1.0 && PyErr_Occurred()) {
+        PyErr_Clear();
+        return 0;
+    }
+    p = q + 1;
+    if (p >= end || !is_blank(*p)) return 0;
+    while (p < end && is_blank(*p)) p++;
+    while (p < end && !is_blank(*p)) p++; /* the interface name */
+    if (p >= end) return 0;
+    while (p < end && is_blank(*p)) p++;
+    const unsigned char *ident = p;
+    uint32_t id = 0;
+    while (p < end && hex_value(*p) >= 0 && p - ident < 8) id = id << 4 | (uint32_t)hex_value(*p++);
+    int digits = (int)(p - ident);
+    if (digits == 0 || p >= end || *p != '#') return 0;
+    p++;
+    int flags = digits > 3 ? FLAG_EXTENDED : 0, length = 0;
+    if (p < end && *p == 'R') {
+        flags |= FLAG_REMOTE;
+        p++;
+        if (p < end && hex_value(*p) >= 0) p++; /* candump's optional DLC digit of a remote frame */
+    } else {
+        if (p < end && *p == '#') {
+            flags |= FLAG_FD;
+            p++;
+            if (p >= end || hex_value(*p) < 0) return 0; /* the FD flags nibble (BRS, ESI) */
+            p++;
+        }
+        while (p + 1 < end && hex_value(p[0]) >= 0 && hex_value(p[1]) >= 0) {
+            if (length == 64) return 0;
+            out->data[length++] = (unsigned char)(hex_value(p[0]) << 4 | hex_value(p[1]));
+            p += 2;
+        }
+        if (p < end && hex_value(*p) >= 0) return 0; /* an odd digit */
+    }
+    out->mark = 0;
+    if (p < end && is_blank(*p)) {
+        while (p < end && is_blank(*p)) p++;
+        if (p < end && (*p == 'R' || *p == 'T')) out->mark = *p++;
+        while (p < end && (is_blank(*p) || *p == '\r')) p++;
+    }
+    if (p < end && *p == '\r') p++;
+    if (p != end) return 0;
+    if (id > ((flags & FLAG_EXTENDED) ? 0x1FFFFFFFu : 0x7FFu) || !valid_length(length, flags & FLAG_FD)) return 0;
+    out->id = id;
+    out->flags = flags;
+    out->length = length;
+    return 1;
+}
+
+static PyObject *sent_tuple(const line_t *line) {
+    return Py_BuildValue("(kNOOO)", (unsigned long)line->id,
+                         PyBytes_FromStringAndSize((const char *)line->data, line->length),
+                         (line->flags & FLAG_FD) ? Py_True : Py_False,
+                         (line->flags & FLAG_EXTENDED) ? Py_True : Py_False,
+                         (line->flags & FLAG_REMOTE) ? Py_True : Py_False);
+}
+
+/* parse_candump(text: bytes, frame_type) -> (stamps, frames, marks) | None */
+static PyObject *parse_candump(PyObject *Py_UNUSED(module), PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 2 || !PyBytes_Check(args[0]) || !PyType_Check(args[1])) {
+        PyErr_SetString(PyExc_TypeError, "parse_candump: expected (bytes, Frame type)");
+        return NULL;
+    }
+    if (bind_frame_type((PyTypeObject *)args[1]) < 0) return NULL;
+    const unsigned char *text = (const unsigned char *)PyBytes_AS_STRING(args[0]);
+    const unsigned char *end = text + PyBytes_GET_SIZE(args[0]);
+    PyObject *stamps = PyList_New(0), *frames = PyList_New(0), *marks = PyList_New(0);
+    PyObject *zero = PyFloat_FromDouble(0.0);
+    if (!stamps || !frames || !marks || !zero) goto fail;
+    line_t line;
+    for (const unsigned char *p = text; p < end;) {
+        const unsigned char *eol = memchr(p, '\n', (size_t)(end - p));
+        const unsigned char *stop = eol ? eol : end;
+        const unsigned char *first = p;
+        while (first < stop && (is_blank(*first) || *first == '\r')) first++;
+        if (first < stop) {
+            if (!parse_line(p, stop, &line)) {
+                Py_DECREF(stamps), Py_DECREF(frames), Py_DECREF(marks), Py_DECREF(zero);
+                Py_RETURN_NONE;
+            }
+            PyObject *stamp = PyFloat_FromDouble(line.stamp);
+            PyObject *item = line.mark == 'T' ? sent_tuple(&line)
+                                              : new_frame(line.id, (const char *)line.data, line.length,
+                                                          line.flags, zero);
+            PyObject *mark = line.mark == 'R' ? Py_True : (line.mark == 'T' ? Py_False : Py_None);
+            int failed = !stamp || !item || PyList_Append(stamps, stamp) || PyList_Append(frames, item) ||
+                         PyList_Append(marks, mark);
+            Py_XDECREF(stamp);
+            Py_XDECREF(item);
+            if (failed) goto fail;
+        }
+        p = eol ? eol + 1 : end;
+    }
+    Py_DECREF(zero);
+    return Py_BuildValue("(NNN)", stamps, frames, marks);
+fail:
+    Py_XDECREF(stamps), Py_XDECREF(frames), Py_XDECREF(marks), Py_XDECREF(zero);
+    return NULL;
+}
+
 static PyMethodDef module_methods[] = {
     {"unpack_bundle", (PyCFunction)(void (*)(void))unpack_bundle, METH_FASTCALL,
      "unpack_bundle(payload, timestamp, frame_type) -> frames of a valid bundle, or None"},
+    {"parse_candump", (PyCFunction)(void (*)(void))parse_candump, METH_FASTCALL,
+     "parse_candump(text, frame_type) -> (stamps, frames (sent: tuples), marks), or None"},
     {NULL, NULL, 0, NULL},
 };
 
 static struct PyModuleDef native_module = {
     PyModuleDef_HEAD_INIT, .m_name = "bridge.transport._native",
-    .m_doc = "Compiled unpacking of the frame bundle (equal to bridge/transport/bundle.py).",
+    .m_doc = "Compiled unpacking of the frame bundle (equal to bridge/transport/bundle.py) and "
+             "reading of candump text (equal to bridge/replay.py's).",
     .m_size = -1, .m_methods = module_methods,
 };
 
