@@ -177,8 +177,7 @@ def fmt_latency(latency: dict[str, Any] | None) -> str:
 
 def print_lockstep(label: str, result: dict[str, Any]) -> None:
     line = (
-        f"  {label:<34} RTF {result['real_time_factor']:6.2f}"
-        f"   {result['wall_us_per_cycle']:7.1f} us/cycle"
+        f"  {label:<34} RTF {result['real_time_factor']:6.2f}   {result['wall_us_per_cycle']:7.1f} us/cycle"
     )
     if "cpu_us_per_cycle" in result:
         line += f" (CPU {result['cpu_us_per_cycle']:.1f} us/cycle)"

@@ -351,13 +351,75 @@ def replay_frames(
 ) -> ReplayResult:
     """Feed ``record``'s received frames to a fresh controller side of ``scenario``; compare every
     frame its cycles answer with what the record shows sent (see the module's description)."""
-    side = make_controller_side(scenario, native=native)
-    result = ReplayResult(side=side)
-    side.budget = _NoBudget()
-    if scenario.timing.mode == "realtime" and hasattr(side, "sync_period_s"):
-        side.sync_period_s = scenario.timing.step_s  # as the host sets it: SYNC from the master's clock
     with _collector_paused():
-        return _replay_loop(side, result, record, clock_offset_s)
+        # The common case first: every frame the replay sends is the next one the record shows sent.
+        # Anything else (a difference, a resend, a lag) and the replay runs again, frame by frame.
+        for loop in (_replay_equal, _replay_loop):
+            side = make_controller_side(scenario, native=native)
+            side.budget = _NoBudget()
+            if scenario.timing.mode == "realtime" and hasattr(side, "sync_period_s"):
+                side.sync_period_s = scenario.timing.step_s  # as the host: SYNC from the master's clock
+            result = loop(side, ReplayResult(side=side), record, clock_offset_s)
+            if result is not None:
+                return result
+    raise AssertionError("the frame-by-frame replay always gives a result")
+
+
+def _replay_equal(
+    side: Any, result: ReplayResult, record: BusRecord, clock_offset_s: float
+) -> ReplayResult | None:
+    """:func:`replay_frames` when the record is what the replay sends, in order and nothing else:
+    each frame the replayed controller sends is compared with the record's next sent frame, no
+    queue. None at the first that is not (the frame-by-frame loop then finds and names it)."""
+    received, frames, stamps = record.received, record.frames, record.stamps
+    sent = [frame for frame, is_rx in zip(frames, received, strict=True) if not is_rx]
+    if not sent:
+        return None
+    end = len(received) - received[::-1].index(False)  # after the host's last send
+    position, total = 0, len(sent)
+    on_frame = side.on_frame
+    keep = result.inputs.append
+    take_due = getattr(side, "take_due_sync", None)
+    started = time.perf_counter()
+    compared = fed = cycles = 0
+    replies = side.startup_frames()
+    for frame, is_rx, stamp in zip(frames[:end], received, stamps, strict=False):
+        if replies:
+            if position + len(replies) > total:
+                return None
+            for reply in replies:
+                recorded = sent[position]
+                if (
+                    reply.data != recorded[1]
+                    or reply.arbitration_id != recorded[0]
+                    or reply.is_fd != recorded[2]
+                    or reply.is_extended_id != recorded[3]
+                    or reply.is_remote != recorded[4]
+                ):
+                    return None
+                position += 1
+        if not is_rx:
+            replies = None
+            continue
+        fed += 1
+        replies = on_frame(frame, stamp - clock_offset_s)
+        if replies:
+            if take_due is not None:
+                due = take_due()
+                if due is not None:
+                    replies = [*replies, due[1]]
+            if side.cycles_done != cycles:
+                cycles = side.cycles_done
+                keep(side.last_measurement)
+                compared += len(replies)
+    if replies or position != total:
+        return None
+    result.loop_s = time.perf_counter() - started
+    result.cycles = side.cycles_done
+    result.commands_compared = result.commands_equal = compared
+    result.frames_fed = fed
+    result.frames_recorded_sent = total
+    return result
 
 
 def _replay_loop(side: Any, result: ReplayResult, record: BusRecord, clock_offset_s: float) -> ReplayResult:

@@ -262,17 +262,19 @@ def _assert_replays(run_dir: Path) -> None:
 @pytest.mark.parametrize("profile", ["fjr", "odrive", "cia402", "mit"])
 def test_socketcan_vcan0_realtime_replays_bit_for_bit(tmp_path: Path, profile: str) -> None:
     # Realtime on the kernel's SocketCAN: the controller's record replays exactly whatever the
-    # emulated CPU (TCG) did to the timing. 250 Hz, a 2 s watchdog and 10 s before a silent
-    # controller is given up: the VM's Python is ~15x slower (its first cycles slower still), and a
-    # run that trips a drive is not the run this test is about.
+    # emulated CPU (TCG) did to the timing. 100 Hz, a 2 s watchdog and 10 s before a silent
+    # controller is given up: the VM's Python is ~15x slower (its first cycles slower still; at
+    # 250 Hz the fjr drives refused every command as older than 7 cycles), and a run that trips a
+    # drive is not the run this test is about.
     sets = ["--set", "drive.mit.position_rad=25.0"] if profile == "mit" else []
     result = fjr(
-        "run", str(SCENARIO_DIR / "paper-vcan.toml"), "--duration", "0.4", "--profile", profile,
-        "--set", "timing.mode=realtime", "--set", "timing.step_s=0.004", "--set", "drive.watchdog_ms=2000",
+        "run", str(SCENARIO_DIR / "paper-vcan.toml"), "--duration", "0.6", "--profile", profile,
+        "--set", "timing.mode=realtime", "--set", "timing.step_s=0.01", "--set", "drive.watchdog_ms=2000",
         "--set", "timing.abort_after_lost_ms=10000",
         "--set", "outputs.plots=false", "--out", str(tmp_path), *sets,
     )  # fmt: skip
-    assert result.returncode == 0, result.stderr
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert result.returncode == 0, (result.stderr, summary.get("frames"), summary.get("latency_us"))
     _assert_replays(tmp_path)
 
 

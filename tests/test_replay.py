@@ -218,6 +218,17 @@ def test_one_bit_edited_in_one_feedback_frame_is_found_at_its_cycle(tmp_path: Pa
     # The unedited record replays exactly.
     result, report = _replay(str(run_dir))
     _assert_reproduced(run_dir, report, result)
+    assert report["resent_frames_not_compared"] == 0
+    # A configuration frame sent again of the host's own accord (its 0.5 s resend) is counted, not
+    # compared: the record with one more copy of its first line, 30 lines on, still replays.
+    resent = tmp_path / "resent"
+    shutil.copytree(run_dir, resent, ignore=shutil.ignore_patterns("replay"))
+    lines = (run_dir / "controller_bus.log").read_text().splitlines(keepends=True)
+    assert lines[0].rstrip().endswith(" T")
+    (resent / "controller_bus.log").write_text("".join(lines[:30] + lines[:1] + lines[30:]))
+    result, report = _replay(str(resent))
+    _assert_reproduced(resent, report, result)
+    assert report["resent_frames_not_compared"] == 1
 
 
 @pytest.mark.slow

@@ -309,7 +309,8 @@ class ControllerSide:
             return []
         self._pending_cycle = None
         if now:
-            age = max([now - at for at in self._feedback_at]) * 1e6
+            # The oldest feedback's age: max(now - at) is now - min(at) exactly (rounding is monotone).
+            age = (now - min(self._feedback_at)) * 1e6
             self.feedback_age_us.append(age)
         else:
             age = 0.0
