@@ -62,10 +62,8 @@ def main() -> None:
     parser.add_argument("--duration", type=float, default=2.0, help="simulated s per run")
     parser.add_argument("--joints", type=int, nargs="+", default=[1, 2, 3, 6])
     args = parser.parse_args()
-    print(
-        f"python {sys.version.split()[0]}, {os.cpu_count()} CPUs, load {os.getloadavg()[0]:.2f}; "
-        f"PythonFMU chains (RK4, 1 sub-step), {args.duration:g} s simulated per run"
-    )
+    print(f"python {sys.version.split()[0]}, {os.cpu_count()} CPUs, load {os.getloadavg()[0]:.2f}; "
+          f"PythonFMU chains (RK4, 1 sub-step), {args.duration:g} s simulated per run")
     rows = []
     with tempfile.TemporaryDirectory(prefix="fjr-joints-") as tmp:
         for n in args.joints:
@@ -75,10 +73,8 @@ def main() -> None:
             inprocess = budget_figures(run(fmu, n, "inprocess", args.duration))
             zenoh = budget_figures(run(fmu, n, "zenoh", args.duration / 2))
             rows.append((n, inprocess, zenoh))
-    print(
-        "joints | in process: wall, physics, beyond physics (us/cycle), beyond per joint | "
-        "Zenoh lockstep, both hosts: wall, physics, beyond, beyond per joint"
-    )
+    print("joints | in process: wall, physics, beyond physics (us/cycle), beyond per joint | "
+          "Zenoh lockstep, both hosts: wall, physics, beyond, beyond per joint")
     for n, (w, p, b), (zw, zp, zb) in rows:
         print(
             f"  {n:2d}   | {w:7.1f} {p:7.1f} {b:7.1f}  {b / n:6.1f} "
@@ -89,11 +85,8 @@ def main() -> None:
         beyond = np.array([r[index][2] for r in rows])
         slope, intercept = np.polyfit(joints, beyond, 1)
         residual = beyond - (slope * joints + intercept)
-        print(
-            f"{label}: beyond physics ~ {intercept:.1f} + {slope:.1f} us x joints; residuals "
-            + ", ".join(f"{r:+.1f}" for r in residual)
-            + " us"
-        )
+        print(f"{label}: beyond physics ~ {intercept:.1f} + {slope:.1f} us x joints; residuals "
+              + ", ".join(f"{r:+.1f}" for r in residual) + " us")
 
 
 if __name__ == "__main__":

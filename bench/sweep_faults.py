@@ -36,12 +36,8 @@ def run(rule: dict[str, Any] | None, duration: float, seed: int) -> dict[str, An
         outcome = run_scenario(scenario, Path(folder), show_progress=False)
         summary = dict(outcome.summary)
     errors = (summary.get("tracking") or {}).get("max_error_after_5s_rad") or [float("nan")] * 2
-    return {
-        "exit": outcome.exit_code,
-        "error": max(errors),
-        "trips": summary.get("watchdog_trips", 0),
-        "lost": summary["frames"]["command"]["lost"],
-    }
+    return {"exit": outcome.exit_code, "error": max(errors), "trips": summary.get("watchdog_trips", 0),
+            "lost": summary["frames"]["command"]["lost"]}
 
 
 def gemodel_for(mean_burst: float, loss_percent: float) -> list[float]:

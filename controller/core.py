@@ -356,7 +356,9 @@ class Controller:
         """The nonzeros of ``[Ad | Bd]`` row by row (columns ascending), cached for the last h."""
         if h != self._rows_h:
             transition = self._transition_for(h)
-            self._rows = [(np.flatnonzero(row).tolist(), row[row != 0.0].tolist()) for row in transition]
+            self._rows = [
+                (np.flatnonzero(row).tolist(), row[row != 0.0].tolist()) for row in transition
+            ]
             self._rows_h = h
             self._advance_rows = _unrolled_matvec(self._rows)
         return self._rows
@@ -517,20 +519,8 @@ class Controller:
             snap = self._kernel.snapshot()
             q = snap["q"]
             theta1, theta2 = (np.array(rows) for rows in self._kernel.theta())
-            return (
-                t,
-                q_ref,
-                q_ref_dot,
-                q,
-                snap["f1_hat"],
-                snap["f2_hat"],
-                snap["u"],
-                snap["state"],
-                (snap["w"], snap["x_c"], snap["v"]),
-                snap["held"],
-                theta1,
-                theta2,
-            )
+            return (t, q_ref, q_ref_dot, q, snap["f1_hat"], snap["f2_hat"], snap["u"], snap["state"],
+                    (snap["w"], snap["x_c"], snap["v"]), snap["held"], theta1, theta2)
         if self._last is None:
             raise ControllerError("diagnostics are available only after the first step()")
         theta1, theta2 = self._approx.theta_arrays()
@@ -671,7 +661,9 @@ class Controller:
     @property
     def diagnostics(self) -> Diagnostics:
         """Signals at the last sample (built on access, so logging costs nothing when not used)."""
-        t, q_ref, q_ref_dot, q, f1_hat, f2_hat, u, s, (w, x_c, v), held, theta1, theta2 = self._last_signals()
+        t, q_ref, q_ref_dot, q, f1_hat, f2_hat, u, s, (w, x_c, v), held, theta1, theta2 = (
+            self._last_signals()
+        )
         n = self.n_joint
 
         def by_joint(flat: list[float], blocks: int) -> np.ndarray:

@@ -28,18 +28,8 @@ FMI_HEADERS = ("fmi2Functions.h", "fmi2FunctionTypes.h", "fmi2TypesPlatform.h")
 C_SOURCES = ("model.c", "solver.c", "fmi2Functions.c")
 C_HEADERS = ("config.h", "model.h", "solver.h")
 CFLAGS = (
-    "-std=c99",
-    "-O2",
-    "-fPIC",
-    "-shared",
-    "-fvisibility=hidden",
-    "-Wall",
-    "-Wextra",
-    "-Wpedantic",
-    "-Werror",
-    "-Wshadow",
-    "-Wconversion",
-    "-Wno-sign-conversion",
+    "-std=c99", "-O2", "-fPIC", "-shared", "-fvisibility=hidden",
+    "-Wall", "-Wextra", "-Wpedantic", "-Werror", "-Wshadow", "-Wconversion", "-Wno-sign-conversion",
 )
 LDLIBS = ("-lm",)
 # bump when the archive layout or the XML generator changes (part of the cache key)
@@ -242,14 +232,8 @@ def build_fmu(force: bool = False, build_dir: Path | None = None) -> Path:
         scratch = Path(scratch_name)
         library = scratch / f"{MODEL_IDENTIFIER}.so"
         command = [
-            cc,
-            *CFLAGS,
-            f"-I{SOURCE_DIR}",
-            f"-I{headers}",
-            *(str(SOURCE_DIR / s) for s in C_SOURCES),
-            "-o",
-            str(library),
-            *LDLIBS,
+            cc, *CFLAGS, f"-I{SOURCE_DIR}", f"-I{headers}",
+            *(str(SOURCE_DIR / s) for s in C_SOURCES), "-o", str(library), *LDLIBS,
         ]
         done = subprocess.run(command, capture_output=True, text=True, check=False)
         if done.returncode != 0:

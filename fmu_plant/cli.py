@@ -24,21 +24,14 @@ def _name_value(text: str) -> tuple[str, str]:
 def register(subparsers: Any) -> Any:
     """Add the ``fmu`` command group (build, info, simulate) to an argparse subparsers object; returns
     the group's own subparsers (``fjr fmu check`` is added by the bridge, which knows scenarios)."""
-    fmu = subparsers.add_parser(
-        "fmu",
-        help="build, inspect and run the plant FMU",
-        description="The flexible-joint robot plant FMU (FJRPlant).",
-    )
+    fmu = subparsers.add_parser("fmu", help="build, inspect and run the plant FMU",
+                                description="The flexible-joint robot plant FMU (FJRPlant).")
     commands = fmu.add_subparsers(dest="fmu_command", required=True, metavar="SUBCOMMAND")
 
     build = commands.add_parser("build", help="compile and zip the FMU; prints its path last")
     build.add_argument("--force", action="store_true", help="rebuild even if the cached FMU is current")
-    build.add_argument(
-        "--build-dir",
-        type=Path,
-        default=None,
-        help="cache folder (default $FJR_HIL_BUILD_DIR or ~/.cache/fjr-hil/fmu)",
-    )
+    build.add_argument("--build-dir", type=Path, default=None,
+                       help="cache folder (default $FJR_HIL_BUILD_DIR or ~/.cache/fjr-hil/fmu)")
     build.set_defaults(handler=cmd_build)
 
     info = commands.add_parser("info", help="list the FMU's variables with units and defaults")
@@ -50,22 +43,10 @@ def register(subparsers: Any) -> Any:
     simulate.add_argument("--stop-time", type=float, default=5.0, help="seconds (default 5)")
     simulate.add_argument("--step", type=float, default=1e-3, help="communication step in s (default 1e-3)")
     simulate.add_argument("--out", type=Path, default=Path("runs/fmu-simulate"), help="output folder")
-    simulate.add_argument(
-        "--param",
-        action="append",
-        type=_name_value,
-        default=[],
-        metavar="NAME=VALUE",
-        help="parameter, e.g. --param coupling=0 --param 'K[1]=300' (repeatable)",
-    )
-    simulate.add_argument(
-        "--torque",
-        action="append",
-        type=_name_value,
-        default=[],
-        metavar="NAME=VALUE",
-        help="constant input, e.g. --torque 'tau[1]=10.9' (repeatable)",
-    )
+    simulate.add_argument("--param", action="append", type=_name_value, default=[], metavar="NAME=VALUE",
+                          help="parameter, e.g. --param coupling=0 --param 'K[1]=300' (repeatable)")
+    simulate.add_argument("--torque", action="append", type=_name_value, default=[], metavar="NAME=VALUE",
+                          help="constant input, e.g. --torque 'tau[1]=10.9' (repeatable)")
     simulate.set_defaults(handler=cmd_simulate)
     return commands
 
@@ -87,10 +68,8 @@ def cmd_info(args: argparse.Namespace) -> int:
     print(f"{'name':22s} {'vr':>3s} {'causality':10s} {'type':8s} {'start':>10s} {'unit':10s} description")
     for v in table.variables:
         start = "" if v.start is None else (str(v.start).lower() if v.type == "Boolean" else f"{v.start:g}")
-        print(
-            f"{v.name:22s} {v.value_reference:3d} {v.causality:10s} {v.type:8s} {start:>10s} {v.unit:10s} "
-            f"{v.description}"
-        )
+        print(f"{v.name:22s} {v.value_reference:3d} {v.causality:10s} {v.type:8s} {start:>10s} {v.unit:10s} "
+              f"{v.description}")
     return 0
 
 

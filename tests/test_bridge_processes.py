@@ -264,8 +264,8 @@ def test_socketcan_vcan0_realtime_replays_bit_for_bit(tmp_path: Path, profile: s
     # Realtime on the kernel's SocketCAN: the controller's record replays exactly whatever the
     # emulated CPU (TCG) did to the timing. 100 Hz, a 2 s watchdog and 10 s before a silent
     # controller is given up: the VM's Python is ~15x slower (its first cycles slower still; at
-    # 250 Hz the fjr drives refused every command as older than 7 cycles), and a run that trips a
-    # drive is not the run this test is about.
+    # 250 Hz the fjr run's drives were never enabled there, exit 7), and a run that trips a drive
+    # is not the run this test is about.
     sets = ["--set", "drive.mit.position_rad=25.0"] if profile == "mit" else []
     result = fjr(
         "run", str(SCENARIO_DIR / "paper-vcan.toml"), "--duration", "0.6", "--profile", profile,
