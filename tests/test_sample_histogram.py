@@ -246,8 +246,8 @@ def test_a_scenario_longer_than_a_day_is_accepted(tmp_path: Path, monkeypatch: p
     scenario = load_scenario(path)
     assert scenario.timing.n_steps == 604_800_000
     assert paper(2 * 86_400.0).timing.duration_s == 172_800.0  # an override too
-    needed = estimated_run_bytes(scenario)  # ≈ 1 TB of records: what a machine must have free
-    assert needed == 604_800_000 * 1_700
+    needed = estimated_run_bytes(scenario)  # ≈ 1.6 TB of records: what a machine must have free
+    assert needed == 604_800_000 * 2_600  # 2 600 B a cycle of 2 joints (measured: 2 575, folder.py)
     with pytest.raises(RunFolderError, match="MB free, the run needs about"):
         check_run_folder(tmp_path / "run", 10**18)  # the disk check stays: more than any disk
 

@@ -14,10 +14,11 @@ from pathlib import Path
 from bridge.scenario import Scenario
 
 #: Bytes a run writes per control cycle: plant.csv, controller.csv and timeseries.csv grow with the
-#: joints, the bus logs with the frames (measured on the paper scenario: 31 MB for 20 000 cycles of
-#: 2 joints), plus a margin.
-BYTES_PER_CYCLE_FIXED = 300
-BYTES_PER_CYCLE_PER_JOINT = 700
+#: joints, the bus logs (bus.log, bus.blf, controller_bus.log) with the frames, run.mcap with both
+#: (measured on the paper scenario, 20 000 cycles of 2 joints: 34.9 MB without run.mcap, which adds
+#: 0.83 MB per simulated second: 51.5 MB, 2 575 B a cycle), plus a margin.
+BYTES_PER_CYCLE_FIXED = 1100
+BYTES_PER_CYCLE_PER_JOINT = 750
 #: Room kept free beyond the estimate (plots and reports, about 0.2 MB, and the file system).
 HEADROOM_BYTES = 1024 * 1024
 

@@ -234,6 +234,7 @@ _WRITER = {
     "bus.blf": "drive_emulator",
     "controller.json": "controller",
     "controller.csv": "controller",
+    "controller_bus.log": "controller",
 }
 
 
@@ -254,7 +255,7 @@ def run_files(
     """Each file a run of ``scenario`` should leave: its size in bytes, or why it is not there."""
     expected = ["drive.json", "controller.json", "plant.csv", "controller.csv", "timeseries.csv"]
     if scenario.outputs.bus_log and scenario.transport.kind != "inprocess":
-        expected += ["bus.log", "bus.blf"]
+        expected += ["bus.log", "bus.blf", "controller_bus.log"]
     if scenario.outputs.plots:
         expected += list(PLOT_FILES)
     files: dict[str, Any] = {}
