@@ -307,6 +307,8 @@ class Difference:
 
 @dataclass
 class ReplayResult:
+    """What a replay found: the counts replay.json reports, the first difference, the side it ran."""
+
     cycles: int = 0
     commands_compared: int = 0
     commands_equal: int = 0
@@ -365,6 +367,16 @@ def replay_frames(
     raise AssertionError("the frame-by-frame replay always gives a result")
 
 
+def _with_due_sync(replies: list[Frame], take_due: Any) -> list[Frame]:
+    """An answer and the SYNC a CANopen master's host sends after it in realtime (its clock's), as
+    the host does (bridge.hosts.controller_host)."""
+    if take_due is not None:
+        due = take_due()
+        if due is not None:
+            return [*replies, due[1]]
+    return replies
+
+
 def _replay_equal(
     side: Any, result: ReplayResult, record: BusRecord, clock_offset_s: float
 ) -> ReplayResult | None:
@@ -404,10 +416,7 @@ def _replay_equal(
         fed += 1
         replies = on_frame(frame, stamp - clock_offset_s)
         if replies:
-            if take_due is not None:
-                due = take_due()
-                if due is not None:
-                    replies = [*replies, due[1]]
+            replies = _with_due_sync(replies, take_due)
             if side.cycles_done != cycles:
                 cycles = side.cycles_done
                 keep(side.last_measurement)
@@ -450,10 +459,7 @@ def _replay_loop(side: Any, result: ReplayResult, record: BusRecord, clock_offse
             fed += 1
             replies = on_frame(frame, stamp - clock_offset_s)
             if replies:
-                if take_due is not None:
-                    due = take_due()
-                    if due is not None:
-                        replies = [*replies, due[1]]
+                replies = _with_due_sync(replies, take_due)
                 if side.cycles_done != cycles:
                     cycles = side.cycles_done
                     k = side.last_cycle
