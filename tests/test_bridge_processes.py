@@ -246,10 +246,13 @@ def test_socketcan_vcan0_lockstep_equals_in_process(tmp_path: Path, profile: str
 
 
 def _assert_replays(run_dir: Path) -> None:
-    """fjr replay of the run (issue 26): every command the controller sent, bit for bit."""
-    result = fjr("replay", str(run_dir))
-    assert result.returncode == 0, result.stderr
-    report = json.loads((run_dir / "replay" / "replay.json").read_text())
+    """The run replayed (issue 26): every command the controller sent, bit for bit. In this process
+    (tests/test_replay.py runs the command): under the VM's TCG a fresh interpreter's imports
+    alone take half a minute."""
+    from bridge.replay import run_replay
+
+    code, line, report = run_replay(run_dir, None)
+    assert code == 0, line
     host = json.loads((run_dir / "controller.json").read_text())
     assert report["cycles"] == host["cycles"] > 0
     assert report["commands_compared"] == report["commands_equal"] >= 2 * host["cycles"]

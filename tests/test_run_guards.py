@@ -262,7 +262,7 @@ def test_a_read_only_run_folder_fails_before_the_run(small_mount) -> None:
 @pytest.mark.slow
 def test_a_full_disk_fails_before_the_run(small_mount) -> None:
     tiny = small_mount("size=4m")
-    result = _fjr_run(tiny / "run")  # 20 s of the paper scenario writes ~31 MB
+    result = _fjr_run(tiny / "run")  # 20 s of the paper scenario writes ~51 MB
     assert result.returncode == EXIT_CONFIG, result.stderr
     line = result.stderr.strip()
     assert (
@@ -277,7 +277,8 @@ def test_a_full_disk_fails_before_the_run(small_mount) -> None:
 
 @pytest.mark.slow
 def test_a_disk_that_fills_up_during_the_run_is_exit_8_not_success(small_mount) -> None:
-    tiny = small_mount("size=8m")
+    # Room for the start-up check (3 s: ≈ 7.8 MB estimated, with the 1 MB headroom), then filled.
+    tiny = small_mount("size=12m")
     process = subprocess.Popen(
         [
             *FJR,

@@ -48,8 +48,9 @@ GATED_TESTS = (
     "tests/test_netem.py::test_zenoh_lockstep_over_a_delayed_veth_equals_the_in_process_loop",
 )
 #: Wall-time bound for boot + tests + power-off (measured here: ~170 s for fjr alone; the profiles
-#: over vcan0 add minutes under TCG, whose emulated CPU runs their Python ~15x slower).
-VM_TIMEOUT_S = 1200.0
+#: over vcan0 add minutes under TCG, whose emulated CPU runs their Python ~15x slower; with the
+#: realtime replays of issue 26 the gated set took more than 1200 s on 2026-12-24).
+VM_TIMEOUT_S = 2400.0
 
 
 def _load_vcan_vm() -> ModuleType:
